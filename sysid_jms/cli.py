@@ -1,22 +1,33 @@
 """The ``sysid-jms`` command line: it parses, calls the library, and prints.
 
-Every :class:`~sysid_jms.exceptions.SysidError` and every usage error becomes
-one line ``error: <message>`` on stderr and exit code 2; nothing else is
-caught, so a real bug still shows its traceback.
+Exit codes: 0 success; 2 bad input (any :class:`~sysid_jms.exceptions.SysidError`
+or usage error: one line ``error: <message>`` on stderr); 3 the rig stopped the
+sweep (a safety abort or a lost rig; the archive keeps every completed step).
+Nothing else is caught, so a real bug still shows its traceback.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import click
 from rich.console import Console
 from rich.table import Table
 
 from . import __version__
-from .exceptions import ParameterError, SysidError
+from .exceptions import (
+    ArchiveError,
+    InputFileError,
+    ParameterError,
+    RigError,
+    SafetyAbort,
+    SysidError,
+)
 from .model import (
     PARAMETER_SPECS,
     PoleZeroAnalysis,
@@ -79,6 +90,179 @@ def model_command(
         click.echo(json.dumps(analysis.to_dict(), indent=2, allow_nan=False))
     else:
         _print_analysis(analysis)
+
+
+@cli.command("excitation")
+@click.argument("protocol_file", metavar="PROTOCOL", type=click.Path(dir_okay=False))
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="CSV file to write (refuses to overwrite).",
+)
+def excitation_command(protocol_file: str, out: str) -> None:
+    """Write a protocol's command sequence as CSV for a lab's own controller."""
+    from .excitation import build_sequence, load_protocol
+
+    sequence = build_sequence(load_protocol(protocol_file))
+    target = Path(out)
+    if target.exists():
+        raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
+    tmp = target.with_name(f".{target.name}.partial")
+    try:
+        sequence.to_frame().to_csv(tmp, index=False, float_format="%.9g")
+        os.replace(tmp, target)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise InputFileError(f"cannot write {out!r}: {exc.strerror}") from None
+    click.echo(
+        f"{out}: {len(sequence.steps)} steps, {sequence.n_samples} samples, "
+        f"{sequence.total_duration_s:.1f} s at {sequence.sample_rate_hz:g} Hz"
+    )
+
+
+@cli.command("sweep")
+@click.argument("protocol_file", metavar="PROTOCOL", type=click.Path(dir_okay=False))
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Archive to write (HDF5); never overwritten.",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=None,
+    help="Seed of the simulated rig (default 0; a resume uses the archive's).",
+)
+@click.option("--resume", is_flag=True, help="Continue an incomplete archive.")
+@click.option(
+    "--rig", "rig_name", default=None, metavar="sim|lsl[:NAME]", help="Override the protocol's rig."
+)
+@click.option(
+    "--speed",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=None,
+    help="Simulated rig only: play at most this many times real time (default: no limit).",
+)
+def sweep_command(
+    protocol_file: str,
+    out: str,
+    seed: int | None,
+    resume: bool,
+    rig_name: str | None,
+    speed: float | None,
+) -> None:
+    """Run an identification sweep and archive every step as it completes."""
+    from .acquisition import open_rig
+    from .archive import read_info, record_sweep
+    from .excitation import load_protocol
+
+    protocol = load_protocol(protocol_file)
+    if resume:
+        recorded = read_info(out).seed
+        if seed is not None and recorded is not None and seed != recorded:
+            raise ArchiveError(f"{out!r} was recorded with --seed {recorded}, not {seed}")
+        seed = recorded
+    elif Path(out).exists():
+        raise ArchiveError(
+            f"{out!r} already exists; refusing to overwrite it "
+            "(use --resume to continue an incomplete archive)"
+        )
+    seed = 0 if seed is None else seed
+    with (
+        _StepProgress(protocol.name) as progress,
+        open_rig(protocol.rig, override=rig_name, seed=seed, speed=speed) as rig,
+    ):
+        try:
+            record_sweep(
+                protocol,
+                out,
+                rig=rig,
+                seed=seed,
+                resume=resume,
+                on_step=progress.step,
+                on_start=progress.start,
+            )
+        except SafetyAbort as exc:
+            kept = len(read_info(out).steps)
+            raise SafetyAbort(
+                f"{exc.reason}; the command was ramped down to zero; "
+                f"{out} keeps {kept} completed steps and records the cause",
+                exc.step,
+            ) from None
+    info = read_info(out)
+    click.echo(f"{out}: complete, {len(info.steps)} steps, seed {info.seed}")
+
+
+class _StepProgress:
+    """A rich progress bar that appears once the sweep really starts."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._progress: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> _StepProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+    def start(self, first: int, total: int) -> None:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self._progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+        )
+        self._progress.start()
+        self._task = self._progress.add_task(self.name, total=total, completed=first)
+
+    def step(self, step: Any, recording: Any) -> None:
+        self._progress.update(
+            self._task, advance=1, description=f"{self.name}: {step.frequency_hz:7.3f} Hz"
+        )
+
+
+@cli.command("info")
+@click.argument("archive", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def info_command(archive: str, as_json: bool) -> None:
+    """Say what an archive holds."""
+    from .archive import read_info
+
+    info = read_info(archive)
+    if as_json:
+        click.echo(json.dumps(info.to_dict(), indent=2))
+        return
+    console = Console()
+    state = "complete" if info.complete else ("ABORTED" if info.abort_reason else "incomplete")
+    console.print(
+        f"{archive}: {state}, protocol {info.protocol_name!r}, alpha {info.alpha:g}, "
+        f"{info.sample_rate_hz:g} Hz, {len(info.steps)}/{info.n_steps_planned} steps, "
+        f"rig {info.rig_kind}, schema v{info.schema_version}, created {info.created_utc}"
+    )
+    if info.abort_reason:
+        console.print(f"abort: {info.abort_reason}")
+    table = Table()
+    for col in ("step", "frequency [Hz]", "amplitude [m/s]", "samples", "flags"):
+        table.add_column(col, justify="right" if col != "flags" else "left")
+    for s in info.steps:
+        table.add_row(
+            str(s.index),
+            f"{s.frequency_hz:.4f}",
+            f"{s.amplitude_mps:.4g}",
+            str(s.n_samples),
+            ", ".join(s.flags),
+        )
+    console.print(table)
 
 
 def _print_analysis(analysis: PoleZeroAnalysis) -> None:
@@ -146,11 +330,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        0 on success, 2 on bad input (one ``error:`` line on stderr).
+        0 on success, 2 on bad input, 3 when the rig stopped a sweep (one
+        ``error:`` line on stderr for both).
     """
     args = list(sys.argv[1:] if argv is None else argv)
     try:
         result = cli.main(args=args, prog_name="sysid-jms", standalone_mode=False)
+    except RigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        return 3
     except SysidError as exc:
         click.echo(f"error: {exc}", err=True)
         return 2

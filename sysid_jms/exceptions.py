@@ -5,7 +5,13 @@ and also from the builtin that fits it, so callers can catch either::
 
     SysidError
     ├── ParameterError(ValueError)   bad model parameter name, value or file content
-    └── InputFileError(OSError)      a file that cannot be read or has the wrong form
+    ├── ProtocolError(ValueError)    a sweep protocol with an unknown key, a bad value,
+    │                                or amplitudes that would exceed a limit
+    ├── InputFileError(OSError)      a file that cannot be read or has the wrong form
+    ├── ArchiveError(OSError)        an archive that cannot be written, read or resumed
+    └── RigError(RuntimeError)       the rig cannot run a sweep (missing extra, lost stream)
+        └── SafetyAbort              a limit was reached during a sweep; the command
+                                     was ramped down and the archive records why
 
 The CLI turns any :class:`SysidError` into one line ``error: <message>`` on
 stderr and exit code 2.
@@ -13,7 +19,15 @@ stderr and exit code 2.
 
 from __future__ import annotations
 
-__all__ = ["InputFileError", "ParameterError", "SysidError"]
+__all__ = [
+    "ArchiveError",
+    "InputFileError",
+    "ParameterError",
+    "ProtocolError",
+    "RigError",
+    "SafetyAbort",
+    "SysidError",
+]
 
 
 class SysidError(Exception):
@@ -26,3 +40,32 @@ class ParameterError(SysidError, ValueError):
 
 class InputFileError(SysidError, OSError):
     """An input file is missing, unreadable, or not in the expected form."""
+
+
+class ProtocolError(SysidError, ValueError):
+    """A sweep protocol is invalid or would exceed one of its limits."""
+
+
+class ArchiveError(SysidError, OSError):
+    """An archive cannot be created, read, or resumed as asked."""
+
+
+class RigError(SysidError, RuntimeError):
+    """The acquisition rig cannot run, or stopped running, a sweep."""
+
+
+class SafetyAbort(RigError):
+    """A safety limit was reached; the command was ramped down to zero.
+
+    Attributes
+    ----------
+    reason : str
+        What happened, naming the limit, e.g. ``"tension 163.2 N above max_tension_n 150 N"``.
+    step : int
+        Index of the step during which it happened.
+    """
+
+    def __init__(self, reason: str, step: int) -> None:
+        super().__init__(f"sweep aborted in step {step}: {reason}")
+        self.reason = reason
+        self.step = step

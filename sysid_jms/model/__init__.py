@@ -26,12 +26,20 @@ from .polezero import (
     zeros,
 )
 from .response import OUTPUTS, ModelResponse, Output, frequency_response, transfer_parts
-from .statespace import STATE_NAMES, state_space, transfer_function
+from .statespace import (
+    PHYSICAL_OUTPUTS,
+    STATE_NAMES,
+    balance,
+    physical_matrices,
+    state_space,
+    transfer_function,
+)
 
 __all__ = [
     "OUTPUTS",
     "PARAMETER_NAMES",
     "PARAMETER_SPECS",
+    "PHYSICAL_OUTPUTS",
     "PRESETS",
     "STATE_NAMES",
     "ModelResponse",
@@ -42,10 +50,12 @@ __all__ = [
     "Root",
     "analyse",
     "approximations",
+    "balance",
     "frequency_response",
     "ideal_alpha",
     "load_parameters",
     "parse_assignment",
+    "physical_matrices",
     "poles",
     "preset",
     "state_space",

@@ -1,0 +1,22 @@
+"""Acquisition: the Rig interface, the simulated elbow JMS, and rig selection.
+
+Third stage of the data flow; it uses the model and the excitation.
+"""
+
+from __future__ import annotations
+
+from .base import CHANNEL_UNITS, CHANNELS, Recording, Rig, first_violation
+from .select import open_rig
+from .sim import SPECIMENS, SensorModel, SimulatedRig
+
+__all__ = [
+    "CHANNELS",
+    "CHANNEL_UNITS",
+    "SPECIMENS",
+    "Recording",
+    "Rig",
+    "SensorModel",
+    "SimulatedRig",
+    "first_violation",
+    "open_rig",
+]

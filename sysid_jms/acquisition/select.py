@@ -1,0 +1,49 @@
+"""Choosing a rig from a protocol's ``[rig]`` table or a ``--rig`` option."""
+
+from __future__ import annotations
+
+from ..exceptions import RigError
+from ..excitation import RigSpec
+from .base import Rig
+from .sim import DEFAULT_SPECIMEN, SimulatedRig
+
+__all__ = ["open_rig"]
+
+
+def open_rig(
+    spec: RigSpec, *, override: str | None = None, seed: int = 0, speed: float | None = None
+) -> Rig:
+    """Open the rig a protocol asks for, or the one named by ``override``.
+
+    Parameters
+    ----------
+    spec : RigSpec
+        The protocol's rig table.
+    override : str, optional
+        ``"sim"`` or ``"lsl[:NAME]"``, as given to ``--rig``.
+    seed : int, optional
+        Seed of the simulated rig.
+    speed : float, optional
+        Simulated rig only: play at most this many times real time.
+
+    Returns
+    -------
+    Rig
+
+    Raises
+    ------
+    RigError
+        If the rig kind is unknown or not available here.
+    """
+    kind = spec.kind
+    if override is not None:
+        kind = override.split(":", 1)[0]
+    if kind == "sim":
+        return SimulatedRig(specimen=spec.specimen or DEFAULT_SPECIMEN, seed=seed, speed=speed)
+    if speed is not None:
+        raise RigError("--speed applies to the simulated rig only")
+    if kind == "lsl":
+        raise RigError(
+            "the Lab Streaming Layer rig is not in this version of sysid_jms; use --rig sim"
+        )
+    raise RigError(f"unknown rig {override!r}; known: sim, lsl[:NAME]")

@@ -1,0 +1,324 @@
+"""The simulated elbow JMS: the default rig, exact and deterministic for a given seed.
+
+The specimen's continuous AA model (damped, delayed, see docs/simulated-rig.md)
+is integrated exactly for the piecewise command of
+:mod:`sysid_jms.excitation.sequence`: each segment's command is a sinusoid with
+a linearly varying complex envelope, whose response is a particular solution
+(from ``(jw - A)^-1``) plus a modal free response. The outputs are sampled at
+the exact sample times, the delay shifting them by a fraction of a sample where
+needed, so no zero-order-hold staircase ever drives the stiff load-cell mode.
+Sensors add white noise, ADC quantisation and clipping, and slow load-cell
+drift; a tendon whose tension would fall below zero goes slack (flagged).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..exceptions import ParameterError
+from ..excitation import Segment, StepSequence
+from ..excitation.sequence import sample_segments
+from ..model import PRESETS, Parameters, balance, physical_matrices
+from .base import Recording, Rig, first_violation
+
+__all__ = ["SPECIMENS", "SensorModel", "SimulatedRig"]
+
+#: Specimens of the simulated rig. ``elbow_mech`` is a mechanical elbow that
+#: differs from the nominal ``damped`` preset by a few percent in every
+#: stiffness and mass, with more damping and a longer delay.
+SPECIMENS: dict[str, Parameters] = {
+    "elbow_mech": Parameters(
+        k_ag=1.30e4,
+        k_ant=9.10e3,
+        k_lc=1.05e7,
+        k_theta=8.90e3,
+        m_el=5.95,
+        m_lc=4.80e-2,
+        c_el=55.0,
+        c_ag=25.0,
+        c_ant=3.0,
+        c_lc=30.0,
+        tau=1.5e-3,
+    ),
+    **PRESETS,
+}
+DEFAULT_SPECIMEN = "elbow_mech"
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Sensor imperfections of the simulated rig (SI units).
+
+    Attributes
+    ----------
+    tension_noise_n : float
+        White noise of the load cell, standard deviation [N].
+    position_noise_m : float
+        White noise of the position sensor, standard deviation [m].
+    tension_range_n : tuple of float
+        Load-cell ADC range [N]; readings clip at its ends.
+    position_range_m : tuple of float
+        Position ADC range [m].
+    adc_bits : int
+        ADC resolution of both channels.
+    drift_rate_n_per_s : float
+        Linear load-cell drift [N/s].
+    drift_amplitude_n : float
+        Amplitude of a slow sinusoidal load-cell drift [N].
+    drift_period_s : float
+        Period of that drift [s].
+    """
+
+    tension_noise_n: float = 0.05
+    position_noise_m: float = 2e-6
+    tension_range_n: tuple[float, float] = (-50.0, 450.0)
+    position_range_m: tuple[float, float] = (-0.05, 0.05)
+    adc_bits: int = 16
+    drift_rate_n_per_s: float = 2e-3
+    drift_amplitude_n: float = 0.05
+    drift_period_s: float = 40.0
+
+    def __post_init__(self) -> None:
+        for name in ("tension_noise_n", "position_noise_m", "drift_amplitude_n"):
+            if not getattr(self, name) >= 0.0:
+                raise ParameterError(f"SensorModel.{name} must be >= 0")
+        if not (self.drift_period_s > 0 and 1 <= self.adc_bits <= 32):
+            raise ParameterError("SensorModel: drift_period_s must be > 0, adc_bits 1..32")
+
+    def quantise(self, values: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
+        """Clip to [lo, hi] and round to the ADC's step."""
+        lsb = (hi - lo) / 2**self.adc_bits
+        return lo + np.round((np.clip(values, lo, hi) - lo) / lsb) * lsb
+
+
+class _Modal:
+    """Exact response of the balanced, delay-free specimen model to one segment."""
+
+    def __init__(self, specimen: Parameters, alpha: float) -> None:
+        a, b, c, d = physical_matrices(specimen, alpha=alpha)
+        self.a, self.b, self.c, _ = balance(a, b, c)
+        self.d = d[:, 0]
+        self.b = self.b[:, 0]
+        lam, v = np.linalg.eig(self.a)
+        self.lam = lam
+        self.v = v
+        self.v_inv = np.linalg.inv(v)
+        self.cv = self.c @ v
+        self._resolvents: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _particular(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
+        """Complex state amplitudes p0, p1 with x_p(t) = Re[(p0 + p1 t) e^{j w t}]."""
+        if seg.omega not in self._resolvents:
+            m = 1j * seg.omega * np.eye(self.a.shape[0]) - self.a
+            rb = np.linalg.solve(m, self.b)
+            self._resolvents[seg.omega] = (rb, np.linalg.solve(m, rb))
+        rb, r2b = self._resolvents[seg.omega]
+        rot = np.exp(1j * seg.phase)
+        return (rb * seg.c0 - r2b * seg.c1) * rot, rb * seg.c1 * rot
+
+    def end_state(self, seg: Segment, x0: np.ndarray, duration: float) -> np.ndarray:
+        p0, p1 = self._particular(seg)
+        q = self.v_inv @ (x0 - p0.real)
+        free = (self.v @ (np.exp(self.lam * duration) * q)).real
+        return free + ((p0 + p1 * duration) * np.exp(1j * seg.omega * duration)).real
+
+    def outputs(self, seg: Segment, x0: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Return outputs (4, n): F_M, F_A, X_EL, F_AG at times ``tau`` since the segment start."""
+        p0, p1 = self._particular(seg)
+        q = self.v_inv @ (x0 - p0.real)
+        free = (np.exp(np.outer(tau, self.lam)) * q) @ self.cv.T
+        wave = np.exp(1j * seg.omega * tau)
+        forced = np.outer(wave, self.c @ p0) + np.outer(tau * wave, self.c @ p1)
+        u = seg.command(tau)
+        return (free + forced).real.T + np.outer(self.d, u)
+
+
+class _Plan:
+    """Segments in actuator time with the exact state at each segment's start."""
+
+    def __init__(self, modal: _Modal, segments: tuple[Segment, ...], fs: float) -> None:
+        # A last, command-free segment carries the free response after the sweep.
+        last = segments[-1]
+        tail = Segment(last.start_sample + last.n_samples, 1 << 62, last.omega, 0.0, 0.0, 0.0)
+        self.segments = (*segments, tail)
+        self.fs = fs
+        self.starts_s = np.array([s.start_sample / fs for s in self.segments])
+        states = [np.zeros(modal.a.shape[0])]
+        for seg in self.segments[:-1]:
+            states.append(modal.end_state(seg, states[-1], seg.n_samples / fs))
+        self.states = states
+        self.modal = modal
+
+    def outputs(self, times_s: np.ndarray) -> np.ndarray:
+        """Return outputs (4, n) at actuator times ``times_s`` (zero before the first command)."""
+        out = np.zeros((4, times_s.size))
+        which = np.searchsorted(self.starts_s, times_s, side="right") - 1
+        for k in np.unique(which):
+            if k < 0:
+                continue
+            sel = which == k
+            out[:, sel] = self.modal.outputs(
+                self.segments[k], self.states[k], times_s[sel] - self.starts_s[k]
+            )
+        return out
+
+
+class SimulatedRig(Rig):
+    """The simulated elbow JMS (the default rig).
+
+    Parameters
+    ----------
+    specimen : str or Parameters, optional
+        The specimen's true parameters, or a name in :data:`SPECIMENS`.
+    sensors : SensorModel, optional
+        Noise, quantisation and drift.
+    seed : int, optional
+        Seed; each step draws from its own stream (seed, step), so a sweep and
+        a resumed sweep give identical data.
+    speed : float or None, optional
+        Play at most this many times real time (for demos and crash tests);
+        None plays as fast as possible.
+    """
+
+    kind = "sim"
+
+    def __init__(
+        self,
+        *,
+        specimen: str | Parameters = DEFAULT_SPECIMEN,
+        sensors: SensorModel | None = None,
+        seed: int = 0,
+        speed: float | None = None,
+    ) -> None:
+        if isinstance(specimen, str):
+            if specimen not in SPECIMENS:
+                raise ParameterError(
+                    f"unknown specimen {specimen!r}; known: {', '.join(SPECIMENS)}"
+                )
+            self.specimen_name = specimen
+            specimen = SPECIMENS[specimen]
+        else:
+            self.specimen_name = "custom"
+        self.specimen = specimen
+        self.sensors = sensors or SensorModel()
+        if not (isinstance(seed, int) and seed >= 0):
+            raise ParameterError(f"seed must be a whole number >= 0, got {seed!r}")
+        self.seed = seed
+        if speed is not None and not speed > 0:
+            raise ParameterError(f"speed must be > 0, got {speed!r}")
+        self.speed = speed
+        self._plans: dict[int, tuple[StepSequence, _Plan]] = {}
+        self._drift_phase = float(np.random.default_rng([seed, 2**31]).uniform(0, 2 * np.pi))
+
+    def describe(self) -> dict[str, Any]:
+        """Return the rig, specimen and sensor description (plain JSON)."""
+        return {
+            "kind": self.kind,
+            "specimen_name": self.specimen_name,
+            "specimen": self.specimen.to_dict(),
+            "sensors": {
+                k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.sensors).items()
+            },
+            "seed": self.seed,
+        }
+
+    def _plan(self, sequence: StepSequence, segments: tuple[Segment, ...] | None = None) -> _Plan:
+        if segments is not None:
+            return _Plan(_Modal(self.specimen, sequence.alpha), segments, sequence.sample_rate_hz)
+        key = id(sequence)
+        if key not in self._plans or self._plans[key][0] is not sequence:
+            modal = _Modal(self.specimen, sequence.alpha)
+            self._plans[key] = (sequence, _Plan(modal, sequence.segments, sequence.sample_rate_hz))
+        return self._plans[key][1]
+
+    def _measure(
+        self, plan: _Plan, sequence: StepSequence, start: int, n: int, step_index: int
+    ) -> tuple[dict[str, np.ndarray], set[str]]:
+        fs = sequence.sample_rate_hz
+        p = sequence.protocol
+        t = (start + np.arange(n)) / fs
+        f_m, f_a, x_el, f_ag = plan.outputs(t - self.specimen.tau)
+        rng = np.random.default_rng([self.seed, step_index])
+        s = self.sensors
+        flags: set[str] = set()
+        pre = p.pretension_n
+        if np.any(pre + f_a < 0.0) or np.any(pre + f_ag < 0.0):
+            flags.add("slack")
+        tension = np.maximum(pre + f_m, 0.0)  # a slack tendon reads zero
+        drift = s.drift_rate_n_per_s * t + s.drift_amplitude_n * np.sin(
+            2 * np.pi * t / s.drift_period_s + self._drift_phase
+        )
+        tension = tension + drift + s.tension_noise_n * rng.standard_normal(n)
+        position = x_el + s.position_noise_m * rng.standard_normal(n)
+        lo, hi = s.tension_range_n
+        if np.any(tension <= lo) or np.any(tension >= hi):
+            flags.add("clipped")
+        plo, phi = s.position_range_m
+        if np.any(position <= plo) or np.any(position >= phi):
+            flags.add("clipped")
+        u = sample_segments(plan.segments, start, n, fs)
+        return (
+            {
+                "time_s": t,
+                "command_mps": u,
+                "agonist_command_mps": sequence.alpha * u,
+                "tension_n": s.quantise(tension, lo, hi),
+                "position_m": s.quantise(position, plo, phi),
+            },
+            flags,
+        )
+
+    def play(self, sequence: StepSequence, index: int) -> Recording:
+        """Simulate step ``index`` (from the exact state at its start) and record it."""
+        started = time.monotonic()
+        step = sequence.steps[index]
+        plan = self._plan(sequence)
+        n = step.n_samples
+        data, flags = self._measure(plan, sequence, step.start_sample, n, index)
+        displacement = sequence.displacement(step.start_sample, n)
+        hit = first_violation(
+            sequence.protocol.limits,
+            tension_n=data["tension_n"],
+            command_mps=data["command_mps"],
+            displacement_m=displacement,
+            alpha=sequence.alpha,
+        )
+        if hit is not None:
+            return self._abort(sequence, index, hit)
+        if self.speed is not None:
+            time.sleep(
+                max(0.0, n / sequence.sample_rate_hz / self.speed - (time.monotonic() - started))
+            )
+        return Recording(index, sequence.sample_rate_hz, flags=tuple(sorted(flags)), **data)
+
+    def _abort(self, sequence: StepSequence, index: int, hit: tuple[int, str]) -> Recording:
+        """Replay the step up to the violation, then ramp the command to zero."""
+        step = sequence.steps[index]
+        fs = sequence.sample_rate_hz
+        at = step.start_sample + hit[0]
+        kept = [s for s in sequence.segments if s.start_sample < at]
+        cur = kept[-1]
+        tau = (at - cur.start_sample) / fs
+        d_now = cur.d0 + cur.d1 * tau
+        phase = (cur.phase + cur.omega * tau) % (2 * np.pi)
+        n_down = step.n_ramp
+        truncated = Segment(
+            cur.start_sample, at - cur.start_sample, cur.omega, cur.phase, cur.d0, cur.d1
+        )
+        down = Segment(at, n_down, cur.omega, phase, d_now, -d_now * fs / n_down)
+        plan = self._plan(sequence, (*kept[:-1], truncated, down))
+        n = hit[0] + n_down + int(np.ceil(self.specimen.tau * fs))
+        data, flags = self._measure(plan, sequence, step.start_sample, n, index)
+        return Recording(
+            index,
+            fs,
+            flags=tuple(sorted(flags | {"aborted"})),
+            abort_reason=hit[1],
+            abort_index=hit[0],
+            **data,
+        )

@@ -1,0 +1,28 @@
+"""Archive: the HDF5 schema, crash-safe writing, reading, and resuming sweeps.
+
+Fourth stage of the data flow; it uses the model, the excitation and the acquisition.
+"""
+
+from __future__ import annotations
+
+from .store import (
+    FORMAT_NAME,
+    SCHEMA_VERSION,
+    ArchiveInfo,
+    ArchiveWriter,
+    StepInfo,
+    read_info,
+    read_step,
+)
+from .sweep import record_sweep
+
+__all__ = [
+    "FORMAT_NAME",
+    "SCHEMA_VERSION",
+    "ArchiveInfo",
+    "ArchiveWriter",
+    "StepInfo",
+    "read_info",
+    "read_step",
+    "record_sweep",
+]

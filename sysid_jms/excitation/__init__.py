@@ -1,0 +1,33 @@
+"""Excitation: sweep protocols (parsing, validation) and the stepped-sine step sequence.
+
+Second stage of the data flow; it uses only the model.
+"""
+
+from __future__ import annotations
+
+from .protocol import (
+    Amplitude,
+    FrequencyGrid,
+    Limits,
+    Protocol,
+    RigSpec,
+    Timing,
+    load_protocol,
+    parse_protocol,
+)
+from .sequence import Segment, Step, StepSequence, build_sequence
+
+__all__ = [
+    "Amplitude",
+    "FrequencyGrid",
+    "Limits",
+    "Protocol",
+    "RigSpec",
+    "Segment",
+    "Step",
+    "StepSequence",
+    "Timing",
+    "build_sequence",
+    "load_protocol",
+    "parse_protocol",
+]
