@@ -306,7 +306,7 @@ class SimulatedRig(Rig):
         tau = (at - cur.start_sample) / fs
         d_now = cur.d0 + cur.d1 * tau
         phase = (cur.phase + cur.omega * tau) % (2 * np.pi)
-        n_down = step.n_ramp
+        n_down = step.n_ramp_down
         truncated = Segment(
             cur.start_sample, at - cur.start_sample, cur.omega, cur.phase, cur.d0, cur.d1
         )

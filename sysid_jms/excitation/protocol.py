@@ -381,8 +381,29 @@ def parse_protocol(text: str, *, source: str = "<protocol>") -> Protocol:
         raise ProtocolError(f"{source}: {exc}") from None
 
 
+_TOP_LEVEL_KEYS = (
+    "name",
+    "description",
+    "sample_rate_hz",
+    "mode",
+    "alpha",
+    "pretension_n",
+    "frequencies",
+    "timing",
+    "amplitude",
+    "limits",
+    "rig",
+    "nominal",
+)
+
+
 def _parse(data: dict[str, Any], text: str) -> Protocol:
     top = _Section(data, "")
+    unknown = sorted(set(data) - set(_TOP_LEVEL_KEYS))
+    if unknown:
+        raise ProtocolError(
+            f"unknown key {unknown[0]}; allowed at top level: {', '.join(_TOP_LEVEL_KEYS)}"
+        )
     name = top.string("name")
     description = top.string("description", "")
     sample_rate = top.number("sample_rate_hz", minimum=100.0, maximum=1e6)

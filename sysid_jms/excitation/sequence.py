@@ -5,8 +5,9 @@ The command is designed in displacement: the antagonist actuator follows
 the displacement amplitude ``D`` ramps linearly up from zero, holds through
 the settle and measurement windows, and ramps back to zero. Every window is a
 whole number of periods, so each step starts and ends at ``phi = 0 (mod 2 pi)``
-with ``D = 0``: there both the displacement and the velocity are zero, and the
-frequency changes without a jump in either. The velocity command is the
+with ``D = 0`` (to within half a sample of phase): there both the
+displacement and the velocity are zero, and the frequency changes without a
+jump in either. The velocity command is the
 exact derivative, ``U_F = D omega cos(phi) + D' sin(phi)``, so the actuators
 oscillate about their start position with no integrated drift (and no drift
 of pretension).
@@ -99,9 +100,10 @@ class Step:
         Steady antagonist displacement amplitude [m].
     start_sample : int
         Global index of the step's first sample.
-    n_ramp, n_settle, n_measure : int
-        Samples of each amplitude ramp (up at the start, down at the end), of
-        the settling and of the measurement windows; each a whole number of periods.
+    n_ramp, n_settle, n_measure, n_ramp_down : int
+        Samples of the amplitude ramp up, the settling window, the measurement
+        window and the ramp down; each a whole number of periods to within half
+        a sample (the measurement window exactly, when snapped).
     predicted_tension_n : float
         Measured-tension amplitude the nominal model predicts [N].
     capped : bool
@@ -119,11 +121,12 @@ class Step:
     n_measure: int
     predicted_tension_n: float
     capped: bool
+    n_ramp_down: int
 
     @property
     def n_samples(self) -> int:
         """Total samples of the step: ramp up, settle, measure, ramp down."""
-        return 2 * self.n_ramp + self.n_settle + self.n_measure
+        return self.n_ramp + self.n_settle + self.n_measure + self.n_ramp_down
 
     @property
     def measure_start(self) -> int:
@@ -256,9 +259,19 @@ def _settle_floor_s(protocol: Protocol) -> float:
     return math.log(1.0 / protocol.timing.settle_decay) / slowest
 
 
-def _whole_periods(seconds: float, f: float, fs: float) -> int:
-    """Count samples in the fewest whole periods lasting at least ``seconds``."""
-    return int(round(max(1, math.ceil(seconds * f - 1e-9)) * fs / f))
+def _periods(seconds: float, f: float) -> int:
+    """Count the fewest whole periods at ``f`` that last at least ``seconds`` (at least 1)."""
+    return max(1, math.ceil(seconds * f - 1e-9))
+
+
+def _samples_to_phase(periods: int, phase: float, omega: float, fs: float) -> int:
+    """Count samples that bring ``phase`` to the nearest whole-period phase ``2 pi periods``.
+
+    Rounding the absolute target (not each window's length) keeps the phase at
+    every window boundary within half a sample of 0 (mod 2 pi): errors never add up.
+    """
+    wrapped = (phase + math.pi) % _TWO_PI - math.pi
+    return max(1, int(round((_TWO_PI * periods - wrapped) * fs / omega)))
 
 
 def build_sequence(protocol: Protocol) -> StepSequence:
@@ -286,17 +299,16 @@ def build_sequence(protocol: Protocol) -> StepSequence:
 
     plans = []
     for f_req in requested:
-        n_measure = int(math.ceil(max(t.measure_cycles / f_req, t.measure_min_s) * fs))
         f = float(f_req)
+        measure_periods = _periods(max(t.measure_cycles / f, t.measure_min_s), f)
+        n_measure = 0
         if protocol.frequencies.snap:
-            periods = max(1, round(f_req * n_measure / fs))
-            f = periods * fs / n_measure
-        else:
-            n_measure = _whole_periods(n_measure / fs, f, fs)
-        n_ramp = _whole_periods(max(t.ramp_s, t.ramp_cycles / f), f, fs)
-        settle_s = max(t.settle_cycles / f, t.settle_min_s, settle_floor)
-        n_settle = _whole_periods(settle_s, f, fs)
-        plans.append((float(f_req), f, n_ramp, n_settle, n_measure))
+            n_measure = int(math.ceil(max(t.measure_cycles / f, t.measure_min_s) * fs))
+            measure_periods = max(1, round(f * n_measure / fs))
+            f = measure_periods * fs / n_measure
+        ramp_periods = _periods(max(t.ramp_s, t.ramp_cycles / f), f)
+        settle_periods = _periods(max(t.settle_cycles / f, t.settle_min_s, settle_floor), f)
+        plans.append((float(f_req), f, ramp_periods, settle_periods, measure_periods, n_measure))
 
     freqs = np.array([p[1] for p in plans])
     gain = np.abs(frequency_response(protocol.nominal, freqs, alpha=protocol.alpha).tension)
@@ -305,7 +317,9 @@ def build_sequence(protocol: Protocol) -> StepSequence:
     segments: list[Segment] = []
     sample = 0
     phase = 0.0
-    for i, ((f_req, f, n_ramp, n_settle, n_measure), g) in enumerate(zip(plans, gain, strict=True)):
+    for i, ((f_req, f, k_ramp, k_settle, k_measure, n_snapped), g) in enumerate(
+        zip(plans, gain, strict=True)
+    ):
         omega = _TWO_PI * f
         capped = False
         if amp.mode == "command":
@@ -315,6 +329,18 @@ def build_sequence(protocol: Protocol) -> StepSequence:
             if amp.max_command_mps is not None and velocity > amp.max_command_mps:
                 velocity, capped = amp.max_command_mps, True
         d = velocity / omega
+        # Each step starts at phase 0 with zero amplitude: the previous step ended
+        # within half a sample of phase 0, also at zero amplitude, so command and
+        # displacement stay continuous. Each window ends as close as a sample
+        # allows to a whole period.
+        phase = 0.0
+        n_up = _samples_to_phase(k_ramp, phase, omega, fs)
+        p1 = phase + omega * n_up / fs
+        n_settle = _samples_to_phase(k_settle, p1, omega, fs)
+        p2 = p1 + omega * n_settle / fs
+        n_measure = n_snapped or _samples_to_phase(k_measure, p2, omega, fs)
+        p3 = p2 + omega * n_measure / fs
+        n_down = _samples_to_phase(k_ramp, p3, omega, fs)
         step = Step(
             index=i,
             frequency_hz=f,
@@ -322,18 +348,18 @@ def build_sequence(protocol: Protocol) -> StepSequence:
             amplitude_mps=velocity,
             displacement_m=d,
             start_sample=sample,
-            n_ramp=n_ramp,
+            n_ramp=n_up,
             n_settle=n_settle,
             n_measure=n_measure,
             predicted_tension_n=velocity * float(g),
             capped=capped,
+            n_ramp_down=n_down,
         )
         _check_step(protocol, step)
-        slope = d * fs / n_ramp
         for n, d0, d1 in (
-            (n_ramp, 0.0, slope),
+            (n_up, 0.0, d * fs / n_up),
             (n_settle + n_measure, d, 0.0),
-            (n_ramp, d, -slope),
+            (n_down, d, -d * fs / n_down),
         ):
             segments.append(Segment(sample, n, omega, phase, d0, d1))
             phase = (phase + omega * n / fs) % _TWO_PI
@@ -347,7 +373,7 @@ def _check_step(protocol: Protocol, step: Step) -> None:
     where = f"step {step.index} ({step.frequency_hz:.4g} Hz)"
     gain_ag = max(1.0, abs(protocol.alpha))
     # |U_F| <= D omega + |D'|, the ramp's slope adding to the steady amplitude.
-    slope = step.displacement_m * protocol.sample_rate_hz / step.n_ramp
+    slope = step.displacement_m * protocol.sample_rate_hz / min(step.n_ramp, step.n_ramp_down)
     peak_velocity = gain_ag * (step.amplitude_mps + slope)
     if peak_velocity > lim.max_velocity_mps:
         raise ProtocolError(

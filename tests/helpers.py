@@ -1,0 +1,66 @@
+"""Shared test helpers: protocol text builders and phasor estimates with known noise."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PROTOCOLS = ROOT / "protocols"
+
+BASE_PROTOCOL = """
+name = "test"
+sample_rate_hz = 2000.0
+alpha = {alpha}
+pretension_n = {pretension}
+
+[frequencies]
+spacing = "list"
+values_hz = {freqs}
+snap = true
+
+[timing]
+settle_cycles = 3
+settle_min_s = 0.2
+settle_auto = {settle_auto}
+measure_cycles = 5
+measure_min_s = 0.5
+ramp_s = 0.05
+
+[amplitude]
+mode = "tension"
+tension_n = {tension}
+max_command_mps = 0.1
+
+[limits]
+max_tension_n = {max_tension}
+min_tension_n = {min_tension}
+max_velocity_mps = 0.3
+max_displacement_m = 0.02
+
+[nominal]
+preset = "damped"
+"""
+
+
+def protocol_text(**overrides):
+    values = dict(
+        alpha=1.5,
+        pretension=40.0,
+        freqs="[3.0, 11.0, 30.0]",
+        settle_auto="true",
+        tension=5.0,
+        max_tension=100.0,
+        min_tension=5.0,
+    )
+    values.update(overrides)
+    return BASE_PROTOCOL.format(**values)
+
+
+def phasor(t, y, freq_hz):
+    """Least-squares fundamental phasor of y (cos - j sin convention), with DC and drift."""
+    w = 2 * np.pi * freq_hz
+    basis = np.column_stack([np.cos(w * t), np.sin(w * t), np.ones_like(t), t - t.mean()])
+    coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
+    return coef[0] - 1j * coef[1]
