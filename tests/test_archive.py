@@ -185,3 +185,24 @@ def test_kill_9_mid_sweep_then_info_and_resume(tmp_path):
     seq = build_sequence(load_protocol(protocol))
     last = SimulatedRig(seed=11).play(seq, 23)
     assert np.array_equal(read_step(out, 23)["tension_n"], last.tension_n)
+
+
+def test_readme_sweep_produces_a_complete_archive(tmp_path, capsys):
+    out = tmp_path / "run.h5"
+    code = main(["sweep", str(PROTOCOLS / "elbow_fe_decoupled.toml"), "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "complete, 24 steps" in captured.out
+    assert main(["info", str(out), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    freqs = [s["frequency_hz"] for s in d["steps"]]
+    assert d["complete"] and len(freqs) >= 20
+    assert min(freqs) == pytest.approx(1.0) and max(freqs) == pytest.approx(80.0)
+
+
+def test_lsl_rig_and_bad_seed_are_clean_errors(tmp_path, capsys):
+    out = tmp_path / "x.h5"
+    assert main(["sweep", str(SMOKE), "--out", str(out), "--rig", "lsl"]) == 3
+    assert "--rig sim" in capsys.readouterr().err
+    assert main(["sweep", str(SMOKE), "--out", str(out), "--seed", "-1"]) == 2
+    assert not out.exists()
