@@ -8,6 +8,7 @@ and also from the builtin that fits it, so callers can catch either::
     ├── ProtocolError(ValueError)    a sweep protocol with an unknown key, a bad value,
     │                                or amplitudes that would exceed a limit
     ├── InputFileError(OSError)      a file that cannot be read or has the wrong form
+    │   └── RecordingFormatError     a foreign recording (CSV/MAT) that cannot be imported
     ├── ArchiveError(OSError)        an archive that cannot be written, read or resumed
     └── RigError(RuntimeError)       the rig cannot run a sweep (missing extra, lost stream)
         └── SafetyAbort              a limit was reached during a sweep; the command
@@ -24,6 +25,7 @@ __all__ = [
     "InputFileError",
     "ParameterError",
     "ProtocolError",
+    "RecordingFormatError",
     "RigError",
     "SafetyAbort",
     "SysidError",
@@ -69,3 +71,7 @@ class SafetyAbort(RigError):
         super().__init__(f"sweep aborted in step {step}: {reason}")
         self.reason = reason
         self.step = step
+
+
+class RecordingFormatError(InputFileError):
+    """A foreign recording has missing columns, bad time stamps, NaNs, or too few steps."""

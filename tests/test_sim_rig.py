@@ -44,8 +44,9 @@ def test_noise_free_steady_state_equals_the_specimen_frf(name):
 
 
 def test_noisy_steady_state_matches_the_specimen_frf_within_noise():
+    # white sensor noise and quantisation only: the drift is tested on its own below
     seq = build_sequence(load_protocol(PROTOCOLS / "elbow_fe_decoupled.toml"))
-    rig = SimulatedRig(seed=7)
+    rig = SimulatedRig(seed=7, sensors=SensorModel(drift_rate_n_per_s=0.0, drift_amplitude_n=0.0))
     got = steady_frf(rig, seq)
     truth = frequency_response(rig.specimen, [s.frequency_hz for s in seq.steps], alpha=seq.alpha)
     n, u = got["n"][:, 0], got["n"][:, 1]

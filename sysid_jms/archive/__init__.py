@@ -11,6 +11,7 @@ from .store import (
     ArchiveInfo,
     ArchiveWriter,
     StepInfo,
+    iter_steps,
     read_info,
     read_step,
 )
@@ -22,6 +23,7 @@ __all__ = [
     "ArchiveInfo",
     "ArchiveWriter",
     "StepInfo",
+    "iter_steps",
     "read_info",
     "read_step",
     "record_sweep",

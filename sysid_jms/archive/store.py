@@ -21,6 +21,7 @@ strings: nothing pickled, nothing executable.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -40,6 +41,7 @@ __all__ = [
     "ArchiveInfo",
     "ArchiveWriter",
     "StepInfo",
+    "iter_steps",
     "read_info",
     "read_step",
 ]
@@ -70,6 +72,8 @@ class StepInfo:
     frequency_hz : float
     amplitude_mps : float
     n_samples : int
+    n_ramp : int
+        Samples of the ramp up at the start of the step (0 when unknown).
     measure_start : int
         First sample of the planned measurement window.
     n_measure : int
@@ -80,9 +84,15 @@ class StepInfo:
     frequency_hz: float
     amplitude_mps: float
     n_samples: int
+    n_ramp: int
     measure_start: int
     n_measure: int
     flags: tuple[str, ...]
+
+    @property
+    def planned_window(self) -> tuple[int, int]:
+        """Sample range of the planned measurement window (after ramp and settling)."""
+        return self.measure_start, self.measure_start + self.n_measure
 
     def to_dict(self) -> dict[str, Any]:
         """Return a plain-JSON dict."""
@@ -91,6 +101,7 @@ class StepInfo:
             "frequency_hz": self.frequency_hz,
             "amplitude_mps": self.amplitude_mps,
             "n_samples": self.n_samples,
+            "n_ramp": self.n_ramp,
             "measure_start": self.measure_start,
             "n_measure": self.n_measure,
             "flags": list(self.flags),
@@ -210,6 +221,7 @@ def read_info(path: str | Path) -> ArchiveInfo:
                     frequency_hz=float(s["frequency_hz"]),
                     amplitude_mps=float(s["amplitude_mps"]),
                     n_samples=int(s["n_samples"]),
+                    n_ramp=int(s.get("n_ramp", 0)),
                     measure_start=int(s["measure_start"]),
                     n_measure=int(s["n_measure"]),
                     flags=tuple(json.loads(_text(s["flags"]))),
@@ -234,6 +246,24 @@ def read_info(path: str | Path) -> ArchiveInfo:
             imported=bool(a.get("imported", False)),
             seed=seed,
         )
+
+
+def iter_steps(path: str | Path) -> Iterator[tuple[StepInfo, dict[str, np.ndarray]]]:
+    """Yield every completed step's summary and channels, opening the file once.
+
+    Raises
+    ------
+    ArchiveError
+        If the archive cannot be read, or a step's data fail their checksums.
+    """
+    info = read_info(path)
+    with _open(path, "r") as f:
+        for step in info.steps:
+            group = f["steps"][f"{step.index:04d}"]
+            try:
+                yield step, {ch: group[ch][()] for ch in CHANNELS}
+            except (OSError, KeyError) as exc:
+                raise ArchiveError(f"{str(path)!r}: step {step.index} is damaged ({exc})") from None
 
 
 def read_step(path: str | Path, index: int) -> dict[str, np.ndarray]:

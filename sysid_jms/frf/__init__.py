@@ -1,0 +1,24 @@
+"""FRF estimation: the stepped-sine estimator, FrequencyResponse records, and their files.
+
+Fifth stage of the data flow; it reads archives and uses the model only for
+nothing: the estimator is model-free.
+"""
+
+from __future__ import annotations
+
+from .archive import MEASURED_OUTPUTS, estimate_archive
+from .estimator import EstimatorSettings, StepEstimate, estimate_step
+from .response import CSV_COLUMNS, FLAGS, OUTPUT_UNITS, FrequencyResponse, MeasuredOutput
+
+__all__ = [
+    "CSV_COLUMNS",
+    "FLAGS",
+    "MEASURED_OUTPUTS",
+    "OUTPUT_UNITS",
+    "EstimatorSettings",
+    "FrequencyResponse",
+    "MeasuredOutput",
+    "StepEstimate",
+    "estimate_archive",
+    "estimate_step",
+]

@@ -1,0 +1,82 @@
+"""Estimating the FRFs of a whole archive: one FrequencyResponse per measured output."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..archive import iter_steps, read_info
+from .estimator import EstimatorSettings, estimate_step
+from .response import FrequencyResponse
+
+__all__ = ["MEASURED_OUTPUTS", "estimate_archive"]
+
+#: Archive channel of each measured output.
+MEASURED_OUTPUTS: dict[str, str] = {"tension": "tension_n", "position": "position_m"}
+
+
+def estimate_archive(
+    path: str | Path,
+    *,
+    dataset: str | None = None,
+    settings: EstimatorSettings | None = None,
+) -> list[FrequencyResponse]:
+    """Estimate the tension and position FRFs of every completed step of an archive.
+
+    Parameters
+    ----------
+    path : str or Path
+        A sysid_jms archive (complete or not; only completed steps are used).
+    dataset : str, optional
+        Name of the dataset; default the archive's file stem.
+    settings : EstimatorSettings, optional
+
+    Returns
+    -------
+    list of FrequencyResponse
+        ``[tension, position]``.
+
+    Raises
+    ------
+    ArchiveError
+        If the archive cannot be read or holds no completed step.
+    """
+    from ..exceptions import ArchiveError
+
+    info = read_info(path)
+    if not info.steps:
+        raise ArchiveError(f"{str(path)!r} holds no completed step to estimate")
+    rows = []
+    for step, data in iter_steps(path):
+        est = estimate_step(
+            data["time_s"],
+            data["command_mps"],
+            {name: data[ch] for name, ch in MEASURED_OUTPUTS.items()},
+            step.frequency_hz,
+            planned=step.planned_window if step.n_measure else None,
+            rig_flags=step.flags,
+            settings=settings,
+        )
+        rows.append((step.index, est))
+    name = dataset or Path(path).stem
+    out = []
+    for output in MEASURED_OUTPUTS:
+        out.append(
+            FrequencyResponse(
+                dataset=name,
+                alpha=info.alpha,
+                output=output,
+                frequency_hz=np.array([e.frequency_hz for _, e in rows]),
+                value=np.array([e.values[output] for _, e in rows]),
+                sigma=np.array([e.sigma[output] for _, e in rows]),
+                snr_db=np.array([e.snr_db[output] for _, e in rows]),
+                thd_pct=np.array([e.thd_pct[output] for _, e in rows]),
+                n_used=np.array([e.n_used for _, e in rows]),
+                flags=tuple(e.flags for _, e in rows),
+                step=np.array([i for i, _ in rows]),
+                window_start_s=np.array([e.window_start_s for _, e in rows]),
+                window_stop_s=np.array([e.window_stop_s for _, e in rows]),
+            )
+        )
+    return out

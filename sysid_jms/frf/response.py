@@ -1,0 +1,250 @@
+"""FrequencyResponse: measured FRF points with per-point uncertainty and quality flags.
+
+One record holds one output of one dataset: frequencies in Hz, the complex
+values, the standard deviation ``sigma`` of each complex estimate
+(``sqrt(E|H_hat - H|^2)``), quality measures and flags. Magnitude, phase and
+their 95 % intervals are derived properties. It converts at the edges:
+:meth:`FrequencyResponse.to_pandas` and :meth:`FrequencyResponse.to_frd`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import control
+    import pandas as pd
+
+__all__ = ["CSV_COLUMNS", "FLAGS", "OUTPUT_UNITS", "FrequencyResponse", "MeasuredOutput"]
+
+MeasuredOutput = Literal["tension", "position"]
+#: Units of the measured transfer functions from U_F [m/s].
+OUTPUT_UNITS: dict[str, str] = {"tension": "N s/m", "position": "s", "applied": "N s/m"}
+#: Quality flags a point may carry; any flag excludes the point from fits by default.
+FLAGS: dict[str, str] = {
+    "unsettled": "the response never settled: phasors kept drifting to the end of the step",
+    "clipped": "a channel hit its ADC range (flat tops) or the rig reported clipping",
+    "slack": "tension near or below zero: a tendon went slack",
+    "nan": "the window had missing (NaN) samples; the estimate uses the others",
+    "short": "too few samples or periods for an estimate",
+}
+#: CSV columns, in order (more may follow).
+CSV_COLUMNS: tuple[str, ...] = (
+    "dataset",
+    "alpha",
+    "output",
+    "frequency_hz",
+    "re",
+    "im",
+    "magnitude",
+    "phase_deg",
+    "sigma",
+    "snr_db",
+    "thd_pct",
+    "n_used",
+    "flags",
+)
+_EXTRA_COLUMNS: tuple[str, ...] = (
+    "unit",
+    "step",
+    "magnitude_ci95_lo",
+    "magnitude_ci95_hi",
+    "phase_ci95_lo_deg",
+    "phase_ci95_hi_deg",
+    "window_start_s",
+    "window_stop_s",
+)
+
+_Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class FrequencyResponse:
+    """Measured frequency response of one output of one dataset.
+
+    Attributes
+    ----------
+    dataset : str
+        Name of the dataset (e.g. the archive's file stem).
+    alpha : float
+        Decoupling gain of the sweep.
+    output : {"tension", "position"}
+        F_M / U_F [N s/m] or X_EL / U_F [s].
+    frequency_hz : ndarray
+        Frequencies [Hz], shape (n,).
+    value : ndarray
+        Complex FRF estimates, shape (n,).
+    sigma : ndarray
+        Standard deviation of each complex estimate, sqrt(E|H_hat - H|^2), (n,).
+    snr_db : ndarray
+        20 log10(|H_hat| / sigma) [dB], (n,).
+    thd_pct : ndarray
+        Harmonics 2-5 of the output relative to its fundamental [%], (n,).
+    n_used : ndarray
+        Samples used for each point, (n,).
+    flags : tuple of tuple of str
+        Quality flags of each point (see :data:`FLAGS`).
+    step : ndarray
+        Step index of each point, (n,).
+    window_start_s, window_stop_s : ndarray
+        Time window used for each point [s], (n,).
+    """
+
+    dataset: str
+    alpha: float
+    output: str
+    frequency_hz: NDArray[np.float64]
+    value: NDArray[np.complex128]
+    sigma: NDArray[np.float64]
+    snr_db: NDArray[np.float64]
+    thd_pct: NDArray[np.float64]
+    n_used: NDArray[np.int64]
+    flags: tuple[tuple[str, ...], ...]
+    step: NDArray[np.int64]
+    window_start_s: NDArray[np.float64]
+    window_stop_s: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        conv = {
+            "frequency_hz": np.float64,
+            "value": np.complex128,
+            "sigma": np.float64,
+            "snr_db": np.float64,
+            "thd_pct": np.float64,
+            "n_used": np.int64,
+            "step": np.int64,
+            "window_start_s": np.float64,
+            "window_stop_s": np.float64,
+        }
+        f = np.asarray(self.frequency_hz, dtype=np.float64)
+        if f.ndim != 1:
+            raise ValueError(f"FrequencyResponse.frequency_hz must be 1-D, got shape {f.shape}")
+        for name, dtype in conv.items():
+            arr = np.asarray(getattr(self, name), dtype=dtype)
+            if arr.shape != f.shape:
+                raise ValueError(
+                    f"FrequencyResponse.{name} has shape {arr.shape}, expected {f.shape} "
+                    "like frequency_hz"
+                )
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        if len(self.flags) != f.shape[0]:
+            raise ValueError(
+                f"FrequencyResponse.flags has {len(self.flags)} entries, expected {f.shape[0]}"
+            )
+        object.__setattr__(self, "flags", tuple(tuple(fl) for fl in self.flags))
+        if self.output not in OUTPUT_UNITS:
+            raise ValueError(f"unknown output {self.output!r}; known: {', '.join(OUTPUT_UNITS)}")
+        if np.any(~(self.sigma >= 0)):
+            raise ValueError("FrequencyResponse.sigma must be >= 0 (NaN is not allowed)")
+
+    def __len__(self) -> int:
+        return int(self.frequency_hz.shape[0])
+
+    @property
+    def unit(self) -> str:
+        """Unit of the values."""
+        return OUTPUT_UNITS[self.output]
+
+    @property
+    def omega(self) -> NDArray[np.float64]:
+        """Angular frequencies [rad/s]."""
+        return 2.0 * np.pi * self.frequency_hz
+
+    @property
+    def magnitude(self) -> NDArray[np.float64]:
+        """|H|."""
+        return np.abs(self.value)
+
+    @property
+    def phase_deg(self) -> NDArray[np.float64]:
+        """Phase of H in degrees, in (-180, 180]."""
+        return np.degrees(np.angle(self.value))
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        """True for points without flags (the ones a fit uses by default)."""
+        return np.array([not fl for fl in self.flags], dtype=bool)
+
+    @property
+    def magnitude_ci95(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """95 % interval of the magnitude (the component of the error along H, sigma / sqrt 2)."""
+        half = _Z95 * self.sigma / np.sqrt(2.0)
+        return np.maximum(self.magnitude - half, 0.0), self.magnitude + half
+
+    @property
+    def phase_ci95_deg(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """95 % interval of the phase [deg]; +-180 deg where sigma exceeds |H|."""
+        ratio = self.sigma / np.sqrt(2.0) / np.maximum(self.magnitude, 1e-300)
+        half = np.where(
+            _Z95 * ratio < 1.0, np.degrees(np.arcsin(np.minimum(_Z95 * ratio, 1.0))), 180.0
+        )
+        return self.phase_deg - half, self.phase_deg + half
+
+    def select(self, mask: NDArray[np.bool_]) -> FrequencyResponse:
+        """Return the points where ``mask`` is true."""
+        mask = np.asarray(mask, dtype=bool)
+        return FrequencyResponse(
+            dataset=self.dataset,
+            alpha=self.alpha,
+            output=self.output,
+            frequency_hz=self.frequency_hz[mask],
+            value=self.value[mask],
+            sigma=self.sigma[mask],
+            snr_db=self.snr_db[mask],
+            thd_pct=self.thd_pct[mask],
+            n_used=self.n_used[mask],
+            flags=tuple(fl for fl, m in zip(self.flags, mask, strict=True) if m),
+            step=self.step[mask],
+            window_start_s=self.window_start_s[mask],
+            window_stop_s=self.window_stop_s[mask],
+        )
+
+    def to_pandas(self) -> pd.DataFrame:
+        """Return one row per point with the CSV columns (:data:`CSV_COLUMNS` first)."""
+        import pandas as pd
+
+        mlo, mhi = self.magnitude_ci95
+        plo, phi = self.phase_ci95_deg
+        n = len(self)
+        data = {
+            "dataset": [self.dataset] * n,
+            "alpha": np.full(n, self.alpha),
+            "output": [self.output] * n,
+            "frequency_hz": self.frequency_hz,
+            "re": self.value.real,
+            "im": self.value.imag,
+            "magnitude": self.magnitude,
+            "phase_deg": self.phase_deg,
+            "sigma": self.sigma,
+            "snr_db": self.snr_db,
+            "thd_pct": self.thd_pct,
+            "n_used": self.n_used,
+            "flags": [";".join(fl) for fl in self.flags],
+            "unit": [self.unit] * n,
+            "step": self.step,
+            "magnitude_ci95_lo": mlo,
+            "magnitude_ci95_hi": mhi,
+            "phase_ci95_lo_deg": plo,
+            "phase_ci95_hi_deg": phi,
+            "window_start_s": self.window_start_s,
+            "window_stop_s": self.window_stop_s,
+        }
+        return pd.DataFrame(data, columns=[*CSV_COLUMNS, *_EXTRA_COLUMNS])
+
+    def to_frd(self, *, only_ok: bool = False) -> control.FrequencyResponseData:
+        """Return a python-control FrequencyResponseData (omega in rad/s, as control expects).
+
+        Parameters
+        ----------
+        only_ok : bool, optional
+            Keep only unflagged points.
+        """
+        import control
+
+        frf = self.select(self.ok) if only_ok else self
+        return control.frd(frf.value, frf.omega, name=f"{self.dataset}:{self.output}")
