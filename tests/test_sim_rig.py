@@ -51,15 +51,15 @@ def test_noisy_steady_state_matches_the_specimen_frf_within_noise():
     truth = frequency_response(rig.specimen, [s.frequency_hz for s in seq.steps], alpha=seq.alpha)
     n, u = got["n"][:, 0], got["n"][:, 1]
     s = rig.sensors
-    # complex std of a least-squares phasor from white noise: sigma sqrt(2/N) / |U|
+    # complex std of a least-squares phasor from white noise: 2 sigma / sqrt(N) / |U|
     lsb_t = (s.tension_range_n[1] - s.tension_range_n[0]) / 2**s.adc_bits
     lsb_x = (s.position_range_m[1] - s.position_range_m[0]) / 2**s.adc_bits
-    sig_t = np.sqrt(s.tension_noise_n**2 + lsb_t**2 / 12) * np.sqrt(2 / n) / u
-    sig_x = np.sqrt(s.position_noise_m**2 + lsb_x**2 / 12) * np.sqrt(2 / n) / u
+    sig_t = np.sqrt(s.tension_noise_n**2 + lsb_t**2 / 12) * 2 / np.sqrt(n) / u
+    sig_x = np.sqrt(s.position_noise_m**2 + lsb_x**2 / 12) * 2 / np.sqrt(n) / u
     for key, sig in (("tension", sig_t), ("position", sig_x)):
         z2 = np.abs(got[key] - truth.output(key)) ** 2 / sig**2
         # |e|^2/sigma^2 ~ Exp(1): its mean over 24 points is 1 +- 0.2 (1 sigma)
-        assert 0.4 < z2.mean() < 1.8, (key, z2.mean())
+        assert 0.5 < z2.mean() < 1.6, (key, z2.mean())
         assert z2.max() < 16, (key, z2.max())
 
 
