@@ -265,6 +265,73 @@ def info_command(archive: str, as_json: bool) -> None:
     console.print(table)
 
 
+@cli.command("estimate")
+@click.argument("archive", type=click.Path(dir_okay=False))
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="FRF file to write: .csv or .h5 (refuses to overwrite).",
+)
+def estimate_command(archive: str, out: str) -> None:
+    """Estimate the tension and position FRFs of an archive, with sigma and flags."""
+    from .frf import estimate_archive, write_frf
+
+    if Path(out).exists():
+        raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
+    frfs = estimate_archive(archive)
+    write_frf(frfs, out)
+    tension, position = frfs
+    table = Table(title=f"{out}: {len(tension)} points per output", title_justify="left")
+    for col in (
+        "f [Hz]",
+        "|F_M/U_F| [N s/m]",
+        "phase [deg]",
+        "sigma",
+        "SNR [dB]",
+        "|X_EL/U_F| [s]",
+        "SNR [dB]",
+        "flags",
+    ):
+        table.add_column(col, justify="left" if col == "flags" else "right")
+    for i in range(len(tension)):
+        table.add_row(
+            f"{tension.frequency_hz[i]:.3f}",
+            f"{tension.magnitude[i]:.5g}",
+            f"{tension.phase_deg[i]:.2f}",
+            f"{tension.sigma[i]:.2g}",
+            f"{tension.snr_db[i]:.0f}",
+            f"{position.magnitude[i]:.4g}",
+            f"{position.snr_db[i]:.0f}",
+            ", ".join(tension.flags[i]),
+        )
+    Console().print(table)
+
+
+@cli.command("import")
+@click.argument("recording", type=click.Path(dir_okay=False))
+@click.option("--alpha", type=float, required=True, help="Decoupling gain of the recording.")
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Archive to create (HDF5); never overwritten.",
+)
+def import_command(recording: str, alpha: float, out: str) -> None:
+    """Import a CSV or MAT recording made elsewhere as an archive."""
+    from .archive import import_recording, read_info
+
+    import_recording(recording, alpha=alpha, out=out)
+    info = read_info(out)
+    freqs = [s.frequency_hz for s in info.steps]
+    click.echo(
+        f"{out}: imported {len(freqs)} steps, {min(freqs):.4g}-{max(freqs):.4g} Hz, "
+        f"{info.sample_rate_hz:g} Hz sampling"
+    )
+
+
 def _print_analysis(analysis: PoleZeroAnalysis) -> None:
     console = Console()
     params = Table(title="Parameters", title_justify="left")

@@ -353,6 +353,58 @@ class ArchiveWriter:
         return cls(f, path)
 
     @classmethod
+    def create_imported(
+        cls,
+        path: str | Path,
+        *,
+        alpha: float,
+        sample_rate_hz: float,
+        n_steps: int,
+        source_name: str,
+        source_sha256: str,
+    ) -> ArchiveWriter:
+        """Create an archive for a recording imported from elsewhere (no protocol).
+
+        Raises
+        ------
+        ArchiveError
+            If the path exists or cannot be created.
+        """
+        path = Path(path)
+        if path.exists():
+            raise ArchiveError(f"{str(path)!r} already exists; refusing to overwrite it")
+        try:
+            f = h5py.File(path, "x")
+        except (OSError, FileExistsError) as exc:
+            raise ArchiveError(f"cannot create archive {str(path)!r}: {exc}") from None
+        a = f.attrs
+        a["format"] = FORMAT_NAME
+        a["schema_version"] = SCHEMA_VERSION
+        a["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        a["software_version"] = _software_version()
+        a["complete"] = False
+        a["abort_reason"] = ""
+        a["imported"] = True
+        a["source_name"] = source_name
+        a["source_sha256"] = source_sha256
+        a["protocol_name"] = f"imported:{source_name}"
+        a["protocol_sha256"] = ""
+        a["alpha"] = float(alpha)
+        a["sample_rate_hz"] = float(sample_rate_hz)
+        a["pretension_n"] = float("nan")
+        a["n_steps_planned"] = n_steps
+        a["seed"] = -1
+        a["rig_kind"] = "imported"
+        f.create_dataset("protocol", data="", dtype=h5py.string_dtype())
+        f.create_group("nominal_parameters")
+        f.create_group("rig").attrs["description"] = json.dumps(
+            {"kind": "imported", "source_name": source_name, "source_sha256": source_sha256}
+        )
+        f.create_group("steps")
+        f.flush()
+        return cls(f, path)
+
+    @classmethod
     def resume(cls, path: str | Path, *, protocol: Protocol) -> tuple[ArchiveWriter, int]:
         """Reopen an incomplete archive to continue it.
 

@@ -1,18 +1,20 @@
 """FRF estimation: the stepped-sine estimator, FrequencyResponse records, and their files.
 
-Fifth stage of the data flow; it reads archives and uses the model only for
-nothing: the estimator is model-free.
+Fifth stage of the data flow; it reads archives. The estimator is model-free.
 """
 
 from __future__ import annotations
 
 from .archive import MEASURED_OUTPUTS, estimate_archive
 from .estimator import EstimatorSettings, StepEstimate, estimate_step
+from .io import FRF_FORMAT, FRF_SCHEMA_VERSION, read_frf, write_frf
 from .response import CSV_COLUMNS, FLAGS, OUTPUT_UNITS, FrequencyResponse, MeasuredOutput
 
 __all__ = [
     "CSV_COLUMNS",
     "FLAGS",
+    "FRF_FORMAT",
+    "FRF_SCHEMA_VERSION",
     "MEASURED_OUTPUTS",
     "OUTPUT_UNITS",
     "EstimatorSettings",
@@ -21,4 +23,6 @@ __all__ = [
     "StepEstimate",
     "estimate_archive",
     "estimate_step",
+    "read_frf",
+    "write_frf",
 ]

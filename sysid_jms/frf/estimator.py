@@ -64,7 +64,7 @@ class EstimatorSettings:
     segment_min_s: float = 0.1
     max_segments: int = 16
     min_segments: int = 4
-    noise_bins: int = 512
+    noise_bins: int = 1024
     false_alarm: float = 0.01
     slack_threshold_n: float = 0.5
 
@@ -169,21 +169,64 @@ class _Fit:
 
 
 def _local_noise(residual: NDArray[np.float64], f: float, fs: float, s: EstimatorSettings):
-    """Noise variance per channel, as white-equivalent, from bins nearest ``f``."""
+    """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
+
+    The Hann-windowed periodogram of the residual is read in the ``noise_bins``
+    bins nearest ``f`` (bins near DC and near harmonics of ``f`` left out), and
+    their mean is the estimate. When a quadratic in frequency fits those bins
+    better than chance allows (F test), the spectrum is coloured across the
+    band, and a quadratic through the log-periodogram of the nearer half of the
+    band, read at ``f``, is the estimate instead.
+    """
     n = residual.shape[0]
     w = np.hanning(n)
     spec = np.fft.rfft(residual * w[:, None], axis=0)
     power = np.abs(spec) ** 2 / np.sum(w**2)
     freqs = np.fft.rfftfreq(n, 1.0 / fs)
     df = fs / n
-    keep = freqs >= 3 * df
+    keep = freqs >= 3 * df  # the DC and drift terms notch the lowest bins
     for h in range(1, 2 * s.harmonics + 1):
         keep &= np.abs(freqs - h * f) > 3 * df
     idx = np.flatnonzero(keep)
-    if idx.size == 0:
+    if idx.size < 8:
         return np.sum(residual**2, axis=0) / max(n - 1, 1)
-    nearest = idx[np.argsort(np.abs(freqs[idx] - f), kind="stable")[: s.noise_bins]]
-    return power[nearest].mean(axis=0)
+    order = idx[np.argsort(np.abs(freqs[idx] - f), kind="stable")]
+    offset = freqs[order] - f
+    out = np.empty(power.shape[1])
+    k = min(s.noise_bins, order.size)
+    for ch in range(power.shape[1]):
+        p = power[order[:k], ch]
+        if k < 64 or not _curved(offset[:k], p):
+            out[ch] = p.mean()
+            continue
+        # Coloured: a quadratic in frequency through the log-periodogram over half
+        # the band, read at f. The log of an exponential variate is biased by
+        # Euler's gamma, which is put back.
+        half = k // 2
+        x = offset[:half] / max(float(np.max(np.abs(offset[:half]))), 1e-300)
+        logp = np.log(np.maximum(p[:half], 1e-300))
+        basis = np.column_stack([np.ones_like(x), x, x**2])
+        coef, *_ = np.linalg.lstsq(basis, logp, rcond=None)
+        out[ch] = math.exp(coef[0] + np.euler_gamma)
+    return out
+
+
+def _curved(offset: NDArray[np.float64], p: NDArray[np.float64]) -> bool:
+    """Test whether a quadratic in frequency explains the bins' power better than chance.
+
+    Every other bin is used: neighbouring bins of a Hann periodogram are
+    correlated, which would make the F test see colour in white noise.
+    """
+    offset, p = offset[::2], p[::2]
+    x = offset / max(float(np.max(np.abs(offset))), 1e-300)
+    basis = np.column_stack([np.ones_like(x), x, x**2])
+    coef, *_ = np.linalg.lstsq(basis, p, rcond=None)
+    rss_flat = float(np.sum((p - p.mean()) ** 2))
+    rss_quad = float(np.sum((p - basis @ coef) ** 2))
+    k = p.shape[0]
+    f_stat = (rss_flat - rss_quad) / 2.0 / max(rss_quad / (k - 3), 1e-300)
+    # a strict level: periodogram bins are heavy-tailed, not Gaussian
+    return bool(f_stat > scipy.stats.f.isf(1e-4, 2, k - 3))
 
 
 def _frf(fit: _Fit, noise_var: NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
@@ -205,24 +248,29 @@ def _segments(n: int, period: float, s: EstimatorSettings, fs: float) -> list[in
     return [0] + [n - (k - i) * length for i in range(1, k + 1)]
 
 
-def _steady_start(design: _Design, s: EstimatorSettings) -> tuple[int, bool]:
+def _steady_start(
+    design: _Design, frequency_hz: float, fs: float, s: EstimatorSettings
+) -> tuple[int, bool]:
     """First segment of the steady state, and whether the step's end is steady."""
     k = len(design.bounds) - 1
     n_ref = math.ceil(k / 3)
     last = k - n_ref  # latest start tested: the last third
     late = k - max(1, n_ref // 2)  # the last sixth, to check the last third
     fits = {j: design.fit_from(j) for j in (*range(last + 1), late)}
-    noise = fits[late].white_var  # judged where the step is surely at its steadiest
+    # the noise is judged near f, over the last third of the step
+    noise = _local_noise(design.residual_from(last, fits[last]), frequency_hz, fs, s)
     h = {j: _frf(f, noise) for j, f in fits.items()}
     n_out = design.y.shape[1] - 1
     limit = scipy.stats.chi2.isf(s.false_alarm, 2 * n_out)
 
-    def agree(a: int, b: int) -> bool:
+    def agree(a: int, b: int, level: float = limit) -> bool:
         (ha, sa), (hb, sb) = h[a], h[b]
         var = np.maximum(sb**2 - sa**2, 1e-3 * sb**2)
-        return float(np.sum(np.abs(ha - hb) ** 2 / np.maximum(var, 1e-300))) < limit
+        return float(np.sum(np.abs(ha - hb) ** 2 / np.maximum(var, 1e-300))) < level
 
-    settled = agree(last, late)
+    # Dropping a steady segment costs a little precision; flagging a steady step
+    # costs the whole point: the flag takes ten times stronger evidence.
+    settled = agree(last, late, scipy.stats.chi2.isf(s.false_alarm / 10, 2 * n_out))
     first = last
     for j in range(last - 1, -1, -1):
         if all(agree(j, later) for later in range(j + 1, last + 1)):
@@ -324,7 +372,7 @@ def estimate_step(
     design = _Design(t, y, omega, s.harmonics, bounds)
     first = 0
     if len(bounds) > 2:
-        first, settled = _steady_start(design, s)
+        first, settled = _steady_start(design, frequency_hz, fs, s)
         if not settled:
             flags.add("unsettled")
     fit = design.fit_from(first)
