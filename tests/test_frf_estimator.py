@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import scipy.signal
 import scipy.stats
-
 from helpers import PROTOCOLS
+
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol
 from sysid_jms.frf import EstimatorSettings, estimate_step
