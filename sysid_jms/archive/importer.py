@@ -155,14 +155,40 @@ def _read_mat(path: Path) -> dict[str, np.ndarray]:
 
 
 def _steady_part(command: np.ndarray, t: np.ndarray, f: float) -> tuple[int, int]:
-    """Find the stretch of a step where the command's amplitude is steady (within 2 %)."""
+    """Find the stretch of a step where the command's amplitude is steady.
+
+    Periods whose peak is within 0.5 % of the step's largest are kept, less one
+    period at each end, so no part of a ramp is mistaken for the steady state.
+    """
     period = max(1, int(round(1.0 / (f * (t[1] - t[0])))))
     n = command.size // period
-    if n < 1:
+    if n < 3:
         return 0, command.size
     amp = np.abs(command[: n * period]).reshape(n, period).max(axis=1)
-    keep = np.flatnonzero(amp >= 0.98 * amp.max())
-    return int(keep[0] * period), int(min((keep[-1] + 1) * period, command.size))
+    keep = np.flatnonzero(amp >= 0.995 * amp.max())
+    first, last = int(keep[0]) + 1, int(keep[-1])  # one period of margin each side
+    if last <= first:
+        first, last = int(keep[0]), int(keep[-1]) + 1
+    return first * period, min(last * period, command.size)
+
+
+def _refine_frequency(t: np.ndarray, c: np.ndarray, f: float) -> float:
+    """Refine a step's frequency by least squares of a sine on its command."""
+    import scipy.optimize
+
+    tau = t - t[0]
+
+    def rss(freq: float) -> float:
+        w = 2 * np.pi * freq
+        basis = np.column_stack([np.cos(w * tau), np.sin(w * tau), np.ones_like(tau)])
+        coef, *_ = np.linalg.lstsq(basis, c, rcond=None)
+        return float(np.sum((c - basis @ coef) ** 2))
+
+    span = 0.5 / max(float(tau[-1]), 1e-9)  # half a bin either side
+    res = scipy.optimize.minimize_scalar(
+        rss, bounds=(f - span, f + span), method="bounded", options={"xatol": f * 1e-10}
+    )
+    return float(res.x)
 
 
 def _steps_from_frequency(freq: np.ndarray) -> list[tuple[int, int, float]]:
@@ -207,8 +233,11 @@ def _steps_from_command(t: np.ndarray, c: np.ndarray) -> list[tuple[int, int, fl
     for g in groups:
         if len(g) < 3:
             continue
-        first, last = g[0], g[-1] + 1
-        ends.append((int(up[last]) + 1, float((last - first) / (tc[last] - tc[first]))))
+        first, last = up[g[0]], up[g[-1] + 1]
+        guess = float(np.median(f[g]))
+        lo, hi = _steady_part(c[first:last], t[first:last], guess)
+        sl = slice(first + lo, first + hi)
+        ends.append((int(last) + 1, _refine_frequency(t[sl], c[sl], guess)))
     return _contiguous(ends, c.size)
 
 

@@ -26,11 +26,13 @@ Cramer-Rao bound 2 sigma_n / sqrt(N |U|^2).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.fft
 import scipy.linalg
 import scipy.stats
 from numpy.typing import NDArray
@@ -116,40 +118,89 @@ class _Design:
     Columns: DC, a linear drift, then cos and sin of each harmonic. The normal
     equations of any run of segments are sums of the segments' own, so the fit
     of every window that starts at a segment boundary costs one pass.
+
+    On a uniform time grid a segment's basis is the first segment's, rotated
+    (each harmonic's cos/sin pair by its phase at the segment's start) and
+    shifted (the drift column): its Gram matrix is that rotation applied to one
+    Gram matrix, which spares a pass of ``X'X`` over the data.
     """
 
     def __init__(self, t, y, omega: float, harmonics: int, bounds: list[int]) -> None:
-        tau = t - t[0]
-        span = max(float(tau[-1]), 1e-12)
-        z = np.exp(1j * omega * tau)
-        x = np.empty((t.size, 2 + 2 * harmonics))
+        self.t, self.y, self.omega, self.harmonics = t, y, omega, harmonics
+        self.bounds = bounds
+        n = t.size
+        self.span = max(float(t[-1] - t[0]), 1e-12)
+        dt = self.span / max(n - 1, 1)
+        self.x = x = self._basis(t - t[0])
+        spans = list(zip(bounds[:-1], bounds[1:], strict=True))
+        xty = np.array([x[lo:hi].T @ y[lo:hi] for lo, hi in spans])
+        yty = np.add.reduceat(y * y, np.asarray(bounds[:-1]), axis=0)
+        if n > 2 and float(np.max(np.abs(np.diff(t) - dt))) <= 1e-9 * dt:
+            gram = self._rotated_grams(dt)
+        else:
+            gram = np.array([x[lo:hi].T @ x[lo:hi] for lo, hi in spans])
+        # suffix sums: the normal equations of the window from segment j to the end
+        self.gram = np.cumsum(gram[::-1], axis=0)[::-1]
+        self.xty = np.cumsum(xty[::-1], axis=0)[::-1]
+        self.yty = np.cumsum(yty[::-1], axis=0)[::-1]
+
+    @property
+    def n_columns(self) -> int:
+        return 2 + 2 * self.harmonics
+
+    def _basis(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        x = np.empty((tau.size, self.n_columns), order="F")  # columns contiguous
         x[:, 0] = 1.0
-        x[:, 1] = (tau - span / 2) / span
+        x[:, 1] = (tau - self.span / 2) / self.span
+        z = np.exp(1j * self.omega * tau)
         zh = z
-        for h in range(harmonics):
+        for h in range(self.harmonics):
             x[:, 2 + 2 * h] = zh.real
             x[:, 3 + 2 * h] = zh.imag
-            if h + 1 < harmonics:
+            if h + 1 < self.harmonics:
                 zh = zh * z
-        self.x, self.y = x, y
-        self.bounds = bounds
-        spans = list(zip(bounds[:-1], bounds[1:], strict=True))
-        self.gram = np.array([x[lo:hi].T @ x[lo:hi] for lo, hi in spans])
-        self.xty = np.array([x[lo:hi].T @ y[lo:hi] for lo, hi in spans])
-        self.yty = np.array([np.sum(y[lo:hi] ** 2, axis=0) for lo, hi in spans])
+        return x
+
+    def _rotated_grams(self, dt: float) -> NDArray[np.float64]:
+        """Gram matrix of each segment, from that of a template segment."""
+        lengths = np.diff(self.bounds)
+        out = np.empty((lengths.size, self.n_columns, self.n_columns))
+        cache: dict[int, NDArray[np.float64]] = {}
+        for i, (lo, length) in enumerate(zip(self.bounds[:-1], lengths, strict=True)):
+            length = int(length)
+            if length not in cache:
+                template = self.x[:length] if length <= self.x.shape[0] else None
+                if template is None:  # pragma: no cover - segments never exceed the window
+                    template = self._basis(np.arange(length) * dt)
+                cache[length] = template.T @ template
+            m = self._shift(lo * dt)
+            out[i] = m @ cache[length] @ m.T
+        return out
+
+    def _shift(self, tau0: float) -> NDArray[np.float64]:
+        """M with basis(tau0 + tau) = M @ basis(tau) for every tau."""
+        m = np.zeros((self.n_columns, self.n_columns))
+        m[0, 0] = 1.0
+        m[1, 1] = 1.0
+        m[1, 0] = tau0 / self.span
+        for h in range(self.harmonics):
+            c, s = math.cos((h + 1) * self.omega * tau0), math.sin((h + 1) * self.omega * tau0)
+            i = 2 + 2 * h
+            m[i, i], m[i, i + 1] = c, -s
+            m[i + 1, i], m[i + 1, i + 1] = s, c
+        return m
 
     def fit_from(self, first: int) -> _Fit:
         """Fit the window from segment ``first`` to the end."""
-        gram = self.gram[first:].sum(axis=0)
-        xty = self.xty[first:].sum(axis=0)
-        chol = scipy.linalg.cho_factor(gram, lower=True)
-        coef = scipy.linalg.cho_solve(chol, xty)
-        inv = scipy.linalg.cho_solve(chol, np.eye(gram.shape[0]))
+        gram, xty = self.gram[first], self.xty[first]
+        inv = np.linalg.inv(gram)  # 12 x 12, symmetric positive definite, well scaled
+        coef = inv @ xty
         n = self.bounds[-1] - self.bounds[first]
-        rss = np.maximum(self.yty[first:].sum(axis=0) - np.sum(coef * xty, axis=0), 0.0)
+        rss = np.maximum(self.yty[first] - np.sum(coef * xty, axis=0), 0.0)
         return _Fit(coef, float(inv[2, 2] + inv[3, 3]), rss / max(n - gram.shape[0], 1))
 
     def residual_from(self, first: int, fit: _Fit) -> NDArray[np.float64]:
+        """Residual of ``fit`` over the window from segment ``first`` to the end."""
         lo = self.bounds[first]
         return self.y[lo:] - self.x[lo:] @ fit.coef
 
@@ -168,6 +219,23 @@ class _Fit:
         return self.coef[2::2] - 1j * self.coef[3::2]
 
 
+@functools.lru_cache(maxsize=64)
+def _hann(n: int) -> NDArray[np.float64]:
+    w = np.hanning(n)
+    w.setflags(write=False)
+    return w
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_isf(level: float, dof: int) -> float:
+    return float(scipy.stats.chi2.isf(level, dof))
+
+
+@functools.lru_cache(maxsize=256)
+def _f_isf(level: float, dfn: int, dfd: int) -> float:
+    return float(scipy.stats.f.isf(level, dfn, dfd))
+
+
 def _local_noise(residual: NDArray[np.float64], f: float, fs: float, s: EstimatorSettings):
     """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
 
@@ -179,54 +247,65 @@ def _local_noise(residual: NDArray[np.float64], f: float, fs: float, s: Estimato
     band, read at ``f``, is the estimate instead.
     """
     n = residual.shape[0]
-    w = np.hanning(n)
-    spec = np.fft.rfft(residual * w[:, None], axis=0)
-    power = np.abs(spec) ** 2 / np.sum(w**2)
-    freqs = np.fft.rfftfreq(n, 1.0 / fs)
-    df = fs / n
-    keep = freqs >= 3 * df  # the DC and drift terms notch the lowest bins
-    for h in range(1, 2 * s.harmonics + 1):
-        keep &= np.abs(freqs - h * f) > 3 * df
-    idx = np.flatnonzero(keep)
-    if idx.size < 8:
+    w = _hann(n)
+    n_fft = scipy.fft.next_fast_len(n, real=True)
+    df = fs / n_fft
+    # candidate bins: a contiguous band around f, wide enough for the exclusions
+    centre = int(round(f / df))
+    reach = s.noise_bins + 8 * s.harmonics * max(1, int(math.ceil(n_fft / n)))
+    lo = max(3 * n_fft // n, centre - reach)
+    hi = min(n_fft // 2, centre + reach)
+    if hi - lo < 16:
         return np.sum(residual**2, axis=0) / max(n - 1, 1)
-    order = idx[np.argsort(np.abs(freqs[idx] - f), kind="stable")]
+    spec = scipy.fft.rfft(residual * w[:, None], n=n_fft, axis=0)[lo : hi + 1]
+    power = (spec.real**2 + spec.imag**2) / float(np.dot(w, w))
+    freqs = np.arange(lo, hi + 1) * df
+    guard = 3 * fs / n  # bins spread by the window and the fitted terms
+    keep = np.ones(freqs.size, dtype=bool)
+    for h in range(1, 2 * s.harmonics + 1):
+        keep &= np.abs(freqs - h * f) > guard
+    idx = np.flatnonzero(keep)
+    if idx.size < 16:
+        return np.sum(residual**2, axis=0) / max(n - 1, 1)
+    k = min(s.noise_bins, idx.size)
+    dist = np.abs(freqs[idx] - f)
+    order = idx[np.argpartition(dist, k - 1)[:k]] if k < idx.size else idx
+    order = order[np.argsort(np.abs(freqs[order] - f), kind="stable")]
     offset = freqs[order] - f
-    out = np.empty(power.shape[1])
-    k = min(s.noise_bins, order.size)
-    for ch in range(power.shape[1]):
-        p = power[order[:k], ch]
-        if k < 64 or not _curved(offset[:k], p):
-            out[ch] = p.mean()
-            continue
+    p = power[order]
+    out = p.mean(axis=0)
+    if k < 64:
+        return out
+    curved = _curved(offset, p)
+    if np.any(curved):
         # Coloured: a quadratic in frequency through the log-periodogram over half
         # the band, read at f. The log of an exponential variate is biased by
         # Euler's gamma, which is put back.
         half = k // 2
         x = offset[:half] / max(float(np.max(np.abs(offset[:half]))), 1e-300)
-        logp = np.log(np.maximum(p[:half], 1e-300))
         basis = np.column_stack([np.ones_like(x), x, x**2])
+        logp = np.log(np.maximum(p[:half][:, curved], 1e-300))
         coef, *_ = np.linalg.lstsq(basis, logp, rcond=None)
-        out[ch] = math.exp(coef[0] + np.euler_gamma)
+        out[curved] = np.exp(coef[0] + np.euler_gamma)
     return out
 
 
-def _curved(offset: NDArray[np.float64], p: NDArray[np.float64]) -> bool:
-    """Test whether a quadratic in frequency explains the bins' power better than chance.
+def _curved(offset: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Test, per channel, whether a quadratic in frequency explains the bins' power.
 
     Every other bin is used: neighbouring bins of a Hann periodogram are
-    correlated, which would make the F test see colour in white noise.
+    correlated, which would make the F test see colour in white noise; and the
+    level is strict, as periodogram bins are heavy-tailed, not Gaussian.
     """
     offset, p = offset[::2], p[::2]
     x = offset / max(float(np.max(np.abs(offset))), 1e-300)
     basis = np.column_stack([np.ones_like(x), x, x**2])
     coef, *_ = np.linalg.lstsq(basis, p, rcond=None)
-    rss_flat = float(np.sum((p - p.mean()) ** 2))
-    rss_quad = float(np.sum((p - basis @ coef) ** 2))
+    rss_flat = np.sum((p - p.mean(axis=0)) ** 2, axis=0)
+    rss_quad = np.sum((p - basis @ coef) ** 2, axis=0)
     k = p.shape[0]
-    f_stat = (rss_flat - rss_quad) / 2.0 / max(rss_quad / (k - 3), 1e-300)
-    # a strict level: periodogram bins are heavy-tailed, not Gaussian
-    return bool(f_stat > scipy.stats.f.isf(1e-4, 2, k - 3))
+    f_stat = (rss_flat - rss_quad) / 2.0 / np.maximum(rss_quad / (k - 3), 1e-300)
+    return f_stat > _f_isf(1e-4, 2, k - 3)
 
 
 def _frf(fit: _Fit, noise_var: NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
@@ -261,7 +340,7 @@ def _steady_start(
     noise = _local_noise(design.residual_from(last, fits[last]), frequency_hz, fs, s)
     h = {j: _frf(f, noise) for j, f in fits.items()}
     n_out = design.y.shape[1] - 1
-    limit = scipy.stats.chi2.isf(s.false_alarm, 2 * n_out)
+    limit = _chi2_isf(s.false_alarm, 2 * n_out)
 
     def agree(a: int, b: int, level: float = limit) -> bool:
         (ha, sa), (hb, sb) = h[a], h[b]
@@ -270,7 +349,7 @@ def _steady_start(
 
     # Dropping a steady segment costs a little precision; flagging a steady step
     # costs the whole point: the flag takes ten times stronger evidence.
-    settled = agree(last, late, scipy.stats.chi2.isf(s.false_alarm / 10, 2 * n_out))
+    settled = agree(last, late, _chi2_isf(s.false_alarm / 10, 2 * n_out))
     first = last
     for j in range(last - 1, -1, -1):
         if all(agree(j, later) for later in range(j + 1, last + 1)):
@@ -283,21 +362,23 @@ def _steady_start(
 
 
 def _clipped(values: NDArray[np.float64], omega: float, fs: float) -> bool:
-    """Flat tops longer than quantisation of a smooth peak explains."""
-    finite = values[np.isfinite(values)]
-    if finite.size < 8:
+    """Find flat tops longer than quantisation of a smooth peak explains."""
+    v = values[np.isfinite(values)]
+    if v.size < 8:
         return False
-    levels = np.unique(finite)
-    lsb = float(np.min(np.diff(levels))) if levels.size > 1 else 0.0
-    amp = 0.5 * float(levels[-1] - levels[0])
-    if amp <= 0 or lsb <= 0:
+    top, bottom = float(v.max()), float(v.min())
+    amp = 0.5 * (top - bottom)
+    steps = np.abs(np.diff(v))
+    steps = steps[steps > 0]
+    if amp <= 0 or steps.size == 0:
         return amp <= 0
+    lsb = float(steps.min())
     expected = 2.0 * math.sqrt(2.0 * lsb / amp) * fs / omega  # samples within 1 LSB of a peak
-    for level in (levels[0], levels[-1]):
-        at = np.concatenate(([False], values == level, [False]))
-        edges = np.flatnonzero(np.diff(at.astype(np.int8)))
-        runs = edges[1::2] - edges[::2]
-        if runs.size and runs.max() > 3 * expected + 3:
+    limit = 3 * expected + 3
+    for level in (bottom, top):
+        at = np.concatenate(([False], v == level, [False])).astype(np.int8)
+        edges = np.flatnonzero(np.diff(at))
+        if edges.size and int(np.max(edges[1::2] - edges[::2])) > limit:
             return True
     return False
 

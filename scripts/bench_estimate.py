@@ -1,0 +1,162 @@
+"""Benchmark: the FRF estimator against what a user would otherwise write, on one recording.
+
+The recording is the simulated 1-80 Hz decoupled sweep (seed 0); the truth is
+the specimen's frequency response. Each estimator sees the same planned
+measurement window of every step. Compared:
+
+- sysid_jms ``estimate_step`` (least squares with drift and harmonics, steady-state
+  test, spectral sigma);
+- a per-step ``scipy.optimize.curve_fit`` of ``a sin(w t + phi) + c`` to the command
+  and to each output (frequency known), H = ratio of the fitted phasors;
+- an H1 estimate ``csd(u, y) / welch(u)`` (Hann, 4 segments), read at the bin
+  nearest the step's frequency.
+
+Goals: >= 20x faster than curve_fit at equal or better accuracy, and a
+throughput within 10x of one numpy pass over the samples (a single-frequency
+complex demodulation of every channel, the least any phasor estimate must do).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy.optimize
+import scipy.signal
+
+from sysid_jms.acquisition import SimulatedRig
+from sysid_jms.excitation import build_sequence, load_protocol
+from sysid_jms.frf import estimate_step
+from sysid_jms.model import frequency_response
+
+ROOT = Path(__file__).resolve().parents[1]
+OUTPUTS = ("tension_n", "position_m")
+
+
+def curve_fit_step(t, u, ys, f):
+    w = 2 * np.pi * f
+
+    def model(tt, a, phi, c):
+        return a * np.sin(w * tt + phi) + c
+
+    def phasor(y):
+        guess = (np.std(y) * np.sqrt(2), 0.0, np.mean(y))
+        (a, phi, _), _ = scipy.optimize.curve_fit(model, t - t[0], y, p0=guess, maxfev=5000)
+        return a * np.exp(1j * (phi - np.pi / 2))
+
+    pu = phasor(u)
+    return [phasor(y) / pu for y in ys]
+
+
+def h1_step(t, u, ys, f, fs):
+    nperseg = len(t) // 4
+    freqs, puu = scipy.signal.welch(u, fs=fs, nperseg=nperseg)
+    k = int(np.argmin(np.abs(freqs - f)))
+    out = []
+    for y in ys:
+        _, puy = scipy.signal.csd(u, y, fs=fs, nperseg=nperseg)
+        out.append(puy[k] / puu[k])  # scipy: csd(u, y) = conj(U) Y, so H1 = Puy / Puu
+    return out
+
+
+def one_pass(t, channels, f):
+    z = np.exp(-2j * np.pi * f * (t - t[0]))
+    return channels @ z
+
+
+def timed(fn, repeat=1):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t0)
+    return result, best
+
+
+def main() -> None:
+    warnings.simplefilter("ignore", scipy.optimize.OptimizeWarning)  # a noise-free command
+    seq = build_sequence(load_protocol(ROOT / "protocols" / "elbow_fe_decoupled.toml"))
+    rig = SimulatedRig(seed=0)
+    recs = [rig.play(seq, s.index) for s in seq.steps]
+    fs = seq.sample_rate_hz
+    truth = frequency_response(rig.specimen, [s.frequency_hz for s in seq.steps], alpha=seq.alpha)
+    windows = []
+    for s, r in zip(seq.steps, recs, strict=True):
+        sl = slice(s.measure_start, s.measure_start + s.n_measure)
+        windows.append((r.time_s[sl], r.command_mps[sl], [getattr(r, k)[sl] for k in OUTPUTS]))
+    n_samples = sum(w[0].size for w in windows)
+
+    def ours():
+        out = []
+        for (t, u, ys), s in zip(windows, seq.steps, strict=True):
+            e = estimate_step(t, u, {"tension": ys[0], "position": ys[1]}, s.frequency_hz)
+            out.append([e.values["tension"], e.values["position"]])
+        return out
+
+    def cfit():
+        return [
+            curve_fit_step(t, u, ys, s.frequency_hz)
+            for (t, u, ys), s in zip(windows, seq.steps, strict=True)
+        ]
+
+    def h1():
+        return [
+            h1_step(t, u, ys, s.frequency_hz, fs)
+            for (t, u, ys), s in zip(windows, seq.steps, strict=True)
+        ]
+
+    stacked = [(t, np.vstack([u, *ys])) for t, u, ys in windows]
+
+    def baseline():
+        return [
+            one_pass(t, ch, s.frequency_hz) for (t, ch), s in zip(stacked, seq.steps, strict=True)
+        ]
+
+    results = {}
+    for name, fn, rep in (
+        ("sysid_jms", ours, 3),
+        ("curve_fit", cfit, 1),
+        ("csd/welch H1", h1, 3),
+        ("one numpy pass", baseline, 5),
+    ):
+        est, wall = timed(fn, rep)
+        results[name] = (est, wall)
+
+    def rms_error(est, which=(0, 1)):
+        rel = []
+        for i, pair in enumerate(est):
+            if 0 in which:
+                rel.append(abs(pair[0] / truth.tension[i] - 1))
+            if 1 in which:
+                rel.append(abs(pair[1] / truth.position[i] - 1))
+        return float(np.sqrt(np.mean(np.square(rel))))
+
+    print(f"recording: {len(seq.steps)} steps, {n_samples} samples per channel, 3 channels")
+    print(
+        f"{'method':16s} {'wall [s]':>9s} {'Msamples/s':>11s} {'rms rel. error':>15s}"
+        f" {'tension':>9s} {'position':>9s}"
+    )
+    for name in ("sysid_jms", "curve_fit", "csd/welch H1"):
+        est, wall = results[name]
+        print(
+            f"{name:16s} {wall:9.4f} {3 * n_samples / wall / 1e6:11.1f} {rms_error(est):15.2e}"
+            f" {rms_error(est, (0,)):9.2e} {rms_error(est, (1,)):9.2e}"
+        )
+    base = results["one numpy pass"][1]
+    print(f"{'one numpy pass':16s} {base:9.4f} {3 * n_samples / base / 1e6:11.1f}")
+    ours_wall, ours_err = results["sysid_jms"][1], rms_error(results["sysid_jms"][0])
+    speedup = results["curve_fit"][1] / ours_wall
+    cf_err = rms_error(results["curve_fit"][0])
+    print(f"speed ratio curve_fit / sysid_jms: {speedup:.1f} (goal >= 20)")
+    print(f"accuracy ratio curve_fit / sysid_jms: {cf_err / ours_err:.2f} (goal >= 1)")
+    print(
+        f"speed ratio csd-H1 / sysid_jms: {results['csd/welch H1'][1] / ours_wall:.2f}; "
+        f"accuracy ratio {rms_error(results['csd/welch H1'][0]) / ours_err:.1f}"
+    )
+    print(f"throughput ratio sysid_jms / one numpy pass: {ours_wall / base:.1f} (goal <= 10)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""FrequencyResponse records, their CSV/HDF5 files, and `sysid-jms estimate`."""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import PROTOCOLS
+
+from sysid_jms.acquisition import SimulatedRig
+from sysid_jms.archive import record_sweep
+from sysid_jms.cli import main
+from sysid_jms.exceptions import ArchiveError, InputFileError
+from sysid_jms.excitation import load_protocol
+from sysid_jms.frf import CSV_COLUMNS, FrequencyResponse, estimate_archive, read_frf, write_frf
+from sysid_jms.model import frequency_response
+
+
+def make(n=3, **over):
+    base = dict(
+        dataset="d",
+        alpha=1.5,
+        output="tension",
+        frequency_hz=np.array([1.0, 2.0, 3.0])[:n],
+        value=np.array([1 + 1j, 2 - 1j, -3 + 0j])[:n],
+        sigma=np.array([0.1, 0.2, 0.3])[:n],
+        snr_db=np.zeros(n),
+        thd_pct=np.zeros(n),
+        n_used=np.full(n, 100),
+        flags=((), ("slack",), ())[:n],
+        step=np.arange(n),
+        window_start_s=np.zeros(n),
+        window_stop_s=np.ones(n),
+    )
+    base.update(over)
+    return FrequencyResponse(**base)
+
+
+def test_record_validates_shapes_and_derives_views():
+    f = make()
+    assert f.magnitude[0] == pytest.approx(np.sqrt(2)) and f.phase_deg[0] == pytest.approx(45.0)
+    np.testing.assert_allclose(f.omega, 2 * np.pi * f.frequency_hz)
+    assert f.ok.tolist() == [True, False, True] and f.unit == "N s/m"
+    lo, hi = f.magnitude_ci95
+    assert np.all(lo < f.magnitude) and np.all(hi > f.magnitude)
+    with pytest.raises(ValueError, match=r"sigma has shape \(2,\), expected \(3,\)"):
+        make(sigma=np.array([0.1, 0.2]))
+    with pytest.raises(ValueError, match="unknown output"):
+        make(output="torque")
+    with pytest.raises(ValueError, match="sigma must be >= 0"):
+        make(sigma=np.array([0.1, np.nan, 0.1]))
+    with pytest.raises(ValueError):
+        f.value[0] = 0  # read-only arrays: the record is frozen
+
+
+def test_to_frd_and_to_pandas():
+    f = make()
+    frd = f.to_frd()
+    assert isinstance(frd, control.FrequencyResponseData)
+    np.testing.assert_allclose(frd.omega, f.omega)
+    np.testing.assert_allclose(frd.frdata[0, 0], f.value)
+    assert len(f.to_frd(only_ok=True).omega) == 2
+    df = f.to_pandas()
+    assert tuple(df.columns[: len(CSV_COLUMNS)]) == CSV_COLUMNS
+    assert df["flags"].tolist() == ["", "slack", ""]
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".h5"])
+def test_files_round_trip_exactly(tmp_path, suffix):
+    frfs = [make(), make(output="position", dataset="e", alpha=0.0)]
+    path = write_frf(frfs, tmp_path / f"frf{suffix}")
+    back = read_frf(path)
+    assert len(back) == 2
+    for a, b in zip(frfs, back, strict=True):
+        assert (a.dataset, a.output, a.alpha, a.flags) == (b.dataset, b.output, b.alpha, b.flags)
+        np.testing.assert_array_equal(a.value, b.value)
+        np.testing.assert_array_equal(a.sigma, b.sigma)
+    with pytest.raises(InputFileError, match="refusing to overwrite"):
+        write_frf(frfs, path)
+    with pytest.raises(InputFileError, match=".csv or .h5"):
+        write_frf(frfs, tmp_path / "frf.txt")
+
+
+def test_read_frf_rejects_foreign_files(tmp_path):
+    bad = tmp_path / "x.csv"
+    bad.write_text("a,b\n1,2\n")
+    with pytest.raises(InputFileError, match="missing column"):
+        read_frf(bad)
+    with pytest.raises(InputFileError, match="no FRF file"):
+        read_frf(tmp_path / "none.h5")
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("est") / "smoke.h5"
+    record_sweep(load_protocol(PROTOCOLS / "smoke.toml"), path, rig=SimulatedRig(seed=2))
+    return path
+
+
+def test_estimate_archive_against_the_specimen(smoke_run):
+    tension, position = estimate_archive(smoke_run)
+    assert (tension.output, position.output, tension.dataset) == ("tension", "position", "smoke")
+    truth = frequency_response(SimulatedRig().specimen, tension.frequency_hz, alpha=1.5)
+    for frf, h in ((tension, truth.tension), (position, truth.position)):
+        assert frf.ok.all()
+        assert np.all(np.abs(frf.value - h) < 4.5 * frf.sigma)
+        assert np.all(frf.n_used > 0) and np.all(frf.window_stop_s > frf.window_start_s)
+
+
+def test_estimate_cli_writes_the_documented_csv(smoke_run, tmp_path, capsys):
+    out = tmp_path / "frf.csv"
+    assert main(["estimate", str(smoke_run), "--out", str(out)]) == 0
+    df = pd.read_csv(out)
+    assert tuple(df.columns[: len(CSV_COLUMNS)]) == CSV_COLUMNS
+    assert sorted(df["output"].unique()) == ["position", "tension"]
+    assert len(df) == 10 and (df["alpha"] == 1.5).all()
+    before = out.read_bytes()
+    assert main(["estimate", str(smoke_run), "--out", str(out)]) == 2
+    assert out.read_bytes() == before
+    assert main(["estimate", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "a.csv")]) == 2
+    assert "no archive" in capsys.readouterr().err
+
+
+def test_estimate_needs_a_completed_step(tmp_path):
+    from sysid_jms.archive import ArchiveWriter
+
+    w = ArchiveWriter.create(
+        tmp_path / "empty.h5",
+        protocol=load_protocol(PROTOCOLS / "smoke.toml"),
+        n_steps=5,
+        rig_description={"kind": "sim"},
+        seed=0,
+    )
+    w.close()
+    with pytest.raises(ArchiveError, match="no completed step"):
+        estimate_archive(tmp_path / "empty.h5")

@@ -1,0 +1,172 @@
+"""Import of CSV and MAT recordings: steps with and without frequency_hz, and clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import scipy.io
+from helpers import PROTOCOLS
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sysid_jms.acquisition import SimulatedRig
+from sysid_jms.archive import iter_steps, read_info, record_sweep
+from sysid_jms.archive.importer import import_recording
+from sysid_jms.cli import main
+from sysid_jms.exceptions import RecordingFormatError
+from sysid_jms.excitation import load_protocol
+from sysid_jms.frf import estimate_archive
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory):
+    path = tmp_path_factory.mktemp("imp") / "native.h5"
+    record_sweep(load_protocol(PROTOCOLS / "smoke.toml"), path, rig=SimulatedRig(seed=8))
+    return path
+
+
+def as_frame(archive, with_frequency=True):
+    parts = []
+    for step, d in iter_steps(archive):
+        part = {
+            "time_s": d["time_s"],
+            "command_mps": d["command_mps"],
+            "tension_n": d["tension_n"],
+            "position_m": d["position_m"],
+        }
+        if with_frequency:
+            part["frequency_hz"] = np.full(d["time_s"].size, step.frequency_hz)
+        parts.append(pd.DataFrame(part))
+    return pd.concat(parts, ignore_index=True)
+
+
+@pytest.mark.parametrize("with_frequency", [True, False])
+def test_csv_import_reproduces_the_native_frf(native, tmp_path, with_frequency, capsys):
+    src = tmp_path / "rec.csv"
+    as_frame(native, with_frequency).to_csv(src, index=False, float_format="%.17g")
+    out = tmp_path / "imported.h5"
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 0
+    assert "imported 5 steps" in capsys.readouterr().out
+    info = read_info(out)
+    assert info.complete and info.imported and info.alpha == 1.5
+    want = [s.frequency_hz for s in read_info(native).steps]
+    np.testing.assert_allclose([s.frequency_hz for s in info.steps], want, rtol=1e-6)
+    total = sum(s.n_samples for s in info.steps)
+    assert total == sum(s.n_samples for s in read_info(native).steps)  # every row kept
+    mine = estimate_archive(out)
+    ref = estimate_archive(native)
+    for a, b in zip(mine, ref, strict=True):
+        assert a.ok.all()
+        assert np.all(np.abs(a.value - b.value) < 3 * np.hypot(a.sigma, b.sigma))
+
+
+def test_import_keeps_the_source_hash(native, tmp_path):
+    import hashlib
+
+    import h5py
+
+    src = tmp_path / "rec.csv"
+    as_frame(native).to_csv(src, index=False)
+    out = import_recording(src, alpha=1.5, out=tmp_path / "x.h5")
+    with h5py.File(out, "r") as f:
+        assert f.attrs["source_sha256"] == hashlib.sha256(src.read_bytes()).hexdigest()
+        assert f.attrs["imported"]
+
+
+def test_mat_import(native, tmp_path):
+    frame = as_frame(native)
+    src = tmp_path / "rec.mat"
+    scipy.io.savemat(src, {k: frame[k].to_numpy() for k in frame.columns})
+    out = import_recording(src, alpha=1.5, out=tmp_path / "m.h5")
+    assert len(read_info(out).steps) == 5
+
+
+def write(tmp_path, frame, name="bad.csv"):
+    path = tmp_path / name
+    frame.to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda f: f.drop(columns=["tension_n"]), "missing column(s) tension_n"),
+        (lambda f: f.assign(time_s=f["time_s"].iloc[::-1].to_numpy()), "not increasing"),
+        (lambda f: f.assign(time_s=f["time_s"] * (1 + 0.5 * (f.index > 100))), "irregular"),
+        (lambda f: f.assign(position_m=f["position_m"].where(f.index != 50)), "NaN"),
+        (lambda f: f.iloc[:3000].assign(frequency_hz=2.0), "found 1 step(s)"),
+        (lambda f: f.iloc[:0], "no data rows"),
+    ],
+)
+def test_bad_recordings_are_refused_and_nothing_is_written(native, tmp_path, edit, needle, capsys):
+    src = write(tmp_path, edit(as_frame(native)))
+    out = tmp_path / "out.h5"
+    assert main(["import", str(src), "--alpha", "0", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    assert not list(tmp_path.glob(".*partial"))
+
+
+def test_empty_and_unknown_files(tmp_path):
+    empty = tmp_path / "e.csv"
+    empty.write_text("")
+    with pytest.raises(RecordingFormatError, match="empty"):
+        import_recording(empty, alpha=0.0, out=tmp_path / "o.h5")
+    text = tmp_path / "r.txt"
+    text.write_text("x")
+    with pytest.raises(RecordingFormatError, match=".csv or .mat"):
+        import_recording(text, alpha=0.0, out=tmp_path / "o.h5")
+    garbage = tmp_path / "g.mat"
+    garbage.write_bytes(b"not a mat file at all" * 10)
+    with pytest.raises(RecordingFormatError, match="not a readable MAT"):
+        import_recording(garbage, alpha=0.0, out=tmp_path / "o.h5")
+
+
+def test_import_never_overwrites(native, tmp_path):
+    src = write(tmp_path, as_frame(native), "ok.csv")
+    out = tmp_path / "exists.h5"
+    out.write_bytes(b"precious")
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 2
+    assert out.read_bytes() == b"precious"
+
+
+@settings(max_examples=25)
+@given(
+    st.lists(st.floats(0.8, 60.0), min_size=2, max_size=4, unique=True).filter(
+        lambda fs: min(abs(a / b - 1) for a in fs for b in fs if a != b) > 0.1
+    ),
+    st.integers(0, 2**16),
+)
+def test_steps_found_from_the_command_match_the_frequency_column(tmp_path_factory, freqs, seed):
+    rng = np.random.default_rng(seed)
+    fs = 2000.0
+    parts, t0 = [], 0.0
+    for f in freqs:
+        n = int(fs * max(1.0, 6 / f))
+        t = t0 + np.arange(n) / fs
+        ramp = np.minimum(1.0, np.minimum(np.arange(n), n - 1 - np.arange(n)) / (0.2 * n))
+        u = 0.01 * ramp * np.sin(2 * np.pi * f * (t - t0))
+        parts.append(
+            pd.DataFrame(
+                {
+                    "time_s": t,
+                    "frequency_hz": f,
+                    "command_mps": u,
+                    "tension_n": 30 + 100 * u + 0.01 * rng.standard_normal(n),
+                    "position_m": 1e-3 * u,
+                }
+            )
+        )
+        t0 = t[-1] + 1 / fs
+    frame = pd.concat(parts, ignore_index=True)
+    d = tmp_path_factory.mktemp("h")
+    a = import_recording(write(d, frame, "a.csv"), alpha=0.0, out=d / "a.h5")
+    b = import_recording(
+        write(d, frame.drop(columns=["frequency_hz"]), "b.csv"), alpha=0.0, out=d / "b.h5"
+    )
+    fa = [s.frequency_hz for s in read_info(a).steps]
+    fb = [s.frequency_hz for s in read_info(b).steps]
+    np.testing.assert_allclose(fb, fa, rtol=1e-4)
+    assert sum(s.n_samples for s in read_info(b).steps) == len(frame)
