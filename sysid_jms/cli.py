@@ -40,6 +40,13 @@ from .model import (
 __all__ = ["cli", "console_main", "main"]
 
 
+def _out_option(help_text: str) -> Any:
+    """Return the ``--out FILE`` option every writing command takes (never overwritten)."""
+    return click.option(
+        "--out", "out", required=True, type=click.Path(dir_okay=False), help=help_text
+    )
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="sysid-jms")
 def cli() -> None:
@@ -94,13 +101,7 @@ def model_command(
 
 @cli.command("excitation")
 @click.argument("protocol_file", metavar="PROTOCOL", type=click.Path(dir_okay=False))
-@click.option(
-    "--out",
-    "out",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="CSV file to write (refuses to overwrite).",
-)
+@_out_option("CSV file to write (refuses to overwrite).")
 def excitation_command(protocol_file: str, out: str) -> None:
     """Write a protocol's command sequence as CSV for a lab's own controller."""
     from .excitation import build_sequence, load_protocol
@@ -124,13 +125,7 @@ def excitation_command(protocol_file: str, out: str) -> None:
 
 @cli.command("sweep")
 @click.argument("protocol_file", metavar="PROTOCOL", type=click.Path(dir_okay=False))
-@click.option(
-    "--out",
-    "out",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="Archive to write (HDF5); never overwritten.",
-)
+@_out_option("Archive to write (HDF5); never overwritten.")
 @click.option(
     "--seed",
     type=click.IntRange(min=0),
@@ -267,13 +262,7 @@ def info_command(archive: str, as_json: bool) -> None:
 
 @cli.command("estimate")
 @click.argument("archive", type=click.Path(dir_okay=False))
-@click.option(
-    "--out",
-    "out",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="FRF file to write: .csv or .h5 (refuses to overwrite).",
-)
+@_out_option("FRF file to write: .csv or .h5 (refuses to overwrite).")
 def estimate_command(archive: str, out: str) -> None:
     """Estimate the tension and position FRFs of an archive, with sigma and flags."""
     from .frf import estimate_archive, write_frf
@@ -312,13 +301,7 @@ def estimate_command(archive: str, out: str) -> None:
 @cli.command("import")
 @click.argument("recording", type=click.Path(dir_okay=False))
 @click.option("--alpha", type=float, required=True, help="Decoupling gain of the recording.")
-@click.option(
-    "--out",
-    "out",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="Archive to create (HDF5); never overwritten.",
-)
+@_out_option("Archive to create (HDF5); never overwritten.")
 def import_command(recording: str, alpha: float, out: str) -> None:
     """Import a CSV or MAT recording made elsewhere as an archive."""
     from .archive import import_recording, read_info

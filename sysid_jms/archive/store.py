@@ -299,6 +299,49 @@ class ArchiveWriter:
         self.path = path
 
     @classmethod
+    def _new(
+        cls,
+        path: str | Path,
+        *,
+        attrs: dict[str, Any],
+        protocol_text: str,
+        nominal: dict[str, float],
+        rig_description: dict[str, Any],
+        hint: str = "",
+    ) -> ArchiveWriter:
+        """Create the file exclusively (never truncating) and write its header."""
+        path = Path(path)
+        if path.exists():
+            raise ArchiveError(f"{str(path)!r} already exists; refusing to overwrite it{hint}")
+        try:
+            f = h5py.File(path, "x")  # exclusive create: never truncates
+        except (OSError, FileExistsError) as exc:
+            raise ArchiveError(f"cannot create archive {str(path)!r}: {exc}") from None
+        header = {
+            "format": FORMAT_NAME,
+            "schema_version": SCHEMA_VERSION,
+            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "software_version": _software_version(),
+            "complete": False,
+            "abort_reason": "",
+            "imported": False,
+            "rig_kind": str(rig_description.get("kind", "unknown")),
+            **attrs,
+        }
+        for key, value in header.items():
+            f.attrs[key] = value
+        f.create_dataset("protocol", data=protocol_text, dtype=h5py.string_dtype())
+        group = f.create_group("nominal_parameters")
+        for name, value in nominal.items():
+            group.attrs[name] = value
+        if nominal:
+            group.attrs["units"] = json.dumps({k: s.unit for k, s in PARAMETER_SPECS.items()})
+        f.create_group("rig").attrs["description"] = json.dumps(rig_description, sort_keys=True)
+        f.create_group("steps")
+        f.flush()
+        return cls(f, path)
+
+    @classmethod
     def create(
         cls,
         path: str | Path,
@@ -308,49 +351,30 @@ class ArchiveWriter:
         rig_description: dict[str, Any],
         seed: int | None,
     ) -> ArchiveWriter:
-        """Create a new archive; refuse if anything exists at ``path``.
+        """Create a new archive for a sweep; refuse if anything exists at ``path``.
 
         Raises
         ------
         ArchiveError
             If the path exists or cannot be created.
         """
-        path = Path(path)
-        if path.exists():
-            raise ArchiveError(
-                f"{str(path)!r} already exists; refusing to overwrite it "
-                "(use --resume to continue an incomplete archive)"
-            )
-        try:
-            f = h5py.File(path, "x")  # exclusive create: never truncates
-        except (OSError, FileExistsError) as exc:
-            raise ArchiveError(f"cannot create archive {str(path)!r}: {exc}") from None
-        a = f.attrs
-        a["format"] = FORMAT_NAME
-        a["schema_version"] = SCHEMA_VERSION
-        a["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        a["software_version"] = _software_version()
-        a["complete"] = False
-        a["abort_reason"] = ""
-        a["imported"] = False
-        a["protocol_name"] = protocol.name
-        a["protocol_sha256"] = protocol.sha256
-        a["alpha"] = protocol.alpha
-        a["sample_rate_hz"] = protocol.sample_rate_hz
-        a["pretension_n"] = protocol.pretension_n
-        a["n_steps_planned"] = n_steps
-        a["seed"] = -1 if seed is None else int(seed)
-        a["rig_kind"] = str(rig_description.get("kind", "unknown"))
-        f.create_dataset("protocol", data=protocol.source_text, dtype=h5py.string_dtype())
-        nominal = f.create_group("nominal_parameters")
-        for name, value in protocol.nominal.to_dict().items():
-            nominal.attrs[name] = value
-        nominal.attrs["units"] = json.dumps({k: s.unit for k, s in PARAMETER_SPECS.items()})
-        rig = f.create_group("rig")
-        rig.attrs["description"] = json.dumps(rig_description, sort_keys=True)
-        f.create_group("steps")
-        f.flush()
-        return cls(f, path)
+        attrs = {
+            "protocol_name": protocol.name,
+            "protocol_sha256": protocol.sha256,
+            "alpha": protocol.alpha,
+            "sample_rate_hz": protocol.sample_rate_hz,
+            "pretension_n": protocol.pretension_n,
+            "n_steps_planned": n_steps,
+            "seed": -1 if seed is None else int(seed),
+        }
+        return cls._new(
+            path,
+            attrs=attrs,
+            protocol_text=protocol.source_text,
+            nominal=protocol.nominal.to_dict(),
+            rig_description=rig_description,
+            hint=" (use --resume to continue an incomplete archive)",
+        )
 
     @classmethod
     def create_imported(
@@ -370,39 +394,20 @@ class ArchiveWriter:
         ArchiveError
             If the path exists or cannot be created.
         """
-        path = Path(path)
-        if path.exists():
-            raise ArchiveError(f"{str(path)!r} already exists; refusing to overwrite it")
-        try:
-            f = h5py.File(path, "x")
-        except (OSError, FileExistsError) as exc:
-            raise ArchiveError(f"cannot create archive {str(path)!r}: {exc}") from None
-        a = f.attrs
-        a["format"] = FORMAT_NAME
-        a["schema_version"] = SCHEMA_VERSION
-        a["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        a["software_version"] = _software_version()
-        a["complete"] = False
-        a["abort_reason"] = ""
-        a["imported"] = True
-        a["source_name"] = source_name
-        a["source_sha256"] = source_sha256
-        a["protocol_name"] = f"imported:{source_name}"
-        a["protocol_sha256"] = ""
-        a["alpha"] = float(alpha)
-        a["sample_rate_hz"] = float(sample_rate_hz)
-        a["pretension_n"] = float("nan")
-        a["n_steps_planned"] = n_steps
-        a["seed"] = -1
-        a["rig_kind"] = "imported"
-        f.create_dataset("protocol", data="", dtype=h5py.string_dtype())
-        f.create_group("nominal_parameters")
-        f.create_group("rig").attrs["description"] = json.dumps(
-            {"kind": "imported", "source_name": source_name, "source_sha256": source_sha256}
-        )
-        f.create_group("steps")
-        f.flush()
-        return cls(f, path)
+        attrs = {
+            "imported": True,
+            "source_name": source_name,
+            "source_sha256": source_sha256,
+            "protocol_name": f"imported:{source_name}",
+            "protocol_sha256": "",
+            "alpha": float(alpha),
+            "sample_rate_hz": float(sample_rate_hz),
+            "pretension_n": float("nan"),
+            "n_steps_planned": n_steps,
+            "seed": -1,
+        }
+        rig = {"kind": "imported", "source_name": source_name, "source_sha256": source_sha256}
+        return cls._new(path, attrs=attrs, protocol_text="", nominal={}, rig_description=rig)
 
     @classmethod
     def resume(cls, path: str | Path, *, protocol: Protocol) -> tuple[ArchiveWriter, int]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,13 +16,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .._toml import tomllib
 from ..exceptions import InputFileError, ParameterError, ProtocolError
 from ..model import PARAMETER_NAMES, Parameters, preset
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
 
 __all__ = [
     "Amplitude",

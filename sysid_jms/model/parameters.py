@@ -12,18 +12,13 @@ import dataclasses
 import json
 import math
 import numbers
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._toml import tomllib
 from ..exceptions import InputFileError, ParameterError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
 
 __all__ = [
     "PARAMETER_NAMES",
