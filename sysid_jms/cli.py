@@ -40,6 +40,11 @@ from .model import (
 __all__ = ["cli", "console_main", "main"]
 
 
+def _console() -> Console:
+    """Return a console for tables: the terminal's width, or 120 columns into a pipe or file."""
+    return Console() if sys.stdout.isatty() else Console(width=120)
+
+
 def _out_option(help_text: str) -> Any:
     """Return the ``--out FILE`` option every writing command takes (never overwritten)."""
     return click.option(
@@ -237,7 +242,7 @@ def info_command(archive: str, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(info.to_dict(), indent=2))
         return
-    console = Console()
+    console = _console()
     state = "complete" if info.complete else ("ABORTED" if info.abort_reason else "incomplete")
     console.print(
         f"{archive}: {state}, protocol {info.protocol_name!r}, alpha {info.alpha:g}, "
@@ -295,7 +300,7 @@ def estimate_command(archive: str, out: str) -> None:
             f"{position.snr_db[i]:.0f}",
             ", ".join(tension.flags[i]),
         )
-    Console().print(table)
+    _console().print(table)
 
 
 @cli.command("import")
@@ -315,8 +320,117 @@ def import_command(recording: str, alpha: float, out: str) -> None:
     )
 
 
+@cli.command("fit")
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option(
+    "--fix",
+    "fixes",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Fix a parameter at a value (SI); repeatable.",
+)
+@click.option(
+    "--free",
+    "frees",
+    multiple=True,
+    metavar="NAME",
+    help="Let a parameter vary that is fixed by default (e.g. k_lc); repeatable.",
+)
+@click.option(
+    "--start",
+    "start_name",
+    default="damped",
+    show_default=True,
+    help="Start values: a preset name, or a TOML/JSON params file.",
+)
+@click.option("--profile", is_flag=True, help="Also compute profile-likelihood 95 % intervals.")
+@click.option("--include-flagged", is_flag=True, help="Fit flagged FRF points too.")
+@_out_option("FIT.json to write (plain JSON; refuses to overwrite).")
+def fit_command(
+    inputs: tuple[str, ...],
+    fixes: tuple[str, ...],
+    frees: tuple[str, ...],
+    start_name: str,
+    profile: bool,
+    include_flagged: bool,
+    out: str,
+) -> None:
+    """Fit the AA model jointly to FRFs (CSV/HDF5 from estimate, or archives)."""
+    from .fit import DEFAULT_FREE, fit
+    from .frf import load_frfs
+    from .model import PARAMETER_NAMES, PRESETS
+
+    if Path(out).exists():
+        raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
+    fixed = dict(parse_assignment(a) for a in fixes)
+    for name in frees:
+        if name not in PARAMETER_NAMES:
+            raise ParameterError(f"--free: unknown parameter {name!r}")
+    free = [n for n in PARAMETER_NAMES if n in set(DEFAULT_FREE) | set(frees)]
+    start = preset(start_name) if start_name in PRESETS else load_parameters(start_name)
+    frfs = [frf for path in inputs for frf in load_frfs(path)]
+    result = fit(
+        frfs, start=start, free=free, fixed=fixed, include_flagged=include_flagged, profile=profile
+    )
+    result.write_json(out)
+    _print_fit(result, out)
+
+
+def _print_fit(result: Any, out: str) -> None:
+    console = _console()
+    st = result.statistics
+    table = Table(
+        title=f"{out}: chi2 {st['chi2']:.1f}, reduced chi2 {st['redchi']:.3f} "
+        f"({st['n_points']} points, {st['n_free']} free)",
+        title_justify="left",
+    )
+    for col in ("parameter", "unit", "start", "value", "stderr", "95 % interval", "determined"):
+        table.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
+    for name, p in result.parameters.items():
+        if p["vary"]:
+            lo, hi = p["ci95"]
+            det = "yes" if p["determined"] else "NO"
+            table.add_row(
+                name,
+                p["unit"],
+                f"{p['start']:.5g}",
+                f"{p['value']:.6g}",
+                f"{p['stderr']:.3g}",
+                f"[{lo:.5g}, {hi:.5g}]",
+                det,
+            )
+        else:
+            table.add_row(name, p["unit"], "", f"{p['value']:.6g}", "fixed", "", "")
+    console.print(table)
+    ds = Table(title="Datasets", title_justify="left")
+    for col in ("dataset", "output", "alpha", "points", "excluded", "reduced chi2", "fit %"):
+        ds.add_column(col, justify="left" if col in ("dataset", "output") else "right")
+    for d in result.datasets:
+        ds.add_row(
+            d["dataset"],
+            d["output"],
+            f"{d['alpha']:g}",
+            str(d["n_points"]),
+            str(d["n_excluded"]),
+            f"{d['redchi']:.3f}",
+            f"{d['nrmse_fit_pct']:.3f}",
+        )
+    console.print(ds)
+    ia = result.derived.get("ideal_alpha", {})
+    if ia:
+        ex, ap = ia["exact"], ia["approx"]
+        console.print(
+            f"Ideal decoupling gain: {ex['value']:.4f} +- {ex['stderr']:.2g} "
+            f"(eq. 23: {ap['value']:.4f} +- {ap['stderr']:.2g})"
+        )
+    for line in result.identifiability["advice"]:
+        console.print(f"[bold]note:[/bold] {line}")
+    for combo in result.identifiability["combinations"]:
+        console.print(f"[bold]note:[/bold] {combo['note']}")
+
+
 def _print_analysis(analysis: PoleZeroAnalysis) -> None:
-    console = Console()
+    console = _console()
     params = Table(title="Parameters", title_justify="left")
     for col in ("name", "value", "unit", "meaning"):
         params.add_column(col, justify="right" if col == "value" else "left")

@@ -10,6 +10,7 @@ and also from the builtin that fits it, so callers can catch either::
     ├── InputFileError(OSError)      a file that cannot be read or has the wrong form
     │   └── RecordingFormatError     a foreign recording (CSV/MAT) that cannot be imported
     ├── ArchiveError(OSError)        an archive that cannot be written, read or resumed
+    ├── FitError(ValueError)         a fit that cannot be set up (no data, bad --fix/--free)
     └── RigError(RuntimeError)       the rig cannot run a sweep (missing extra, lost stream)
         └── SafetyAbort              a limit was reached during a sweep; the command
                                      was ramped down and the archive records why
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 __all__ = [
     "ArchiveError",
+    "FitError",
     "InputFileError",
     "ParameterError",
     "ProtocolError",
@@ -75,3 +77,7 @@ class SafetyAbort(RigError):
 
 class RecordingFormatError(InputFileError):
     """A foreign recording has missing columns, bad time stamps, NaNs, or too few steps."""
+
+
+class FitError(SysidError, ValueError):
+    """A fit cannot be set up or run: no usable points, or bad fixed/free choices."""

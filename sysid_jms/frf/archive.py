@@ -10,7 +10,7 @@ from ..archive import iter_steps, read_info
 from .estimator import EstimatorSettings, estimate_step
 from .response import FrequencyResponse
 
-__all__ = ["MEASURED_OUTPUTS", "estimate_archive"]
+__all__ = ["MEASURED_OUTPUTS", "estimate_archive", "load_frfs"]
 
 #: Archive channel of each measured output.
 MEASURED_OUTPUTS: dict[str, str] = {"tension": "tension_n", "position": "position_m"}
@@ -80,3 +80,33 @@ def estimate_archive(
             )
         )
     return out
+
+
+def load_frfs(
+    path: str | Path, *, settings: EstimatorSettings | None = None
+) -> list[FrequencyResponse]:
+    """Load FRFs from an FRF file (CSV or HDF5), or estimate them from an archive.
+
+    Raises
+    ------
+    InputFileError
+        If the file is neither an FRF file nor a readable archive.
+    """
+    import h5py
+
+    from ..archive import FORMAT_NAME
+    from ..exceptions import InputFileError
+    from .io import read_frf
+
+    path = Path(path)
+    if not path.exists():
+        raise InputFileError(f"no such file {str(path)!r}")
+    if path.suffix.lower() in (".h5", ".hdf5"):
+        try:
+            with h5py.File(path, "r") as f:
+                kind = f.attrs.get("format")
+        except OSError:
+            raise InputFileError(f"{str(path)!r} is not a readable HDF5 file") from None
+        if kind == FORMAT_NAME:
+            return estimate_archive(path, settings=settings)
+    return read_frf(path)
