@@ -15,39 +15,20 @@ import numpy as np
 import sysid_jms.fit.result as fit_result
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.fit import FitProblem, fit
-from sysid_jms.frf import FrequencyResponse
-from sysid_jms.model import PARAMETER_NAMES, Parameters, frequency_response, preset, state_space
+from sysid_jms.frf import synthetic_frf
+from sysid_jms.model import PARAMETER_NAMES, Parameters, preset, state_space
 
 TRUTH = SimulatedRig().specimen
 F_HZ = np.geomspace(1.0, 80.0, 40)
 
 
-def datasets(rng):
-    out = []
-    for alpha in (0.0, 1.5):
-        r = frequency_response(TRUTH, F_HZ, alpha=alpha)
-        for output in ("tension", "position"):
-            h = r.output(output)
-            sigma = 2e-3 * np.abs(h) + (1e-3 if output == "tension" else 1e-9)
-            e = sigma / np.sqrt(2) * (rng.standard_normal(40) + 1j * rng.standard_normal(40))
-            out.append(
-                FrequencyResponse(
-                    dataset=f"alpha{alpha:g}",
-                    alpha=alpha,
-                    output=output,
-                    frequency_hz=F_HZ,
-                    value=h + e,
-                    sigma=sigma,
-                    snr_db=np.zeros(40),
-                    thd_pct=np.zeros(40),
-                    n_used=np.full(40, 1000),
-                    flags=((),) * 40,
-                    step=np.arange(40),
-                    window_start_s=np.zeros(40),
-                    window_stop_s=np.ones(40),
-                )
-            )
-    return out
+def datasets(rng, relative_sigma=2e-3):
+    """Dedicated and decoupled, tension and position: noisy FRFs around the specimen."""
+    return [
+        synthetic_frf(TRUTH, F_HZ, alpha=a, output=o, rng=rng, relative_sigma=relative_sigma)
+        for a in (0.0, 1.5)
+        for o in ("tension", "position")
+    ]
 
 
 class ControlProblem(FitProblem):

@@ -12,44 +12,10 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from bench_fit import F_HZ, TRUTH  # noqa: F401 - same truth and grid as the benchmark
+from bench_fit import TRUTH, datasets  # the same truth and grid as the benchmark
 
 from sysid_jms.fit import DEFAULT_FREE, fit
-from sysid_jms.frf import FrequencyResponse
-from sysid_jms.model import frequency_response, preset
-
-
-def replicate(rng):
-    out = []
-    for alpha in (0.0, 1.5):
-        r = frequency_response(TRUTH, F_HZ, alpha=alpha)
-        for output in ("tension", "position"):
-            h = r.output(output)
-            sigma = 5e-3 * np.abs(h) + (1e-3 if output == "tension" else 1e-9)
-            e = (
-                sigma
-                / np.sqrt(2)
-                * (rng.standard_normal(h.size) + 1j * rng.standard_normal(h.size))
-            )
-            n = h.size
-            out.append(
-                FrequencyResponse(
-                    dataset=f"a{alpha:g}",
-                    alpha=alpha,
-                    output=output,
-                    frequency_hz=F_HZ,
-                    value=h + e,
-                    sigma=sigma,
-                    snr_db=np.zeros(n),
-                    thd_pct=np.zeros(n),
-                    n_used=np.full(n, 1000),
-                    flags=((),) * n,
-                    step=np.arange(n),
-                    window_start_s=np.zeros(n),
-                    window_stop_s=np.ones(n),
-                )
-            )
-    return out
+from sysid_jms.model import preset
 
 
 def main() -> None:
@@ -58,7 +24,7 @@ def main() -> None:
     hits = {name: 0 for name in DEFAULT_FREE}
     redchi = []
     for _ in range(n):
-        res = fit(replicate(rng), start=preset("damped"))
+        res = fit(datasets(rng, relative_sigma=5e-3), start=preset("damped"))
         redchi.append(res.statistics["redchi"])
         for name in DEFAULT_FREE:
             lo, hi = res.parameters[name]["ci95"]

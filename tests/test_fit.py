@@ -11,35 +11,16 @@ from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.cli import main
 from sysid_jms.exceptions import FitError
 from sysid_jms.fit import DEFAULT_FREE, fit
-from sysid_jms.frf import FrequencyResponse, write_frf
-from sysid_jms.model import frequency_response, preset
+from sysid_jms.frf import FrequencyResponse, synthetic_frf, write_frf
+from sysid_jms.model import preset
 
 TRUTH = SimulatedRig().specimen  # the simulated rig's specimen: differs from the nominal
 F_HZ = np.geomspace(1.0, 80.0, 40)
 
 
-def synthetic(alpha, output, rng, rel=2e-3, floor=None, truth=TRUTH, f=F_HZ):
+def synthetic(alpha, output, rng, rel=2e-3, truth=TRUTH, f=F_HZ):
     """A measured FRF: the true response plus complex Gaussian noise of known sigma."""
-    h = frequency_response(truth, f, alpha=alpha).output(output)
-    floor = floor if floor is not None else (1e-3 if output == "tension" else 1e-9)
-    sigma = rel * np.abs(h) + floor
-    noise = sigma / np.sqrt(2) * (rng.standard_normal(f.size) + 1j * rng.standard_normal(f.size))
-    n = f.size
-    return FrequencyResponse(
-        dataset=f"alpha{alpha:g}",
-        alpha=alpha,
-        output=output,
-        frequency_hz=f,
-        value=h + noise,
-        sigma=sigma,
-        snr_db=np.zeros(n),
-        thd_pct=np.zeros(n),
-        n_used=np.full(n, 1000),
-        flags=((),) * n,
-        step=np.arange(n),
-        window_start_s=np.zeros(n),
-        window_stop_s=np.ones(n),
-    )
+    return synthetic_frf(truth, f, alpha=alpha, output=output, rng=rng, relative_sigma=rel)
 
 
 def joint(rng, **kw):

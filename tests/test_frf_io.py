@@ -135,3 +135,17 @@ def test_estimate_needs_a_completed_step(tmp_path):
     w.close()
     with pytest.raises(ArchiveError, match="no completed step"):
         estimate_archive(tmp_path / "empty.h5")
+
+
+def test_synthetic_frf_noise_has_the_stated_sigma():
+    from sysid_jms.frf import synthetic_frf
+    from sysid_jms.model import preset
+
+    rng = np.random.default_rng(0)
+    p = preset("damped")
+    f = np.geomspace(1, 80, 2000)
+    frf = synthetic_frf(p, f, alpha=1.5, output="tension", rng=rng, relative_sigma=1e-2)
+    truth = frequency_response(p, f, alpha=1.5).tension
+    z = np.abs(frf.value - truth) ** 2 / frf.sigma**2
+    assert z.mean() == pytest.approx(1.0, abs=0.1)
+    np.testing.assert_allclose(frf.sigma, 1e-2 * np.abs(truth) + 1e-3)

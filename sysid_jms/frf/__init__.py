@@ -9,6 +9,7 @@ from .archive import MEASURED_OUTPUTS, estimate_archive, load_frfs
 from .estimator import EstimatorSettings, StepEstimate, estimate_step
 from .io import FRF_FORMAT, FRF_SCHEMA_VERSION, read_frf, write_frf
 from .response import CSV_COLUMNS, FLAGS, OUTPUT_UNITS, FrequencyResponse, MeasuredOutput
+from .synthetic import synthetic_frf
 
 __all__ = [
     "CSV_COLUMNS",
@@ -25,5 +26,6 @@ __all__ = [
     "estimate_step",
     "load_frfs",
     "read_frf",
+    "synthetic_frf",
     "write_frf",
 ]
