@@ -11,10 +11,10 @@ the reduced chi-square should be near 1. The real vector goes to
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import lmfit
 import numpy as np
@@ -52,20 +52,8 @@ DEFAULT_FREE: tuple[str, ...] = (
 DEFAULT_FIXED: tuple[str, ...] = ("k_lc", "c_lc")
 
 
-class _P(NamedTuple):
-    """Parameters as plain floats, without validation: the fit's inner loop."""
-
-    k_ag: float
-    k_ant: float
-    k_lc: float
-    k_theta: float
-    m_el: float
-    m_lc: float
-    c_el: float
-    c_ag: float
-    c_ant: float
-    c_lc: float
-    tau: float
+#: Parameters as plain floats, without validation: the fit's inner loop.
+_P = collections.namedtuple("_P", PARAMETER_NAMES)  # type: ignore[misc]
 
 
 @dataclass(frozen=True)
