@@ -356,22 +356,20 @@ def fit_command(
     out: str,
 ) -> None:
     """Fit the AA model jointly to FRFs (CSV/HDF5 from estimate, or archives)."""
-    from .fit import DEFAULT_FREE, fit
-    from .frf import load_frfs
-    from .model import PARAMETER_NAMES, PRESETS
+    from .batch import fit_inputs
+    from .fit import FitSettings
 
     if Path(out).exists():
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
-    fixed = dict(parse_assignment(a) for a in fixes)
-    for name in frees:
-        if name not in PARAMETER_NAMES:
-            raise ParameterError(f"--free: unknown parameter {name!r}")
-    free = [n for n in PARAMETER_NAMES if n in set(DEFAULT_FREE) | set(frees)]
-    start = preset(start_name) if start_name in PRESETS else load_parameters(start_name)
-    frfs = [frf for path in inputs for frf in load_frfs(path)]
-    result = fit(
-        frfs, start=start, free=free, fixed=fixed, include_flagged=include_flagged, profile=profile
+    settings = FitSettings.from_cli(
+        fixed=dict(parse_assignment(a) for a in fixes),
+        extra_free=frees,
+        start=start_name,
+        include_flagged=include_flagged,
+        profile=profile,
     )
+    settings.start_parameters()  # a bad --start fails before any work
+    result = fit_inputs(inputs, settings)
     result.write_json(out)
     _print_fit(result, out)
 

@@ -15,6 +15,7 @@ from .core import (
     prepare,
 )
 from .result import FitResult, fit
+from .settings import FitSettings
 
 __all__ = [
     "DEFAULT_FIXED",
@@ -22,6 +23,7 @@ __all__ = [
     "Dataset",
     "FitProblem",
     "FitResult",
+    "FitSettings",
     "fit",
     "initial_guess",
     "lmfit_parameters",

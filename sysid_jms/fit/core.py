@@ -66,10 +66,16 @@ class Dataset:
         The points used.
     n_excluded : int
         Points left out (flagged, or not finite).
+    source : FrequencyResponse or None
+        All the points, used or not.
+    used : ndarray of bool or None
+        Which points of ``source`` the fit uses.
     """
 
     frf: FrequencyResponse
     n_excluded: int
+    source: FrequencyResponse | None = None
+    used: NDArray[np.bool_] | None = None
 
     @property
     def label(self) -> str:
@@ -93,7 +99,7 @@ def prepare(frfs: Sequence[FrequencyResponse], *, include_flagged: bool = False)
         if not include_flagged:
             use &= frf.ok
         if use.any():
-            out.append(Dataset(frf.select(use), int((~use).sum())))
+            out.append(Dataset(frf.select(use), int((~use).sum()), frf, use))
     if not out:
         raise FitError("no unflagged FRF points to fit (use --include-flagged to fit them anyway)")
     return out

@@ -66,6 +66,8 @@ class FitResult:
     derived : dict
         Exact and approximate poles and zeros per alpha, and the ideal
         decoupling gain, each with its propagated standard error.
+    provenance : dict
+        Software version, time, and the inputs (paths, SHA-256, protocols).
     """
 
     parameters: dict[str, dict[str, Any]]
@@ -74,6 +76,57 @@ class FitResult:
     statistics: dict[str, Any]
     datasets: list[dict[str, Any]]
     derived: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FitResult:
+        """Rebuild a result from FIT.json content (as written by :meth:`to_dict`).
+
+        Raises
+        ------
+        FitError
+            If the content is not a sysid_jms FIT.json.
+        """
+        if data.get("format") != "sysid_jms.fit":
+            raise FitError("not a sysid_jms FIT.json (no format 'sysid_jms.fit')")
+        try:
+            return cls(
+                **{
+                    f: data[f]
+                    for f in (
+                        "parameters",
+                        "correlation",
+                        "identifiability",
+                        "statistics",
+                        "datasets",
+                    )
+                },
+                derived=data.get("derived", {}),
+                provenance=data.get("provenance", {}),
+            )
+        except KeyError as exc:
+            raise FitError(f"FIT.json misses the key {exc}") from None
+
+    @classmethod
+    def read_json(cls, path: str | Path) -> FitResult:
+        """Read a FIT.json.
+
+        Raises
+        ------
+        InputFileError
+            If the file cannot be read or parsed.
+        FitError
+            If it is JSON but not a FIT.json.
+        """
+        from ..exceptions import InputFileError
+
+        try:
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise InputFileError(f"cannot read {str(path)!r}: {exc}") from None
+        if not isinstance(data, dict):
+            raise FitError(f"{str(path)!r} is not a FIT.json")
+        return cls.from_dict(data)
 
     @property
     def values(self) -> Parameters:
@@ -92,6 +145,7 @@ class FitResult:
                 "statistics": self.statistics,
                 "derived": self.derived,
                 "datasets": self.datasets,
+                "provenance": self.provenance,
             }
         )
 
@@ -265,12 +319,7 @@ def fit(
                 "chi2": c2,
                 "redchi": c2 / (2 * len(d.frf)),
                 "nrmse_fit_pct": float(fit_pct),
-                "frequency_hz": d.frf.frequency_hz,
-                "re": data.real,
-                "im": data.imag,
-                "sigma": d.frf.sigma,
-                "model_re": model.real,
-                "model_im": model.imag,
+                "points": _points(problem, values, d),
             }
         )
     stats = {
@@ -294,6 +343,27 @@ def fit(
         datasets=ds_out,
         derived=_derived(fitted, free_names, cov, info.null * scale, alphas),
     )
+
+
+def _points(problem: FitProblem, values: dict[str, float], d: Any) -> dict[str, Any]:
+    """Every point of a dataset, used or not, with its quality and the fitted model there."""
+    src = d.source if d.source is not None else d.frf
+    used = d.used if d.used is not None else np.ones(len(src), dtype=bool)
+    model = FitProblem([type(d)(src, 0)]).model(values, 0)
+    return {
+        "frequency_hz": src.frequency_hz,
+        "re": src.value.real,
+        "im": src.value.imag,
+        "sigma": src.sigma,
+        "snr_db": src.snr_db,
+        "thd_pct": src.thd_pct,
+        "n_used": src.n_used,
+        "step": src.step,
+        "flags": [list(f) for f in src.flags],
+        "used": used,
+        "model_re": model.real,
+        "model_im": model.imag,
+    }
 
 
 def _jacobian(problem: FitProblem, values: dict[str, float], free: list[str]) -> NDArray:

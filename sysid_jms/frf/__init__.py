@@ -5,7 +5,7 @@ Fifth stage of the data flow; it reads archives. The estimator is model-free.
 
 from __future__ import annotations
 
-from .archive import MEASURED_OUTPUTS, estimate_archive, load_frfs
+from .archive import MEASURED_OUTPUTS, describe_input, estimate_archive, load_frfs
 from .estimator import EstimatorSettings, StepEstimate, estimate_step
 from .io import FRF_FORMAT, FRF_SCHEMA_VERSION, read_frf, write_frf
 from .response import CSV_COLUMNS, FLAGS, OUTPUT_UNITS, FrequencyResponse, MeasuredOutput
@@ -22,6 +22,7 @@ __all__ = [
     "FrequencyResponse",
     "MeasuredOutput",
     "StepEstimate",
+    "describe_input",
     "estimate_archive",
     "estimate_step",
     "load_frfs",

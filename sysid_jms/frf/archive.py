@@ -10,7 +10,7 @@ from ..archive import iter_steps, read_info
 from .estimator import EstimatorSettings, estimate_step
 from .response import FrequencyResponse
 
-__all__ = ["MEASURED_OUTPUTS", "estimate_archive", "load_frfs"]
+__all__ = ["MEASURED_OUTPUTS", "describe_input", "estimate_archive", "load_frfs"]
 
 #: Archive channel of each measured output.
 MEASURED_OUTPUTS: dict[str, str] = {"tension": "tension_n", "position": "position_m"}
@@ -110,3 +110,37 @@ def load_frfs(
         if kind == FORMAT_NAME:
             return estimate_archive(path, settings=settings)
     return read_frf(path)
+
+
+def describe_input(path: str | Path) -> dict[str, object]:
+    """Provenance of an input file: its SHA-256 and, for an archive, what it holds."""
+    import hashlib
+
+    import h5py
+
+    from ..archive import FORMAT_NAME
+
+    path = Path(path)
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    out: dict[str, object] = {"path": str(path), "sha256": digest.hexdigest(), "kind": "frf"}
+    if path.suffix.lower() in (".h5", ".hdf5"):
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") == FORMAT_NAME:
+                info = read_info(path)
+                protocol = f["protocol"][()]
+                out.update(
+                    kind="archive",
+                    protocol_name=info.protocol_name,
+                    protocol_sha256=info.protocol_sha256,
+                    protocol_text=protocol.decode() if isinstance(protocol, bytes) else protocol,
+                    alpha=info.alpha,
+                    seed=info.seed,
+                    rig_kind=info.rig_kind,
+                    imported=info.imported,
+                    created_utc=info.created_utc,
+                    software_version=info.software_version,
+                )
+    return out

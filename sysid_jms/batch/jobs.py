@@ -1,0 +1,49 @@
+"""One identification job: inputs (archives or FRF files) -> FRFs -> fit -> FIT.json content."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ..fit import FitResult, FitSettings, fit
+from ..frf import describe_input, load_frfs
+
+__all__ = ["fit_inputs"]
+
+
+def fit_inputs(paths: Sequence[str | Path], settings: FitSettings) -> FitResult:
+    """Estimate (when needed) and fit the inputs jointly; record the provenance.
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Archives, or FRF files from ``sysid-jms estimate``.
+    settings : FitSettings
+
+    Returns
+    -------
+    FitResult
+        With ``provenance``: software version, time, settings (and their key),
+        and each input's SHA-256 (and protocol, for archives).
+    """
+    from .. import __version__
+
+    frfs = [frf for path in paths for frf in load_frfs(path)]
+    result = fit(
+        frfs,
+        start=settings.start_parameters(),
+        free=settings.free,
+        fixed=dict(settings.fixed),
+        include_flagged=settings.include_flagged,
+        profile=settings.profile,
+    )
+    provenance = {
+        "software_version": __version__,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "settings": settings.to_dict(),
+        "settings_key": settings.key(),
+        "inputs": [describe_input(p) for p in paths],
+    }
+    return dataclasses.replace(result, provenance=provenance)

@@ -1,0 +1,97 @@
+"""FitSettings: every choice that shapes a fit, as one frozen, hashable record.
+
+The same record drives ``sysid-jms fit``, ``run`` and ``refit``; its hash tells
+``refit`` whether an existing result was made with the same settings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..exceptions import FitError
+from ..model import PARAMETER_NAMES, PRESETS, Parameters, load_parameters, preset
+from .core import DEFAULT_FREE
+
+__all__ = ["FitSettings"]
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """What to fit and how.
+
+    Attributes
+    ----------
+    free : tuple of str
+        Parameters that vary (fixed ones removed).
+    fixed : tuple of (str, float)
+        Parameters fixed at values.
+    start : str
+        A preset name, or a TOML/JSON parameter file.
+    include_flagged : bool
+        Fit flagged points too.
+    profile : bool
+        Also compute profile-likelihood intervals.
+    """
+
+    free: tuple[str, ...] = DEFAULT_FREE
+    fixed: tuple[tuple[str, float], ...] = field(default_factory=tuple)
+    start: str = "damped"
+    include_flagged: bool = False
+    profile: bool = False
+
+    def __post_init__(self) -> None:
+        names = set(self.free) | {k for k, _ in self.fixed}
+        unknown = sorted(names - set(PARAMETER_NAMES))
+        if unknown:
+            raise FitError(f"unknown parameter {unknown[0]!r}; known: {', '.join(PARAMETER_NAMES)}")
+        fixed = tuple(sorted((str(k), float(v)) for k, v in self.fixed))
+        object.__setattr__(self, "fixed", fixed)
+        keep = {k for k, _ in fixed}
+        object.__setattr__(
+            self, "free", tuple(n for n in PARAMETER_NAMES if n in set(self.free) and n not in keep)
+        )
+
+    @classmethod
+    def from_cli(
+        cls,
+        *,
+        fixed: Mapping[str, float],
+        extra_free: Sequence[str] = (),
+        start: str = "damped",
+        include_flagged: bool = False,
+        profile: bool = False,
+    ) -> FitSettings:
+        """Build settings as the CLI states them: the defaults, plus --free, less --fix."""
+        return cls(
+            free=tuple(DEFAULT_FREE) + tuple(extra_free),
+            fixed=tuple(fixed.items()),
+            start=start,
+            include_flagged=include_flagged,
+            profile=profile,
+        )
+
+    def start_parameters(self) -> Parameters:
+        """Return the start values (a preset, or read from the file)."""
+        return preset(self.start) if self.start in PRESETS else load_parameters(self.start)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return a plain-JSON dict."""
+        return {
+            "free": list(self.free),
+            "fixed": dict(self.fixed),
+            "start": self.start,
+            "include_flagged": self.include_flagged,
+            "profile": self.profile,
+        }
+
+    def key(self) -> str:
+        """Return a short hash of the settings (and of the start file's content, if any)."""
+        content = self.to_dict()
+        if self.start not in PRESETS:
+            content["start_values"] = self.start_parameters().to_dict()
+        text = json.dumps(content, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
