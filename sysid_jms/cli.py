@@ -1,6 +1,7 @@
 """The ``sysid-jms`` command line: it parses, calls the library, and prints.
 
-Exit codes: 0 success; 2 bad input (any :class:`~sysid_jms.exceptions.SysidError`
+Exit codes: 0 success; 1 ``refit`` finished but some archives failed (summary.csv
+says which and why); 2 bad input (any :class:`~sysid_jms.exceptions.SysidError`
 or usage error: one line ``error: <message>`` on stderr); 3 the rig stopped the
 sweep (a safety abort or a lost rig; the archive keeps every completed step).
 Nothing else is caught, so a real bug still shows its traceback.
@@ -45,11 +46,10 @@ def _console() -> Console:
     return Console() if sys.stdout.isatty() else Console(width=120)
 
 
-def _out_option(help_text: str) -> Any:
-    """Return the ``--out FILE`` option every writing command takes (never overwritten)."""
-    return click.option(
-        "--out", "out", required=True, type=click.Path(dir_okay=False), help=help_text
-    )
+def _out_option(help_text: str, *, folder: bool = False) -> Any:
+    """Return the ``--out`` option every writing command takes (a file, or a folder)."""
+    kind = click.Path(file_okay=not folder, dir_okay=folder)
+    return click.option("--out", "out", required=True, type=kind, help=help_text)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -215,6 +215,8 @@ class _StepProgress:
     def start(self, first: int, total: int) -> None:
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+        if self._progress is not None:  # a new sweep: a new bar
+            self._progress.stop()
         self._progress = Progress(
             TextColumn("{task.description}"),
             BarColumn(),
@@ -372,6 +374,137 @@ def fit_command(
     result = fit_inputs(inputs, settings)
     result.write_json(out)
     _print_fit(result, out)
+
+
+@cli.command("run")
+@click.argument("protocols", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@_out_option("Folder to create: archives, frf.csv, FIT.json and report.html.", folder=True)
+@click.option("--rig", "rig_name", default=None, metavar="sim", help="Override the protocols' rig.")
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Seed of the simulated rig (protocol i uses seed + i).",
+)
+@click.option("--fix", "fixes", multiple=True, metavar="NAME=VALUE", help="As for fit.")
+@click.option("--free", "frees", multiple=True, metavar="NAME", help="As for fit.")
+def run_command(
+    protocols: tuple[str, ...],
+    out: str,
+    rig_name: str | None,
+    seed: int,
+    fixes: tuple[str, ...],
+    frees: tuple[str, ...],
+) -> None:
+    """Sweep each protocol, estimate, fit jointly and report: the main job."""
+    from .batch import identify
+    from .fit import FitSettings
+
+    settings = FitSettings.from_cli(
+        fixed=dict(parse_assignment(a) for a in fixes), extra_free=frees
+    )
+    with _StepProgress("sweep") as progress:
+
+        def started(name: str, first: int, total: int) -> None:
+            progress.name = name
+            progress.start(first, total)
+
+        outputs = identify(
+            protocols,
+            out,
+            rig=rig_name,
+            seed=seed,
+            settings=settings,
+            on_sweep=started,
+            on_step=progress.step,
+        )
+    _print_fit(outputs.result, str(outputs.fit))
+    click.echo(f"report: {outputs.report}")
+
+
+@cli.command("report")
+@click.argument("sources", nargs=-1, required=True, type=click.Path())
+@_out_option("Report to write: .html (self-contained) or .pdf.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["html", "pdf"]),
+    default=None,
+    help="Default: from the suffix of --out.",
+)
+def report_command(sources: tuple[str, ...], out: str, fmt: str | None) -> None:
+    """Write a model-vs-experiment report from run folders or FIT.json files."""
+    from .report import write_report
+
+    path = write_report(sources, out, fmt=fmt)
+    click.echo(f"{path}: written")
+
+
+@cli.command("refit")
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
+@_out_option("Folder for the result folders and summary.csv.", folder=True)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Local worker processes (default: one per core).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="Run on a Dask distributed cluster at this address instead.",
+)
+@click.option("--fix", "fixes", multiple=True, metavar="NAME=VALUE", help="As for fit.")
+@click.option("--free", "frees", multiple=True, metavar="NAME", help="As for fit.")
+@click.option("--start", "start_name", default="damped", show_default=True, help="As for fit.")
+@click.option("--force", is_flag=True, help="Re-fit archives whose result already matches.")
+def refit_command(
+    paths: tuple[str, ...],
+    out: str,
+    workers: int | None,
+    scheduler: str | None,
+    fixes: tuple[str, ...],
+    frees: tuple[str, ...],
+    start_name: str,
+    force: bool,
+) -> int:
+    """Re-estimate and re-fit every archive in files or folders (exit 1 if any failed)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from .batch import find_archives, refit
+    from .fit import FitSettings
+
+    if workers is not None and scheduler is not None:
+        raise ParameterError("give either --workers or --scheduler, not both")
+    settings = FitSettings.from_cli(
+        fixed=dict(parse_assignment(a) for a in fixes), extra_free=frees, start=start_name
+    )
+    settings.start_parameters()
+    total = len(find_archives(paths, exclude=Path(out)))
+    with Progress(
+        TextColumn("refit"), BarColumn(), MofNCompleteColumn(), console=Console(stderr=True)
+    ) as progress:
+        task = progress.add_task("refit", total=total)
+        rows = refit(
+            paths,
+            out,
+            settings=settings,
+            workers=workers,
+            scheduler=scheduler,
+            force=force,
+            on_done=lambda row: progress.advance(task),
+        )
+    counts = {k: sum(r.status == k for r in rows) for k in ("ok", "skipped", "failed")}
+    click.echo(
+        f"{out}/summary.csv: {counts['ok']} fitted, {counts['skipped']} skipped "
+        f"(already done), {counts['failed']} failed"
+    )
+    for r in rows:
+        if r.status == "failed":
+            click.echo(f"failed: {r.path}: {r.error}")
+    return 1 if counts["failed"] else 0
 
 
 def _print_fit(result: Any, out: str) -> None:

@@ -8,12 +8,17 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from ..fit import FitResult, FitSettings, fit
-from ..frf import describe_input, load_frfs
+from ..frf import FrequencyResponse, describe_input, load_frfs
 
 __all__ = ["fit_inputs"]
 
 
-def fit_inputs(paths: Sequence[str | Path], settings: FitSettings) -> FitResult:
+def fit_inputs(
+    paths: Sequence[str | Path],
+    settings: FitSettings,
+    *,
+    frfs: Sequence[FrequencyResponse] | None = None,
+) -> FitResult:
     """Estimate (when needed) and fit the inputs jointly; record the provenance.
 
     Parameters
@@ -21,6 +26,8 @@ def fit_inputs(paths: Sequence[str | Path], settings: FitSettings) -> FitResult:
     paths : sequence of path
         Archives, or FRF files from ``sysid-jms estimate``.
     settings : FitSettings
+    frfs : sequence of FrequencyResponse, optional
+        The inputs' FRFs, when already estimated.
 
     Returns
     -------
@@ -30,7 +37,8 @@ def fit_inputs(paths: Sequence[str | Path], settings: FitSettings) -> FitResult:
     """
     from .. import __version__
 
-    frfs = [frf for path in paths for frf in load_frfs(path)]
+    if frfs is None:
+        frfs = [frf for path in paths for frf in load_frfs(path)]
     result = fit(
         frfs,
         start=settings.start_parameters(),

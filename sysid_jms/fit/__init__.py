@@ -12,6 +12,7 @@ from .core import (
     FitProblem,
     initial_guess,
     lmfit_parameters,
+    measured_dynamics,
     prepare,
 )
 from .result import FitResult, fit
@@ -27,5 +28,6 @@ __all__ = [
     "fit",
     "initial_guess",
     "lmfit_parameters",
+    "measured_dynamics",
     "prepare",
 ]

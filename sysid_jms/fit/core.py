@@ -32,6 +32,7 @@ __all__ = [
     "FitProblem",
     "initial_guess",
     "lmfit_parameters",
+    "measured_dynamics",
     "prepare",
 ]
 
@@ -184,6 +185,74 @@ def _dip(frf: FrequencyResponse, lo: float, hi: float) -> float | None:
     if i in (band[0], band[-1]) or g[i] > 0.8 * np.median(neighbours):
         return None
     return float(f[i])
+
+
+def _local_fit(f: NDArray, h: NDArray, sigma: NDArray, model, x0: list[float]) -> NDArray | None:
+    """Weighted least squares of a low-order local model to s H(s); None if it fails."""
+    w = 2 * np.pi * f
+    data = h * 1j * w
+    weight = 1.0 / (sigma * w)
+
+    def residual(x):
+        e = (model(x, 1j * w) - data) * weight
+        return np.concatenate([e.real, e.imag])
+
+    try:
+        sol = scipy.optimize.least_squares(residual, x0, x_scale="jac", max_nfev=4000)
+    except (ValueError, FloatingPointError):
+        return None
+    return sol.x if sol.success else None
+
+
+def measured_dynamics(frf: FrequencyResponse, reference: Parameters) -> dict[str, float | None]:
+    """Read the low-frequency pole and zero and the mid-range zero off a measured tension FRF.
+
+    This is what one reads off a Bode plot, made precise: low-order rational
+    models, independent of the physical model, are fitted to ``s F_M/U_F``
+    (the integrator of the velocity input removed), weighted by sigma.
+    Below three times the low-frequency pole, a gain times a zero pair over a
+    pole pair, with a delay, gives the pole and the zero. Above 2.5 times the
+    pole, a gain times one zero pair, with a delay, gives the mid-range zero.
+    ``reference`` (e.g. the fitted parameters) only gives the start values.
+
+    Returns
+    -------
+    dict
+        ``lfp``, ``lfz``, ``mrz`` [Hz]; None when the data do not show it (the
+        feature outside the measured band, or the local fit failing).
+    """
+    f, h, sig = frf.frequency_hz, frf.value, frf.sigma
+    approx = approximations(reference, alpha=frf.alpha)
+    out: dict[str, float | None] = {"lfp": None, "lfz": None, "mrz": None}
+    wp, wz, wm = (2 * np.pi * approx[k] for k in ("lfp", "lfz", "mrz"))
+
+    def pole_zero(x, s):
+        k, a, zz, b, zp, tau = x
+        return (
+            k
+            * (1 + 2 * zz * s / a + (s / a) ** 2)
+            / (1 + 2 * zp * s / b + (s / b) ** 2)
+            * np.exp(-s * tau)
+        )
+
+    low = f <= 3 * approx["lfp"]
+    if low.sum() >= 8 and f[low].max() > 1.2 * max(approx["lfp"], approx["lfz"]):
+        k0 = float(np.abs(h[low][0]) * 2 * np.pi * f[low][0])
+        x = _local_fit(f[low], h[low], sig[low], pole_zero, [k0, wz, 0.05, wp, 0.05, reference.tau])
+        if x is not None and x[1] > 0 and x[3] > 0:
+            out["lfz"], out["lfp"] = float(abs(x[1]) / (2 * np.pi)), float(abs(x[3]) / (2 * np.pi))
+
+    def zero_only(x, s):
+        k, a, zz, tau = x
+        return k * (1 + 2 * zz * s / a + (s / a) ** 2) * np.exp(-s * tau)
+
+    high = f >= 2.5 * approx["lfp"]
+    if high.sum() >= 5 and f[high].min() < 0.9 * approx["mrz"] < f[high].max() / 1.1:
+        k0 = float(np.abs(h[high][0]) * 2 * np.pi * f[high][0])
+        x = _local_fit(f[high], h[high], sig[high], zero_only, [k0, wm, 0.05, reference.tau])
+        if x is not None and x[1] > 0:
+            out["mrz"] = float(abs(x[1]) / (2 * np.pi))
+    return out
 
 
 def initial_guess(

@@ -1,0 +1,355 @@
+"""The report's content, as a list of blocks (headings, text, tables, figures) built from fits.
+
+The HTML and PDF writers render the same blocks, so both formats carry the same content.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from ..fit import FitResult, measured_dynamics
+from ..frf import FrequencyResponse
+from ..model import PARAMETER_SPECS, Parameters, analyse
+from .figures import plot_bode_magnitude, plot_bode_phase, plot_family, plot_residuals
+
+__all__ = ["Block", "build_document", "dynamics_rows", "parameter_rows", "quality_rows"]
+
+_Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class Block:
+    """One piece of the report.
+
+    Attributes
+    ----------
+    kind : {"heading", "text", "table", "figure", "code"}
+    text : str
+        Heading, paragraph or code text; a figure's caption; a table's title.
+    header : list of str
+        Table header.
+    rows : list of list of str
+        Table rows.
+    figure : matplotlib Figure or None
+    """
+
+    kind: str
+    text: str = ""
+    header: list[str] = field(default_factory=list)
+    rows: list[list[str]] = field(default_factory=list)
+    figure: Figure | None = None
+
+
+def _fmt(x: Any, digits: int = 5) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a" if x is None or math.isnan(x) else "inf"
+    return f"{x:.{digits}g}"
+
+
+def _pm(value: float | None, stderr: float | None) -> str:
+    if value is None:
+        return "n/a"
+    return f"{_fmt(value)} ± {_fmt(None if stderr is None else _Z95 * stderr, 2)}"
+
+
+def _nominal(fit: FitResult) -> Parameters:
+    return Parameters(**{k: v["nominal"] for k, v in fit.parameters.items()})
+
+
+def _frf_of(ds: dict[str, Any]) -> FrequencyResponse:
+    p = ds["points"]
+    n = len(p["frequency_hz"])
+    used = np.asarray(p["used"], dtype=bool)
+    frf = FrequencyResponse(
+        dataset=ds["dataset"],
+        alpha=ds["alpha"],
+        output=ds["output"],
+        frequency_hz=np.asarray(p["frequency_hz"], float),
+        value=np.asarray(p["re"], float) + 1j * np.asarray(p["im"], float),
+        sigma=np.asarray([np.inf if s is None else s for s in p["sigma"]], float),
+        snr_db=np.zeros(n),
+        thd_pct=np.zeros(n),
+        n_used=np.zeros(n, int),
+        flags=tuple(tuple(f) for f in p["flags"]),
+        step=np.asarray(p["step"], int),
+        window_start_s=np.zeros(n),
+        window_stop_s=np.zeros(n),
+    )
+    return frf.select(used)
+
+
+def parameter_rows(fit: FitResult) -> list[list[str]]:
+    """Rows of the parameter table: nominal, fitted, stderr, 95 % interval, change %."""
+    rows = []
+    for name, p in fit.parameters.items():
+        nominal, value = p["nominal"], p["value"]
+        change = 100 * (value - nominal) / nominal if nominal else math.nan
+        if p["vary"]:
+            lo, hi = p.get("ci95_profile") or p["ci95"]
+            interval = f"[{_fmt(lo)}, {_fmt(hi)}]"
+            state = "yes" if p["determined"] else "NOT DETERMINED"
+            stderr = _fmt(p["stderr"], 3)
+        else:
+            interval, state, stderr = "", "fixed", ""
+        rows.append(
+            [
+                name,
+                PARAMETER_SPECS[name].unit,
+                _fmt(nominal),
+                _fmt(value, 6),
+                stderr,
+                interval,
+                "" if not nominal else f"{change:+.2f}",
+                state,
+            ]
+        )
+    return rows
+
+
+def dynamics_rows(fit: FitResult) -> list[list[str]]:
+    """Pole/zero table: measured off the FRF, exact from the fit, the paper's approximations."""
+    fitted, nominal = fit.values, _nominal(fit)
+    rows = []
+    done = set()
+    for ds in fit.datasets:
+        if ds["output"] != "tension" or ds["alpha"] in done:
+            continue
+        done.add(ds["alpha"])
+        alpha = ds["alpha"]
+        measured = measured_dynamics(_frf_of(ds), fitted)
+        exact = {(e["name"], e["of"]): e for e in analyse(fitted, alpha=alpha).approx_errors}
+        nominal_approx = analyse(nominal, alpha=alpha).approx_hz
+        derived = fit.derived.get(f"alpha={alpha:g}", {})
+        for name, of, label in (
+            ("lfp", "poles", "low-frequency pole (14)"),
+            ("lfz", "tension", "low-frequency zero (15)"),
+            ("mrz", "tension", "mid-range zero (21)"),
+        ):
+            e = exact.get((name, of))
+            if e is None:
+                continue
+            stderr = _stderr_of(derived, e["exact_hz"])
+            meas = measured[name]
+            row = [
+                f"{alpha:g}",
+                label,
+                _fmt(meas),
+                _pm(e["exact_hz"], stderr),
+                _fmt(e["approx_hz"]),
+                _fmt(nominal_approx[name]),
+            ]
+            for model in (e["exact_hz"], nominal_approx[name]):
+                if meas is None:
+                    row += ["n/a", "n/a"]
+                else:
+                    row += [f"{model - meas:+.3f}", f"{100 * (model - meas) / meas:+.2f}"]
+            rows.append(row)
+    return rows
+
+
+def _stderr_of(derived: dict[str, Any], frequency_hz: float) -> float | None:
+    """Find the derived entry with this frequency and return its standard error."""
+    best = None
+    for group in [derived.get("poles", [])] + list(derived.get("zeros", {}).values()):
+        for root in group:
+            fr = root["frequency_hz"]
+            if fr["value"] is not None and abs(fr["value"] - frequency_hz) <= 1e-9 * frequency_hz:
+                best = fr["stderr"]
+    return best
+
+
+def quality_rows(fit: FitResult) -> list[list[str]]:
+    """List data quality per step and output: SNR, THD, samples, flags, used by the fit."""
+    rows = []
+    for ds in fit.datasets:
+        p = ds["points"]
+        for i in range(len(p["frequency_hz"])):
+            h = complex(p["re"][i], p["im"][i])
+            sigma = p["sigma"][i]
+            rel = 100 * sigma / abs(h) if sigma is not None and abs(h) > 0 else math.nan
+            rows.append(
+                [
+                    ds["dataset"],
+                    ds["output"],
+                    str(p["step"][i]),
+                    _fmt(p["frequency_hz"][i]),
+                    _fmt(abs(h)),
+                    f"{rel:.3g}",
+                    _fmt(p["snr_db"][i], 3),
+                    _fmt(p["thd_pct"][i], 3),
+                    str(p["n_used"][i]),
+                    ", ".join(p["flags"][i]) or "-",
+                    "yes" if p["used"][i] else "no",
+                ]
+            )
+    return rows
+
+
+def _figure(height: float = 4.0, width: float = 7.5, rows: int = 1, cols: int = 1) -> tuple:
+    fig = Figure(figsize=(width, height), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
+    return fig, axes
+
+
+def build_document(fits: list[tuple[str, FitResult]]) -> list[Block]:
+    """Build every block of the report, for one or several fits."""
+    blocks: list[Block] = [Block("heading", "sysid_jms identification report")]
+    for title, fit in fits:
+        blocks += _fit_blocks(title, fit)
+    return blocks
+
+
+def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
+    fitted, nominal = fit.values, _nominal(fit)
+    st = fit.statistics
+    out = [
+        Block("heading", title),
+        Block(
+            "text",
+            f"Joint fit of {len(fit.datasets)} datasets, {st['n_points']} points, "
+            f"{st['n_free']} free parameters: chi-square {st['chi2']:.1f}, reduced "
+            f"chi-square {st['redchi']:.3f} (near 1 when the model explains the data "
+            f"within the measured uncertainty).",
+        ),
+    ]
+    ia = fit.derived.get("ideal_alpha", {})
+    if ia:
+        ex, ap = ia["exact"], ia["approx"]
+        lo_hi = (
+            f"[{_fmt(ex['value'] - _Z95 * ex['stderr'])}, "
+            f"{_fmt(ex['value'] + _Z95 * ex['stderr'])}]"
+            if ex["stderr"] is not None and math.isfinite(ex["stderr"])
+            else "not determined"
+        )
+        out.append(
+            Block(
+                "text",
+                f"Recommended decoupling gain: alpha = {_fmt(ex['value'], 4)}, "
+                f"95 % interval {lo_hi} (exact: the numerator of eq. 11 "
+                f"vanishes at DC); eq. 23 gives k_ant/k_ag = "
+                f"{_fmt(ap['value'], 4)}.",
+            )
+        )
+    out.append(
+        Block(
+            "table",
+            "Parameters",
+            [
+                "parameter",
+                "unit",
+                "nominal",
+                "fitted",
+                "stderr",
+                "95 % interval",
+                "change %",
+                "determined",
+            ],
+            parameter_rows(fit),
+        )
+    )
+    notes = fit.identifiability.get("advice", []) + [
+        c["note"] for c in fit.identifiability.get("combinations", [])
+    ]
+    for note in notes:
+        out.append(Block("text", f"Note: {note}."))
+    for ds in fit.datasets:
+        fig, ax = _figure(5.5, rows=2)
+        plot_bode_magnitude(ds, fitted=fitted, nominal=nominal, ax=ax[0, 0])
+        plot_bode_phase(ds, fitted=fitted, nominal=nominal, ax=ax[1, 0])
+        out.append(
+            Block(
+                "figure",
+                f"Bode plot of {ds['dataset']} ({ds['output']}): measured "
+                "points with 95 % bars, fitted and nominal model.",
+                figure=fig,
+            )
+        )
+    fig, axes = _figure(
+        2.6 * math.ceil(len(fit.datasets) / 2), rows=math.ceil(len(fit.datasets) / 2), cols=2
+    )
+    for ax, ds in zip(axes.flat, fit.datasets, strict=False):
+        plot_residuals(ds, ax=ax)
+    for ax in list(axes.flat)[len(fit.datasets) :]:
+        ax.set_visible(False)
+    out.append(
+        Block(
+            "figure",
+            "Residuals normalised by sigma: within +-2 for about 95 % of "
+            "points when sigma is right and the model fits.",
+            figure=fig,
+        )
+    )
+    out.append(
+        Block(
+            "table",
+            "Poles and zeros: measured, model, and how far apart",
+            [
+                "alpha",
+                "dynamics",
+                "measured [Hz]",
+                "fitted exact [Hz] (± 95 %)",
+                "fitted approx [Hz]",
+                "nominal approx [Hz]",
+                "fit - measured [Hz]",
+                "[%]",
+                "nominal - measured [Hz]",
+                "[%]",
+            ],
+            dynamics_rows(fit),
+        )
+    )
+    fig, ax = _figure(3.6, rows=1, cols=2, width=10)
+    plot_family(fitted, output="applied", ax=ax[0, 0])
+    plot_family(fitted, output="position", ax=ax[0, 1])
+    out.append(
+        Block(
+            "figure",
+            "Applied tension and joint position over decoupling gains, for "
+            "the identified parameters (the paper's Figs. 6 and 7).",
+            figure=fig,
+        )
+    )
+    out.append(
+        Block(
+            "table",
+            "Data quality per step",
+            [
+                "dataset",
+                "output",
+                "step",
+                "f [Hz]",
+                "|H|",
+                "sigma/|H| [%]",
+                "SNR [dB]",
+                "THD [%]",
+                "samples",
+                "flags",
+                "fitted",
+            ],
+            quality_rows(fit),
+        )
+    )
+    prov = fit.provenance
+    rows = [
+        ["software", str(prov.get("software_version", "n/a"))],
+        ["fitted (UTC)", str(prov.get("created_utc", "n/a"))],
+        ["settings", str(prov.get("settings", {}))],
+    ]
+    for item in prov.get("inputs", []):
+        rows.append(
+            [
+                str(item.get("path")),
+                f"sha256 {item.get('sha256')}"
+                + (f", protocol {item.get('protocol_name')}" if "protocol_name" in item else ""),
+            ]
+        )
+    out.append(Block("table", "Provenance", ["item", "value"], rows))
+    for item in prov.get("inputs", []):
+        if item.get("protocol_text"):
+            out.append(Block("code", f"# protocol of {item['path']}\n{item['protocol_text']}"))
+    return out
