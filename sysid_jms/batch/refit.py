@@ -126,7 +126,9 @@ def _values(fit_json: dict[str, Any]) -> dict[str, Any]:
         unit = PARAMETER_SPECS[name].unit
         p = fit_json["parameters"][name]
         out[f"{name} [{unit}]"] = p["value"]
-        out[f"{name} stderr [{unit}]"] = p["stderr"] if p["vary"] else ""
+        # a parameter the data do not determine has an infinite standard error
+        stderr = p["stderr"] if p["stderr"] is not None else float("inf")
+        out[f"{name} stderr [{unit}]"] = stderr if p["vary"] else ""
     return out
 
 
@@ -303,8 +305,9 @@ def _run_dask(archives, out, plain, force, scheduler, on_done, task) -> list[Ref
     except ImportError:
         raise InputFileError("--scheduler needs Dask: pip install 'sysid_jms[dask]'") from None
     with Client(scheduler, timeout="30s") as client:
+        n = len(archives)
         futures = client.map(
-            task, archives, out=out, settings=plain, force=force, pure=False, retries=2
+            task, archives, [out] * n, [plain] * n, [force] * n, pure=False, retries=2
         )
         index = {f.key: a for f, a in zip(futures, archives, strict=True)}
         results: dict[str, RefitRow] = {}
