@@ -20,13 +20,7 @@ from sysid_jms.excitation import build_sequence, load_protocol
 from sysid_jms.model import frequency_response, state_space
 
 ROOT = Path(__file__).resolve().parents[1]
-QUIET = SensorModel(
-    tension_noise_n=0.0,
-    position_noise_m=0.0,
-    adc_bits=32,
-    drift_rate_n_per_s=0.0,
-    drift_amplitude_n=0.0,
-)
+QUIET = SensorModel.ideal()
 
 
 def phasor(t, y, f):

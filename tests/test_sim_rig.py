@@ -10,13 +10,7 @@ from sysid_jms.acquisition import SensorModel, SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
 from sysid_jms.model import frequency_response
 
-QUIET = SensorModel(
-    tension_noise_n=0.0,
-    position_noise_m=0.0,
-    adc_bits=32,
-    drift_rate_n_per_s=0.0,
-    drift_amplitude_n=0.0,
-)
+QUIET = SensorModel.ideal()
 
 
 def steady_frf(rig, seq):

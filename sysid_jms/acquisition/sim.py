@@ -90,6 +90,17 @@ class SensorModel:
         if not (self.drift_period_s > 0 and 1 <= self.adc_bits <= 32):
             raise ParameterError("SensorModel: drift_period_s must be > 0, adc_bits 1..32")
 
+    @classmethod
+    def ideal(cls) -> SensorModel:
+        """Return sensors without noise, drift or (to 32 bits) quantisation: the bare model."""
+        return cls(
+            tension_noise_n=0.0,
+            position_noise_m=0.0,
+            adc_bits=32,
+            drift_rate_n_per_s=0.0,
+            drift_amplitude_n=0.0,
+        )
+
     def quantise(self, values: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
         """Clip to [lo, hi] and round to the ADC's step."""
         lsb = (hi - lo) / 2**self.adc_bits
