@@ -206,3 +206,15 @@ def test_lsl_rig_and_bad_seed_are_clean_errors(tmp_path, capsys):
     assert "--rig sim" in capsys.readouterr().err
     assert main(["sweep", str(SMOKE), "--out", str(out), "--seed", "-1"]) == 2
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["elbow_fe_dedicated_example", "elbow_fe_decoupled_example"])
+def test_shipped_example_archives_still_read(name):
+    """The archives in data/ are fixtures of the schema: they must keep reading."""
+    from sysid_jms.frf import estimate_archive
+
+    path = ROOT / "data" / f"{name}.h5"
+    info = read_info(path)
+    assert info.complete and info.schema_version == 1 and len(info.steps) == 16
+    tension, position = estimate_archive(path)
+    assert tension.ok.all() and position.ok.all()
