@@ -233,6 +233,38 @@ class _StepProgress:
         )
 
 
+@cli.command("rig-emulator")
+@click.option(
+    "--specimen",
+    default="elbow_mech",
+    show_default=True,
+    help="Specimen of the simulated rig (elbow_mech, table1, damped).",
+)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option(
+    "--name",
+    default="sysid_jms_rig",
+    show_default=True,
+    help="Rig name: the prefix of the LSL streams.",
+)
+@click.option("--once", is_flag=True, help="Exit after serving one sweep.")
+def rig_emulator_command(specimen: str, seed: int, name: str, once: bool) -> None:
+    """Serve the simulated elbow JMS over Lab Streaming Layer, in real time."""
+    from .acquisition.lsl import serve_emulator
+    from .acquisition.sim import SPECIMENS
+
+    if specimen not in SPECIMENS:
+        raise ParameterError(f"unknown specimen {specimen!r}; known: {', '.join(SPECIMENS)}")
+    click.echo(f"rig emulator: streams {name}_measurements; waiting for {name}_command", err=True)
+    serve_emulator(
+        name=name,
+        specimen=specimen,
+        seed=seed,
+        once=once,
+        log=lambda msg: click.echo(msg, err=True),
+    )
+
+
 @cli.command("info")
 @click.argument("archive", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")

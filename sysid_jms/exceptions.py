@@ -11,6 +11,7 @@ and also from the builtin that fits it, so callers can catch either::
     │   └── RecordingFormatError     a foreign recording (CSV/MAT) that cannot be imported
     ├── ArchiveError(OSError)        an archive that cannot be written, read or resumed
     ├── FitError(ValueError)         a fit that cannot be set up (no data, bad --fix/--free)
+    ├── MissingExtraError(ImportError) an optional dependency is not installed
     └── RigError(RuntimeError)       the rig cannot run a sweep (missing extra, lost stream)
         └── SafetyAbort              a limit was reached during a sweep; the command
                                      was ramped down and the archive records why
@@ -25,6 +26,7 @@ __all__ = [
     "ArchiveError",
     "FitError",
     "InputFileError",
+    "MissingExtraError",
     "ParameterError",
     "ProtocolError",
     "RecordingFormatError",
@@ -81,3 +83,7 @@ class RecordingFormatError(InputFileError):
 
 class FitError(SysidError, ValueError):
     """A fit cannot be set up or run: no usable points, or bad fixed/free choices."""
+
+
+class MissingExtraError(SysidError, ImportError):
+    """An optional dependency (an extra such as ``lsl`` or ``dask``) is not installed."""

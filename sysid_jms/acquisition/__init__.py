@@ -8,6 +8,7 @@ from __future__ import annotations
 from .base import CHANNEL_UNITS, CHANNELS, Recording, Rig, first_violation
 from .select import open_rig
 from .sim import SPECIMENS, SensorModel, SimulatedRig
+from .streaming import StreamingSpecimen
 
 __all__ = [
     "CHANNELS",
@@ -17,6 +18,7 @@ __all__ = [
     "Rig",
     "SensorModel",
     "SimulatedRig",
+    "StreamingSpecimen",
     "first_violation",
     "open_rig",
 ]

@@ -43,7 +43,8 @@ def open_rig(
     if speed is not None:
         raise RigError("--speed applies to the simulated rig only")
     if kind == "lsl":
-        raise RigError(
-            "the Lab Streaming Layer rig is not in this version of sysid_jms; use --rig sim"
-        )
+        from .lsl import DEFAULT_RIG_NAME, LslRig
+
+        name = override.split(":", 1)[1] if override and ":" in override else None
+        return LslRig(name or spec.name or DEFAULT_RIG_NAME)
     raise RigError(f"unknown rig {override!r}; known: sim, lsl[:NAME]")

@@ -21,8 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
-from ..excitation import Segment, StepSequence
-from ..excitation.sequence import sample_segments
+from ..excitation import Segment, StepSequence, ramp_down_from, sample_segments
 from ..model import PRESETS, Parameters, balance, physical_matrices
 from .base import Recording, Rig, first_violation
 
@@ -100,6 +99,55 @@ class SensorModel:
             drift_rate_n_per_s=0.0,
             drift_amplitude_n=0.0,
         )
+
+    def read(
+        self,
+        t: NDArray[np.float64],
+        outputs: NDArray[np.float64],
+        *,
+        pretension_n: float,
+        rng: np.random.Generator,
+        drift_phase: float = 0.0,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], set[str]]:
+        """Turn the model's outputs into sensor readings: pretension, slack, drift, noise, ADC.
+
+        Parameters
+        ----------
+        t : ndarray
+            Sample times [s] (the drift is a function of time).
+        outputs : ndarray
+            (4, n): F_M, F_A, X_EL, F_AG about the operating point.
+        pretension_n : float
+            Tendon pretension [N].
+        rng : numpy.random.Generator
+        drift_phase : float, optional
+            Phase of the slow drift [rad].
+
+        Returns
+        -------
+        tension_n, position_m : ndarray
+        flags : set of str
+            ``slack`` when a tendon's tension would drop below zero, ``clipped``
+            when a reading hits its ADC range.
+        """
+        f_m, f_a, x_el, f_ag = outputs
+        n = t.size
+        flags: set[str] = set()
+        if np.any(pretension_n + f_a < 0.0) or np.any(pretension_n + f_ag < 0.0):
+            flags.add("slack")
+        tension = np.maximum(pretension_n + f_m, 0.0)  # a slack tendon reads zero
+        drift = self.drift_rate_n_per_s * t + self.drift_amplitude_n * np.sin(
+            2 * np.pi * t / self.drift_period_s + drift_phase
+        )
+        tension = tension + drift + self.tension_noise_n * rng.standard_normal(n)
+        position = x_el + self.position_noise_m * rng.standard_normal(n)
+        lo, hi = self.tension_range_n
+        plo, phi = self.position_range_m
+        if np.any(tension <= lo) or np.any(tension >= hi):
+            flags.add("clipped")
+        if np.any(position <= plo) or np.any(position >= phi):
+            flags.add("clipped")
+        return self.quantise(tension, lo, hi), self.quantise(position, plo, phi), flags
 
     def quantise(self, values: NDArray[np.float64], lo: float, hi: float) -> NDArray[np.float64]:
         """Clip to [lo, hi] and round to the ADC's step."""
@@ -251,35 +299,23 @@ class SimulatedRig(Rig):
         self, plan: _Plan, sequence: StepSequence, start: int, n: int, step_index: int
     ) -> tuple[dict[str, np.ndarray], set[str]]:
         fs = sequence.sample_rate_hz
-        p = sequence.protocol
         t = (start + np.arange(n)) / fs
-        f_m, f_a, x_el, f_ag = plan.outputs(t - self.specimen.tau)
-        rng = np.random.default_rng([self.seed, step_index])
-        s = self.sensors
-        flags: set[str] = set()
-        pre = p.pretension_n
-        if np.any(pre + f_a < 0.0) or np.any(pre + f_ag < 0.0):
-            flags.add("slack")
-        tension = np.maximum(pre + f_m, 0.0)  # a slack tendon reads zero
-        drift = s.drift_rate_n_per_s * t + s.drift_amplitude_n * np.sin(
-            2 * np.pi * t / s.drift_period_s + self._drift_phase
+        outputs = plan.outputs(t - self.specimen.tau)
+        tension, position, flags = self.sensors.read(
+            t,
+            outputs,
+            pretension_n=sequence.protocol.pretension_n,
+            rng=np.random.default_rng([self.seed, step_index]),
+            drift_phase=self._drift_phase,
         )
-        tension = tension + drift + s.tension_noise_n * rng.standard_normal(n)
-        position = x_el + s.position_noise_m * rng.standard_normal(n)
-        lo, hi = s.tension_range_n
-        if np.any(tension <= lo) or np.any(tension >= hi):
-            flags.add("clipped")
-        plo, phi = s.position_range_m
-        if np.any(position <= plo) or np.any(position >= phi):
-            flags.add("clipped")
         u = sample_segments(plan.segments, start, n, fs)
         return (
             {
                 "time_s": t,
                 "command_mps": u,
                 "agonist_command_mps": sequence.alpha * u,
-                "tension_n": s.quantise(tension, lo, hi),
-                "position_m": s.quantise(position, plo, phi),
+                "tension_n": tension,
+                "position_m": position,
             },
             flags,
         )
@@ -312,17 +348,9 @@ class SimulatedRig(Rig):
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         at = step.start_sample + hit[0]
-        kept = [s for s in sequence.segments if s.start_sample < at]
-        cur = kept[-1]
-        tau = (at - cur.start_sample) / fs
-        d_now = cur.d0 + cur.d1 * tau
-        phase = (cur.phase + cur.omega * tau) % (2 * np.pi)
-        n_down = step.n_ramp_down
-        truncated = Segment(
-            cur.start_sample, at - cur.start_sample, cur.omega, cur.phase, cur.d0, cur.d1
-        )
-        down = Segment(at, n_down, cur.omega, phase, d_now, -d_now * fs / n_down)
-        plan = self._plan(sequence, (*kept[:-1], truncated, down))
+        kept, down = ramp_down_from(sequence.segments, at, step.n_ramp_down, fs)
+        n_down = down.n_samples
+        plan = self._plan(sequence, (*kept, down))
         n = hit[0] + n_down + int(np.ceil(self.specimen.tau * fs))
         data, flags = self._measure(plan, sequence, step.start_sample, n, index)
         return Recording(

@@ -489,6 +489,8 @@ class ArchiveWriter:
         a["measure_start"] = step.measure_start
         a["n_measure"] = step.n_measure
         a["flags"] = json.dumps(list(recording.flags))
+        for key, value in recording.extra.items():  # e.g. an LSL rig's timing statistics
+            a[f"rig_{key}"] = value
         self._f.flush()
         a["complete"] = True  # last: a reader ignores a step without it
         self._f.flush()

@@ -15,7 +15,14 @@ from .protocol import (
     load_protocol,
     parse_protocol,
 )
-from .sequence import Segment, Step, StepSequence, build_sequence
+from .sequence import (
+    Segment,
+    Step,
+    StepSequence,
+    build_sequence,
+    ramp_down_from,
+    sample_segments,
+)
 
 __all__ = [
     "Amplitude",
@@ -30,4 +37,6 @@ __all__ = [
     "build_sequence",
     "load_protocol",
     "parse_protocol",
+    "ramp_down_from",
+    "sample_segments",
 ]

@@ -32,7 +32,14 @@ from .protocol import Protocol
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["Segment", "Step", "StepSequence", "build_sequence", "sample_segments"]
+__all__ = [
+    "Segment",
+    "Step",
+    "StepSequence",
+    "build_sequence",
+    "ramp_down_from",
+    "sample_segments",
+]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -241,6 +248,42 @@ def sample_segments(
         tau = (np.arange(lo, hi) - seg.start_sample) / fs
         out[lo - start : hi - start] = getattr(seg, what)(tau)
     return out
+
+
+def ramp_down_from(
+    segments: tuple[Segment, ...], sample: int, n_samples: int, fs: float
+) -> tuple[tuple[Segment, ...], Segment]:
+    """Cut a command short at global ``sample`` and ramp its amplitude to zero from there.
+
+    Parameters
+    ----------
+    segments : tuple of Segment
+        The planned command.
+    sample : int
+        First global sample of the ramp (the command stands as planned before it).
+    n_samples : int
+        Length of the ramp.
+    fs : float
+        Sample rate [Hz].
+
+    Returns
+    -------
+    kept : tuple of Segment
+        The planned segments before ``sample``, the last one cut at it.
+    ramp : Segment
+        The ramp to zero, phase-continuous with the command it replaces.
+    """
+    kept = [seg for seg in segments if seg.start_sample < sample]
+    if not kept:
+        return (), Segment(sample, max(n_samples, 1), segments[0].omega, 0.0, 0.0, 0.0)
+    cur = kept[-1]
+    tau = (sample - cur.start_sample) / fs
+    d_now = cur.d0 + cur.d1 * tau
+    phase = (cur.phase + cur.omega * tau) % _TWO_PI
+    cut = Segment(cur.start_sample, sample - cur.start_sample, cur.omega, cur.phase, cur.d0, cur.d1)
+    n = max(n_samples, 1)
+    ramp = Segment(sample, n, cur.omega, phase, d_now, -d_now * fs / n)
+    return (*kept[:-1], cut), ramp
 
 
 def _settle_floor_s(protocol: Protocol) -> float:
