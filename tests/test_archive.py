@@ -200,10 +200,10 @@ def test_readme_sweep_produces_a_complete_archive(tmp_path, capsys):
     assert min(freqs) == pytest.approx(1.0) and max(freqs) == pytest.approx(80.0)
 
 
-def test_lsl_rig_and_bad_seed_are_clean_errors(tmp_path, capsys):
+def test_unknown_rig_and_bad_seed_are_clean_errors(tmp_path, capsys):
     out = tmp_path / "x.h5"
-    assert main(["sweep", str(SMOKE), "--out", str(out), "--rig", "lsl"]) == 3
-    assert "--rig sim" in capsys.readouterr().err
+    assert main(["sweep", str(SMOKE), "--out", str(out), "--rig", "usb"]) == 2
+    assert "unknown rig 'usb'" in capsys.readouterr().err
     assert main(["sweep", str(SMOKE), "--out", str(out), "--seed", "-1"]) == 2
     assert not out.exists()
 

@@ -189,7 +189,6 @@ class LslRig(Rig):
         fs = sequence.sample_rate_hz
         start = step.start_sample
         u = sequence.command(start, step.n_samples)
-        segments = sequence.segments
         n = u.size
         tension = np.full(n, np.nan)
         position = np.full(n, np.nan)
@@ -215,7 +214,10 @@ class LslRig(Rig):
                 )
                 self._outlet.push_chunk(block.tolist(), list(due[pushed:upto]))
                 pushed = upto
-            data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=4096)
+            try:
+                data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=4096)
+            except lsl.util.LostError:
+                self._stop(sequence, index, pushed, due, t0, fs, "its stream was lost")
             if stamps:
                 last_heard = lsl.local_clock()
                 corr = self._time_correction()
@@ -245,18 +247,8 @@ class LslRig(Rig):
             if checked >= n or (pushed >= n and now > due[-1] + self.late_s + 0.5):
                 break
             if now - last_heard > self.timeout_s and now > t0:
-                self._ramp_down(
-                    sequence,
-                    start + pushed,
-                    due[pushed - 1] if pushed else t0,
-                    fs,
-                    segments,
-                    step.n_ramp_down,
-                )
-                self._markers.push_sample([f"abort rig stream silent for {self.timeout_s:g} s"])
-                raise RigError(
-                    f"the rig stream {self.name}_measurements fell silent for "
-                    f"{self.timeout_s:g} s during step {index}; the command was ramped to zero"
+                self._stop(
+                    sequence, index, pushed, due, t0, fs, f"no sample for {self.timeout_s:g} s"
                 )
         if abort is not None:
             return self._finish_abort(
@@ -264,6 +256,26 @@ class LslRig(Rig):
             )
         self._markers.push_sample([f"step_end {index}"])
         return self._recording(sequence, index, u, tension, position, echo, latency, due, t0)
+
+    def _stop(self, sequence, index, pushed, due, t0, fs, why: str) -> None:
+        """Ramp the command to zero (as far as the rig still listens) and raise RigError."""
+        step = sequence.steps[index]
+        try:
+            self._ramp_down(
+                sequence,
+                step.start_sample + pushed,
+                due[pushed - 1] if pushed else t0,
+                fs,
+                sequence.segments,
+                step.n_ramp_down,
+            )
+            self._markers.push_sample([f"abort rig stream silent: {why}"])
+        except Exception:  # noqa: BLE001 - the ramp is best effort; the error below is the news
+            pass
+        raise RigError(
+            f"the rig stream {self.name}_measurements fell silent ({why}) during step "
+            f"{index}; the command was ramped to zero"
+        )
 
     def _ramp_down(self, sequence, global_sample, last_due, fs, segments, n_down) -> np.ndarray:
         _, ramp = ramp_down_from(segments, global_sample, n_down, fs)
@@ -291,7 +303,10 @@ class LslRig(Rig):
         pos = np.concatenate([position[:pushed], np.full(cmd_down.size, np.nan)])
         t0 = due[0]
         while self.pylsl.local_clock() < t_end:  # record the ramp down too
-            data, stamps = self._inlet.pull_chunk(timeout=0.05, max_samples=4096)
+            try:
+                data, stamps = self._inlet.pull_chunk(timeout=0.05, max_samples=4096)
+            except self.pylsl.util.LostError:
+                break
             if stamps:
                 arr = np.asarray(data, dtype=float)
                 k = np.rint((np.asarray(stamps) + self._time_correction() - t0) * fs).astype(int)

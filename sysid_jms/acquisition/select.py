@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..exceptions import RigError
+from ..exceptions import ParameterError, RigError
 from ..excitation import RigSpec
 from .base import Rig
 from .sim import DEFAULT_SPECIMEN, SimulatedRig
@@ -32,8 +32,12 @@ def open_rig(
 
     Raises
     ------
+    ParameterError
+        If the rig kind is unknown.
     RigError
-        If the rig kind is unknown or not available here.
+        If the rig cannot be used (e.g. --speed on a real rig).
+    MissingExtraError
+        If the LSL rig is asked for without pylsl.
     """
     kind = spec.kind
     if override is not None:
@@ -47,4 +51,4 @@ def open_rig(
 
         name = override.split(":", 1)[1] if override and ":" in override else None
         return LslRig(name or spec.name or DEFAULT_RIG_NAME)
-    raise RigError(f"unknown rig {override!r}; known: sim, lsl[:NAME]")
+    raise ParameterError(f"unknown rig {override!r}; known: sim, lsl[:NAME]")

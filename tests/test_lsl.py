@@ -1,0 +1,123 @@
+"""Live sweeps over Lab Streaming Layer, on loopback, against the rig emulator in a subprocess."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+from helpers import PROTOCOLS, ROOT
+
+from sysid_jms.acquisition import SimulatedRig, StreamingSpecimen
+from sysid_jms.acquisition.lsl import LslRig
+from sysid_jms.archive import read_info, record_sweep
+from sysid_jms.cli import main
+from sysid_jms.exceptions import RigError
+from sysid_jms.excitation import load_protocol
+from sysid_jms.frf import estimate_archive
+from sysid_jms.model import frequency_response
+
+SMOKE = PROTOCOLS / "smoke.toml"
+
+
+def start_emulator(name, seed=1):
+    return subprocess.Popen(
+        [sys.executable, "-m", "sysid_jms", "rig-emulator", "--name", name, "--seed", str(seed)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+@pytest.fixture
+def emulator():
+    name = f"test_{uuid.uuid4().hex[:8]}"
+    proc = start_emulator(name)
+    yield name, proc
+    proc.kill()
+    proc.wait(timeout=10)
+
+
+def test_streaming_specimen_matches_the_exact_frequency_response():
+    spec = SimulatedRig().specimen
+    fs = 5000.0
+    for f in (3.0, 20.0, 66.0):
+        model = StreamingSpecimen(spec, alpha=1.5, sample_rate_hz=fs)
+        t = np.arange(int(4 * fs)) / fs
+        y = model.step(0.01 * np.cos(2 * np.pi * f * t))[0]
+        ts = t - 2 / fs  # output k belongs to command k - 2
+        keep = t > 2.5
+        basis = np.column_stack(
+            [
+                np.cos(2 * np.pi * f * ts[keep]),
+                np.sin(2 * np.pi * f * ts[keep]),
+                np.ones(keep.sum()),
+            ]
+        )
+        c, *_ = np.linalg.lstsq(basis, y[keep], rcond=None)
+        h = (c[0] - 1j * c[1]) / 0.01
+        truth = frequency_response(spec, [f], alpha=1.5).tension[0]
+        assert abs(h / truth - 1) < 2e-3, f  # cubic hold: (w dt)^4, not a staircase
+
+
+def test_smoke_sweep_over_lsl_agrees_with_the_simulated_rig(emulator, tmp_path, capsys):
+    name, _ = emulator
+    live = tmp_path / "live.h5"
+    code = main(["sweep", str(SMOKE), "--rig", f"lsl:{name}", "--out", str(live)])
+    assert code == 0, capsys.readouterr().err
+    info = read_info(live)
+    assert info.complete and info.rig_kind == "lsl" and len(info.steps) == 5
+    import h5py
+
+    with h5py.File(live, "r") as f:
+        attrs = f["steps/0002"].attrs
+        assert attrs["rig_samples_dropped"] == 0 and attrs["rig_index_mismatch"] == 0
+        assert attrs["rig_samples_received"] == attrs["rig_samples_expected"]
+        assert abs(attrs["rig_clock_offset_s"]) < 0.01  # same machine
+    sim = tmp_path / "sim.h5"
+    record_sweep(load_protocol(SMOKE), sim, rig=SimulatedRig(seed=7), seed=7)
+    for a, b in zip(estimate_archive(live), estimate_archive(sim), strict=True):
+        assert a.ok.all() and b.ok.all()
+        err = np.abs(a.value - b.value) / np.hypot(a.sigma, b.sigma)
+        assert np.all(err < 3.5), (a.output, err)
+
+
+def test_a_killed_rig_stops_the_sweep_within_the_timeout(tmp_path):
+    name = f"test_{uuid.uuid4().hex[:8]}"
+    proc = start_emulator(name)
+    out = tmp_path / "cut.h5"
+    killed = []
+
+    def kill_later():
+        time.sleep(8.0)  # into the second step of the smoke sweep
+        proc.kill()
+        killed.append(time.monotonic())
+
+    threading.Thread(target=kill_later, daemon=True).start()
+    try:
+        with LslRig(name, timeout_s=2.0) as rig, pytest.raises(RigError, match="fell silent"):
+            record_sweep(load_protocol(SMOKE), out, rig=rig)
+        stopped = time.monotonic()
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    assert killed and stopped - killed[0] < 2.0 + 1.5
+    info = read_info(out)  # the archive opens and keeps what was completed
+    assert not info.complete and 1 <= len(info.steps) < 5
+    assert all(s.n_samples > 0 for s in info.steps)
+
+
+def test_without_pylsl_the_lsl_rig_says_how_to_install_it(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "pylsl", None)  # import pylsl now fails
+    out = tmp_path / "x.h5"
+    code = main(["sweep", str(SMOKE), "--rig", "lsl", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "pip install 'sysid_jms[lsl]'" in err[0]
+    assert not out.exists()
+    # and nothing else breaks: the simulated rig still sweeps
+    assert main(["sweep", str(SMOKE), "--out", str(out)]) == 0
