@@ -8,6 +8,8 @@ measurement window of every step. Compared:
   test, spectral sigma);
 - a per-step ``scipy.optimize.curve_fit`` of ``a sin(w t + phi) + c`` to the command
   and to each output (frequency known), H = ratio of the fitted phasors;
+- the same with the frequency fitted too: the four-parameter sine fit of IEEE
+  Std 1057, the classic way to fit a stepped sine;
 - an H1 estimate ``csd(u, y) / welch(u)`` (Hann, 4 segments), read at the bin
   nearest the step's frequency.
 
@@ -48,6 +50,23 @@ def curve_fit_step(t, u, ys, f):
 
     pu = phasor(u)
     return [phasor(y) / pu for y in ys]
+
+
+def curve_fit_4_step(t, u, ys, f):
+    """Fit four parameters (IEEE 1057): amplitude, phase, offset and frequency."""
+
+    def model(tt, a, phi, c, freq):
+        return a * np.sin(2 * np.pi * freq * tt + phi) + c
+
+    tau = t - t[0]
+    fits = []
+    for y in (u, *ys):
+        guess = (np.std(y) * np.sqrt(2), 0.0, np.mean(y), f)
+        (a, phi, _, freq), _ = scipy.optimize.curve_fit(model, tau, y, p0=guess, maxfev=5000)
+        fits.append((a, phi, freq))
+    # each output's phasor relative to the command's, at the command's fitted frequency
+    (au, pu, _), *rest = fits
+    return [a / au * np.exp(1j * (phi - pu)) for a, phi, _ in rest]
 
 
 def h1_step(t, u, ys, f, fs):
@@ -101,6 +120,12 @@ def main() -> None:
             for (t, u, ys), s in zip(windows, seq.steps, strict=True)
         ]
 
+    def cfit4():
+        return [
+            curve_fit_4_step(t, u, ys, s.frequency_hz)
+            for (t, u, ys), s in zip(windows, seq.steps, strict=True)
+        ]
+
     def h1():
         return [
             h1_step(t, u, ys, s.frequency_hz, fs)
@@ -118,6 +143,7 @@ def main() -> None:
     for name, fn, rep in (
         ("sysid_jms", ours, 3),
         ("curve_fit", cfit, 1),
+        ("curve_fit 4-par", cfit4, 1),
         ("csd/welch H1", h1, 3),
         ("one numpy pass", baseline, 5),
     ):
@@ -138,7 +164,7 @@ def main() -> None:
         f"{'method':16s} {'wall [s]':>9s} {'Msamples/s':>11s} {'rms rel. error':>15s}"
         f" {'tension':>9s} {'position':>9s}"
     )
-    for name in ("sysid_jms", "curve_fit", "csd/welch H1"):
+    for name in ("sysid_jms", "curve_fit", "curve_fit 4-par", "csd/welch H1"):
         est, wall = results[name]
         print(
             f"{name:16s} {wall:9.4f} {3 * n_samples / wall / 1e6:11.1f} {rms_error(est):15.2e}"
@@ -149,8 +175,13 @@ def main() -> None:
     ours_wall, ours_err = results["sysid_jms"][1], rms_error(results["sysid_jms"][0])
     speedup = results["curve_fit"][1] / ours_wall
     cf_err = rms_error(results["curve_fit"][0])
-    print(f"speed ratio curve_fit / sysid_jms: {speedup:.1f} (goal >= 20)")
+    print(f"speed ratio curve_fit (known frequency) / sysid_jms: {speedup:.1f} (goal >= 20)")
     print(f"accuracy ratio curve_fit / sysid_jms: {cf_err / ours_err:.2f} (goal >= 1)")
+    cf4_wall, cf4_err = results["curve_fit 4-par"][1], rms_error(results["curve_fit 4-par"][0])
+    print(
+        f"speed ratio curve_fit 4-parameter sine fit / sysid_jms: {cf4_wall / ours_wall:.1f} "
+        f"(goal >= 20); accuracy ratio {cf4_err / ours_err:.2f} (goal >= 1)"
+    )
     print(
         f"speed ratio csd-H1 / sysid_jms: {results['csd/welch H1'][1] / ours_wall:.2f}; "
         f"accuracy ratio {rms_error(results['csd/welch H1'][0]) / ours_err:.1f}"

@@ -137,7 +137,7 @@ def plot_family(
     ax.set_xlabel("frequency [Hz]")
     unit = "s" if output == "position" else "N s/m"
     ax.set_ylabel(f"|{_symbol(output)}| [{unit}]")
-    ax.set_title(f"{_symbol(output)} over decoupling gains (identified parameters)")
+    ax.set_title(f"{_symbol(output)} over decoupling gains", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     return ax
