@@ -93,7 +93,14 @@ def test_a_killed_rig_stops_the_sweep_within_the_timeout(tmp_path):
     killed = []
 
     def kill_later():
-        time.sleep(8.0)  # into the second step of the smoke sweep
+        # once the first step is on disk (the archive grows past its header), kill the
+        # emulator a second into the next step
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if out.exists() and out.stat().st_size > 300_000:
+                break
+            time.sleep(0.05)
+        time.sleep(1.0)
         proc.kill()
         killed.append(time.monotonic())
 
