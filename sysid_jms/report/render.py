@@ -131,7 +131,7 @@ def write_pdf(blocks: Sequence[Block], path: Path) -> None:
         for b in blocks:
             if b.kind == "heading":
                 flush()
-                title = b.text
+                title = f"{title}: {b.text}" if title else b.text  # headings with no text between
             elif b.kind in ("text", "code"):
                 for para in b.text.splitlines() or [""]:
                     while len(para) > 110:
