@@ -134,7 +134,6 @@ class _Design:
         self.x = x = self._basis(t - t[0])
         spans = list(zip(bounds[:-1], bounds[1:], strict=True))
         xty = np.array([x[lo:hi].T @ y[lo:hi] for lo, hi in spans])
-        yty = np.add.reduceat(y * y, np.asarray(bounds[:-1]), axis=0)
         if n > 2 and float(np.max(np.abs(np.diff(t) - dt))) <= 1e-9 * dt:
             gram = self._rotated_grams(dt)
         else:
@@ -142,7 +141,6 @@ class _Design:
         # suffix sums: the normal equations of the window from segment j to the end
         self.gram = np.cumsum(gram[::-1], axis=0)[::-1]
         self.xty = np.cumsum(xty[::-1], axis=0)[::-1]
-        self.yty = np.cumsum(yty[::-1], axis=0)[::-1]
 
     @property
     def n_columns(self) -> int:
@@ -194,10 +192,7 @@ class _Design:
         """Fit the window from segment ``first`` to the end."""
         gram, xty = self.gram[first], self.xty[first]
         inv = np.linalg.inv(gram)  # 12 x 12, symmetric positive definite, well scaled
-        coef = inv @ xty
-        n = self.bounds[-1] - self.bounds[first]
-        rss = np.maximum(self.yty[first] - np.sum(coef * xty, axis=0), 0.0)
-        return _Fit(coef, float(inv[2, 2] + inv[3, 3]), rss / max(n - gram.shape[0], 1))
+        return _Fit(inv @ xty, float(inv[2, 2] + inv[3, 3]))
 
     def residual_from(self, first: int, fit: _Fit) -> NDArray[np.float64]:
         """Residual of ``fit`` over the window from segment ``first`` to the end."""
@@ -211,7 +206,6 @@ class _Fit:
 
     coef: NDArray[np.float64]  # (columns, channels)
     var_factor: float  # (X'X)^-1 [cos1, cos1] + [sin1, sin1]
-    white_var: NDArray[np.float64]  # residual variance per channel
 
     @property
     def phasors(self) -> NDArray[np.complex128]:
