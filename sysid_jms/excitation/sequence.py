@@ -178,10 +178,6 @@ class StepSequence:
         """Duration of the whole sweep [s]."""
         return self.n_samples / self.sample_rate_hz
 
-    def step_segments(self, index: int) -> tuple[Segment, ...]:
-        """Return the three segments of step ``index``."""
-        return self.segments[3 * index : 3 * index + 3]
-
     def command(self, start_sample: int, n_samples: int) -> np.ndarray:
         """Return the antagonist velocity command [m/s] for a range of global samples."""
         return sample_segments(self.segments, start_sample, n_samples, self.sample_rate_hz)

@@ -78,11 +78,6 @@ class Dataset:
     source: FrequencyResponse | None = None
     used: NDArray[np.bool_] | None = None
 
-    @property
-    def label(self) -> str:
-        """``dataset:output``."""
-        return f"{self.frf.dataset}:{self.frf.output}"
-
 
 def prepare(frfs: Sequence[FrequencyResponse], *, include_flagged: bool = False) -> list[Dataset]:
     """Select the points a fit uses: unflagged (unless asked) with finite values and sigma > 0.
