@@ -19,13 +19,15 @@ from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
 @st.composite
 def protocols(draw):
     fs = draw(st.sampled_from([1000.0, 2000.0, 4096.0, 5000.0]))
-    freqs = draw(st.lists(st.floats(0.5, min(120.0, fs / 4)), min_size=1, max_size=5, unique=True))
+    # rounded before they must be unique: the protocol text holds 6 decimals
+    rounded = st.floats(0.5, min(120.0, fs / 4)).map(lambda f: round(f, 6))
+    freqs = draw(st.lists(rounded, min_size=1, max_size=5, unique=True))
     snap = draw(st.booleans())
     measure_cycles = draw(st.floats(1.0, 12.0))
     measure_min = draw(st.floats(0.0, 1.0))
     ramp_s = draw(st.floats(0.0, 0.2))
     text = (
-        protocol_text(freqs=repr([round(f, 6) for f in freqs]), tension=1.0, settle_auto="false")
+        protocol_text(freqs=repr(freqs), tension=1.0, settle_auto="false")
         .replace("sample_rate_hz = 2000.0", f"sample_rate_hz = {fs!r}")
         .replace("snap = true", f"snap = {'true' if snap else 'false'}")
         .replace("measure_cycles = 5", f"measure_cycles = {measure_cycles!r}")
