@@ -141,9 +141,9 @@ def main() -> None:
 
     results = {}
     for name, fn, rep in (
-        ("sysid_jms", ours, 3),
-        ("curve_fit", cfit, 1),
-        ("curve_fit 4-par", cfit4, 1),
+        ("sysid_jms", ours, 5),
+        ("curve_fit", cfit, 3),
+        ("curve_fit 4-par", cfit4, 3),
         ("csd/welch H1", h1, 3),
         ("one numpy pass", baseline, 5),
     ):
