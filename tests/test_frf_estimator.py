@@ -1,20 +1,85 @@
-"""The FRF estimator against known truth: calibration, efficiency, transients, drift, flags."""
+"""The FRF estimator against known truth: calibration, efficiency, transients, drift, flags.
+
+The truth is the simulated rig's: its specimen's frequency response, its
+sensors' noise. Coloured noise, which the rig does not make, is synthetic.
+"""
 
 from __future__ import annotations
 
-import control
 import numpy as np
 import pytest
 import scipy.signal
 import scipy.stats
 from helpers import PROTOCOLS
 
-from sysid_jms.acquisition import SimulatedRig
-from sysid_jms.excitation import build_sequence, load_protocol
+from sysid_jms.acquisition import SensorModel, SimulatedRig
+from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
 from sysid_jms.frf import EstimatorSettings, estimate_step
-from sysid_jms.model import frequency_response, preset, state_space
+from sysid_jms.model import frequency_response, preset
 
 FS = 5000.0
+
+SIM_PROTOCOL = """
+name = "estimator-test"
+sample_rate_hz = 5000.0
+alpha = {alpha}
+pretension_n = 40.0
+
+[frequencies]
+spacing = "list"
+values_hz = {freqs}
+
+[timing]
+settle_cycles = {settle_cycles}
+settle_min_s = {settle_min_s}
+settle_auto = {settle_auto}
+settle_decay = 1e-6
+measure_cycles = 10
+measure_min_s = {measure_s}
+ramp_s = 0.0
+ramp_cycles = 1
+
+[amplitude]
+mode = "tension"
+tension_n = 10.0
+max_command_mps = 0.1
+
+[limits]
+max_tension_n = 400.0
+min_tension_n = 1.0
+max_velocity_mps = 0.5
+max_displacement_m = 0.05
+"""
+
+
+def sim_sweep(freqs, *, seed=0, alpha=1.5, settle="auto", measure_s=1.0, **rig):
+    """Play a sweep on the simulated rig: (sequence, recordings, truth FRF)."""
+    timing = (
+        dict(settle_cycles=3, settle_min_s=0.3, settle_auto="true")
+        if settle == "auto"
+        else dict(settle_cycles=1, settle_min_s=0.0, settle_auto="false")
+    )
+    text = SIM_PROTOCOL.format(alpha=alpha, freqs=list(freqs), measure_s=measure_s, **timing)
+    seq = build_sequence(parse_protocol(text))
+    sim = SimulatedRig(seed=seed, **rig)
+    recs = [sim.play(seq, st.index) for st in seq.steps]
+    truth = frequency_response(sim.specimen, [st.frequency_hz for st in seq.steps], alpha=alpha)
+    return seq, recs, truth
+
+
+def estimate(rec, st, tension=None, position=None, **kwargs):
+    """Estimate a recorded step over its planned measurement window."""
+    return estimate_step(
+        rec.time_s,
+        rec.command_mps,
+        {
+            "tension": rec.tension_n if tension is None else tension,
+            "position": rec.position_m if position is None else position,
+        },
+        st.frequency_hz,
+        planned=(st.measure_start, st.measure_start + st.n_measure),
+        **kwargs,
+    )
 
 
 def sine(t, h, u_amp, f):
@@ -55,49 +120,55 @@ def test_sigma_is_calibrated_on_the_simulated_rig():
     assert lo < z.mean() < hi, (z.mean(), lo, hi)
 
 
-@pytest.mark.parametrize(("f", "n"), [(1.0, 40000), (7.3, 13001), (31.0, 20000), (80.0, 5000)])
-def test_sigma_is_within_10_percent_of_the_cramer_rao_bound(f, n):
-    rng = np.random.default_rng(int(f * 10))
-    t = np.arange(n) / FS
-    u_amp, noise = 0.02, 0.05
-    h = 120.0 - 40.0j
-    u = u_amp * np.cos(2 * np.pi * f * t)
-    for _ in range(5):
-        y = sine(t, h, u_amp, f) + noise * rng.standard_normal(n)
-        est = estimate_step(t, u, {"tension": y + 40.0}, f)
-        bound = 2 * noise / np.sqrt(n * u_amp**2)  # sqrt(4 sigma^2 / (N |U|^2))
-        assert est.n_used == n  # steady data: every sample is used
-        assert abs(est.sigma["tension"] / bound - 1) < 0.10
-        assert abs(est.values["tension"] - h) < 4 * est.sigma["tension"]
-
-
-def lightly_damped_abrupt_step(f, seed, noise=2e-3):
-    """Table I with very little damping, driven by a sine that starts at full amplitude."""
-    # damping ratio 0.03 at the low-frequency pole: the transient decays ~30x slower
-    # than the step lasts, starting far above the noise
-    p = preset("table1").replace(c_el=25.0, c_lc=20.0, c_ant=0.5)
-    t = np.arange(0.0, 6.0, 1 / FS)
-    u_amp = 0.01
-    u = u_amp * np.cos(2 * np.pi * f * t)
-    y = control.forced_response(state_space(p, alpha=0.0), t, u).outputs[0]
-    rng = np.random.default_rng(seed)
-    h = frequency_response(p, [f], alpha=0.0).tension[0]
-    return t, u, y + 30.0 + noise * rng.standard_normal(t.size), h
-
-
-@pytest.mark.parametrize("f", [4.0, 8.0, 20.0])
-def test_transient_of_an_abrupt_start_is_dropped(f):
-    for seed in range(3):
-        t, u, y, h = lightly_damped_abrupt_step(f, seed)
-        est = estimate_step(t, u, {"tension": y}, f)
-        assert est.n_used < t.size  # the start was dropped ...
-        err = abs(est.values["tension"] - h)
-        assert err < 3.0 * est.sigma["tension"], (err / est.sigma["tension"], est.n_used)
-    # ... and it had to be: the whole step is biased far beyond its sigma
-    whole = estimate_step(
-        t, u, {"tension": y}, f, settings=EstimatorSettings(min_segments=999, max_segments=999)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sigma_is_within_10_percent_of_the_cramer_rao_bound_on_the_simulated_rig(seed):
+    """Steady data, white sensor noise of known level, a noise-free command."""
+    noise = {"tension": 0.05, "position": 2e-6}
+    sensors = SensorModel(
+        tension_noise_n=noise["tension"],
+        position_noise_m=noise["position"],
+        adc_bits=32,
+        drift_rate_n_per_s=0.0,
+        drift_amplitude_n=0.0,
     )
-    assert abs(whole.values["tension"] - h) > 3 * whole.sigma["tension"]
+    seq, recs, truth = sim_sweep([1.0, 7.3, 31.0, 80.0], seed=seed, sensors=sensors)
+    for st, rec in zip(seq.steps, recs, strict=True):
+        est = estimate(rec, st)
+        assert est.n_used == st.n_measure  # steady data: every sample is used
+        for out, sigma_n in noise.items():
+            # sqrt(4 sigma^2 / (N |U|^2)), with all the samples of the window
+            bound = 2 * sigma_n / np.sqrt(st.n_measure * st.amplitude_mps**2)
+            assert abs(est.sigma[out] / bound - 1) < 0.10, (st.frequency_hz, out)
+            err = abs(est.values[out] - truth.output(out)[st.index])
+            assert err < 4 * est.sigma[out]
+
+
+@pytest.mark.parametrize("f", [6.0, 8.0, 20.0])
+def test_transient_of_an_abrupt_start_is_dropped(f):
+    """A lightly damped specimen, one cycle of ramp, no settling: the start must go."""
+    # damping ratio 0.03 at the low-frequency pole: its transient decays over
+    # about 2 s of the 5 s window, starting far above the noise
+    specimen = preset("table1").replace(c_el=25.0, c_lc=20.0, c_ant=0.5)
+    sensors = SensorModel(tension_noise_n=0.01, drift_rate_n_per_s=0.0, drift_amplitude_n=0.0)
+    for seed in range(3):
+        seq, (rec,), truth = sim_sweep(
+            [f],
+            seed=seed,
+            alpha=0.0,
+            settle="none",
+            measure_s=5.0,
+            specimen=specimen,
+            sensors=sensors,
+        )
+        st = seq.steps[0]
+        h = truth.tension[0]
+        est = estimate(rec, st)
+        assert est.n_used < st.n_measure  # the start was dropped ...
+        err = abs(est.values["tension"] - h)
+        assert err < 3.0 * est.sigma["tension"], (seed, err / est.sigma["tension"], est.n_used)
+        # ... and it had to be: the whole window is biased far beyond its sigma
+        whole = estimate(rec, st, settings=EstimatorSettings(min_segments=999, max_segments=999))
+        assert abs(whole.values["tension"] - h) > 3 * whole.sigma["tension"]
 
 
 def test_a_step_that_never_settles_is_flagged():
@@ -112,24 +183,31 @@ def test_a_step_that_never_settles_is_flagged():
 
 
 def test_drift_and_harmonics_do_not_bias_the_estimate_or_sigma():
-    rng = np.random.default_rng(5)
-    f, n = 3.0, 30000
-    t = np.arange(n) / FS
-    u = 0.02 * np.cos(2 * np.pi * f * t)
-    h = 500.0 * np.exp(-0.7j)
-    z, thd = [], []
-    for _ in range(40):
-        fund = sine(t, h, 0.02, f)
-        harmonics = 0.2 * 10 * np.cos(2 * 2 * np.pi * f * t + 0.3) + 0.1 * 10 * np.cos(
-            3 * 2 * np.pi * f * t
-        )
-        drift = 40.0 + 0.5 * t  # 0.5 N/s
-        y = fund + harmonics + drift + 0.05 * rng.standard_normal(n)
-        est = estimate_step(t, u, {"tension": y}, f)
-        z.append(abs(est.values["tension"] - h) ** 2 / est.sigma["tension"] ** 2)
-        thd.append(est.thd_pct["tension"])
-    assert 0.6 < np.mean(z) < 1.5
-    assert np.mean(thd) == pytest.approx(100 * np.hypot(2.0, 1.0) / 10.0, rel=1e-3)
+    """Strong load-cell drift and a quadratic load-cell error on the simulated rig."""
+    q = 0.02  # [1/N]: a 10 N tension swing gets 10 % of second harmonic
+    sensors = SensorModel(
+        drift_rate_n_per_s=0.2,
+        drift_amplitude_n=1.0,
+        drift_period_s=30.0,
+        tension_nonlinearity_per_n=q,
+    )
+    freqs = [1.5, 3.0, 6.0, 11.0, 17.0, 30.0, 55.0, 80.0]
+    z = []
+    for seed in range(3):
+        seq, recs, truth = sim_sweep(freqs, seed=seed, sensors=sensors)
+        for st, rec in zip(seq.steps, recs, strict=True):
+            est = estimate(rec, st)
+            assert "unsettled" not in est.flags
+            for out in ("tension", "position"):
+                err = est.values[out] - truth.output(out)[st.index]
+                z.append(abs(err) ** 2 / est.sigma[out] ** 2)
+            # THD: the second harmonic q A^2 / 2 over the fundamental A; noise adds
+            # its own harmonics, a few percent of the THD where the swing is small
+            amp = abs(truth.tension[st.index]) * st.amplitude_mps
+            rel = 0.03 if amp > 3.0 else 0.3
+            assert est.thd_pct["tension"] == pytest.approx(100 * q * amp / 2, rel=rel)
+    # 2 |e|^2 / sigma^2 ~ chi2(2) per point: the mean of 48 lies in [0.6, 1.5]
+    assert 0.6 < np.mean(z) < 1.5, np.mean(z)
 
 
 def test_sigma_follows_coloured_noise_near_the_excitation():
@@ -154,26 +232,34 @@ def test_sigma_follows_coloured_noise_near_the_excitation():
     assert np.mean(naive) > 10  # the colour is real: white-noise sigma is 4x too small
 
 
-def test_flags_on_clipped_slack_and_nan_data():
+def test_flags_on_clipped_slack_and_nan_data_from_the_simulated_rig():
+    freqs = [3.0, 11.0, 30.0]
+    seq, recs, truth = sim_sweep(freqs, seed=4)
+    for st, rec in zip(seq.steps, recs, strict=True):
+        assert estimate(rec, st).flags == ()  # clean data raise no flag
+    # clipped: a load cell whose ADC saturates 2 N above the 40 N pretension, while
+    # the tension swings by 3-10 N; found in the data, not from the rig's word
+    seq, clipped, _ = sim_sweep(freqs, seed=4, sensors=SensorModel(tension_range_n=(-50.0, 42.0)))
+    for st, rec in zip(seq.steps, clipped, strict=True):
+        assert "clipped" in rec.flags
+        assert "clipped" in estimate(rec, st).flags
+        assert "clipped" in estimate(rec, st, rig_flags=rec.flags).flags
+    # slack: the same recordings with 3 N of pretension, the tendon reading zero
+    for st, rec in zip(seq.steps, recs, strict=True):
+        slack = estimate(rec, st, tension=np.maximum(rec.tension_n - 37.0, 0.0))
+        assert "slack" in slack.flags
+    # NaN: 300 samples of the window dropped, as the LSL rig records them
     rng = np.random.default_rng(2)
-    f, n = 5.0, 20000
-    t = np.arange(n) / FS
-    u = 0.02 * np.cos(2 * np.pi * f * t)
-    clean = sine(t, 400.0, 0.02, f) + 0.01 * rng.standard_normal(n)
-    # clipped: an ADC that saturates at 6 N above the 40 N pretension
-    est = estimate_step(t, u, {"tension": np.minimum(40.0 + clean, 46.0)}, f)
-    assert "clipped" in est.flags
-    ok = estimate_step(t, u, {"tension": 40.0 + clean}, f)
-    assert ok.flags == ()
-    # slack: 5 N of pretension under an 8 N swing, the tendon reading zero
-    slack = estimate_step(t, u, {"tension": np.maximum(5.0 + clean, 0.0)}, f)
-    assert "slack" in slack.flags
-    # NaN: missing samples are flagged, and the estimate uses the others
-    holey = 40.0 + clean
-    holey[rng.choice(n, 300, replace=False)] = np.nan
-    gap = estimate_step(t, u, {"tension": holey}, f)
-    assert "nan" in gap.flags
-    assert gap.n_used == n - 300
-    assert abs(gap.values["tension"] - 400.0) < 4 * gap.sigma["tension"]
+    for st, rec in zip(seq.steps, recs, strict=True):
+        holes = st.measure_start + rng.choice(st.n_measure, 300, replace=False)
+        tension, position = rec.tension_n.copy(), rec.position_m.copy()
+        tension[holes] = np.nan
+        position[holes] = np.nan
+        gap = estimate(rec, st, tension=tension, position=position)
+        assert "nan" in gap.flags
+        assert gap.n_used == st.n_measure - 300
+        for out in ("tension", "position"):
+            err = abs(gap.values[out] - truth.output(out)[st.index])
+            assert err < 4 * gap.sigma[out]
     # the rig's own flags carry over
-    assert "slack" in estimate_step(t, u, {"tension": 40.0 + clean}, f, rig_flags=("slack",)).flags
+    assert "slack" in estimate(recs[0], seq.steps[0], rig_flags=("slack",)).flags

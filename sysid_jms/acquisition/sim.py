@@ -13,6 +13,7 @@ drift; a tendon whose tension would fall below zero goes slack (flagged).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -71,6 +72,10 @@ class SensorModel:
         Amplitude of a slow sinusoidal load-cell drift [N].
     drift_period_s : float
         Period of that drift [s].
+    tension_nonlinearity_per_n : float
+        Quadratic load-cell error about the pretension [1/N]: a tension F reads
+        F + q (F - F0)^2, which adds a second harmonic and a DC offset and
+        leaves the fundamental unchanged.
     """
 
     tension_noise_n: float = 0.05
@@ -81,11 +86,14 @@ class SensorModel:
     drift_rate_n_per_s: float = 2e-3
     drift_amplitude_n: float = 0.05
     drift_period_s: float = 40.0
+    tension_nonlinearity_per_n: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("tension_noise_n", "position_noise_m", "drift_amplitude_n"):
             if not getattr(self, name) >= 0.0:
                 raise ParameterError(f"SensorModel.{name} must be >= 0")
+        if not math.isfinite(self.tension_nonlinearity_per_n):
+            raise ParameterError("SensorModel.tension_nonlinearity_per_n must be finite")
         if not (self.drift_period_s > 0 and 1 <= self.adc_bits <= 32):
             raise ParameterError("SensorModel: drift_period_s must be > 0, adc_bits 1..32")
 
@@ -136,6 +144,8 @@ class SensorModel:
         if np.any(pretension_n + f_a < 0.0) or np.any(pretension_n + f_ag < 0.0):
             flags.add("slack")
         tension = np.maximum(pretension_n + f_m, 0.0)  # a slack tendon reads zero
+        if self.tension_nonlinearity_per_n:
+            tension = tension + self.tension_nonlinearity_per_n * (tension - pretension_n) ** 2
         drift = self.drift_rate_n_per_s * t + self.drift_amplitude_n * np.sin(
             2 * np.pi * t / self.drift_period_s + drift_phase
         )

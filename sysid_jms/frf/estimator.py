@@ -48,6 +48,11 @@ class EstimatorSettings:
     ----------
     harmonics : int
         Highest harmonic in the regression (THD uses 2..min(5, harmonics)).
+    drift_order : int
+        Order of the polynomial drift in the regression: 1 for DC and a linear
+        drift; 3 (default) also takes a drift's curvature, which least squares
+        over a rectangular window would otherwise leak into the fundamental of
+        long, low-frequency steps.
     segment_min_s : float
         Minimum duration of a steady-state test segment [s] (at least 1 period).
     max_segments, min_segments : int
@@ -63,6 +68,7 @@ class EstimatorSettings:
     """
 
     harmonics: int = 5
+    drift_order: int = 3
     segment_min_s: float = 0.1
     max_segments: int = 16
     min_segments: int = 4
@@ -75,6 +81,8 @@ class EstimatorSettings:
             raise ValueError(
                 "EstimatorSettings: harmonics 1..20, min_segments >= 2, noise_bins >= 8"
             )
+        if self.drift_order not in (1, 2, 3):
+            raise ValueError("EstimatorSettings: drift_order 1, 2 or 3")
         if not (self.max_segments >= self.min_segments and 0 < self.false_alarm < 0.5):
             raise ValueError(
                 "EstimatorSettings: max_segments >= min_segments, 0 < false_alarm < 0.5"
@@ -125,131 +133,78 @@ def _unit_phasors(n: int, omega_dt: float) -> NDArray[np.complex128]:
     return np.multiply.outer(outer, inner).reshape(-1)[:n]
 
 
-class _Design:
-    """Regression basis of one window, with normal equations summed per segment.
+def _basis(
+    tau: NDArray[np.float64],
+    span: float,
+    omega: float,
+    harmonics: int,
+    drift_order: int,
+    dt: float | None,
+    grid: NDArray[np.intp] | None = None,
+) -> NDArray[np.float64]:
+    """Regression basis (rows, samples): the drift polynomial, then each harmonic's cos, sin.
 
-    Rows of the basis: DC, a linear drift, then cos and sin of each harmonic.
-    The normal equations of any run of segments are sums of the segments' own,
-    so the fit of every window that starts at a segment boundary costs one pass.
-
-    On a uniform time grid a segment's basis is the first segment's, rotated
-    (each harmonic's cos/sin pair by its phase at the segment's start) and
-    shifted (the drift row): its Gram matrix is that rotation applied to one
-    Gram matrix, which spares a pass of ``X X'`` over the data.
-
-    Parameters
-    ----------
-    tau : ndarray
-        Sample times from the window's first sample [s].
-    y : ndarray
-        (channels, samples), C-ordered.
-    dt : float or None
-        The sample interval when the samples lie on a uniform grid, else None.
-    grid : ndarray or None
-        The samples' indices on that grid when some are missing; None when
-        they are all there.
+    ``tau`` are the sample times from the window's start, ``span`` the
+    window's length; the drift rows are the powers 0..``drift_order`` of
+    ``d = tau / span - 1/2``, which runs from -1/2 to 1/2. On a uniform grid of
+    interval ``dt`` (samples at ``grid``, all of them when None) the phasors
+    come from :func:`_unit_phasors`.
     """
-
-    def __init__(
-        self,
-        tau: NDArray[np.float64],
-        y: NDArray[np.float64],
-        omega: float,
-        harmonics: int,
-        bounds: list[int],
-        *,
-        dt: float | None,
-        grid: NDArray[np.intp] | None = None,
-    ) -> None:
-        self.y, self.omega, self.harmonics, self.bounds = y, omega, harmonics, bounds
-        self.span = max(float(tau[-1]), 1e-12)
-        self.xt = xt = self._basis(tau, dt, grid)
-        spans = list(zip(bounds[:-1], bounds[1:], strict=True))
-        xty = np.array([xt[:, lo:hi] @ y[:, lo:hi].T for lo, hi in spans])
-        if dt is not None and grid is None and len(spans) > 1:
-            gram = self._rotated_grams(dt)
-        else:
-            gram = np.array([xt[:, lo:hi] @ xt[:, lo:hi].T for lo, hi in spans])
-        # suffix sums: the normal equations of the window from segment j to the end
-        self.gram = np.cumsum(gram[::-1], axis=0)[::-1]
-        self.xty = np.cumsum(xty[::-1], axis=0)[::-1]
-
-    @property
-    def n_columns(self) -> int:
-        return 2 + 2 * self.harmonics
-
-    def _basis(self, tau, dt, grid) -> NDArray[np.float64]:
-        xt = np.empty((self.n_columns, tau.size))
-        xt[0] = 1.0
-        xt[1] = (tau - self.span / 2) / self.span
-        if dt is None:
-            z = np.exp(1j * self.omega * tau)
-        elif grid is None:
-            z = _unit_phasors(tau.size, self.omega * dt)
-        else:
-            z = _unit_phasors(int(grid[-1]) + 1, self.omega * dt)[grid]
-        zh = z
-        for h in range(self.harmonics):
-            xt[2 + 2 * h] = zh.real
-            xt[3 + 2 * h] = zh.imag
-            if h + 1 < self.harmonics:
-                zh = zh * z
-        return xt
-
-    def _rotated_grams(self, dt: float) -> NDArray[np.float64]:
-        """Gram matrix of each segment: the first directly, the rest (of one length) rotated."""
-        bounds, xt = self.bounds, self.xt
-        length = bounds[2] - bounds[1]
-        if any(hi - lo != length for lo, hi in zip(bounds[1:-1], bounds[2:], strict=True)):
-            return np.array(
-                [xt[:, lo:hi] @ xt[:, lo:hi].T for lo, hi in zip(bounds, bounds[1:], strict=False)]
-            )
-        out = np.empty((len(bounds) - 1, self.n_columns, self.n_columns))
-        out[0] = xt[:, : bounds[1]] @ xt[:, : bounds[1]].T
-        template = xt[:, :length] @ xt[:, :length].T
-        m = self._shifts(np.asarray(bounds[1:-1]) * dt)
-        out[1:] = m @ template @ m.transpose(0, 2, 1)
-        return out
-
-    def _shifts(self, tau0: NDArray[np.float64]) -> NDArray[np.float64]:
-        """M (one per start) with basis(tau0 + tau) = M @ basis(tau) for every tau."""
-        c, nh = self.n_columns, self.harmonics
-        turn = np.exp(1j * np.multiply.outer(tau0, self.omega * np.arange(1, nh + 1)))
-        cos, sin = turn.real, turn.imag
-        m = np.zeros((tau0.size, c * c))
-        i = 2 + 2 * np.arange(nh)  # flat positions of each rotation block's entries
-        m[:, i * c + i], m[:, i * c + i + 1] = cos, -sin
-        m[:, (i + 1) * c + i], m[:, (i + 1) * c + i + 1] = sin, cos
-        m[:, 0] = m[:, c + 1] = 1.0
-        m[:, c] = tau0 / self.span
-        return m.reshape(tau0.size, c, c)
-
-    def fit(self, firsts: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Fit the windows from each segment in ``firsts`` to the end.
-
-        Returns the coefficients (windows, columns, channels) and each window's
-        variance factor ``(X X')^-1 [cos1, cos1] + [sin1, sin1]``.
-        """
-        inv = np.linalg.inv(self.gram[firsts])  # 12 x 12, symmetric positive definite
-        return inv @ self.xty[firsts], inv[:, 2, 2] + inv[:, 3, 3]
-
-    def residual(self, first: int, coef: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Residual (channels, samples) of ``coef`` over the window from segment ``first``."""
-        lo = self.bounds[first]
-        return self.y[:, lo:] - coef.T @ self.xt[:, lo:]
+    p = drift_order + 1
+    xt = np.empty((p + 2 * harmonics, tau.size))
+    xt[0] = 1.0
+    xt[1] = (tau - span / 2) / span
+    for j in range(2, p):
+        np.multiply(xt[j - 1], xt[1], out=xt[j])
+    if dt is None:
+        z = np.exp(1j * omega * tau)
+    elif grid is None:
+        z = _unit_phasors(tau.size, omega * dt)
+    else:
+        z = _unit_phasors(int(grid[-1]) + 1, omega * dt)[grid]
+    zh = z
+    for h in range(harmonics):
+        xt[p + 2 * h] = zh.real
+        xt[p + 1 + 2 * h] = zh.imag
+        if h + 1 < harmonics:
+            zh = zh * z
+    return xt
 
 
-def _phasors(coef: NDArray[np.float64]) -> NDArray[np.complex128]:
+def _shifts(
+    tau0: NDArray[np.float64], span: float, omega: float, harmonics: int, drift_order: int
+) -> NDArray[np.float64]:
+    """M (one per start) with basis(tau0 + tau) = M @ basis(tau) for every tau.
+
+    Each harmonic's cos/sin pair turns by its phase at ``tau0``; the drift
+    power ``(d + a)^j``, with ``a = tau0 / span``, is the binomial sum of the
+    lower powers.
+    """
+    p = drift_order + 1
+    c = p + 2 * harmonics
+    turn = np.exp(1j * np.multiply.outer(tau0, omega * np.arange(1, harmonics + 1)))
+    cos, sin = turn.real, turn.imag
+    m = np.zeros((tau0.size, c * c))
+    i = p + 2 * np.arange(harmonics)  # flat positions of each rotation block's entries
+    m[:, i * c + i], m[:, i * c + i + 1] = cos, -sin
+    m[:, (i + 1) * c + i], m[:, (i + 1) * c + i + 1] = sin, cos
+    a = tau0 / span
+    for j in range(p):
+        for k in range(j + 1):
+            m[:, j * c + k] = math.comb(j, k) * a ** (j - k)
+    return m.reshape(tau0.size, c, c)
+
+
+def _phasors(coef: NDArray[np.float64], drift_order: int) -> NDArray[np.complex128]:
     """(..., harmonics, channels): y = Re[(a - j b) e^{j w t}] for a cos + b sin."""
-    return coef[..., 2::2, :] - 1j * coef[..., 3::2, :]
+    p = drift_order + 1
+    return coef[..., p::2, :] - 1j * coef[..., p + 1 :: 2, :]
 
 
-@functools.lru_cache(maxsize=64)
-def _hann(n: int) -> tuple[NDArray[np.float64], float]:
-    """Return the Hann window of ``n`` samples, read-only, and its power ``w . w``."""
-    w = np.hanning(n)
-    w.setflags(write=False)
-    return w, float(np.dot(w, w))
+def _var_factor(inv: NDArray[np.float64], drift_order: int) -> NDArray[np.float64]:
+    """``(X X')^-1 [cos1, cos1] + [sin1, sin1]``: the fundamental's variance per noise variance."""
+    p = drift_order + 1
+    return inv[..., p, p] + inv[..., p + 1, p + 1]
 
 
 @functools.lru_cache(maxsize=256)
@@ -269,101 +224,138 @@ def _nearest_run(offset: NDArray[np.float64], k: int) -> int:
     return int(np.argmin(np.maximum(-offset[: offset.size - k + 1], offset[k - 1 :])))
 
 
-def _quadratic_fit(offset: NDArray[np.float64], values: NDArray[np.float64]):
-    """Least-squares quadratic in ``offset`` through each row of ``values``.
+def _quadratic_basis(offset: NDArray[np.float64]) -> tuple[NDArray[np.float64], list]:
+    """Rows 1, x, x^2 over sorted ``offset`` (x scaled onto [-1, 1]), and a Cholesky factor.
 
-    Returns the coefficients (3, rows) of 1, x, x^2 with x = offset scaled onto
-    [-1, 1] (``offset`` is sorted), and the normal equations' right-hand side.
+    The factor (lower, as nested lists) is that of the rows' Gram matrix, which
+    is well conditioned on [-1, 1].
     """
     x = offset / max(-float(offset[0]), float(offset[-1]), 1e-300)
-    basis = np.empty((3, x.size))
-    basis[0], basis[1] = 1.0, x
-    np.multiply(x, x, out=basis[2])
-    rhs = basis @ values.T  # (3, rows)
-    # the 3 x 3 normal matrix (well scaled on [-1, 1]) inverted by its adjugate
+    basis = np.stack([np.ones_like(x), x, x * x])
     (a, b, c), (_, d, e), (_, _, f) = (basis @ basis.T).tolist()
-    cof = (d * f - e * e, c * e - b * f, b * e - c * d, a * f - c * c, b * c - a * e, a * d - b * b)
-    det = a * cof[0] + b * cof[1] + c * cof[2]
-    inv = (
-        np.array([[cof[0], cof[1], cof[2]], [cof[1], cof[3], cof[4]], [cof[2], cof[4], cof[5]]])
-        / det
-    )
-    return inv @ rhs, rhs
+    l11 = math.sqrt(a)
+    l21, l31 = b / l11, c / l11
+    l22 = math.sqrt(d - l21 * l21)
+    l32 = (e - l31 * l21) / l22
+    l33 = math.sqrt(f - l31 * l31 - l32 * l32)
+    return basis, [[l11, 0.0, 0.0], [l21, l22, 0.0], [l31, l32, l33]]
 
 
-def _local_noise(residual: NDArray[np.float64], f: float, fs: float, s: EstimatorSettings):
-    """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
+def _orthonormal(basis: NDArray[np.float64], chol: list) -> NDArray[np.float64]:
+    """Rows spanning those of ``basis``, orthonormal: ``L^-1 basis``."""
+    (l11, _, _), (l21, l22, _), (l31, l32, l33) = chol
+    q0 = basis[0] / l11
+    q1 = (basis[1] - l21 * q0) / l22
+    q2 = (basis[2] - l31 * q0 - l32 * q1) / l33
+    return np.stack([q0, q1, q2])
 
-    The Hann-windowed periodogram of the residual (channels, samples) is read
-    in the ``noise_bins`` bins nearest ``f`` (bins near DC and near harmonics
-    of ``f`` left out), and their mean is the estimate. When a quadratic in
-    frequency fits those bins better than chance allows (F test), the spectrum
-    is coloured across the band, and a quadratic through the log-periodogram of
-    the nearer half of the band, read at ``f``, is the estimate instead.
+
+@dataclass(frozen=True)
+class _Band:
+    """The spectral bins, near the excitation, that judge the noise of a residual.
+
+    A residual of ``n`` samples is Hann-windowed and transformed with ``n_fft``
+    points; the ``bins`` nearest ``f`` (harmonics, and the bins near DC, left
+    out) are read; ``offset`` holds their distance from f [Hz], increasing.
+    ``colour`` projects every other bin onto orthonormal 1, x, x^2 (x the
+    offset), for the F test of a curved spectrum at level ``f_critical``.
     """
-    n = residual.shape[1]
+
+    n: int
+    n_fft: int
+    bins: NDArray[np.intp] | None  # None: too few bins, the residual's variance is used
+    window: NDArray[np.float64]
+    window_power: float
+    offset: NDArray[np.float64] | None = None
+    colour: NDArray[np.float64] | None = None
+    f_critical: float = math.inf
+
+
+@functools.lru_cache(maxsize=128)
+def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band:
+    """Choose the noise bins for a residual of ``n`` samples (see :class:`_Band`)."""
     n_fft = scipy.fft.next_fast_len(n, real=True)
+    window = 0.5 - 0.5 * _unit_phasors(n, 2.0 * math.pi / (n - 1)).real  # Hann
+    window.setflags(write=False)
+    none = _Band(n, n_fft, None, window, float(window @ window))
     df = fs / n_fft
     # candidate bins: a contiguous band around f, wide enough for the exclusions
     centre = int(round(f / df))
-    reach = s.noise_bins + 8 * s.harmonics * max(1, int(math.ceil(n_fft / n)))
+    reach = noise_bins + 8 * harmonics * max(1, int(math.ceil(n_fft / n)))
     lo = max(3 * n_fft // n, centre - reach)
     hi = min(n_fft // 2, centre + reach)
     if hi - lo < 16:
-        return np.einsum("ij,ij->i", residual, residual) / max(n - 1, 1)
-    guard = 3 * fs / n  # bins spread by the window and the fitted terms
+        return none
     freqs = np.arange(lo, hi + 1) * df
-    # a bin is near some harmonic 1..2H when it is near the nearest one
-    nearest = np.minimum(np.maximum(np.rint(freqs / f), 1.0), 2.0 * s.harmonics) * f
-    keep = np.abs(freqs - nearest) > guard
-    idx = np.flatnonzero(keep)
+    # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
+    # covers the spread of the window and of the fitted terms
+    nearest = np.clip(np.rint(freqs / f), 1, 2 * harmonics) * f
+    idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * fs / n)
     if idx.size < 16:
-        return np.einsum("ij,ij->i", residual, residual) / max(n - 1, 1)
-    k = min(s.noise_bins, idx.size)
+        return none
+    k = min(noise_bins, idx.size)
     offset = freqs[idx] - f  # increasing
     start = _nearest_run(offset, k)
-    offset, bins = offset[start : start + k], idx[start : start + k] + lo
-    w, w_power = _hann(n)
-    spec = scipy.fft.rfft(residual * w, n=n_fft, axis=-1)[:, bins]
-    p = (spec.real**2 + spec.imag**2) / w_power
-    out = p.sum(axis=1) / k
+    offset = offset[start : start + k]
+    bins = idx[start : start + k] + lo
     if k < 64:
-        return out
-    curved = _curved(offset, p)
-    if curved.any():
-        # Coloured: a quadratic in frequency through the log-periodogram over the
-        # nearer half of the band, read at f. The log of an exponential variate is
-        # biased by Euler's gamma, which is put back.
-        half = k // 2
-        j = _nearest_run(offset, half)
-        logp = np.log(np.maximum(p[curved, j : j + half], 1e-300))
-        coef, _ = _quadratic_fit(offset[j : j + half], logp)
-        out[curved] = np.exp(coef[0] + np.euler_gamma)
-    return out
+        return _Band(n, n_fft, bins, window, none.window_power, offset)
+    colour = _orthonormal(*_quadratic_basis(offset[::2]))  # (3, bins / 2)
+    f_critical = _f_isf(1e-4, 2, colour.shape[1] - 3)
+    return _Band(n, n_fft, bins, window, none.window_power, offset, colour, f_critical)
 
 
-def _curved(offset: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """Test, per channel, whether a quadratic in frequency explains the bins' power.
+def _level_at_f(offset: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Read, at zero offset, a least-squares quadratic through each row of ``values``."""
+    basis, chol = _quadratic_basis(offset)
+    # the fit is q' (q v) with orthonormal rows q = L^-1 [1, x, x^2]; at x = 0
+    # they take the values L^-1 [1, 0, 0]
+    at_zero = _orthonormal(np.array([[1.0], [0.0], [0.0]]), chol)[:, 0]
+    q = _orthonormal(basis, chol)
+    return (values @ q.T) @ at_zero
 
-    Every other bin is used: neighbouring bins of a Hann periodogram are
-    correlated, which would make the F test see colour in white noise; and the
+
+def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float64]:
+    """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
+
+    The Hann-windowed periodogram of the residual (channels, samples) is read
+    in the band's bins, and their mean is the estimate. When a quadratic in
+    frequency fits those bins better than chance allows (F test), the spectrum
+    is coloured across the band, and a quadratic through the log-periodogram of
+    the nearer half of the band, read at ``f``, is the estimate instead.
+
+    The F test uses every other bin: neighbouring bins of a Hann periodogram
+    are correlated, which would make it see colour in white noise; and its
     level is strict, as periodogram bins are heavy-tailed, not Gaussian.
     """
-    p = p[:, ::2]
-    k = p.shape[1]
-    coef, rhs = _quadratic_fit(offset[::2], p)
-    quad = np.sum(coef * rhs, axis=0)  # power the quadratic explains (with the mean)
-    explained = quad - rhs[0] ** 2 / k  # ... beyond the mean
-    rss_quad = np.maximum(np.einsum("ij,ij->i", p, p) - quad, 0.0)
-    f_stat = explained / 2.0 / np.maximum(rss_quad / (k - 3), 1e-300)
-    return f_stat > _f_isf(1e-4, 2, k - 3)
+    if band.bins is None:
+        return np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1)
+    spec = scipy.fft.rfft(residual * band.window, n=band.n_fft, axis=-1)[:, band.bins]
+    p = spec.real**2 + spec.imag**2  # times the window's power
+    out = p.sum(axis=1) / (p.shape[1] * band.window_power)
+    if band.colour is None:
+        return out
+    even = p[:, ::2]
+    proj = even @ band.colour.T  # (channels, 3): the mean, linear and quadratic parts
+    proj *= proj
+    explained = proj[:, 1] + proj[:, 2]
+    rss = np.maximum(np.einsum("ij,ij->i", even, even) - proj.sum(axis=1), 1e-300)
+    curved = explained / 2.0 > band.f_critical * rss / (even.shape[1] - 3)
+    if curved.any():
+        # The log of an exponential variate is biased by Euler's gamma, which is put back.
+        half = p.shape[1] // 2  # the nearer half of the bins
+        j = _nearest_run(band.offset, half)
+        logp = np.log(np.maximum(p[curved, j : j + half], 1e-300))
+        level = _level_at_f(band.offset[j : j + half], logp)
+        out[curved] = np.exp(level + np.euler_gamma) / band.window_power
+    return out
 
 
 def _frf(phasor: NDArray[np.complex128], var_factor, noise_var: NDArray[np.float64]):
     """FRF of each output (channels 1..) and its sigma, command noise included.
 
     ``phasor`` holds the fundamental phasors (..., channels), ``var_factor``
-    the windows' variance factors (...).
+    the windows' variance factors ``(X X')^-1 [cos1, cos1] + [sin1, sin1]``.
     """
     u = phasor[..., :1]
     h = phasor[..., 1:] / u
@@ -373,7 +365,10 @@ def _frf(phasor: NDArray[np.complex128], var_factor, noise_var: NDArray[np.float
 
 
 def _segments(n: int, period: float, s: EstimatorSettings, fs: float) -> list[int]:
-    """Boundaries of test segments of whole periods, aligned to the end; [0, n] if too few."""
+    """Boundaries of test segments of whole periods, aligned to the end; [0, n] if too few.
+
+    All segments but the first have one length; the first is at least as long.
+    """
     per_segment = max(1, math.ceil(s.segment_min_s * fs / period - 1e-9))
     length = int(round(per_segment * period))
     k = min(s.max_segments, n // max(length, 1))
@@ -382,46 +377,123 @@ def _segments(n: int, period: float, s: EstimatorSettings, fs: float) -> list[in
     return [0] + [n - (k - i) * length for i in range(1, k + 1)]
 
 
-def _steady_start(design: _Design, frequency_hz: float, fs: float, s: EstimatorSettings):
-    """Find the steady state: its first segment, whether the step's end is steady, its fit.
+@dataclass(frozen=True)
+class _Plan:
+    """The data-independent part of a step's steady-state analysis.
 
-    Returns ``first, settled, coef, var_factor, noise``: the fit of the window
-    from segment ``first`` and the noise level, judged near ``f`` over the
-    last third of the step.
+    Segments (``bounds``) are tested by the fits of the windows from each
+    start up to ``last`` (the last third), plus ``late`` (the last sixth). The
+    basis over the first segment is ``head``; segment i >= 1 has the basis
+    ``shifts[i - 1] @ head[:, :length]``, so no basis over the rest is formed.
+    ``inv`` and ``var_factor`` belong to the tested windows, ``band`` to the
+    residual of the last third.
     """
-    k = len(design.bounds) - 1
+
+    bounds: tuple[int, ...]
+    last: int
+    late: int
+    head: NDArray[np.float64]
+    shifts: NDArray[np.float64]
+    inv: NDArray[np.float64]
+    var_factor: NDArray[np.float64]
+    band: _Band
+
+    @property
+    def length(self) -> int:
+        return self.bounds[2] - self.bounds[1]
+
+
+@functools.lru_cache(maxsize=64)
+def _plan(n: int, fs: float, frequency_hz: float, s: EstimatorSettings) -> _Plan | None:
+    """Plan a complete step of ``n`` samples on a uniform grid; None if it cannot be tested."""
+    bounds = _segments(n, fs / frequency_hz, s, fs)
+    k = len(bounds) - 1
+    if k < 2:
+        return None
+    dt, omega, h = 1.0 / fs, 2.0 * math.pi * frequency_hz, s.harmonics
     n_ref = math.ceil(k / 3)
-    last = k - n_ref  # latest start tested: the last third
-    late = k - max(1, n_ref // 2)  # the last sixth, to check the last third
-    coef, var_factor = design.fit(np.r_[np.arange(last + 1), late])
-    noise = _local_noise(design.residual(last, coef[last]), frequency_hz, fs, s)
-    h, sigma = _frf(_phasors(coef)[:, 0, :], var_factor, noise)
+    last, late = k - n_ref, k - max(1, n_ref // 2)
+    span = (n - 1) * dt
+    head = _basis(np.arange(bounds[1]) * dt, span, omega, h, s.drift_order, dt)
+    length = bounds[2] - bounds[1]
+    shifts = _shifts(np.asarray(bounds[1:-1]) * dt, span, omega, h, s.drift_order)
+    template = head[:, :length] @ head[:, :length].T
+    grams = np.empty((k, head.shape[0], head.shape[0]))
+    grams[0] = head @ head.T
+    grams[1:] = shifts @ template @ shifts.transpose(0, 2, 1)
+    suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j to the end
+    inv = np.linalg.inv(suffix[np.r_[np.arange(last + 1), late]])  # SPD, fairly well scaled
+    for a in (head, shifts, inv):
+        a.setflags(write=False)
+    band = _band(n - bounds[last], frequency_hz, fs, h, s.noise_bins)
+    var_factor = _var_factor(inv, s.drift_order)
+    return _Plan(tuple(bounds), last, late, head, shifts, inv, var_factor, band)
+
+
+def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
+    """Fit the tested windows, find the steady state, judge the noise over the last third.
+
+    Returns ``first, settled, coef, var_factor, noise``: the first segment of
+    the steady state, whether the step's end is steady, and the fit of the
+    window from ``first``.
+
+    The window from a start is accepted when its estimate agrees, by a
+    chi-square test, with the estimate from every later start up to the last
+    third: nested estimates differ only by noise (of the difference of their
+    variances) when the early part is steady.
+    """
+    b, last, length = plan.bounds, plan.last, plan.length
+    n0, channels = b[1], y.shape[0]
+    head = plan.head
+    template = head[:, :length]
+    tail = y[:, n0:].reshape(channels, -1, length)  # (channels, segments 1.., samples)
+    xty = np.empty((len(b) - 1, head.shape[0], channels))
+    xty[0] = head @ y[:, :n0].T
+    xty[1:] = plan.shifts @ np.matmul(template, tail.transpose(1, 2, 0))
+    suffix = np.cumsum(xty[::-1], axis=0)[::-1]
+    coef = plan.inv @ suffix[np.r_[np.arange(last + 1), plan.late]]
+    # the residual of the last third's fit, from the template rotated onto each segment
+    local = plan.shifts[last - 1 :].transpose(0, 2, 1) @ coef[last]  # (segments, columns, ch)
+    fitted = np.matmul(local.transpose(0, 2, 1), template)  # (segments, channels, samples)
+    residual = (tail[:, last - 1 :] - fitted.transpose(1, 0, 2)).reshape(channels, -1)
+    noise = _local_noise(residual, plan.band)
+    h, sigma = _frf(_phasors(coef, s.drift_order)[:, 0, :], plan.var_factor, noise)
     var = sigma**2
     n_out = h.shape[1]
     # stat[a, b]: chi-square of the nested estimates from starts a < b (a the longer window)
-    dv = var[None] - var[:, None]
-    dv = np.maximum(np.maximum(dv, 1e-3 * var[None]), 1e-300)
+    dv = np.maximum(np.maximum(var[None] - var[:, None], 1e-3 * var[None]), 1e-300)
     stat = np.triu(np.sum(np.abs(h[:, None] - h[None]) ** 2 / dv, axis=-1), 1)
     # Dropping a steady segment costs a little precision; flagging a steady step
     # costs the whole point: the flag takes ten times stronger evidence.
     settled = bool(stat[last, -1] < _chi2_isf(s.false_alarm / 10, 2 * n_out))
-    # each start must agree with every later start up to the last third
     agrees = stat[:last, : last + 1].max(axis=1) < _chi2_isf(s.false_alarm, 2 * n_out)
     bad = np.flatnonzero(~agrees)
     first = int(bad[-1]) + 1 if bad.size else 0
-    if first > 0:
+    if first > 0:  # one segment of margin
         first = min(first + 1, last)
-    return first, settled, coef[first], float(var_factor[first]), noise
+    return first, settled, coef[first], float(plan.var_factor[first]), noise
+
+
+def _whole_fit(tau, y, omega: float, s: EstimatorSettings, dt: float | None, grid):
+    """Fit the whole window: ``coef`` (columns, channels), variance factor, residual."""
+    xt = _basis(tau, max(float(tau[-1]), 1e-12), omega, s.harmonics, s.drift_order, dt, grid)
+    inv = np.linalg.inv(xt @ xt.T)
+    coef = inv @ (xt @ y.T)
+    return coef, float(_var_factor(inv, s.drift_order)), y - coef.T @ xt
 
 
 def _longest_run(at: NDArray[np.intp]) -> int:
     """Longest run of consecutive integers in the sorted ``at``."""
-    if at.size == 0:
-        return 0
-    if at.size == 1:
-        return 1
-    edges = np.flatnonzero(np.diff(at) != 1)  # a run ends at each edge, and at the end
-    return int(np.max(np.diff(edges, prepend=-1, append=at.size - 1)))
+    if at.size > 64:
+        edges = np.flatnonzero(np.diff(at) != 1)  # a run ends at each edge, and at the end
+        return int(np.max(np.diff(edges, prepend=-1, append=at.size - 1)))
+    longest = run = 0
+    previous = -2
+    for i in at.tolist():  # few: a plain loop is quicker
+        run = run + 1 if i == previous + 1 else 1
+        longest = max(longest, run)
+        previous = i
+    return longest
 
 
 def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> bool:
@@ -497,7 +569,10 @@ def estimate_step(
     omega = 2.0 * math.pi * frequency_hz
     flags = {fl for fl in rig_flags if fl in ("slack", "clipped")}
 
-    complete = bool(np.isfinite(y_win).all() and np.isfinite(t_win).all())
+    # a sum is finite when every term is (one pass, no mask); if not, look closer
+    complete = math.isfinite(float(y_win.sum()) + float(t_win.sum())) or bool(
+        np.isfinite(y_win).all() and np.isfinite(t_win).all()
+    )
     finite = None if complete else np.isfinite(y_win).all(axis=0) & np.isfinite(t_win)
     if finite is not None:
         flags.add("nan")
@@ -517,30 +592,31 @@ def estimate_step(
             tuple(sorted(flags | {"short"})),
         )
     dt = 1.0 / fs
-    uniform = n_win > 2 and float(np.max(np.abs(np.diff(t_win) - dt))) <= 1e-9 * dt
-    if finite is None:
-        t, y, grid = t_win, y_win, None
-        bounds = _segments(n_win, period, s, fs)
-    else:  # drop missing samples; no steady-state test on a gappy step
-        keep = np.flatnonzero(finite)
-        t, y, grid = t_win[keep], y_win[:, keep], keep - keep[0]
-        bounds = [0, t.size]
-    design = _Design(t - t[0], y, omega, s.harmonics, bounds, dt=dt if uniform else None, grid=grid)
-    first = 0
-    if len(bounds) > 2:
-        first, settled, coef, var_factor, noise = _steady_start(design, frequency_hz, fs, s)
+    steps = np.diff(t_win)  # their mean is dt: all within 1e-9 dt of each other is uniform
+    uniform = n_win > 2 and float(steps.max()) - float(steps.min()) <= 1e-9 * dt
+    plan = _plan(n_win, fs, float(frequency_hz), s) if uniform and finite is None else None
+    first, t, y = 0, t_win, y_win
+    if plan is not None:
+        first, settled, coef, var_factor, noise = _steady_fit(plan, y, s)
+        bounds = plan.bounds
         if not settled:
             flags.add("unsettled")
-    else:
-        coefs, var_factors = design.fit(np.array([0]))
-        coef, var_factor = coefs[0], float(var_factors[0])
-        residual = design.residual(0, coef)
+    else:  # too short to test, off a uniform grid, or gappy: the whole window
+        grid = None
+        if finite is not None:  # drop missing samples
+            grid = np.flatnonzero(finite)
+            t, y, grid = t_win[grid], y_win[:, grid], grid - grid[0]
+        bounds = (0, t.size)
+        coef, var_factor, residual = _whole_fit(
+            t - t[0], y, omega, s, dt if uniform else None, grid
+        )
         if finite is not None:  # the spectral noise estimate needs a regular grid: zeros in gaps
             full = np.zeros((y.shape[0], n_win))
             full[:, finite] = residual
             residual = full
-        noise = _local_noise(residual, frequency_hz, fs, s) * (n_win / t.size)
-    phasors = _phasors(coef)
+        band = _band(n_win, float(frequency_hz), fs, s.harmonics, s.noise_bins)
+        noise = _local_noise(residual, band) * (n_win / t.size)
+    phasors = _phasors(coef, s.drift_order)
     h, sigma = _frf(phasors[0], var_factor, noise)
     t, y = t[bounds[first] :], y[:, bounds[first] :]
     top = min(5, s.harmonics)
