@@ -16,6 +16,11 @@ measurement window of every step. Compared:
 Goals: >= 20x faster than curve_fit at equal or better accuracy, and a
 throughput within 10x of one numpy pass over the samples (a single-frequency
 complex demodulation of every channel, the least any phasor estimate must do).
+
+sysid_jms is timed twice: a first estimate, with every step's plan (the
+data-independent part: basis, inverse normal equations, noise bins) built,
+and the same protocol again, with the plans cached, as for the second sweep
+of a run or every archive of a batch refit.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import scipy.signal
 
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol
-from sysid_jms.frf import estimate_step
+from sysid_jms.frf import clear_plans, estimate_step
 from sysid_jms.model import frequency_response
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,6 +112,10 @@ def main() -> None:
         windows.append((r.time_s[sl], r.command_mps[sl], [getattr(r, k)[sl] for k in OUTPUTS]))
     n_samples = sum(w[0].size for w in windows)
 
+    def ours_cold():
+        clear_plans()  # a first estimate: every step's plan is built
+        return ours()
+
     def ours():
         out = []
         for (t, u, ys), s in zip(windows, seq.steps, strict=True):
@@ -141,7 +150,8 @@ def main() -> None:
 
     results = {}
     for name, fn, rep in (
-        ("sysid_jms", ours, 5),
+        ("sysid_jms", ours_cold, 5),
+        ("sysid_jms, planned", ours, 5),
         ("curve_fit", cfit, 3),
         ("curve_fit 4-par", cfit4, 3),
         ("csd/welch H1", h1, 3),
@@ -161,32 +171,35 @@ def main() -> None:
 
     print(f"recording: {len(seq.steps)} steps, {n_samples} samples per channel, 3 channels")
     print(
-        f"{'method':16s} {'wall [s]':>9s} {'Msamples/s':>11s} {'rms rel. error':>15s}"
+        f"{'method':20s} {'wall [s]':>9s} {'Msamples/s':>11s} {'rms rel. error':>15s}"
         f" {'tension':>9s} {'position':>9s}"
     )
-    for name in ("sysid_jms", "curve_fit", "curve_fit 4-par", "csd/welch H1"):
+    for name in ("sysid_jms", "sysid_jms, planned", "curve_fit", "curve_fit 4-par", "csd/welch H1"):
         est, wall = results[name]
         print(
-            f"{name:16s} {wall:9.4f} {3 * n_samples / wall / 1e6:11.1f} {rms_error(est):15.2e}"
+            f"{name:20s} {wall:9.4f} {3 * n_samples / wall / 1e6:11.1f} {rms_error(est):15.2e}"
             f" {rms_error(est, (0,)):9.2e} {rms_error(est, (1,)):9.2e}"
         )
     base = results["one numpy pass"][1]
-    print(f"{'one numpy pass':16s} {base:9.4f} {3 * n_samples / base / 1e6:11.1f}")
-    ours_wall, ours_err = results["sysid_jms"][1], rms_error(results["sysid_jms"][0])
-    speedup = results["curve_fit"][1] / ours_wall
-    cf_err = rms_error(results["curve_fit"][0])
-    print(f"speed ratio curve_fit (known frequency) / sysid_jms: {speedup:.1f} (goal >= 20)")
-    print(f"accuracy ratio curve_fit / sysid_jms: {cf_err / ours_err:.2f} (goal >= 1)")
+    print(f"{'one numpy pass':20s} {base:9.4f} {3 * n_samples / base / 1e6:11.1f}")
+    print(
+        "sysid_jms: a first estimate (every step's plan built); planned: the same protocol\n"
+        "again (plans cached), as for the second sweep of a run or a batch refit"
+    )
+    cf_wall, cf_err = results["curve_fit"][1], rms_error(results["curve_fit"][0])
     cf4_wall, cf4_err = results["curve_fit 4-par"][1], rms_error(results["curve_fit 4-par"][0])
-    print(
-        f"speed ratio curve_fit 4-parameter sine fit / sysid_jms: {cf4_wall / ours_wall:.1f} "
-        f"(goal >= 20); accuracy ratio {cf4_err / ours_err:.2f} (goal >= 1)"
-    )
-    print(
-        f"speed ratio csd-H1 / sysid_jms: {results['csd/welch H1'][1] / ours_wall:.2f}; "
-        f"accuracy ratio {rms_error(results['csd/welch H1'][0]) / ours_err:.1f}"
-    )
-    print(f"throughput ratio sysid_jms / one numpy pass: {ours_wall / base:.1f} (goal <= 10)")
+    h1_wall, h1_err = results["csd/welch H1"][1], rms_error(results["csd/welch H1"][0])
+    for name in ("sysid_jms", "sysid_jms, planned"):
+        wall, err = results[name][1], rms_error(results[name][0])
+        print(f"[{name}]")
+        print(f"  speed ratio curve_fit (known frequency) / it: {cf_wall / wall:.1f} (goal >= 20)")
+        print(f"  accuracy ratio curve_fit / it: {cf_err / err:.2f} (goal >= 1)")
+        print(
+            f"  speed ratio curve_fit 4-parameter sine fit / it: {cf4_wall / wall:.1f}; "
+            f"accuracy ratio {cf4_err / err:.2f}"
+        )
+        print(f"  speed ratio csd-H1 / it: {h1_wall / wall:.2f}; accuracy ratio {h1_err / err:.1f}")
+        print(f"  throughput ratio it / one numpy pass: {wall / base:.1f} (goal <= 10)")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ Fifth stage of the data flow; it reads archives. The estimator is model-free.
 from __future__ import annotations
 
 from .archive import MEASURED_OUTPUTS, describe_input, estimate_archive, load_frfs
-from .estimator import EstimatorSettings, StepEstimate, estimate_step
+from .estimator import EstimatorSettings, StepEstimate, clear_plans, estimate_step
 from .io import FRF_FORMAT, FRF_SCHEMA_VERSION, read_frf, write_frf
 from .response import CSV_COLUMNS, FLAGS, OUTPUT_UNITS, FrequencyResponse, MeasuredOutput
 from .synthetic import synthetic_frf
@@ -22,6 +22,7 @@ __all__ = [
     "FrequencyResponse",
     "MeasuredOutput",
     "StepEstimate",
+    "clear_plans",
     "describe_input",
     "estimate_archive",
     "estimate_step",

@@ -37,7 +37,7 @@ import scipy.linalg
 import scipy.stats
 from numpy.typing import NDArray
 
-__all__ = ["EstimatorSettings", "StepEstimate", "estimate_step"]
+__all__ = ["EstimatorSettings", "StepEstimate", "clear_plans", "estimate_step"]
 
 
 @dataclass(frozen=True)
@@ -120,17 +120,18 @@ class StepEstimate:
     flags: tuple[str, ...] = field(default_factory=tuple)
 
 
-def _unit_phasors(n: int, omega_dt: float) -> NDArray[np.complex128]:
-    """``exp(1j * omega_dt * k)`` for ``k = 0 .. n-1``, from two short exponentials.
+def _unit_phasors(n: int, omega_dt: float, harmonics: int = 1) -> NDArray[np.complex128]:
+    """``exp(1j * h * omega_dt * k)`` for ``h = 1 .. harmonics`` (rows), ``k = 0 .. n-1``.
 
     A block of about sqrt(n) samples is rotated once per block: 2 sqrt(n)
-    complex exponentials and one product instead of n exponentials (the
-    costliest part of a phasor estimate), with the same rounding.
+    complex exponentials per row and one product instead of n exponentials
+    (the costliest part of a phasor estimate), with the same rounding.
     """
     m = max(1, math.isqrt(n))
-    inner = np.exp(1j * omega_dt * np.arange(m))
-    outer = np.exp(1j * (omega_dt * m) * np.arange(-(-n // m)))
-    return np.multiply.outer(outer, inner).reshape(-1)[:n]
+    h = omega_dt * np.arange(1, harmonics + 1)
+    inner = np.exp(1j * np.multiply.outer(h, np.arange(m)))
+    outer = np.exp(1j * np.multiply.outer(h * m, np.arange(-(-n // m))))
+    return (outer[:, :, None] * inner[:, None, :]).reshape(harmonics, -1)[:, :n]
 
 
 def _basis(
@@ -157,18 +158,30 @@ def _basis(
     for j in range(2, p):
         np.multiply(xt[j - 1], xt[1], out=xt[j])
     if dt is None:
-        z = np.exp(1j * omega * tau)
+        z = np.exp(1j * np.multiply.outer(omega * np.arange(1, harmonics + 1), tau))
     elif grid is None:
-        z = _unit_phasors(tau.size, omega * dt)
+        z = _unit_phasors(tau.size, omega * dt, harmonics)
     else:
-        z = _unit_phasors(int(grid[-1]) + 1, omega * dt)[grid]
-    zh = z
-    for h in range(harmonics):
-        xt[p + 2 * h] = zh.real
-        xt[p + 1 + 2 * h] = zh.imag
-        if h + 1 < harmonics:
-            zh = zh * z
+        z = _unit_phasors(int(grid[-1]) + 1, omega * dt, harmonics)[:, grid]
+    xt[p::2] = z.real
+    xt[p + 1 :: 2] = z.imag
     return xt
+
+
+@functools.lru_cache(maxsize=16)
+def _shift_layout(harmonics: int, drift_order: int):
+    """Flat positions in M of its entries: rotation blocks, then the drift's binomials."""
+    p = drift_order + 1
+    c = p + 2 * harmonics
+    i = p + 2 * np.arange(harmonics)
+    pairs = [(j, k) for j in range(p) for k in range(j + 1)]
+    flat = np.concatenate(
+        [i * c + i, i * c + i + 1, (i + 1) * c + i, (i + 1) * c + i + 1]
+        + [np.array([j * c + k for j, k in pairs])]
+    )
+    powers = np.array([j - k for j, k in pairs], dtype=float)
+    binomials = np.array([math.comb(j, k) for j, k in pairs], dtype=float)
+    return c, flat, powers, binomials
 
 
 def _shifts(
@@ -180,18 +193,12 @@ def _shifts(
     power ``(d + a)^j``, with ``a = tau0 / span``, is the binomial sum of the
     lower powers.
     """
-    p = drift_order + 1
-    c = p + 2 * harmonics
+    c, flat, powers, binomials = _shift_layout(harmonics, drift_order)
     turn = np.exp(1j * np.multiply.outer(tau0, omega * np.arange(1, harmonics + 1)))
     cos, sin = turn.real, turn.imag
+    drift = binomials * np.power.outer(tau0 / span, powers)
     m = np.zeros((tau0.size, c * c))
-    i = p + 2 * np.arange(harmonics)  # flat positions of each rotation block's entries
-    m[:, i * c + i], m[:, i * c + i + 1] = cos, -sin
-    m[:, (i + 1) * c + i], m[:, (i + 1) * c + i + 1] = sin, cos
-    a = tau0 / span
-    for j in range(p):
-        for k in range(j + 1):
-            m[:, j * c + k] = math.comb(j, k) * a ** (j - k)
+    m[:, flat] = np.concatenate([cos, -sin, sin, cos, drift], axis=1)
     return m.reshape(tau0.size, c, c)
 
 
@@ -224,115 +231,108 @@ def _nearest_run(offset: NDArray[np.float64], k: int) -> int:
     return int(np.argmin(np.maximum(-offset[: offset.size - k + 1], offset[k - 1 :])))
 
 
-def _quadratic_basis(offset: NDArray[np.float64]) -> tuple[NDArray[np.float64], list]:
-    """Rows 1, x, x^2 over sorted ``offset`` (x scaled onto [-1, 1]), and a Cholesky factor.
+def _orthonormal_quadratic(offset: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows spanning 1, x, x^2 over sorted ``offset``, orthonormal (x scaled onto [-1, 1]).
 
-    The factor (lower, as nested lists) is that of the rows' Gram matrix, which
-    is well conditioned on [-1, 1].
+    The rows are ``L^-1 [1, x, x^2]``, L the Cholesky factor of their Gram
+    matrix (well conditioned on [-1, 1]); the last column holds their values at
+    x = 0, ``L^-1 [1, 0, 0]``.
     """
     x = offset / max(-float(offset[0]), float(offset[-1]), 1e-300)
-    basis = np.stack([np.ones_like(x), x, x * x])
-    (a, b, c), (_, d, e), (_, _, f) = (basis @ basis.T).tolist()
+    basis = np.empty((3, x.size + 1))
+    basis[0], basis[1, :-1] = 1.0, x
+    basis[1, -1] = 0.0
+    np.multiply(basis[1], basis[1], out=basis[2])
+    (a, b, c), (_, d, e), (_, _, f) = (basis[:, :-1] @ basis[:, :-1].T).tolist()
     l11 = math.sqrt(a)
     l21, l31 = b / l11, c / l11
     l22 = math.sqrt(d - l21 * l21)
     l32 = (e - l31 * l21) / l22
     l33 = math.sqrt(f - l31 * l31 - l32 * l32)
-    return basis, [[l11, 0.0, 0.0], [l21, l22, 0.0], [l31, l32, l33]]
-
-
-def _orthonormal(basis: NDArray[np.float64], chol: list) -> NDArray[np.float64]:
-    """Rows spanning those of ``basis``, orthonormal: ``L^-1 basis``."""
-    (l11, _, _), (l21, l22, _), (l31, l32, l33) = chol
-    q0 = basis[0] / l11
-    q1 = (basis[1] - l21 * q0) / l22
-    q2 = (basis[2] - l31 * q0 - l32 * q1) / l33
-    return np.stack([q0, q1, q2])
+    inverse = [  # L^-1, lower triangular
+        [1.0 / l11, 0.0, 0.0],
+        [-l21 / (l11 * l22), 1.0 / l22, 0.0],
+        [(l21 * l32 - l22 * l31) / (l11 * l22 * l33), -l32 / (l22 * l33), 1.0 / l33],
+    ]
+    return np.array(inverse) @ basis
 
 
 @dataclass(frozen=True)
 class _Band:
     """The spectral bins, near the excitation, that judge the noise of a residual.
 
-    A residual of ``n`` samples is Hann-windowed and transformed with ``n_fft``
-    points; the ``bins`` nearest ``f`` (harmonics, and the bins near DC, left
-    out) are read; ``offset`` holds their distance from f [Hz], increasing.
-    ``colour`` projects every other bin onto orthonormal 1, x, x^2 (x the
-    offset), for the F test of a curved spectrum at level ``f_critical``.
+    The last ``n`` samples of a residual (``n`` a fast FFT length) are
+    transformed; a periodic Hann window is applied in frequency, where it is
+    three taps, and the ``bins`` nearest f (harmonics, and the bins near DC,
+    left out) are read. ``offset`` holds their distance from f [Hz],
+    increasing. ``colour`` projects every other bin onto orthonormal 1, x,
+    x^2 (x the offset), for the F test of a curved spectrum at level
+    ``f_critical``.
     """
 
     n: int
-    n_fft: int
     bins: NDArray[np.intp] | None  # None: too few bins, the residual's variance is used
-    window: NDArray[np.float64]
-    window_power: float
     offset: NDArray[np.float64] | None = None
     colour: NDArray[np.float64] | None = None
     f_critical: float = math.inf
 
+    @property
+    def window_power(self) -> float:
+        """Sum of the squared periodic Hann window."""
+        return 0.375 * self.n
+
 
 @functools.lru_cache(maxsize=128)
 def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band:
-    """Choose the noise bins for a residual of ``n`` samples (see :class:`_Band`)."""
-    n_fft = scipy.fft.next_fast_len(n, real=True)
-    window = 0.5 - 0.5 * _unit_phasors(n, 2.0 * math.pi / (n - 1)).real  # Hann
-    window.setflags(write=False)
-    none = _Band(n, n_fft, None, window, float(window @ window))
-    df = fs / n_fft
+    """Choose the noise bins for a residual of ``n`` samples or more (see :class:`_Band`)."""
+    n = scipy.fft.prev_fast_len(n, real=True)
+    df = fs / n
     # candidate bins: a contiguous band around f, wide enough for the exclusions
     centre = int(round(f / df))
-    reach = noise_bins + 8 * harmonics * max(1, int(math.ceil(n_fft / n)))
-    lo = max(3 * n_fft // n, centre - reach)
-    hi = min(n_fft // 2, centre + reach)
+    reach = noise_bins + 8 * harmonics
+    lo, hi = max(3, centre - reach), min(n // 2 - 1, centre + reach)
     if hi - lo < 16:
-        return none
+        return _Band(n, None)
     freqs = np.arange(lo, hi + 1) * df
     # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
     # covers the spread of the window and of the fitted terms
     nearest = np.clip(np.rint(freqs / f), 1, 2 * harmonics) * f
-    idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * fs / n)
+    idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * df)
     if idx.size < 16:
-        return none
+        return _Band(n, None)
     k = min(noise_bins, idx.size)
     offset = freqs[idx] - f  # increasing
     start = _nearest_run(offset, k)
-    offset = offset[start : start + k]
-    bins = idx[start : start + k] + lo
+    offset, bins = offset[start : start + k], idx[start : start + k] + lo
     if k < 64:
-        return _Band(n, n_fft, bins, window, none.window_power, offset)
-    colour = _orthonormal(*_quadratic_basis(offset[::2]))  # (3, bins / 2)
-    f_critical = _f_isf(1e-4, 2, colour.shape[1] - 3)
-    return _Band(n, n_fft, bins, window, none.window_power, offset, colour, f_critical)
-
-
-def _level_at_f(offset: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Read, at zero offset, a least-squares quadratic through each row of ``values``."""
-    basis, chol = _quadratic_basis(offset)
-    # the fit is q' (q v) with orthonormal rows q = L^-1 [1, x, x^2]; at x = 0
-    # they take the values L^-1 [1, 0, 0]
-    at_zero = _orthonormal(np.array([[1.0], [0.0], [0.0]]), chol)[:, 0]
-    q = _orthonormal(basis, chol)
-    return (values @ q.T) @ at_zero
+        return _Band(n, bins, offset)
+    colour = _orthonormal_quadratic(offset[::2])[:, :-1]  # (3, bins / 2)
+    return _Band(n, bins, offset, colour, _f_isf(1e-4, 2, colour.shape[1] - 3))
 
 
 def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float64]:
     """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
 
-    The Hann-windowed periodogram of the residual (channels, samples) is read
-    in the band's bins, and their mean is the estimate. When a quadratic in
-    frequency fits those bins better than chance allows (F test), the spectrum
-    is coloured across the band, and a quadratic through the log-periodogram of
-    the nearer half of the band, read at ``f``, is the estimate instead.
+    The Hann-windowed periodogram of the residual (channels, samples; its last
+    ``band.n``) is read in the band's bins, and their mean is the estimate.
+    When a quadratic in frequency fits those bins better than chance allows (F
+    test), the spectrum is coloured across the band, and a quadratic through
+    the log-periodogram of the nearer half of the band, read at ``f``, is the
+    estimate instead.
 
     The F test uses every other bin: neighbouring bins of a Hann periodogram
     are correlated, which would make it see colour in white noise; and its
     level is strict, as periodogram bins are heavy-tailed, not Gaussian.
     """
+    residual = residual[:, residual.shape[1] - band.n :]
     if band.bins is None:
         return np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1)
-    spec = scipy.fft.rfft(residual * band.window, n=band.n_fft, axis=-1)[:, band.bins]
-    p = spec.real**2 + spec.imag**2  # times the window's power
-    out = p.sum(axis=1) / (p.shape[1] * band.window_power)
+    spec = scipy.fft.rfft(residual, axis=-1)
+    # periodic Hann: 1/2 - cos/2, i.e. X[k]/2 - (X[k-1] + X[k+1])/4
+    spec = spec[:, band.bins] - 0.5 * (spec[:, band.bins - 1] + spec[:, band.bins + 1])
+    p = spec.real**2 + spec.imag**2  # 4 times the windowed power
+    power = 4.0 * band.window_power
+    out = p.sum(axis=1) / (p.shape[1] * power)
     if band.colour is None:
         return out
     even = p[:, ::2]
@@ -342,12 +342,15 @@ def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float
     rss = np.maximum(np.einsum("ij,ij->i", even, even) - proj.sum(axis=1), 1e-300)
     curved = explained / 2.0 > band.f_critical * rss / (even.shape[1] - 3)
     if curved.any():
-        # The log of an exponential variate is biased by Euler's gamma, which is put back.
-        half = p.shape[1] // 2  # the nearer half of the bins
+        # Coloured: a quadratic through the log-periodogram of the nearer half of
+        # the bins, read at f. The log of an exponential variate is biased by
+        # Euler's gamma, which is put back.
+        half = p.shape[1] // 2
         j = _nearest_run(band.offset, half)
+        q = _orthonormal_quadratic(band.offset[j : j + half])
         logp = np.log(np.maximum(p[curved, j : j + half], 1e-300))
-        level = _level_at_f(band.offset[j : j + half], logp)
-        out[curved] = np.exp(level + np.euler_gamma) / band.window_power
+        level = (logp @ q[:, :-1].T) @ q[:, -1]
+        out[curved] = np.exp(level + np.euler_gamma) / power
     return out
 
 
@@ -520,6 +523,20 @@ def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> bool:
     return False
 
 
+def clear_plans() -> None:
+    """Forget the cached step plans.
+
+    A plan is everything about a step's analysis that does not depend on the
+    data: the regression basis, the inverse normal equations of every tested
+    window and the noise bins. It depends on the window's length, the sample
+    rate, the frequency and the settings, so every later step of the same
+    protocol reuses it (the second sweep of a run, a batch refit). At most 64
+    are kept; clear them to free memory or to time a first estimate.
+    """
+    _plan.cache_clear()
+    _band.cache_clear()
+
+
 def estimate_step(
     time_s: NDArray[np.float64],
     command: NDArray[np.float64],
@@ -615,7 +632,9 @@ def estimate_step(
             full[:, finite] = residual
             residual = full
         band = _band(n_win, float(frequency_hz), fs, s.harmonics, s.noise_bins)
-        noise = _local_noise(residual, band) * (n_win / t.size)
+        noise = _local_noise(residual, band)
+        if finite is not None:  # the zeros in the gaps hold no noise
+            noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
     phasors = _phasors(coef, s.drift_order)
     h, sigma = _frf(phasors[0], var_factor, noise)
     t, y = t[bounds[first] :], y[:, bounds[first] :]
