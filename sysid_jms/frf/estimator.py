@@ -1,8 +1,9 @@
 """The stepped-sine FRF estimator: least-squares phasors, steady-state window, uncertainty.
 
-For each step the command and outputs are regressed, over a window, on DC, a
-linear drift and the harmonics 1..H of the step's known frequency (exact for
-any number of periods, whole or not). FRF = output phasor / command phasor.
+For each step the command and outputs are regressed, over a window, on a
+polynomial drift (cubic by default) and the harmonics 1..H of the step's known
+frequency (exact for any number of periods, whole or not). FRF = output
+phasor / command phasor.
 
 The window: the planned measurement window (after the protocol's settling
 time, which the nominal model's slowest decay sets) is cut into segments of
@@ -17,11 +18,16 @@ accepted start (plus one segment of margin) opens the window. A step whose last
 third disagrees with its last sixth is flagged ``unsettled``.
 
 The uncertainty: sigma = sqrt(E|H_hat - H|^2) from the least-squares
-covariance, with the noise level taken from the residual's Hann-windowed
-spectrum in the bins nearest the excitation frequency (harmonic bins excluded),
-so coloured noise is judged where it matters; drift and harmonics are in the
-regression and do not leak into it. On white noise sigma approaches the
-Cramer-Rao bound 2 sigma_n / sqrt(N |U|^2).
+covariance, with the noise level taken from the Hann-windowed spectrum of the
+residual over the last third of the step, in the bins nearest the excitation
+frequency (harmonic bins excluded), so coloured noise is judged where it
+matters; drift and harmonics are in the regression and do not leak into it.
+On white noise sigma approaches the Cramer-Rao bound 2 sigma_n / sqrt(N |U|^2).
+
+Speed: the data-independent part of a step's analysis (basis, inverse normal
+equations of each tested window, noise bins) is a plan, cached per window
+length, sample rate, frequency and settings, so a protocol's later sweeps
+reuse it.
 """
 
 from __future__ import annotations
@@ -296,7 +302,7 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     freqs = np.arange(lo, hi + 1) * df
     # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
     # covers the spread of the window and of the fitted terms
-    nearest = np.clip(np.rint(freqs / f), 1, 2 * harmonics) * f
+    nearest = np.minimum(np.maximum(np.rint(freqs / f), 1.0), 2.0 * harmonics) * f
     idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * df)
     if idx.size < 16:
         return _Band(n, None)
@@ -384,17 +390,17 @@ def _segments(n: int, period: float, s: EstimatorSettings, fs: float) -> list[in
 class _Plan:
     """The data-independent part of a step's steady-state analysis.
 
-    Segments (``bounds``) are tested by the fits of the windows from each
-    start up to ``last`` (the last third), plus ``late`` (the last sixth). The
-    basis over the first segment is ``head``; segment i >= 1 has the basis
-    ``shifts[i - 1] @ head[:, :length]``, so no basis over the rest is formed.
-    ``inv`` and ``var_factor`` belong to the tested windows, ``band`` to the
-    residual of the last third.
+    Segments (``bounds``) are tested by the fits of the windows from the
+    starts in ``tested``: each segment up to ``last`` (the last third), then
+    one in the last sixth. The basis over the first segment is ``head``;
+    segment i >= 1 has the basis ``shifts[i - 1] @ head[:, :length]``, so no
+    basis over the rest is formed. ``inv`` and ``var_factor`` belong to the
+    tested windows, ``band`` to the residual of the last third.
     """
 
     bounds: tuple[int, ...]
     last: int
-    late: int
+    tested: NDArray[np.intp]
     head: NDArray[np.float64]
     shifts: NDArray[np.float64]
     inv: NDArray[np.float64]
@@ -422,15 +428,17 @@ def _plan(n: int, fs: float, frequency_hz: float, s: EstimatorSettings) -> _Plan
     shifts = _shifts(np.asarray(bounds[1:-1]) * dt, span, omega, h, s.drift_order)
     template = head[:, :length] @ head[:, :length].T
     grams = np.empty((k, head.shape[0], head.shape[0]))
-    grams[0] = head @ head.T
+    grams[0] = template if bounds[1] == length else head @ head.T
     grams[1:] = shifts @ template @ shifts.transpose(0, 2, 1)
     suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j to the end
-    inv = np.linalg.inv(suffix[np.r_[np.arange(last + 1), late]])  # SPD, fairly well scaled
-    for a in (head, shifts, inv):
+    tested = np.arange(last + 2)  # the starts 0..last, then late
+    tested[-1] = late
+    inv = np.linalg.inv(suffix[tested])  # SPD, fairly well scaled
+    for a in (head, shifts, inv, tested):
         a.setflags(write=False)
     band = _band(n - bounds[last], frequency_hz, fs, h, s.noise_bins)
     var_factor = _var_factor(inv, s.drift_order)
-    return _Plan(tuple(bounds), last, late, head, shifts, inv, var_factor, band)
+    return _Plan(tuple(bounds), last, tested, head, shifts, inv, var_factor, band)
 
 
 def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
@@ -454,7 +462,7 @@ def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
     xty[0] = head @ y[:, :n0].T
     xty[1:] = plan.shifts @ np.matmul(template, tail.transpose(1, 2, 0))
     suffix = np.cumsum(xty[::-1], axis=0)[::-1]
-    coef = plan.inv @ suffix[np.r_[np.arange(last + 1), plan.late]]
+    coef = plan.inv @ suffix[plan.tested]
     # the residual of the last third's fit, from the template rotated onto each segment
     local = plan.shifts[last - 1 :].transpose(0, 2, 1) @ coef[last]  # (segments, columns, ch)
     fitted = np.matmul(local.transpose(0, 2, 1), template)  # (segments, channels, samples)
