@@ -171,6 +171,27 @@ def test_transient_of_an_abrupt_start_is_dropped(f):
         assert abs(whole.values["tension"] - h) > 3 * whole.sigma["tension"]
 
 
+def test_the_estimate_does_not_depend_on_when_the_step_was_recorded():
+    """The same samples, time-stamped later (as in a later sweep), give the same point."""
+    seq, (rec,), _ = sim_sweep([7.3], seed=6)
+    st = seq.steps[0]
+    first = estimate(rec, st)
+    # a later sweep, an hour of clock, and a Unix time stamp (float resolution 0.24 us)
+    for offset, rel in ((123.456789, 1e-9), (3601.0, 1e-9), (1.7e9, 1e-6)):
+        later = estimate_step(
+            rec.time_s + offset,
+            rec.command_mps,
+            {"tension": rec.tension_n, "position": rec.position_m},
+            st.frequency_hz,
+            planned=(st.measure_start, st.measure_start + st.n_measure),
+        )
+        for out in ("tension", "position"):
+            assert later.values[out] == pytest.approx(first.values[out], rel=rel)
+            assert later.sigma[out] == pytest.approx(first.sigma[out], rel=rel)
+        assert later.n_used == first.n_used and later.flags == first.flags
+        assert later.window_start_s == pytest.approx(first.window_start_s + offset, abs=1e-6)
+
+
 def test_a_step_that_never_settles_is_flagged():
     # the response's amplitude keeps growing to the end: no steady state at all
     t = np.arange(0.0, 4.0, 1 / FS)

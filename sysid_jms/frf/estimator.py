@@ -444,9 +444,9 @@ def _plan(n: int, fs: float, frequency_hz: float, s: EstimatorSettings) -> _Plan
 def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
     """Fit the tested windows, find the steady state, judge the noise over the last third.
 
-    Returns ``first, settled, coef, var_factor, noise``: the first segment of
-    the steady state, whether the step's end is steady, and the fit of the
-    window from ``first``.
+    Returns ``first, settled, coef, h, sigma``: the first segment of the
+    steady state, whether the step's end is steady, and the fit of the window
+    from ``first`` with its FRF and sigma per output.
 
     The window from a start is accepted when its estimate agrees, by a
     chi-square test, with the estimate from every later start up to the last
@@ -482,7 +482,7 @@ def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
     first = int(bad[-1]) + 1 if bad.size else 0
     if first > 0:  # one segment of margin
         first = min(first + 1, last)
-    return first, settled, coef[first], float(plan.var_factor[first]), noise
+    return first, settled, coef[first], h[first], sigma[first]
 
 
 def _whole_fit(tau, y, omega: float, s: EstimatorSettings, dt: float | None, grid):
@@ -507,14 +507,18 @@ def _longest_run(at: NDArray[np.intp]) -> int:
     return longest
 
 
-def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> bool:
-    """Find, in any row, flat tops longer than quantisation of a smooth peak explains."""
-    if rows.shape[1] < 8:
-        return False
+def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> tuple[bool, list[float]]:
+    """Find, in any row, flat tops longer than quantisation of a smooth peak explains.
+
+    Returns whether one was found, and each row's lowest value.
+    """
     tops, bottoms = rows.max(axis=1), rows.min(axis=1)
+    lowest = bottoms.tolist()
+    if rows.shape[1] < 8:
+        return False, lowest
     for row, top, bottom in zip(rows, tops, bottoms, strict=True):
         if top <= bottom:
-            return True
+            return True, lowest
         # the limit below exceeds 3 samples: only a longer run at the top or bottom passes it
         run = 0
         for level in (bottom, top):
@@ -527,8 +531,8 @@ def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> bool:
         lsb = float(steps[steps > 0].min())
         expected = 2.0 * math.sqrt(2.0 * lsb / (0.5 * (top - bottom))) * fs / omega
         if run > 3 * expected + 3:  # expected: samples within 1 LSB of a smooth peak
-            return True
-    return False
+            return True, lowest
+    return False, lowest
 
 
 def clear_plans() -> None:
@@ -617,12 +621,23 @@ def estimate_step(
             tuple(sorted(flags | {"short"})),
         )
     dt = 1.0 / fs
-    steps = np.diff(t_win)  # their mean is dt: all within 1e-9 dt of each other is uniform
-    uniform = n_win > 2 and float(steps.max()) - float(steps.min()) <= 1e-9 * dt
-    plan = _plan(n_win, fs, float(frequency_hz), s) if uniform and finite is None else None
+    # Uniform: every time stamp within a milliradian of the highest harmonic of the
+    # grid t0 + k dt, or within the stamps' own float resolution (late or absolute
+    # clocks); then the samples are taken to lie on that grid.
+    deviation = (
+        float(np.max(np.abs(t_win - np.linspace(t_win[0], t_win[-1], n_win))))
+        if n_win > 2
+        else math.inf
+    )
+    resolution = 8.0 * float(np.spacing(max(abs(float(t_win[0])), abs(float(t_win[-1])))))
+    uniform = deviation <= max(1e-3 / (omega * s.harmonics), resolution)
+    # the rate from time stamps varies in its last digits with the step's start
+    # time; rounded, every sweep of a protocol finds the same plan
+    fs_key = float(f"{fs:.12g}")
+    plan = _plan(n_win, fs_key, float(frequency_hz), s) if uniform and finite is None else None
     first, t, y = 0, t_win, y_win
     if plan is not None:
-        first, settled, coef, var_factor, noise = _steady_fit(plan, y, s)
+        first, settled, coef, h, sigma = _steady_fit(plan, y, s)
         bounds = plan.bounds
         if not settled:
             flags.add("unsettled")
@@ -632,36 +647,37 @@ def estimate_step(
             grid = np.flatnonzero(finite)
             t, y, grid = t_win[grid], y_win[:, grid], grid - grid[0]
         bounds = (0, t.size)
-        coef, var_factor, residual = _whole_fit(
-            t - t[0], y, omega, s, dt if uniform else None, grid
-        )
+        if uniform:  # on the grid
+            tau = (np.arange(t.size) if grid is None else grid) * dt
+        else:
+            tau = t - t[0]
+        coef, var_factor, residual = _whole_fit(tau, y, omega, s, dt if uniform else None, grid)
         if finite is not None:  # the spectral noise estimate needs a regular grid: zeros in gaps
             full = np.zeros((y.shape[0], n_win))
             full[:, finite] = residual
             residual = full
-        band = _band(n_win, float(frequency_hz), fs, s.harmonics, s.noise_bins)
+        band = _band(n_win, float(frequency_hz), fs_key, s.harmonics, s.noise_bins)
         noise = _local_noise(residual, band)
         if finite is not None:  # the zeros in the gaps hold no noise
             noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
+        h, sigma = _frf(_phasors(coef, s.drift_order)[0], var_factor, noise)
     phasors = _phasors(coef, s.drift_order)
-    h, sigma = _frf(phasors[0], var_factor, noise)
     t, y = t[bounds[first] :], y[:, bounds[first] :]
     top = min(5, s.harmonics)
     harm = np.sqrt(np.sum(np.abs(phasors[1:top, 1:]) ** 2, axis=0))
     thd = 100.0 * harm / np.maximum(np.abs(phasors[0, 1:]), 1e-300)
-    if tension_key in outputs and float(y[1 + names.index(tension_key)].min()) < (
-        s.slack_threshold_n
-    ):
-        flags.add("slack")
-    if _clipped(y[1:], omega, fs):
+    clipped, lowest = _clipped(y[1:], omega, fs)
+    if clipped:
         flags.add("clipped")
+    if tension_key in outputs and lowest[names.index(tension_key)] < s.slack_threshold_n:
+        flags.add("slack")
     snr = 20.0 * np.log10(np.maximum(np.abs(h), 1e-300) / np.maximum(sigma, 1e-300))
     return StepEstimate(
         frequency_hz=float(frequency_hz),
-        values={k: complex(h[i]) for i, k in enumerate(names)},
-        sigma={k: float(sigma[i]) for i, k in enumerate(names)},
-        snr_db={k: float(snr[i]) for i, k in enumerate(names)},
-        thd_pct={k: float(thd[i]) for i, k in enumerate(names)},
+        values=dict(zip(names, h.tolist(), strict=True)),
+        sigma=dict(zip(names, sigma.tolist(), strict=True)),
+        snr_db=dict(zip(names, snr.tolist(), strict=True)),
+        thd_pct=dict(zip(names, thd.tolist(), strict=True)),
         n_used=int(t.size),
         window_start_s=float(t[0]),
         window_stop_s=float(t[-1]),
