@@ -1,8 +1,10 @@
 """Benchmark: the FRF estimator against what a user would otherwise write, on one recording.
 
-The recording is the simulated 1-80 Hz decoupled sweep (seed 0); the truth is
-the specimen's frequency response. Each estimator sees the same planned
-measurement window of every step. Compared:
+The recording is the simulated 1-80 Hz decoupled sweep (seed 0): speed is
+timed on it. Accuracy is compared over it and four more recordings (seeds
+1-4, 240 points per output), as one recording's 24 points judge it only to
+about 10 %. The truth is the specimen's frequency response. Each estimator
+sees the same planned measurement window of every step. Compared:
 
 - sysid_jms ``estimate_step`` (least squares with drift and harmonics, steady-state
   test, spectral sigma);
@@ -90,86 +92,100 @@ def one_pass(t, channels, f):
     return channels @ z
 
 
-def timed(fn, repeat=1):
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        result = fn()
-        best = min(best, time.perf_counter() - t0)
-    return result, best
+def timed(fn):
+    t0 = time.perf_counter()
+    result = fn()
+    return result, time.perf_counter() - t0
+
+
+ACCURACY_SEEDS = 5  # recordings (seeds 0..4) over which accuracy is compared
+
+
+def record(seq, seed):
+    """Record one simulated sweep: its planned measurement windows, and the truth."""
+    rig = SimulatedRig(seed=seed)
+    windows = []
+    for s in seq.steps:
+        r = rig.play(seq, s.index)
+        sl = slice(s.measure_start, s.measure_start + s.n_measure)
+        windows.append((r.time_s[sl], r.command_mps[sl], [getattr(r, k)[sl] for k in OUTPUTS]))
+    truth = frequency_response(rig.specimen, [s.frequency_hz for s in seq.steps], alpha=seq.alpha)
+    return windows, truth
 
 
 def main() -> None:
     warnings.simplefilter("ignore", scipy.optimize.OptimizeWarning)  # a noise-free command
     seq = build_sequence(load_protocol(ROOT / "protocols" / "elbow_fe_decoupled.toml"))
-    rig = SimulatedRig(seed=0)
-    recs = [rig.play(seq, s.index) for s in seq.steps]
     fs = seq.sample_rate_hz
-    truth = frequency_response(rig.specimen, [s.frequency_hz for s in seq.steps], alpha=seq.alpha)
-    windows = []
-    for s, r in zip(seq.steps, recs, strict=True):
-        sl = slice(s.measure_start, s.measure_start + s.n_measure)
-        windows.append((r.time_s[sl], r.command_mps[sl], [getattr(r, k)[sl] for k in OUTPUTS]))
+    freqs = [s.frequency_hz for s in seq.steps]
+    recordings = [record(seq, seed) for seed in range(ACCURACY_SEEDS)]
+    windows = recordings[0][0]
     n_samples = sum(w[0].size for w in windows)
 
-    def ours_cold():
-        clear_plans()  # a first estimate: every step's plan is built
-        return ours()
-
-    def ours():
+    def ours(windows):
         out = []
-        for (t, u, ys), s in zip(windows, seq.steps, strict=True):
-            e = estimate_step(t, u, {"tension": ys[0], "position": ys[1]}, s.frequency_hz)
+        for (t, u, ys), f in zip(windows, freqs, strict=True):
+            e = estimate_step(t, u, {"tension": ys[0], "position": ys[1]}, f)
             out.append([e.values["tension"], e.values["position"]])
         return out
 
-    def cfit():
-        return [
-            curve_fit_step(t, u, ys, s.frequency_hz)
-            for (t, u, ys), s in zip(windows, seq.steps, strict=True)
-        ]
+    def ours_cold(windows):
+        clear_plans()  # a first estimate: every step's plan is built
+        return ours(windows)
 
-    def cfit4():
-        return [
-            curve_fit_4_step(t, u, ys, s.frequency_hz)
-            for (t, u, ys), s in zip(windows, seq.steps, strict=True)
-        ]
+    def cfit(windows):
+        return [curve_fit_step(t, u, ys, f) for (t, u, ys), f in zip(windows, freqs, strict=True)]
 
-    def h1():
-        return [
-            h1_step(t, u, ys, s.frequency_hz, fs)
-            for (t, u, ys), s in zip(windows, seq.steps, strict=True)
-        ]
+    def cfit4(windows):
+        return [curve_fit_4_step(t, u, ys, f) for (t, u, ys), f in zip(windows, freqs, strict=True)]
+
+    def h1(windows):
+        return [h1_step(t, u, ys, f, fs) for (t, u, ys), f in zip(windows, freqs, strict=True)]
 
     stacked = [(t, np.vstack([u, *ys])) for t, u, ys in windows]
 
-    def baseline():
-        return [
-            one_pass(t, ch, s.frequency_hz) for (t, ch), s in zip(stacked, seq.steps, strict=True)
-        ]
+    def baseline(_):
+        return [one_pass(t, ch, f) for (t, ch), f in zip(stacked, freqs, strict=True)]
 
+    # Speed on the first recording: the best of 5 runs, taken in turns (one run of
+    # each method, then again) so that a change in the machine's load falls on all.
+    methods = {
+        "sysid_jms": ours_cold,
+        "sysid_jms, planned": ours,
+        "curve_fit": cfit,
+        "curve_fit 4-par": cfit4,
+        "csd/welch H1": h1,
+        "one numpy pass": baseline,
+    }
+    walls = {name: np.inf for name in methods}
+    estimates = {}
+    for _ in range(5):
+        for name, fn in methods.items():
+            estimates[name], wall = timed(lambda fn=fn: fn(windows))
+            walls[name] = min(walls[name], wall)
+    # accuracy over all the recordings
     results = {}
-    for name, fn, rep in (
-        ("sysid_jms", ours_cold, 5),
-        ("sysid_jms, planned", ours, 5),
-        ("curve_fit", cfit, 3),
-        ("curve_fit 4-par", cfit4, 3),
-        ("csd/welch H1", h1, 3),
-        ("one numpy pass", baseline, 5),
-    ):
-        est, wall = timed(fn, rep)
-        results[name] = (est, wall)
+    for name, fn in methods.items():
+        est = estimates[name]
+        if name != "one numpy pass":
+            est = [*est] + [pair for w, _ in recordings[1:] for pair in fn(w)]
+        results[name] = (est, walls[name])
+    truths = [truth for _, truth in recordings]
 
     def rms_error(est, which=(0, 1)):
         rel = []
         for i, pair in enumerate(est):
+            truth, k = truths[i // len(freqs)], i % len(freqs)
             if 0 in which:
-                rel.append(abs(pair[0] / truth.tension[i] - 1))
+                rel.append(abs(pair[0] / truth.tension[k] - 1))
             if 1 in which:
-                rel.append(abs(pair[1] / truth.position[i] - 1))
+                rel.append(abs(pair[1] / truth.position[k] - 1))
         return float(np.sqrt(np.mean(np.square(rel))))
 
-    print(f"recording: {len(seq.steps)} steps, {n_samples} samples per channel, 3 channels")
+    print(
+        f"recording: {len(seq.steps)} steps, {n_samples} samples per channel, 3 channels; "
+        f"accuracy over {ACCURACY_SEEDS} such recordings"
+    )
     print(
         f"{'method':20s} {'wall [s]':>9s} {'Msamples/s':>11s} {'rms rel. error':>15s}"
         f" {'tension':>9s} {'position':>9s}"
@@ -177,7 +193,7 @@ def main() -> None:
     for name in ("sysid_jms", "sysid_jms, planned", "curve_fit", "curve_fit 4-par", "csd/welch H1"):
         est, wall = results[name]
         print(
-            f"{name:20s} {wall:9.4f} {3 * n_samples / wall / 1e6:11.1f} {rms_error(est):15.2e}"
+            f"{name:20s} {wall:9.4f} {3 * n_samples / wall / 1e6:11.1f} {rms_error(est):15.3e}"
             f" {rms_error(est, (0,)):9.2e} {rms_error(est, (1,)):9.2e}"
         )
     base = results["one numpy pass"][1]
@@ -193,12 +209,12 @@ def main() -> None:
         wall, err = results[name][1], rms_error(results[name][0])
         print(f"[{name}]")
         print(f"  speed ratio curve_fit (known frequency) / it: {cf_wall / wall:.1f} (goal >= 20)")
-        print(f"  accuracy ratio curve_fit / it: {cf_err / err:.2f} (goal >= 1)")
+        print(f"  accuracy ratio curve_fit / it: {cf_err / err:.3f} (goal >= 1)")
         print(
             f"  speed ratio curve_fit 4-parameter sine fit / it: {cf4_wall / wall:.1f}; "
-            f"accuracy ratio {cf4_err / err:.2f}"
+            f"accuracy ratio {cf4_err / err:.3f}"
         )
-        print(f"  speed ratio csd-H1 / it: {h1_wall / wall:.2f}; accuracy ratio {h1_err / err:.1f}")
+        print(f"  speed ratio csd-H1 / it: {h1_wall / wall:.2f}; accuracy ratio {h1_err / err:.2f}")
         print(f"  throughput ratio it / one numpy pass: {wall / base:.1f} (goal <= 10)")
 
 
