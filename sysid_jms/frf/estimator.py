@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
-import scipy.linalg
 import scipy.stats
 from numpy.typing import NDArray
 
@@ -310,9 +309,12 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     offset = freqs[idx] - f  # increasing
     start = _nearest_run(offset, k)
     offset, bins = offset[start : start + k], idx[start : start + k] + lo
+    bins.setflags(write=False)  # a band is shared by every step of its plan
+    offset.setflags(write=False)
     if k < 64:
         return _Band(n, bins, offset)
     colour = _orthonormal_quadratic(offset[::2])[:, :-1]  # (3, bins / 2)
+    colour.setflags(write=False)
     return _Band(n, bins, offset, colour, _f_isf(1e-4, 2, colour.shape[1] - 3))
 
 
