@@ -101,14 +101,7 @@ def test_sigma_is_calibrated_on_the_simulated_rig():
             rig.specimen, [s.frequency_hz for s in seq.steps], alpha=seq.alpha
         )
         for st in seq.steps:
-            rec = rig.play(seq, st.index)
-            est = estimate_step(
-                rec.time_s,
-                rec.command_mps,
-                {"tension": rec.tension_n, "position": rec.position_m},
-                st.frequency_hz,
-                planned=(st.measure_start, st.measure_start + st.n_measure),
-            )
+            est = estimate(rig.play(seq, st.index), st)
             assert est.flags == ()
             for out in ("tension", "position"):
                 h = truth.output(out)[st.index]
