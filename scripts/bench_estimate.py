@@ -19,10 +19,11 @@ Goals: >= 20x faster than curve_fit at equal or better accuracy, and a
 throughput within 10x of one numpy pass over the samples (a single-frequency
 complex demodulation of every channel, the least any phasor estimate must do).
 
-sysid_jms is timed twice: a first estimate, with every step's plan (the
-data-independent part: basis, inverse normal equations, noise bins) built,
-and the same protocol again, with the plans cached, as for the second sweep
-of a run or every archive of a batch refit.
+sysid_jms is timed twice: a first estimate, with the steps' plans (the
+data-independent part: basis, inverse normal equations, noise bins) built
+together first, as ``estimate_archive`` does, and the same protocol again,
+with the plans cached, as for the second sweep of a run or every archive of
+a batch refit.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import scipy.signal
 
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol
-from sysid_jms.frf import clear_plans, estimate_step
+from sysid_jms.frf import clear_plans, estimate_step, prepare_plans
 from sysid_jms.model import frequency_response
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,7 +131,8 @@ def main() -> None:
         return out
 
     def ours_cold(windows):
-        clear_plans()  # a first estimate: every step's plan is built
+        clear_plans()  # a first estimate: the steps' plans are built, all together
+        prepare_plans(((t.size, fs, f) for (t, _, _), f in zip(windows, freqs, strict=True)))
         return ours(windows)
 
     def cfit(windows):
@@ -199,8 +201,8 @@ def main() -> None:
     base = results["one numpy pass"][1]
     print(f"{'one numpy pass':20s} {base:9.4f} {3 * n_samples / base / 1e6:11.1f}")
     print(
-        "sysid_jms: a first estimate (every step's plan built); planned: the same protocol\n"
-        "again (plans cached), as for the second sweep of a run or a batch refit"
+        "sysid_jms: a first estimate (the steps' plans built together); planned: the same\n"
+        "protocol again (plans cached), as for the second sweep of a run or a batch refit"
     )
     cf_wall, cf_err = results["curve_fit"][1], rms_error(results["curve_fit"][0])
     cf4_wall, cf4_err = results["curve_fit 4-par"][1], rms_error(results["curve_fit 4-par"][0])

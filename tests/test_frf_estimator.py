@@ -14,7 +14,7 @@ from helpers import PROTOCOLS
 
 from sysid_jms.acquisition import SensorModel, SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
-from sysid_jms.frf import EstimatorSettings, estimate_step
+from sysid_jms.frf import EstimatorSettings, clear_plans, estimate_step, prepare_plans
 from sysid_jms.model import frequency_response, preset
 
 FS = 5000.0
@@ -183,6 +183,22 @@ def test_the_estimate_does_not_depend_on_when_the_step_was_recorded():
             assert later.sigma[out] == pytest.approx(first.sigma[out], rel=rel)
         assert later.n_used == first.n_used and later.flags == first.flags
         assert later.window_start_s == pytest.approx(first.window_start_s + offset, abs=1e-6)
+
+
+def test_plans_made_together_give_the_same_estimates_as_plans_made_one_by_one():
+    seq, recs, _ = sim_sweep([1.0, 2.59, 7.3, 31.0, 80.0], seed=7)
+    alone = []
+    for st, rec in zip(seq.steps, recs, strict=True):
+        clear_plans()
+        alone.append(estimate(rec, st))
+    clear_plans()
+    prepare_plans([(st.n_measure, seq.sample_rate_hz, st.frequency_hz) for st in seq.steps])
+    for st, rec, one in zip(seq.steps, recs, alone, strict=True):
+        together = estimate(rec, st)
+        assert together.n_used == one.n_used and together.flags == one.flags
+        for out in ("tension", "position"):
+            assert together.values[out] == pytest.approx(one.values[out], rel=1e-12)
+            assert together.sigma[out] == pytest.approx(one.sigma[out], rel=1e-12)
 
 
 def test_a_step_that_never_settles_is_flagged():

@@ -6,7 +6,13 @@ Fifth stage of the data flow; it reads archives. The estimator is model-free.
 from __future__ import annotations
 
 from .archive import MEASURED_OUTPUTS, describe_input, estimate_archive, load_frfs
-from .estimator import EstimatorSettings, StepEstimate, clear_plans, estimate_step
+from .estimator import (
+    EstimatorSettings,
+    StepEstimate,
+    clear_plans,
+    estimate_step,
+    prepare_plans,
+)
 from .io import FRF_FORMAT, FRF_SCHEMA_VERSION, read_frf, write_frf
 from .response import CSV_COLUMNS, FLAGS, OUTPUT_UNITS, FrequencyResponse, MeasuredOutput
 from .synthetic import synthetic_frf
@@ -27,6 +33,7 @@ __all__ = [
     "estimate_archive",
     "estimate_step",
     "load_frfs",
+    "prepare_plans",
     "read_frf",
     "synthetic_frf",
     "write_frf",

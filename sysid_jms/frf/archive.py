@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..archive import iter_steps, read_info
-from .estimator import EstimatorSettings, estimate_step
+from .estimator import EstimatorSettings, estimate_step, prepare_plans
 from .response import FrequencyResponse
 
 __all__ = ["MEASURED_OUTPUTS", "describe_input", "estimate_archive", "load_frfs"]
@@ -47,8 +47,17 @@ def estimate_archive(
     info = read_info(path)
     if not info.steps:
         raise ArchiveError(f"{str(path)!r} holds no completed step to estimate")
+    steps = list(iter_steps(path))
+    # plan the steps together (quicker than one by one), from their own time stamps
+    windows = []
+    for step, data in steps:
+        a, b = step.planned_window if step.n_measure else (0, data["time_s"].size)
+        t = data["time_s"][a:b]
+        if t.size > 2 and t[-1] > t[0]:
+            windows.append((t.size, (t.size - 1) / (t[-1] - t[0]), step.frequency_hz))
+    prepare_plans(windows, settings)
     rows = []
-    for step, data in iter_steps(path):
+    for step, data in steps:
         est = estimate_step(
             data["time_s"],
             data["command_mps"],

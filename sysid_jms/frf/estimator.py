@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections import OrderedDict
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,7 +43,7 @@ import scipy.fft
 import scipy.stats
 from numpy.typing import NDArray
 
-__all__ = ["EstimatorSettings", "StepEstimate", "clear_plans", "estimate_step"]
+__all__ = ["EstimatorSettings", "StepEstimate", "clear_plans", "estimate_step", "prepare_plans"]
 
 
 @dataclass(frozen=True)
@@ -189,19 +190,19 @@ def _shift_layout(harmonics: int, drift_order: int):
     return c, flat, powers, binomials
 
 
-def _shifts(
-    tau0: NDArray[np.float64], span: float, omega: float, harmonics: int, drift_order: int
-) -> NDArray[np.float64]:
+def _shifts(tau0, span, omega, harmonics: int, drift_order: int) -> NDArray[np.float64]:
     """M (one per start) with basis(tau0 + tau) = M @ basis(tau) for every tau.
 
     Each harmonic's cos/sin pair turns by its phase at ``tau0``; the drift
     power ``(d + a)^j``, with ``a = tau0 / span``, is the binomial sum of the
-    lower powers.
+    lower powers. ``span`` and ``omega`` are the window's, per start or one
+    for all.
     """
     c, flat, powers, binomials = _shift_layout(harmonics, drift_order)
-    turn = np.exp(1j * np.multiply.outer(tau0, omega * np.arange(1, harmonics + 1)))
+    phase = np.multiply.outer(np.asarray(tau0 * omega), np.arange(1, harmonics + 1))
+    turn = np.exp(1j * phase)
     cos, sin = turn.real, turn.imag
-    drift = binomials * np.power.outer(tau0 / span, powers)
+    drift = binomials * np.power.outer(np.asarray(tau0 / span), powers)
     m = np.zeros((tau0.size, c * c))
     m[:, flat] = np.concatenate([cos, -sin, sin, cos, drift], axis=1)
     return m.reshape(tau0.size, c, c)
@@ -414,33 +415,113 @@ class _Plan:
         return self.bounds[2] - self.bounds[1]
 
 
-@functools.lru_cache(maxsize=64)
-def _plan(n: int, fs: float, frequency_hz: float, s: EstimatorSettings) -> _Plan | None:
-    """Plan a complete step of ``n`` samples on a uniform grid; None if it cannot be tested."""
-    bounds = _segments(n, fs / frequency_hz, s, fs)
-    k = len(bounds) - 1
-    if k < 2:
-        return None
-    dt, omega, h = 1.0 / fs, 2.0 * math.pi * frequency_hz, s.harmonics
-    n_ref = math.ceil(k / 3)
-    last, late = k - n_ref, k - max(1, n_ref // 2)
-    span = (n - 1) * dt
-    head = _basis(np.arange(bounds[1]) * dt, span, omega, h, s.drift_order, dt)
-    length = bounds[2] - bounds[1]
-    shifts = _shifts(np.asarray(bounds[1:-1]) * dt, span, omega, h, s.drift_order)
-    template = head[:, :length] @ head[:, :length].T
-    grams = np.empty((k, head.shape[0], head.shape[0]))
-    grams[0] = template if bounds[1] == length else head @ head.T
-    grams[1:] = shifts @ template @ shifts.transpose(0, 2, 1)
-    suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j to the end
-    tested = np.arange(last + 2)  # the starts 0..last, then late
-    tested[-1] = late
-    inv = np.linalg.inv(suffix[tested])  # SPD, fairly well scaled
-    for a in (head, shifts, inv, tested):
-        a.setflags(write=False)
-    band = _band(n - bounds[last], frequency_hz, fs, h, s.noise_bins)
-    var_factor = _var_factor(inv, s.drift_order)
-    return _Plan(tuple(bounds), last, tested, head, shifts, inv, var_factor, band)
+def _rate_key(fs: float) -> float:
+    """Round a sample rate for the plans' keys: time stamps vary it in its last digits."""
+    return float(f"{fs:.12g}")
+
+
+def _build_plans(
+    keys: Sequence[tuple[int, float, float]], s: EstimatorSettings
+) -> list[_Plan | None]:
+    """Plan complete steps ``(samples, rate, frequency)`` on uniform grids, all at once.
+
+    A step too short to test gets None. The work is done for all the steps
+    together where it can be (the drift rows, the rotations, the inverses), as
+    each numpy call costs about as much as the arithmetic of a small step.
+    """
+    h, p = s.harmonics, s.drift_order + 1
+    steps = []  # (key, bounds, last, late)
+    for n, fs, f in keys:
+        bounds = _segments(n, fs / f, s, fs)
+        k = len(bounds) - 1
+        if k >= 2:
+            n_ref = math.ceil(k / 3)
+            steps.append(((n, fs, f), bounds, k - n_ref, k - max(1, n_ref // 2)))
+    plans: dict[tuple[int, float, float], _Plan] = {}
+    if steps:
+        dt = np.array([1.0 / key[1] for key, *_ in steps])
+        omega = np.array([2.0 * math.pi * key[2] for key, *_ in steps])
+        span = np.array([(key[0] - 1) / key[1] for key, *_ in steps])
+        heads = _heads([b[1] for _, b, *_ in steps], dt, span, omega, h, p)
+        # every segment after the first, of every step: rotations of its template
+        counts = [len(b) - 2 for _, b, *_ in steps]
+        tau0 = np.concatenate(
+            [np.asarray(b[1:-1]) * d for (_, b, *_), d in zip(steps, dt, strict=True)]
+        )
+        shifts = _shifts(tau0, np.repeat(span, counts), np.repeat(omega, counts), h, s.drift_order)
+        templates = []
+        for head, (_, b, *_) in zip(heads, steps, strict=True):
+            length = b[2] - b[1]
+            templates.append(head[:, :length] @ head[:, :length].T)
+        rotated = shifts @ np.repeat(np.array(templates), counts, axis=0)
+        rotated = rotated @ shifts.transpose(0, 2, 1)
+        windows, at = [], 0
+        for head, template, (_, b, last, late) in zip(heads, templates, steps, strict=True):
+            grams = np.empty((len(b) - 1, p + 2 * h, p + 2 * h))
+            grams[0] = template if b[1] == b[2] - b[1] else head @ head.T
+            grams[1:] = rotated[at : at + len(b) - 2]
+            at += len(b) - 2
+            suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j on
+            windows.append(suffix[list(range(last + 1)) + [late]])
+        inverses = np.linalg.inv(np.concatenate(windows))  # SPD, fairly well scaled
+        at, start = 0, 0
+        for head, window, (key, b, last, late) in zip(heads, windows, steps, strict=True):
+            inv = inverses[at : at + window.shape[0]]
+            at += window.shape[0]
+            step_shifts = shifts[start : start + len(b) - 2]
+            start += len(b) - 2
+            tested = np.array([*range(last + 1), late])
+            for a in (head, step_shifts, inv, tested):
+                a.setflags(write=False)
+            band = _band(key[0] - b[last], key[2], key[1], h, s.noise_bins)
+            var_factor = _var_factor(inv, s.drift_order)
+            plans[key] = _Plan(tuple(b), last, tested, head, step_shifts, inv, var_factor, band)
+    return [plans.get(key) for key in keys]
+
+
+def _heads(n0s, dt, span, omega, harmonics: int, p: int) -> list[NDArray[np.float64]]:
+    """Build the basis over each step's first segment (see :func:`_basis`), all together."""
+    sizes = np.asarray(n0s)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    which = np.repeat(np.arange(sizes.size), sizes)
+    tau = (np.arange(starts[-1]) - starts[which]) * dt[which]
+    xt = np.empty((p + 2 * harmonics, starts[-1]))
+    xt[0] = 1.0
+    xt[1] = tau / span[which] - 0.5
+    for j in range(2, p):
+        np.multiply(xt[j - 1], xt[1], out=xt[j])
+    z = np.empty((harmonics, starts[-1]), dtype=complex)
+    for i, n0 in enumerate(n0s):
+        z[:, starts[i] : starts[i + 1]] = _unit_phasors(n0, omega[i] * dt[i], harmonics)
+    xt[p::2] = z.real
+    xt[p + 1 :: 2] = z.imag
+    return [xt[:, starts[i] : starts[i + 1]] for i in range(sizes.size)]
+
+
+class _PlanCache:
+    """The most recently used plans, by (samples, rate, frequency, settings)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.plans: OrderedDict[tuple, _Plan | None] = OrderedDict()
+
+    def get(self, keys: Sequence[tuple[int, float, float]], s: EstimatorSettings) -> list:
+        missing = list(dict.fromkeys(k for k in keys if (*k, s) not in self.plans))
+        for key, plan in zip(missing, _build_plans(missing, s), strict=True):
+            self.plans[(*key, s)] = plan
+        out = []
+        for key in keys:
+            self.plans.move_to_end((*key, s))
+            out.append(self.plans[(*key, s)])
+        while len(self.plans) > self.size:
+            self.plans.popitem(last=False)
+        return out
+
+    def clear(self) -> None:
+        self.plans.clear()
+
+
+_PLANS = _PlanCache(64)
 
 
 def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
@@ -537,6 +618,27 @@ def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> tuple[bool, 
     return False, lowest
 
 
+def prepare_plans(
+    steps: Iterable[tuple[int, float, float]], settings: EstimatorSettings | None = None
+) -> None:
+    """Build the plans of many steps at once, before estimating them.
+
+    Parameters
+    ----------
+    steps : iterable of (int, float, float)
+        Each step's planned window: its number of samples, the sample rate
+        [Hz] and the excitation frequency [Hz].
+    settings : EstimatorSettings, optional
+
+    Notes
+    -----
+    Planning a sweep's steps together is quicker than one by one, as
+    :func:`estimate_step` would; the estimates are the same.
+    """
+    s = settings or EstimatorSettings()
+    _PLANS.get([(int(n), _rate_key(fs), float(f)) for n, fs, f in steps], s)
+
+
 def clear_plans() -> None:
     """Forget the cached step plans.
 
@@ -547,7 +649,7 @@ def clear_plans() -> None:
     protocol reuses it (the second sweep of a run, a batch refit). At most 64
     are kept; clear them to free memory or to time a first estimate.
     """
-    _plan.cache_clear()
+    _PLANS.clear()
     _band.cache_clear()
 
 
@@ -633,10 +735,10 @@ def estimate_step(
     )
     resolution = 8.0 * float(np.spacing(max(abs(float(t_win[0])), abs(float(t_win[-1])))))
     uniform = deviation <= max(1e-3 / (omega * s.harmonics), resolution)
-    # the rate from time stamps varies in its last digits with the step's start
-    # time; rounded, every sweep of a protocol finds the same plan
-    fs_key = float(f"{fs:.12g}")
-    plan = _plan(n_win, fs_key, float(frequency_hz), s) if uniform and finite is None else None
+    fs_key = _rate_key(fs)
+    plan = None
+    if uniform and finite is None:
+        (plan,) = _PLANS.get([(n_win, fs_key, float(frequency_hz))], s)
     first, t, y = 0, t_win, y_win
     if plan is not None:
         first, settled, coef, h, sigma = _steady_fit(plan, y, s)
