@@ -201,6 +201,33 @@ def test_plans_made_together_give_the_same_estimates_as_plans_made_one_by_one():
             assert together.sigma[out] == pytest.approx(one.sigma[out], rel=1e-12)
 
 
+def test_estimates_from_many_threads_equal_the_sequential_ones():
+    """More distinct steps than the plan cache holds, estimated from 4 threads at once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(11)
+    t = np.arange(3000) / FS
+    steps = []
+    for f in np.linspace(5.0, 120.0, 80):  # 80 plans: the cache keeps 64
+        u = 0.02 * np.cos(2 * np.pi * f * t)
+        y = 40.0 + sine(t, 300.0 - 50.0j, 0.02, f) + 0.05 * rng.standard_normal(t.size)
+        steps.append((f, u, y))
+
+    def run(order):
+        return {
+            i: estimate_step(t, steps[i][1], {"tension": steps[i][2]}, steps[i][0]).values
+            for i in order
+        }
+
+    clear_plans()
+    alone = run(range(len(steps)))
+    orders = [rng.permutation(len(steps)) for _ in range(4)]
+    with ThreadPoolExecutor(4) as pool:
+        for together in pool.map(run, orders):
+            for i, values in together.items():
+                assert values["tension"] == pytest.approx(alone[i]["tension"], rel=1e-12)
+
+
 def test_a_step_that_never_settles_is_flagged():
     # the response's amplitude keeps growing to the end: no steady state at all
     t = np.arange(0.0, 4.0, 1 / FS)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections import OrderedDict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -499,26 +500,29 @@ def _heads(n0s, dt, span, omega, harmonics: int, p: int) -> list[NDArray[np.floa
 
 
 class _PlanCache:
-    """The most recently used plans, by (samples, rate, frequency, settings)."""
+    """The most recently used plans, by (samples, rate, frequency, settings); thread-safe."""
 
     def __init__(self, size: int) -> None:
         self.size = size
         self.plans: OrderedDict[tuple, _Plan | None] = OrderedDict()
+        self.lock = threading.Lock()
 
     def get(self, keys: Sequence[tuple[int, float, float]], s: EstimatorSettings) -> list:
-        missing = list(dict.fromkeys(k for k in keys if (*k, s) not in self.plans))
-        for key, plan in zip(missing, _build_plans(missing, s), strict=True):
-            self.plans[(*key, s)] = plan
-        out = []
-        for key in keys:
-            self.plans.move_to_end((*key, s))
-            out.append(self.plans[(*key, s)])
-        while len(self.plans) > self.size:
-            self.plans.popitem(last=False)
-        return out
+        with self.lock:
+            found = {k: self.plans[(*k, s)] for k in keys if (*k, s) in self.plans}
+        missing = [k for k in dict.fromkeys(keys) if k not in found]
+        found.update(zip(missing, _build_plans(missing, s), strict=True))  # unlocked
+        with self.lock:
+            for key in keys:
+                self.plans.pop((*key, s), None)
+                self.plans[(*key, s)] = found[key]  # the most recent last
+            while len(self.plans) > self.size:
+                self.plans.popitem(last=False)
+        return [found[key] for key in keys]
 
     def clear(self) -> None:
-        self.plans.clear()
+        with self.lock:
+            self.plans.clear()
 
 
 _PLANS = _PlanCache(64)
