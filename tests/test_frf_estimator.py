@@ -258,10 +258,10 @@ def test_drift_and_harmonics_do_not_bias_the_estimate_or_sigma():
             for out in ("tension", "position"):
                 err = est.values[out] - truth.output(out)[st.index]
                 z.append(abs(err) ** 2 / est.sigma[out] ** 2)
-            # THD: the second harmonic q A^2 / 2 over the fundamental A; noise adds
-            # its own harmonics, a few percent of the THD where the swing is small
+            # THD: the second harmonic q A^2 / 2 over the fundamental A; where the
+            # swing is small, noise scatters the THD by up to 20 % (1 sigma)
             amp = abs(truth.tension[st.index]) * st.amplitude_mps
-            rel = 0.03 if amp > 3.0 else 0.3
+            rel = 0.03 if amp > 3.0 else 0.6
             assert est.thd_pct["tension"] == pytest.approx(100 * q * amp / 2, rel=rel)
     # 2 |e|^2 / sigma^2 ~ chi2(2) per point: the mean of 48 lies in [0.6, 1.5]
     assert 0.6 < np.mean(z) < 1.5, np.mean(z)

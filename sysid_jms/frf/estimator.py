@@ -531,9 +531,10 @@ _PLANS = _PlanCache(64)
 def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
     """Fit the tested windows, find the steady state, judge the noise over the last third.
 
-    Returns ``first, settled, coef, h, sigma``: the first segment of the
-    steady state, whether the step's end is steady, and the fit of the window
-    from ``first`` with its FRF and sigma per output.
+    Returns ``first, settled, coef, h, sigma, inv, noise``: the first segment
+    of the steady state, whether the step's end is steady, and the fit of the
+    window from ``first``: its coefficients, FRF and sigma per output, its
+    inverse normal equations, and the noise variance per channel.
 
     The window from a start is accepted when its estimate agrees, by a
     chi-square test, with the estimate from every later start up to the last
@@ -569,15 +570,15 @@ def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
     first = int(bad[-1]) + 1 if bad.size else 0
     if first > 0:  # one segment of margin
         first = min(first + 1, last)
-    return first, settled, coef[first], h[first], sigma[first]
+    return first, settled, coef[first], h[first], sigma[first], plan.inv[first], noise
 
 
 def _whole_fit(tau, y, omega: float, s: EstimatorSettings, dt: float | None, grid):
-    """Fit the whole window: ``coef`` (columns, channels), variance factor, residual."""
+    """Fit the whole window: ``coef`` (columns, channels), inverse normal equations, residual."""
     xt = _basis(tau, max(float(tau[-1]), 1e-12), omega, s.harmonics, s.drift_order, dt, grid)
     inv = np.linalg.inv(xt @ xt.T)
     coef = inv @ (xt @ y.T)
-    return coef, float(_var_factor(inv, s.drift_order)), y - coef.T @ xt
+    return coef, inv, y - coef.T @ xt
 
 
 def _longest_run(at: NDArray[np.intp]) -> int:
@@ -745,7 +746,7 @@ def estimate_step(
         (plan,) = _PLANS.get([(n_win, fs_key, float(frequency_hz))], s)
     first, t, y = 0, t_win, y_win
     if plan is not None:
-        first, settled, coef, h, sigma = _steady_fit(plan, y, s)
+        first, settled, coef, h, sigma, inv, noise = _steady_fit(plan, y, s)
         bounds = plan.bounds
         if not settled:
             flags.add("unsettled")
@@ -759,7 +760,7 @@ def estimate_step(
             tau = (np.arange(t.size) if grid is None else grid) * dt
         else:
             tau = t - t[0]
-        coef, var_factor, residual = _whole_fit(tau, y, omega, s, dt if uniform else None, grid)
+        coef, inv, residual = _whole_fit(tau, y, omega, s, dt if uniform else None, grid)
         if finite is not None:  # the spectral noise estimate needs a regular grid: zeros in gaps
             full = np.zeros((y.shape[0], n_win))
             full[:, finite] = residual
@@ -768,12 +769,15 @@ def estimate_step(
         noise = _local_noise(residual, band)
         if finite is not None:  # the zeros in the gaps hold no noise
             noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
-        h, sigma = _frf(_phasors(coef, s.drift_order)[0], var_factor, noise)
+        h, sigma = _frf(_phasors(coef, s.drift_order)[0], _var_factor(inv, s.drift_order), noise)
     phasors = _phasors(coef, s.drift_order)
     t, y = t[bounds[first] :], y[:, bounds[first] :]
+    # THD of harmonics 2..5, each harmonic's power less what noise puts into its phasor
     top = min(5, s.harmonics)
-    harm = np.sqrt(np.sum(np.abs(phasors[1:top, 1:]) ** 2, axis=0))
-    thd = 100.0 * harm / np.maximum(np.abs(phasors[0, 1:]), 1e-300)
+    col = s.drift_order + 1 + 2 * np.arange(1, top)  # cos of harmonics 2..top
+    noise_power = (inv[col, col] + inv[col + 1, col + 1])[:, None] * noise[None, 1:]
+    power = np.maximum(np.abs(phasors[1:top, 1:]) ** 2 - noise_power, 0.0)
+    thd = 100.0 * np.sqrt(power.sum(axis=0)) / np.maximum(np.abs(phasors[0, 1:]), 1e-300)
     clipped, lowest = _clipped(y[1:], omega, fs)
     if clipped:
         flags.add("clipped")
