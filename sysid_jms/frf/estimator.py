@@ -232,10 +232,16 @@ def _f_isf(level: float, dfn: int, dfd: int) -> float:
 
 
 def _nearest_run(offset: NDArray[np.float64], k: int) -> int:
-    """Start of the ``k`` consecutive entries of sorted ``offset`` nearest zero."""
+    """Start of the ``k`` consecutive entries of sorted ``offset`` nearest zero.
+
+    Of runs equally near (as when zero falls on a bin or midway), the first:
+    a tie is judged to within 1e-9, so rounding does not decide it.
+    """
     if k >= offset.size:
         return 0
-    return int(np.argmin(np.maximum(-offset[: offset.size - k + 1], offset[k - 1 :])))
+    reach = np.maximum(-offset[: offset.size - k + 1], offset[k - 1 :])
+    best = float(reach.min())
+    return int(np.argmax(reach <= best + 1e-9 * max(abs(best), 1e-300)))
 
 
 def _orthonormal_quadratic(offset: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -304,7 +310,9 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
     # covers the spread of the window and of the fitted terms
     nearest = np.minimum(np.maximum(np.rint(freqs / f), 1.0), 2.0 * harmonics) * f
-    idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * df)
+    # (a bin exactly at the guard's edge, as on whole-period grids, counts as inside,
+    # whatever the rate's last digits)
+    idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * df * (1 + 1e-9))
     if idx.size < 16:
         return _Band(n, None)
     k = min(noise_bins, idx.size)
