@@ -11,6 +11,8 @@ import pytest
 import scipy.signal
 import scipy.stats
 from helpers import PROTOCOLS
+from hypothesis import given, settings
+from hypothesis import strategies as hs
 
 from sysid_jms.acquisition import SensorModel, SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
@@ -320,3 +322,25 @@ def test_flags_on_clipped_slack_and_nan_data_from_the_simulated_rig():
             assert err < 4 * gap.sigma[out]
     # the rig's own flags carry over
     assert "slack" in estimate(recs[0], seq.steps[0], rig_flags=("slack",)).flags
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=hs.integers(64, 20000),
+    f=hs.floats(0.5, 400.0),
+    fs=hs.sampled_from([1000.0, 2000.0, 5000.0]),
+    ulps=hs.integers(-64, 64),
+)
+def test_noise_bins_do_not_depend_on_the_rates_last_digits(n, f, fs, ulps):
+    """Whole-period grids put bins exactly on the guard's edge or midway: still one answer."""
+    from sysid_jms.frf.estimator import _band
+
+    if ulps % 2:  # often exactly on a bin
+        f = float(fs * max(1, round(f * n / fs)) / n)
+    exact = _band(n, f, fs, 5, 1024)
+    nudged = _band(n, f, float(fs + ulps * np.spacing(fs)), 5, 1024)
+    assert exact.n == nudged.n
+    if exact.bins is None or nudged.bins is None:
+        assert exact.bins is None and nudged.bins is None
+    else:
+        assert np.array_equal(exact.bins, nudged.bins)
