@@ -701,6 +701,14 @@ def estimate_step(
     Returns
     -------
     StepEstimate
+
+    Notes
+    -----
+    Time stamps within a milliradian (at the highest harmonic) of a regular
+    grid, or within their own float resolution, are taken as that grid, and
+    the steady-state test runs; otherwise, and when samples are missing, the
+    whole window is fitted at the stamps as they are. The data-independent
+    part of the analysis is cached (see :func:`prepare_plans`).
     """
     s = settings or EstimatorSettings()
     names = list(outputs)
