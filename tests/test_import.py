@@ -82,6 +82,28 @@ def test_mat_import(native, tmp_path):
     assert len(read_info(out).steps) == 5
 
 
+def test_mat73_import_equals_the_mat7_import(native, tmp_path):
+    """MAT v7.3 is HDF5: a 512-byte header, one dataset per variable, stored 1 x N."""
+    import h5py
+
+    frame = as_frame(native)
+    v7 = tmp_path / "rec7.mat"
+    scipy.io.savemat(v7, {k: frame[k].to_numpy() for k in frame.columns})
+    v73 = tmp_path / "rec73.mat"
+    with h5py.File(v73, "w", userblock_size=512) as f:
+        for k in frame.columns:
+            f.create_dataset(k, data=frame[k].to_numpy()[None, :])
+            f[k].attrs["MATLAB_class"] = np.bytes_("double")
+        f.create_dataset("note", data=np.frombuffer(b"rig 2", dtype=np.uint8)[None, :])
+        f["note"].attrs["MATLAB_class"] = np.bytes_("char")
+    with open(v73, "r+b") as raw:  # MATLAB's header text
+        raw.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64".ljust(116))
+    a = estimate_archive(import_recording(v7, alpha=1.5, out=tmp_path / "a.h5"))
+    b = estimate_archive(import_recording(v73, alpha=1.5, out=tmp_path / "b.h5"))
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.value, y.value) and np.array_equal(x.sigma, y.sigma)
+
+
 def write(tmp_path, frame, name="bad.csv"):
     path = tmp_path / name
     frame.to_csv(path, index=False)

@@ -1,14 +1,15 @@
 """Import of recordings made elsewhere (CSV or MAT) into a normal archive.
 
-The source holds the columns ``time_s``, ``command_mps``, ``tension_n``,
-``position_m`` and, optionally, ``frequency_hz`` (each row carrying its step's
-excitation frequency; rows with 0 are rest between steps). Without
-``frequency_hz`` the steps and their frequencies are found from the command's
-zero crossings. Every row is kept: a step runs from the end of the previous one
-to its own end, and its planned window is the part where the command's
-amplitude is steady. The archive is marked ``imported`` and keeps the source's
-SHA-256. Everything is validated before anything is written, and the archive is
-written under a temporary name and renamed at the end.
+The source (CSV, or MAT of any version; v7.3 is read as the HDF5 file it is)
+holds the columns ``time_s``, ``command_mps``, ``tension_n``, ``position_m``
+and, optionally, ``frequency_hz`` (each row carrying its step's excitation
+frequency; rows with 0 are rest between steps). Without ``frequency_hz`` the
+steps and their frequencies are found from the command's zero crossings. Every
+row is kept: a step runs from the end of the previous one to its own end, and
+its planned window is the part where the command's amplitude is steady. The
+archive is marked ``imported`` and keeps the source's SHA-256. Everything is
+validated before anything is written, and the archive is written under a
+temporary name and renamed at the end.
 """
 
 from __future__ import annotations
@@ -133,14 +134,14 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 def _read_mat(path: Path) -> dict[str, np.ndarray]:
+    """Read the numeric variables of a MAT file, v4 to v7 (scipy) or v7.3 (HDF5)."""
+    import h5py
     import scipy.io
 
+    if h5py.is_hdf5(path):
+        return _read_mat73(path)
     try:
         mat = scipy.io.loadmat(path, squeeze_me=True)
-    except NotImplementedError:
-        raise RecordingFormatError(
-            f"{path.name}: MAT v7.3 (HDF5) files are not supported; save with -v7"
-        ) from None
     except (ValueError, TypeError, OSError) as exc:
         raise RecordingFormatError(f"{path.name}: not a readable MAT file ({exc})") from None
     out = {}
@@ -151,6 +152,32 @@ def _read_mat(path: Path) -> dict[str, np.ndarray]:
         if arr.dtype.kind not in "fiu":
             continue
         out[name] = arr.astype(float).ravel()
+    return out
+
+
+def _read_mat73(path: Path) -> dict[str, np.ndarray]:
+    """Read the numeric variables of a MAT v7.3 file: an HDF5 file, one dataset each.
+
+    MATLAB names each variable's class in a ``MATLAB_class`` attribute; only
+    real numeric arrays (vectors, stored as 1 x N or N x 1) are taken.
+    """
+    import h5py
+
+    numeric = {"double", "single", "int8", "int16", "int32", "int64"}
+    numeric |= {"uint8", "uint16", "uint32", "uint64"}
+    out = {}
+    try:
+        with h5py.File(path, "r") as f:
+            for name, node in f.items():
+                if not isinstance(node, h5py.Dataset) or name.startswith("#"):
+                    continue
+                kind = node.attrs.get("MATLAB_class", b"double")
+                kind = kind.decode() if isinstance(kind, bytes) else str(kind)
+                if kind not in numeric or node.dtype.kind not in "fiu":
+                    continue  # text, logicals, complex, structs, cells
+                out[name] = np.asarray(node[()], dtype=float).ravel()
+    except OSError as exc:
+        raise RecordingFormatError(f"{path.name}: not a readable MAT file ({exc})") from None
     return out
 
 
