@@ -22,6 +22,7 @@ silent for ``timeout_s``, or a limit is reached, the command is ramped to zero.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import uuid
@@ -174,10 +175,9 @@ class LslRig(Rig):
     def _time_correction(self, force: bool = False) -> float:
         now = time.monotonic()
         if force or now - self._correction_at > 1.0:
-            try:
+            # keep the last offset if the rig is slow to answer (pylsl errors are RuntimeErrors)
+            with contextlib.suppress(RuntimeError, OSError):
                 self._correction = float(self._inlet.time_correction(timeout=1.0))
-            except Exception:  # noqa: BLE001 - keep the last offset if the rig is slow to answer
-                pass
             self._correction_at = now
         return self._correction
 
@@ -260,7 +260,7 @@ class LslRig(Rig):
     def _stop(self, sequence, index, pushed, due, t0, fs, why: str) -> None:
         """Ramp the command to zero (as far as the rig still listens) and raise RigError."""
         step = sequence.steps[index]
-        try:
+        with contextlib.suppress(RuntimeError, OSError):  # best effort: the error below is the news
             self._ramp_down(
                 sequence,
                 step.start_sample + pushed,
@@ -270,8 +270,6 @@ class LslRig(Rig):
                 step.n_ramp_down,
             )
             self._markers.push_sample([f"abort rig stream silent: {why}"])
-        except Exception:  # noqa: BLE001 - the ramp is best effort; the error below is the news
-            pass
         raise RigError(
             f"the rig stream {self.name}_measurements fell silent ({why}) during step "
             f"{index}; the command was ramped to zero"
@@ -375,19 +373,14 @@ class LslRig(Rig):
 
     def close(self) -> None:
         """Tell the rig the sweep ended, and close the streams."""
+        # closing must not raise: pylsl's errors (RuntimeErrors) are dropped
         if self._markers is not None:
-            try:
+            with contextlib.suppress(RuntimeError, OSError):
                 self._markers.push_sample(["sweep_end"])
-            except Exception:  # noqa: BLE001 - closing must not raise
-                pass
-        for attr in ("_inlet", "_outlet", "_markers"):
-            obj = getattr(self, attr)
-            if obj is not None and attr == "_inlet":
-                try:
-                    obj.close_stream()
-                except Exception:  # noqa: BLE001
-                    pass
-            setattr(self, attr, None)
+        if self._inlet is not None:
+            with contextlib.suppress(RuntimeError, OSError):
+                self._inlet.close_stream()
+        self._inlet = self._outlet = self._markers = None
         self._sequence_id = None
 
 
