@@ -158,18 +158,25 @@ def _basis(
     interval ``dt`` (samples at ``grid``, all of them when None) the phasors
     come from :func:`_unit_phasors`.
     """
-    p = drift_order + 1
-    xt = np.empty((p + 2 * harmonics, tau.size))
-    xt[0] = 1.0
-    xt[1] = (tau - span / 2) / span
-    for j in range(2, p):
-        np.multiply(xt[j - 1], xt[1], out=xt[j])
     if dt is None:
         z = np.exp(1j * np.multiply.outer(omega * np.arange(1, harmonics + 1), tau))
     elif grid is None:
         z = _unit_phasors(tau.size, omega * dt, harmonics)
     else:
         z = _unit_phasors(int(grid[-1]) + 1, omega * dt, harmonics)[:, grid]
+    xt = np.empty((drift_order + 1 + 2 * harmonics, tau.size))
+    return _fill_basis(xt, tau / span - 0.5, z)
+
+
+def _fill_basis(
+    xt: NDArray[np.float64], d: NDArray[np.float64], z: NDArray[np.complex128]
+) -> NDArray[np.float64]:
+    """Write the basis rows into ``xt``: the powers of ``d``, then cos, sin of each row of ``z``."""
+    p = xt.shape[0] - 2 * z.shape[0]
+    xt[0] = 1.0
+    xt[1] = d
+    for j in range(2, p):
+        np.multiply(xt[j - 1], xt[1], out=xt[j])
     xt[p::2] = z.real
     xt[p + 1 :: 2] = z.imag
     return xt
@@ -494,16 +501,10 @@ def _heads(n0s, dt, span, omega, harmonics: int, p: int) -> list[NDArray[np.floa
     starts = np.concatenate([[0], np.cumsum(sizes)])
     which = np.repeat(np.arange(sizes.size), sizes)
     tau = (np.arange(starts[-1]) - starts[which]) * dt[which]
-    xt = np.empty((p + 2 * harmonics, starts[-1]))
-    xt[0] = 1.0
-    xt[1] = tau / span[which] - 0.5
-    for j in range(2, p):
-        np.multiply(xt[j - 1], xt[1], out=xt[j])
     z = np.empty((harmonics, starts[-1]), dtype=complex)
     for i, n0 in enumerate(n0s):
         z[:, starts[i] : starts[i + 1]] = _unit_phasors(n0, omega[i] * dt[i], harmonics)
-    xt[p::2] = z.real
-    xt[p + 1 :: 2] = z.imag
+    xt = _fill_basis(np.empty((p + 2 * harmonics, starts[-1])), tau / span[which] - 0.5, z)
     return [xt[:, starts[i] : starts[i + 1]] for i in range(sizes.size)]
 
 
@@ -785,8 +786,9 @@ def estimate_step(
         noise = _local_noise(residual, band)
         if finite is not None:  # the zeros in the gaps hold no noise
             noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
-        h, sigma = _frf(_phasors(coef, s.drift_order)[0], _var_factor(inv, s.drift_order), noise)
     phasors = _phasors(coef, s.drift_order)
+    if plan is None:
+        h, sigma = _frf(phasors[0], _var_factor(inv, s.drift_order), noise)
     t, y = t[bounds[first] :], y[:, bounds[first] :]
     # THD of harmonics 2..5, each harmonic's power less what noise puts into its phasor
     top = min(5, s.harmonics)
