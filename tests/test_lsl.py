@@ -128,3 +128,23 @@ def test_without_pylsl_the_lsl_rig_says_how_to_install_it(monkeypatch, tmp_path,
     assert not out.exists()
     # and nothing else breaks: the simulated rig still sweeps
     assert main(["sweep", str(SMOKE), "--out", str(out)]) == 0
+
+
+def test_measurements_are_placed_by_time_with_the_clock_error_taken_from_the_echoed_index():
+    # a clock-offset estimate 0.7 samples off (as LSL's is by tens of microseconds on
+    # some machines) puts every sample one slot early by its time stamp alone
+    fs, t0, n = 5000.0, 100.0, 400
+    rig = LslRig("unused")
+    rig._time_correction = lambda force=False: -0.7 / fs
+    rng = np.random.default_rng(3)
+    true = np.arange(n)
+    stamps = t0 + (true + rng.normal(0.0, 0.03, n)) / fs  # jitter: 3 % of a sample
+    by_time = rig._slots(stamps, np.full(n, -1.0), t0, fs)  # the rig echoes no index
+    assert np.array_equal(by_time, true - 1)
+    placed = rig._slots(stamps, true.astype(float), t0, fs)
+    assert np.array_equal(placed, true) and rig._moved == n
+    # an index that disagrees with the time stamps (beyond _SNAP_S, or at random) is
+    # not trusted: the time stamps place the samples, and the mismatches get counted
+    assert np.array_equal(rig._slots(stamps, true + 50.0, t0, fs), true - 1)
+    noise = rng.integers(-3, 4, n).astype(float)
+    assert np.array_equal(rig._slots(stamps, true + noise, t0, fs), true - 1)

@@ -13,10 +13,11 @@ Streams (see docs/lsl.md). For a rig named NAME (default ``sysid_jms_rig``):
   applied), each timestamped when it was measured.
 
 The toolkit maps each measurement's timestamp to its own clock with LSL's clock
-offset (``time_correction``) and places it on the step's sample grid, so the
-two streams align without trusting the rig's index; a disagreeing index is
-counted. Missing samples (dropped) stay NaN and are counted, as are samples
-that arrive later than ``late_s`` after they were due. When the rig stream falls
+offset (``time_correction``) and places it on the step's sample grid; the rig's
+echoed index refines that offset when it agrees with the time stamps to within
+2 ms (see ``LslRig._slots``), and a disagreeing index is counted. Missing
+samples (dropped) stay NaN and are counted, as are samples that arrive later
+than ``late_s`` after they were due. When the rig stream falls
 silent for ``timeout_s``, or a limit is reached, the command is ramped to zero.
 """
 
@@ -41,6 +42,8 @@ from .streaming import StreamingSpecimen
 __all__ = ["DEFAULT_RIG_NAME", "LslRig", "import_pylsl", "serve_emulator"]
 
 DEFAULT_RIG_NAME = "sysid_jms_rig"
+#: Largest clock error [s] that the echoed sample indices correct (see LslRig._slots).
+_SNAP_S = 0.002
 
 
 def import_pylsl() -> Any:
@@ -109,6 +112,7 @@ class LslRig(Rig):
         self._sequence_id: int | None = None
         self._correction = 0.0
         self._correction_at = -math.inf
+        self._moved = 0  # samples of the last chunk that the echoed indices moved
 
     def describe(self) -> dict[str, Any]:
         """Return the rig's description (stream names and timing settings)."""
@@ -197,7 +201,7 @@ class LslRig(Rig):
         t0 = lsl.local_clock() + self.lead_s
         due = t0 + np.arange(n) / fs
         self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
-        pushed = 0
+        pushed = shifted = 0
         last_heard = lsl.local_clock()
         abort: tuple[int, str] | None = None
         checked = 0
@@ -220,11 +224,10 @@ class LslRig(Rig):
                 self._stop(sequence, index, pushed, due, t0, fs, "its stream was lost")
             if stamps:
                 last_heard = lsl.local_clock()
-                corr = self._time_correction()
                 arr = np.asarray(data, dtype=float)
-                local = np.asarray(stamps) + corr
-                k = np.rint((local - t0) * fs).astype(int)
+                k = self._slots(stamps, arr[:, 2] - start, t0, fs)
                 ok = (k >= 0) & (k < n)
+                shifted += self._moved
                 tension[k[ok]] = arr[ok, 0]
                 position[k[ok]] = arr[ok, 1]
                 echo[k[ok]] = arr[ok, 2]
@@ -255,7 +258,34 @@ class LslRig(Rig):
                 sequence, index, abort, pushed, due, fs, tension, position, echo, latency
             )
         self._markers.push_sample([f"step_end {index}"])
-        return self._recording(sequence, index, u, tension, position, echo, latency, due, t0)
+        return self._recording(
+            sequence, index, u, tension, position, echo, latency, due, t0, shifted=shifted
+        )
+
+    def _slots(self, stamps, said: np.ndarray, t0: float, fs: float) -> np.ndarray:
+        """Grid slots of a chunk of measurements, from their time stamps and echoed indices.
+
+        Each measurement goes to the sample nearest its time stamp, mapped to
+        this clock. The clock offset's estimate can be off by a sample or more
+        (tens of microseconds on one machine, more across a network), and one
+        sample of error turns the phase at 80 Hz and 5 kHz by 6 degrees. So the
+        offset is refined by the rig's echoed indices (``said``, from the
+        step's start; negative: none): their median distance from the time
+        stamps, when it is within ``_SNAP_S`` and nine in ten of the chunk's
+        measurements agree with it to half a sample.
+        """
+        pos = (np.asarray(stamps) + self._time_correction() - t0) * fs
+        k = np.rint(pos).astype(int)
+        self._moved = 0
+        told = said >= 0
+        if told.any():
+            gap = said[told] - pos[told]
+            bias = float(np.median(gap))
+            if abs(bias) <= _SNAP_S * fs and np.mean(np.abs(gap - bias) < 0.5) >= 0.9:
+                refined = np.rint(pos + bias).astype(int)
+                self._moved = int(np.count_nonzero(refined != k))
+                k = refined
+        return k
 
     def _stop(self, sequence, index, pushed, due, t0, fs, why: str) -> None:
         """Ramp the command to zero (as far as the rig still listens) and raise RigError."""
@@ -307,7 +337,7 @@ class LslRig(Rig):
                 break
             if stamps:
                 arr = np.asarray(data, dtype=float)
-                k = np.rint((np.asarray(stamps) + self._time_correction() - t0) * fs).astype(int)
+                k = self._slots(stamps, arr[:, 2] - start, t0, fs)
                 ok = (k >= 0) & (k < n)
                 ten[k[ok]] = arr[ok, 0]
                 pos[k[ok]] = arr[ok, 1]
@@ -336,7 +366,7 @@ class LslRig(Rig):
             rec.extra,
         )
 
-    def _recording(self, sequence, index, u, tension, position, echo, latency, due, t0):
+    def _recording(self, sequence, index, u, tension, position, echo, latency, due, t0, shifted=0):
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         n = u.size
@@ -349,6 +379,7 @@ class LslRig(Rig):
             "samples_dropped": int(missing.sum()),
             "samples_late": int(np.sum(latency[got] > self.late_s)),
             "index_mismatch": int(np.sum(got & (echo >= 0) & (echo != expected))),
+            "samples_shifted": int(shifted),
             "latency_mean_s": float(np.nanmean(latency)) if got.any() else math.nan,
             "latency_max_s": float(np.nanmax(latency)) if got.any() else math.nan,
             "clock_offset_s": self._correction,
