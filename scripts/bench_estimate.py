@@ -38,7 +38,7 @@ import scipy.signal
 
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol
-from sysid_jms.frf import clear_plans, estimate_step, prepare_plans
+from sysid_jms.frf import clear_plans, estimate_steps
 from sysid_jms.model import frequency_response
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -124,15 +124,16 @@ def main() -> None:
     n_samples = sum(w[0].size for w in windows)
 
     def ours(windows):
-        out = []
-        for (t, u, ys), f in zip(windows, freqs, strict=True):
-            e = estimate_step(t, u, {"tension": ys[0], "position": ys[1]}, f)
-            out.append([e.values["tension"], e.values["position"]])
-        return out
+        est = estimate_steps(
+            [t for t, _, _ in windows],
+            [u for _, u, _ in windows],
+            [{"tension": ys[0], "position": ys[1]} for _, _, ys in windows],
+            freqs,
+        )
+        return [[e.values["tension"], e.values["position"]] for e in est]
 
     def ours_cold(windows):
-        clear_plans()  # a first estimate: the steps' plans are built, all together
-        prepare_plans(((t.size, fs, f) for (t, _, _), f in zip(windows, freqs, strict=True)))
+        clear_plans()  # a first estimate: the steps' plans are built first, all together
         return ours(windows)
 
     def cfit(windows):

@@ -11,6 +11,7 @@ from .estimator import (
     StepEstimate,
     clear_plans,
     estimate_step,
+    estimate_steps,
     prepare_plans,
 )
 from .io import FRF_FORMAT, FRF_SCHEMA_VERSION, read_frf, write_frf
@@ -32,6 +33,7 @@ __all__ = [
     "describe_input",
     "estimate_archive",
     "estimate_step",
+    "estimate_steps",
     "load_frfs",
     "prepare_plans",
     "read_frf",

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..archive import iter_steps, read_info
-from .estimator import EstimatorSettings, estimate_step, prepare_plans
+from .estimator import EstimatorSettings, estimate_steps
 from .response import FrequencyResponse
 
 __all__ = ["MEASURED_OUTPUTS", "describe_input", "estimate_archive", "load_frfs"]
@@ -48,26 +48,16 @@ def estimate_archive(
     if not info.steps:
         raise ArchiveError(f"{str(path)!r} holds no completed step to estimate")
     steps = list(iter_steps(path))
-    # plan the steps together (quicker than one by one), from their own time stamps
-    windows = []
-    for step, data in steps:
-        a, b = step.planned_window if step.n_measure else (0, data["time_s"].size)
-        t = data["time_s"][a:b]
-        if t.size > 2 and t[-1] > t[0]:
-            windows.append((t.size, (t.size - 1) / (t[-1] - t[0]), step.frequency_hz))
-    prepare_plans(windows, settings)
-    rows = []
-    for step, data in steps:
-        est = estimate_step(
-            data["time_s"],
-            data["command_mps"],
-            {name: data[ch] for name, ch in MEASURED_OUTPUTS.items()},
-            step.frequency_hz,
-            planned=step.planned_window if step.n_measure else None,
-            rig_flags=step.flags,
-            settings=settings,
-        )
-        rows.append((step.index, est))
+    estimates = estimate_steps(
+        [data["time_s"] for _, data in steps],
+        [data["command_mps"] for _, data in steps],
+        [{name: data[ch] for name, ch in MEASURED_OUTPUTS.items()} for _, data in steps],
+        [step.frequency_hz for step, _ in steps],
+        planned=[step.planned_window if step.n_measure else None for step, _ in steps],
+        rig_flags=[step.flags for step, _ in steps],
+        settings=settings,
+    )
+    rows = [(step.index, est) for (step, _), est in zip(steps, estimates, strict=True)]
     name = dataset or Path(path).stem
     out = []
     for output in MEASURED_OUTPUTS:

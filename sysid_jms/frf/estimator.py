@@ -44,7 +44,14 @@ import scipy.fft
 import scipy.stats
 from numpy.typing import NDArray
 
-__all__ = ["EstimatorSettings", "StepEstimate", "clear_plans", "estimate_step", "prepare_plans"]
+__all__ = [
+    "EstimatorSettings",
+    "StepEstimate",
+    "clear_plans",
+    "estimate_step",
+    "estimate_steps",
+    "prepare_plans",
+]
 
 
 @dataclass(frozen=True)
@@ -283,17 +290,22 @@ class _Band:
 
     The last ``n`` samples of a residual (``n`` a fast FFT length) are
     transformed; a periodic Hann window is applied in frequency, where it is
-    three taps, and the ``bins`` nearest f (harmonics, and the bins near DC,
-    left out) are read. ``offset`` holds their distance from f [Hz],
-    increasing. ``colour`` projects every other bin onto orthonormal 1, x,
-    x^2 (x the offset), for the F test of a curved spectrum at level
-    ``f_critical``.
+    three taps, over the contiguous bins ``lo .. hi``, and the ``bins``
+    nearest f among them (harmonics, and the bins near DC, left out) are read.
+    ``offset`` holds their distance from f [Hz], increasing. The bins are read
+    as products with ``weights`` (one column per statistic, zero off the
+    bins): their mean, then, with 64 bins or more, the projections of every
+    other bin (``even`` marks them) onto orthonormal 1, x, x^2 (x the offset),
+    for the F test of a curved spectrum at level ``f_critical``.
     """
 
     n: int
     bins: NDArray[np.intp] | None  # None: too few bins, the residual's variance is used
     offset: NDArray[np.float64] | None = None
-    colour: NDArray[np.float64] | None = None
+    lo: int = 0
+    hi: int = 0
+    weights: NDArray[np.float64] | None = None  # (hi - lo + 1, 1 or 4)
+    even: NDArray[np.float64] | None = None  # (hi - lo + 1,): 1 on every other bin
     f_critical: float = math.inf
 
     @property
@@ -325,14 +337,25 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     k = min(noise_bins, idx.size)
     offset = freqs[idx] - f  # increasing
     start = _nearest_run(offset, k)
-    offset, bins = offset[start : start + k], idx[start : start + k] + lo
-    bins.setflags(write=False)  # a band is shared by every step of its plan
-    offset.setflags(write=False)
-    if k < 64:
-        return _Band(n, bins, offset)
-    colour = _orthonormal_quadratic(offset[::2])[:, :-1]  # (3, bins / 2)
-    colour.setflags(write=False)
-    return _Band(n, bins, offset, colour, _f_isf(1e-4, 2, colour.shape[1] - 3))
+    offset, at = offset[start : start + k], idx[start : start + k]
+    # the bins actually read span lo .. hi
+    lo, hi, at = lo + int(at[0]), lo + int(at[-1]), at - at[0]
+    columns = 1 if k < 64 else 4
+    weights = np.zeros((hi - lo + 1, columns))
+    weights[at, 0] = 1.0 / k
+    even = None
+    if columns == 4:
+        weights[at[::2], 1:] = _orthonormal_quadratic(offset[::2])[:, :-1].T
+        even = np.zeros(hi - lo + 1)
+        even[at[::2]] = 1.0
+        even.setflags(write=False)
+    bins = at + lo
+    for array in (bins, offset, weights):
+        array.setflags(write=False)  # a band is shared by every step of its plan
+    if columns == 1:
+        return _Band(n, bins, offset, lo, hi, weights)
+    f_critical = _f_isf(1e-4, 2, (k + 1) // 2 - 3)
+    return _Band(n, bins, offset, lo, hi, weights, even, f_critical)
 
 
 def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float64]:
@@ -352,28 +375,29 @@ def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float
     residual = residual[:, residual.shape[1] - band.n :]
     if band.bins is None:
         return np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1)
-    spec = scipy.fft.rfft(residual, axis=-1)
+    spec = np.fft.rfft(residual, axis=-1)[:, band.lo - 1 : band.hi + 2]
     # periodic Hann: 1/2 - cos/2, i.e. X[k]/2 - (X[k-1] + X[k+1])/4
-    spec = spec[:, band.bins] - 0.5 * (spec[:, band.bins - 1] + spec[:, band.bins + 1])
-    p = spec.real**2 + spec.imag**2  # 4 times the windowed power
+    spec = spec[:, 1:-1] - 0.5 * (spec[:, :-2] + spec[:, 2:])
+    p = spec.real**2 + spec.imag**2  # 4 times the windowed power, over lo .. hi
     power = 4.0 * band.window_power
-    out = p.sum(axis=1) / (p.shape[1] * power)
-    if band.colour is None:
+    stats = p @ band.weights  # the mean, then the mean, linear and quadratic parts
+    out = stats[:, 0] / power
+    if band.even is None:
         return out
-    even = p[:, ::2]
-    proj = even @ band.colour.T  # (channels, 3): the mean, linear and quadratic parts
-    proj *= proj
+    proj = stats[:, 1:] ** 2
     explained = proj[:, 1] + proj[:, 2]
-    rss = np.maximum(np.einsum("ij,ij->i", even, even) - proj.sum(axis=1), 1e-300)
-    curved = explained / 2.0 > band.f_critical * rss / (even.shape[1] - 3)
+    rss = np.maximum((p * p) @ band.even - proj.sum(axis=1), 1e-300)
+    dof = (band.bins.size + 1) // 2 - 3
+    curved = explained / 2.0 > band.f_critical * rss / dof
     if curved.any():
         # Coloured: a quadratic through the log-periodogram of the nearer half of
         # the bins, read at f. The log of an exponential variate is biased by
         # Euler's gamma, which is put back.
-        half = p.shape[1] // 2
+        half = band.bins.size // 2
         j = _nearest_run(band.offset, half)
         q = _orthonormal_quadratic(band.offset[j : j + half])
-        logp = np.log(np.maximum(p[curved, j : j + half], 1e-300))
+        near = p[curved][:, band.bins[j : j + half] - band.lo]
+        logp = np.log(np.maximum(near, 1e-300))
         level = (logp @ q[:, :-1].T) @ q[:, -1]
         out[curved] = np.exp(level + np.euler_gamma) / power
     return out
@@ -383,12 +407,13 @@ def _frf(phasor: NDArray[np.complex128], var_factor, noise_var: NDArray[np.float
     """FRF of each output (channels 1..) and its sigma, command noise included.
 
     ``phasor`` holds the fundamental phasors (..., channels), ``var_factor``
-    the windows' variance factors ``(X X')^-1 [cos1, cos1] + [sin1, sin1]``.
+    the windows' variance factors ``(X X')^-1 [cos1, cos1] + [sin1, sin1]``
+    (...), ``noise_var`` the noise variances (..., channels).
     """
     u = phasor[..., :1]
     h = phasor[..., 1:] / u
     var_factor = np.asarray(var_factor)[..., None]
-    var = var_factor * (noise_var[1:] + np.abs(h) ** 2 * noise_var[0]) / np.abs(u) ** 2
+    var = var_factor * (noise_var[..., 1:] + np.abs(h) ** 2 * noise_var[..., :1]) / np.abs(u) ** 2
     return h, np.sqrt(var)
 
 
@@ -411,24 +436,50 @@ class _Plan:
 
     Segments (``bounds``) are tested by the fits of the windows from the
     starts in ``tested``: each segment up to ``last`` (the last third), then
-    one in the last sixth. The basis over the first segment is ``head``;
-    segment i >= 1 has the basis ``shifts[i - 1] @ head[:, :length]``, so no
-    basis over the rest is formed. ``inv`` and ``var_factor`` belong to the
-    tested windows, ``band`` to the residual of the last third.
+    one in the last sixth. The step is ``prefix`` samples, then blocks of one
+    segment's length; the first segment is the prefix and the first ``lead``
+    blocks, segment i >= 1 is block ``lead + i - 1``. Block j has the basis
+    ``shifts[j] @ B``, B the basis over one segment from the step's start.
+
+    B itself is never formed: it is cut into sub-blocks of the length of
+    ``template`` (the basis over the first samples of the step, at most
+    :data:`_SUB`), the last one shorter, and sub-block i of B is ``R_i @
+    template``. ``rcat`` stacks the ``R_i'`` (sub-blocks, columns) by rows, so
+    that a block's products with B are its sub-blocks' products with the
+    template times ``rcat``. The prefix is cut the same way.
+
+    ``inv`` and ``var_factor`` belong to the tested windows, ``band`` to the
+    residual of the last third; ``later`` masks the pairs of starts compared.
     """
 
     bounds: tuple[int, ...]
     last: int
     tested: NDArray[np.intp]
-    head: NDArray[np.float64]
+    template: NDArray[np.float64]
+    rcat: NDArray[np.float64]
+    prefix: int
+    lead: int
     shifts: NDArray[np.float64]
     inv: NDArray[np.float64]
     var_factor: NDArray[np.float64]
     band: _Band
+    later: NDArray[np.bool_]  # (last, last + 1): where the column's start is later
 
     @property
     def length(self) -> int:
         return self.bounds[2] - self.bounds[1]
+
+
+#: Longest sub-block of a step's basis [samples] (see :class:`_Plan`).
+_SUB = 256
+
+
+@functools.lru_cache(maxsize=64)
+def _later(last: int) -> NDArray[np.bool_]:
+    """(last, last + 1): True where the column (a start) is later than the row."""
+    mask = np.triu(np.ones((last, last + 1), dtype=bool), 1)
+    mask.setflags(write=False)
+    return mask
 
 
 def _rate_key(fs: float) -> float:
@@ -442,7 +493,7 @@ def _build_plans(
     """Plan complete steps ``(samples, rate, frequency)`` on uniform grids, all at once.
 
     A step too short to test gets None. The work is done for all the steps
-    together where it can be (the drift rows, the rotations, the inverses), as
+    together where it can be (the bases, the rotations, the inverses), as
     each numpy call costs about as much as the arithmetic of a small step.
     """
     h, p = s.harmonics, s.drift_order + 1
@@ -454,58 +505,135 @@ def _build_plans(
             n_ref = math.ceil(k / 3)
             steps.append(((n, fs, f), bounds, k - n_ref, k - max(1, n_ref // 2)))
     plans: dict[tuple[int, float, float], _Plan] = {}
-    if steps:
-        dt = np.array([1.0 / key[1] for key, *_ in steps])
-        omega = np.array([2.0 * math.pi * key[2] for key, *_ in steps])
-        span = np.array([(key[0] - 1) / key[1] for key, *_ in steps])
-        heads = _heads([b[1] for _, b, *_ in steps], dt, span, omega, h, p)
-        # every segment after the first, of every step: rotations of its template
-        counts = [len(b) - 2 for _, b, *_ in steps]
-        tau0 = np.concatenate(
-            [np.asarray(b[1:-1]) * d for (_, b, *_), d in zip(steps, dt, strict=True)]
+    if not steps:
+        return [None] * len(keys)
+    dt = np.array([1.0 / key[1] for key, *_ in steps])
+    omega = np.array([2.0 * math.pi * key[2] for key, *_ in steps])
+    span = np.array([(key[0] - 1) / key[1] for key, *_ in steps])
+    lengths = [b[2] - b[1] for _, b, *_ in steps]
+    subs = [-(-length // -(-length // _SUB)) for length in lengths]  # even sub-blocks
+    templates = _templates(subs, dt, span, omega, h, p)
+    # every block of every step (the prefix aside) is a rotation of its basis B
+    prefixes = [b[1] % length for (_, b, *_), length in zip(steps, lengths, strict=True)]
+    counts = [
+        (key[0] - r) // length
+        for (key, *_), r, length in zip(steps, prefixes, lengths, strict=True)
+    ]
+    tau0 = np.concatenate(
+        [
+            (r + length * np.arange(c)) * d
+            for r, length, c, d in zip(prefixes, lengths, counts, dt, strict=True)
+        ]
+    )
+    shifts = _shifts(tau0, np.repeat(span, counts), np.repeat(omega, counts), h, s.drift_order)
+    # and every sub-block of B, a rotation of the template
+    n_subs = [-(-length // sub) for length, sub in zip(lengths, subs, strict=True)]
+    tau0 = np.concatenate(
+        [np.arange(m) * (sub * d) for m, sub, d in zip(n_subs, subs, dt, strict=True)]
+    )
+    rot = _shifts(tau0, np.repeat(span, n_subs), np.repeat(omega, n_subs), h, s.drift_order)
+    rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))
+    own = np.array([template @ template.T for template in templates])
+    rotated = rot @ np.repeat(own, n_subs, axis=0) @ rot_t  # each whole sub-block's Gram
+    heads, grams_t, rcats, at = [], [], [], 0
+    for template, r, length, m in zip(templates, prefixes, lengths, n_subs, strict=True):
+        step = (template, np.cumsum(rotated[at : at + m], axis=0), rot[at : at + m])
+        heads.append(_sub_gram(r, *step))  # the prefix's Gram matrix
+        grams_t.append(_sub_gram(length, *step))
+        rcats.append(rot_t[at : at + m].reshape(-1, rot.shape[1]))
+        at += m
+    rotated = shifts @ np.repeat(np.array(grams_t), counts, axis=0)
+    rotated = rotated @ np.ascontiguousarray(shifts.transpose(0, 2, 1))
+    windows, at = [], 0
+    for head, count, (_, b, last, late) in zip(heads, counts, steps, strict=True):
+        lead = count - (len(b) - 2)  # blocks in the first segment
+        grams = np.empty((len(b) - 1, p + 2 * h, p + 2 * h))
+        grams[0] = head + rotated[at : at + lead].sum(axis=0)
+        grams[1:] = rotated[at + lead : at + count]
+        at += count
+        suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j on
+        windows.append(suffix[list(range(last + 1)) + [late]])
+    inverses = _spd_inverse(np.concatenate(windows))  # fairly well scaled
+    at, start = 0, 0
+    for template, rcat, r, count, window, (key, b, last, late) in zip(
+        templates, rcats, prefixes, counts, windows, steps, strict=True
+    ):
+        inv = inverses[at : at + window.shape[0]]
+        at += window.shape[0]
+        step_shifts = shifts[start : start + count]
+        start += count
+        tested = np.array([*range(last + 1), late])
+        for a in (template, rcat, step_shifts, inv, tested):
+            a.setflags(write=False)
+        band = _band(key[0] - b[last], key[2], key[1], h, s.noise_bins)
+        lead = count - (len(b) - 2)
+        plans[key] = _Plan(
+            tuple(b),
+            last,
+            tested,
+            template,
+            rcat,
+            r,
+            lead,
+            step_shifts,
+            inv,
+            _var_factor(inv, s.drift_order),
+            band,
+            _later(last),
         )
-        shifts = _shifts(tau0, np.repeat(span, counts), np.repeat(omega, counts), h, s.drift_order)
-        templates = []
-        for head, (_, b, *_) in zip(heads, steps, strict=True):
-            length = b[2] - b[1]
-            templates.append(head[:, :length] @ head[:, :length].T)
-        rotated = shifts @ np.repeat(np.array(templates), counts, axis=0)
-        rotated = rotated @ shifts.transpose(0, 2, 1)
-        windows, at = [], 0
-        for head, template, (_, b, last, late) in zip(heads, templates, steps, strict=True):
-            grams = np.empty((len(b) - 1, p + 2 * h, p + 2 * h))
-            grams[0] = template if b[1] == b[2] - b[1] else head @ head.T
-            grams[1:] = rotated[at : at + len(b) - 2]
-            at += len(b) - 2
-            suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j on
-            windows.append(suffix[list(range(last + 1)) + [late]])
-        inverses = np.linalg.inv(np.concatenate(windows))  # SPD, fairly well scaled
-        at, start = 0, 0
-        for head, window, (key, b, last, late) in zip(heads, windows, steps, strict=True):
-            inv = inverses[at : at + window.shape[0]]
-            at += window.shape[0]
-            step_shifts = shifts[start : start + len(b) - 2]
-            start += len(b) - 2
-            tested = np.array([*range(last + 1), late])
-            for a in (head, step_shifts, inv, tested):
-                a.setflags(write=False)
-            band = _band(key[0] - b[last], key[2], key[1], h, s.noise_bins)
-            var_factor = _var_factor(inv, s.drift_order)
-            plans[key] = _Plan(tuple(b), last, tested, head, step_shifts, inv, var_factor, band)
     return [plans.get(key) for key in keys]
 
 
-def _heads(n0s, dt, span, omega, harmonics: int, p: int) -> list[NDArray[np.float64]]:
-    """Build the basis over each step's first segment (see :func:`_basis`), all together."""
-    sizes = np.asarray(n0s)
+def _sub_gram(samples: int, template, cumulative, rot) -> NDArray[np.float64]:
+    """Gram matrix of the basis over a step's first ``samples``, from its sub-blocks.
+
+    ``cumulative[i]`` holds the sum of the Gram matrices of the whole
+    sub-blocks 0..i (each ``rot[i] @ template`` over the template's length);
+    a shorter rest takes the template's first columns.
+    """
+    whole, rest = divmod(samples, template.shape[1])
+    out = cumulative[whole - 1].copy() if whole else np.zeros_like(cumulative[0])
+    if rest:
+        part = template[:, :rest]
+        out += rot[whole] @ (part @ part.T) @ rot[whole].T
+    return out
+
+
+def _templates(lengths, dt, span, omega, harmonics: int, p: int) -> list[NDArray[np.float64]]:
+    """Build the basis (see :func:`_basis`) over each step's first ``lengths`` samples, together.
+
+    The fundamental's phasor is one complex exponential per sample; the
+    harmonics are its powers, by products.
+    """
+    sizes = np.asarray(lengths)
     starts = np.concatenate([[0], np.cumsum(sizes)])
     which = np.repeat(np.arange(sizes.size), sizes)
-    tau = (np.arange(starts[-1]) - starts[which]) * dt[which]
+    k = np.arange(starts[-1]) - starts[which]  # each sample's index in its step
     z = np.empty((harmonics, starts[-1]), dtype=complex)
-    for i, n0 in enumerate(n0s):
-        z[:, starts[i] : starts[i + 1]] = _unit_phasors(n0, omega[i] * dt[i], harmonics)
-    xt = _fill_basis(np.empty((p + 2 * harmonics, starts[-1])), tau / span[which] - 0.5, z)
+    z[0] = np.exp(1j * (k * (omega * dt)[which]))
+    for j in range(1, harmonics):
+        np.multiply(z[j - 1], z[0], out=z[j])
+    xt = _fill_basis(np.empty((p + 2 * harmonics, starts[-1])), k * (dt / span)[which] - 0.5, z)
     return [xt[:, starts[i] : starts[i + 1]] for i in range(sizes.size)]
+
+
+def _spd_inverse(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverses of a stack of symmetric positive definite matrices, by their Cholesky factors.
+
+    ``inv = W' W`` with ``W = L^-1``, found row by row for the whole stack at
+    once: quicker than :func:`numpy.linalg.inv` on many small matrices.
+    """
+    chol = np.linalg.cholesky(a)
+    w = np.zeros_like(chol)
+    d = 1.0 / np.diagonal(chol, axis1=1, axis2=2)  # (stack, c)
+    for i in range(a.shape[-1]):
+        if i:  # row i of L^-1: -(L[i, :i] @ W[:i, :i]) / L[i, i]
+            w[:, i, :i] = (chol[:, i : i + 1, :i] @ w[:, :i, :i])[:, 0] * -d[:, i : i + 1]
+        w[:, i, i] = d[:, i]
+    return np.ascontiguousarray(w.transpose(0, 2, 1)) @ w
+
+
+_DEFAULT = EstimatorSettings()
 
 
 class _PlanCache:
@@ -517,6 +645,12 @@ class _PlanCache:
         self.lock = threading.Lock()
 
     def get(self, keys: Sequence[tuple[int, float, float]], s: EstimatorSettings) -> list:
+        if len(keys) == 1:  # one step's plan, most often there already
+            key = (*keys[0], s)
+            with self.lock:
+                if key in self.plans:
+                    self.plans.move_to_end(key)
+                    return [self.plans[key]]
         with self.lock:
             found = {k: self.plans[(*k, s)] for k in keys if (*k, s) in self.plans}
         missing = [k for k in dict.fromkeys(keys) if k not in found]
@@ -537,49 +671,113 @@ class _PlanCache:
 _PLANS = _PlanCache(64)
 
 
-def _steady_fit(plan: _Plan, y: NDArray[np.float64], s: EstimatorSettings):
-    """Fit the tested windows, find the steady state, judge the noise over the last third.
+def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]]):
+    """Fit the tested windows of a step, and judge the noise over its last third.
 
-    Returns ``first, settled, coef, h, sigma, inv, noise``: the first segment
-    of the steady state, whether the step's end is steady, and the fit of the
-    window from ``first``: its coefficients, FRF and sigma per output, its
-    inverse normal equations, and the noise variance per channel.
+    Returns ``coef`` (tested windows, columns, channels) and the noise variance
+    per channel, or None when a sample is not finite (the sums over the step
+    show it). :func:`_steady_state` then finds the steady state from them.
+    """
+    b, last, length = plan.bounds, plan.last, plan.length
+    r, lead, channels = plan.prefix, plan.lead, len(rows)
+    template, rcat = plan.template, plan.rcat
+    c, sub = template.shape
+    n_sub = rcat.shape[0] // c
+    whole, rest = divmod(length, sub)
+    blocks = len(b) - 2 + lead
+    # each block's products with B, from its sub-blocks' with the template, channel
+    # by channel (no copy of the rows); the prefix's likewise
+    parts = np.empty((channels, blocks, n_sub, c))
+    head = np.zeros((channels, n_sub, c)) if r else None
+    head_whole, head_rest = divmod(r, sub)
+    for row, part, first in zip(rows, parts, head if r else parts, strict=True):
+        y = row[r:].reshape(blocks, length)
+        if whole == 1:
+            np.matmul(y[:, :sub], template.T, out=part[:, 0])
+        elif whole <= blocks:  # one product per sub-block index, over all the blocks
+            view = y[:, : whole * sub].reshape(blocks, whole, sub).transpose(1, 0, 2)
+            np.matmul(view, template.T, out=part[:, :whole].transpose(1, 0, 2))
+        else:  # one product per block
+            np.matmul(
+                y[:, : whole * sub].reshape(blocks, whole, sub), template.T, out=part[:, :whole]
+            )
+        if rest:
+            np.matmul(y[:, whole * sub :], template[:, :rest].T, out=part[:, whole])
+        if r:
+            if head_whole:
+                y = row[: head_whole * sub].reshape(head_whole, sub)
+                np.matmul(y, template.T, out=first[:head_whole])
+            if head_rest:
+                first[head_whole] = template[:, :head_rest] @ row[head_whole * sub : r]
+    products = parts.reshape(channels, blocks, -1) @ rcat  # (channels, blocks, columns)
+    xtb = plan.shifts @ products.transpose(1, 2, 0)  # (blocks, columns, channels)
+    xty = np.empty((len(b) - 1, c, channels))
+    xty[0] = xtb[:lead].sum(axis=0)
+    if r:
+        xty[0] += (head.reshape(channels, -1) @ rcat).T
+    xty[1:] = xtb[lead:]
+    suffix = np.cumsum(xty[::-1], axis=0)[::-1]
+    if not math.isfinite(float(suffix[0].sum())):  # a sample is missing (NaN) or infinite
+        return None
+    coef = plan.inv @ suffix[plan.tested]
+    # the residual of the last third's fit: the coefficients rotated onto each
+    # sub-block of each block, times the template
+    at = lead + last - 1
+    local = plan.shifts[at:].transpose(0, 2, 1) @ coef[last]  # (blocks, columns, ch)
+    local = rcat @ local.transpose(1, 0, 2).reshape(c, -1)  # (sub-blocks x columns, ...)
+    local = local.reshape(n_sub, c, blocks - at, channels).transpose(3, 2, 0, 1)
+    fitted = (np.ascontiguousarray(local) @ template).reshape(channels, blocks - at, -1)
+    residual = np.empty((channels, blocks - at, length))
+    for row, fit, out in zip(rows, fitted, residual, strict=True):
+        np.subtract(row[r + at * length :].reshape(-1, length), fit[:, :length], out=out)
+    return coef, _local_noise(residual.reshape(channels, -1), plan.band)
+
+
+def _steady_state(plans: Sequence[_Plan], coefs, noise, s: EstimatorSettings):
+    """Find the steady state of many steps at once, from their tested windows' fits.
+
+    ``coefs`` holds each step's fits (tested windows, columns, channels),
+    ``noise`` (steps, channels) the noise variances. Returns ``first,
+    settled, h, sigma``: each step's first segment of the steady state,
+    whether its end is steady, and the FRF and sigma per output of the
+    window from ``first`` (steps, outputs).
 
     The window from a start is accepted when its estimate agrees, by a
     chi-square test, with the estimate from every later start up to the last
     third: nested estimates differ only by noise (of the difference of their
-    variances) when the early part is steady.
+    variances) when the early part is steady. The steps' windows are padded
+    to the most windows of any (the pads are never compared).
     """
-    b, last, length = plan.bounds, plan.last, plan.length
-    n0, channels = b[1], y.shape[0]
-    head = plan.head
-    template = head[:, :length]
-    tail = y[:, n0:].reshape(channels, -1, length)  # (channels, segments 1.., samples)
-    xty = np.empty((len(b) - 1, head.shape[0], channels))
-    xty[0] = head @ y[:, :n0].T
-    xty[1:] = plan.shifts @ np.matmul(template, tail.transpose(1, 2, 0))
-    suffix = np.cumsum(xty[::-1], axis=0)[::-1]
-    coef = plan.inv @ suffix[plan.tested]
-    # the residual of the last third's fit, from the template rotated onto each segment
-    local = plan.shifts[last - 1 :].transpose(0, 2, 1) @ coef[last]  # (segments, columns, ch)
-    fitted = np.matmul(local.transpose(0, 2, 1), template)  # (segments, channels, samples)
-    residual = (tail[:, last - 1 :] - fitted.transpose(1, 0, 2)).reshape(channels, -1)
-    noise = _local_noise(residual, plan.band)
-    h, sigma = _frf(_phasors(coef, s.drift_order)[:, 0, :], plan.var_factor, noise)
+    count = len(plans)
+    sizes = [plan.tested.size for plan in plans]
+    width, p = max(sizes), s.drift_order + 1
+    phasor = np.zeros((count, width, noise.shape[1]), dtype=complex)
+    var_factor = np.ones((count, width))
+    lasts = np.array([plan.last for plan in plans])
+    later = np.zeros((count, int(lasts.max()), int(lasts.max()) + 1), dtype=bool)
+    for i, (plan, coef, size) in enumerate(zip(plans, coefs, sizes, strict=True)):
+        phasor[i, :size] = coef[:, p] - 1j * coef[:, p + 1]
+        phasor[i, size:] = 1.0  # pads: any finite estimate
+        var_factor[i, :size] = plan.var_factor
+        later[i, : plan.last, : plan.last + 1] = plan.later
+    h, sigma = _frf(phasor, var_factor, noise[:, None, :])
     var = sigma**2
-    n_out = h.shape[1]
-    # stat[a, b]: chi-square of the nested estimates from starts a < b (a the longer window)
-    dv = np.maximum(np.maximum(var[None] - var[:, None], 1e-3 * var[None]), 1e-300)
-    stat = np.triu(np.sum(np.abs(h[:, None] - h[None]) ** 2 / dv, axis=-1), 1)
+    n_out = h.shape[-1]
+    # stat[i, a, b]: chi-square of step i's nested estimates from starts a < b
+    # (a the longer window)
+    dv = var[:, None] - var[:, :, None]
+    dv = np.maximum(np.maximum(dv, 1e-3 * var[:, None]), 1e-300)
+    stat = np.sum(np.abs(h[:, None] - h[:, :, None]) ** 2 / dv, axis=-1)
+    steps = np.arange(count)
     # Dropping a steady segment costs a little precision; flagging a steady step
     # costs the whole point: the flag takes ten times stronger evidence.
-    settled = bool(stat[last, -1] < _chi2_isf(s.false_alarm / 10, 2 * n_out))
-    agrees = stat[:last, : last + 1].max(axis=1) < _chi2_isf(s.false_alarm, 2 * n_out)
-    bad = np.flatnonzero(~agrees)
-    first = int(bad[-1]) + 1 if bad.size else 0
-    if first > 0:  # one segment of margin
-        first = min(first + 1, last)
-    return first, settled, coef[first], h[first], sigma[first], plan.inv[first], noise
+    late = stat[steps, lasts, np.array(sizes) - 1]
+    settled = late < _chi2_isf(s.false_alarm / 10, 2 * n_out)
+    compared = np.where(later, stat[:, : later.shape[1], : later.shape[2]], 0.0)
+    bad = ~(compared.max(axis=2) < _chi2_isf(s.false_alarm, 2 * n_out))  # (rows >= last: none)
+    first = np.where(bad, np.arange(1, later.shape[1] + 1), 0).max(axis=1)
+    first = np.where(first > 0, np.minimum(first + 1, lasts), 0)  # one segment of margin
+    return first, settled, h[steps, first], sigma[steps, first]
 
 
 def _whole_fit(tau, y, omega: float, s: EstimatorSettings, dt: float | None, grid):
@@ -604,14 +802,17 @@ def _longest_run(at: NDArray[np.intp]) -> int:
     return longest
 
 
-def _clipped(rows: NDArray[np.float64], omega: float, fs: float) -> tuple[bool, list[float]]:
+def _clipped(
+    rows: Sequence[NDArray[np.float64]], omega: float, fs: float
+) -> tuple[bool, list[float]]:
     """Find, in any row, flat tops longer than quantisation of a smooth peak explains.
 
     Returns whether one was found, and each row's lowest value.
     """
-    tops, bottoms = rows.max(axis=1), rows.min(axis=1)
-    lowest = bottoms.tolist()
-    if rows.shape[1] < 8:
+    tops = [float(row.max()) for row in rows]
+    bottoms = [float(row.min()) for row in rows]
+    lowest = bottoms
+    if rows[0].size < 8:
         return False, lowest
     for row, top, bottom in zip(rows, tops, bottoms, strict=True):
         if top <= bottom:
@@ -649,7 +850,7 @@ def prepare_plans(
     Planning a sweep's steps together is quicker than one by one, as
     :func:`estimate_step` would; the estimates are the same.
     """
-    s = settings or EstimatorSettings()
+    s = settings or _DEFAULT
     _PLANS.get([(int(n), _rate_key(fs), float(f)) for n, fs, f in steps], s)
 
 
@@ -665,6 +866,218 @@ def clear_plans() -> None:
     """
     _PLANS.clear()
     _band.cache_clear()
+
+
+class _Step:
+    """One step's samples, and what is known of them before any fit."""
+
+    __slots__ = ("names", "rows", "t", "fs", "fs_key", "f", "flags", "uniform", "needed")
+
+    def __init__(self, time_s, command, outputs, frequency_hz, planned, rig_flags, s):
+        self.names = list(outputs)
+        t_all = np.asarray(time_s, dtype=float)
+        a, b = planned if planned is not None else (0, t_all.size)
+        self.t = t = t_all[a:b]
+        self.rows = [
+            np.asarray(v, dtype=float)[a:b] for v in (command, *(outputs[k] for k in self.names))
+        ]
+        n = t.size
+        self.fs = fs = (n - 1) / (t[-1] - t[0]) if n > 1 else 1.0
+        self.fs_key = _rate_key(fs)
+        self.f = f = float(frequency_hz)
+        self.flags = {fl for fl in rig_flags if fl in ("slack", "clipped")}
+        self.needed = max(4 * s.harmonics + 4, 2 * (fs / f))  # samples
+        # Uniform: every time stamp within a milliradian of the highest harmonic of
+        # the grid t0 + k dt, or within the stamps' own float resolution (late or
+        # absolute clocks); then the samples are taken to lie on that grid. (A
+        # missing stamp, NaN, makes the deviation NaN: not uniform.)
+        self.uniform = False
+        if n > 2 and n >= self.needed:  # (shorter is rejected later)
+            # |t - grid|, in one buffer (np.linspace costs several times more)
+            grid = np.arange(n, dtype=float)
+            grid *= (float(t[-1]) - float(t[0])) / (n - 1)
+            grid += t[0]
+            np.subtract(t, grid, out=grid)
+            deviation = float(np.abs(grid, out=grid).max())
+            resolution = 8.0 * float(np.spacing(max(abs(float(t[0])), abs(float(t[-1])))))
+            self.uniform = deviation <= max(1e-3 / (2.0 * math.pi * f * s.harmonics), resolution)
+
+    @property
+    def key(self) -> tuple[int, float, float] | None:
+        """The step's plan key, when it is on a uniform grid."""
+        return (self.t.size, self.fs_key, self.f) if self.uniform else None
+
+    def short(self, n_finite: int) -> StepEstimate:
+        """Return the estimate of a step too short (or too gappy) to fit."""
+        t, nan = self.t, {k: math.nan for k in self.names}
+        return StepEstimate(
+            self.f,
+            {k: complex(math.nan, math.nan) for k in self.names},
+            {k: math.inf for k in self.names},
+            nan,
+            nan,
+            n_finite,
+            float(t[0]) if t.size else math.nan,
+            float(t[-1]) if t.size else math.nan,
+            tuple(sorted(self.flags | {"short"})),
+        )
+
+    def whole_fit(self, s: EstimatorSettings):
+        """Fit the whole window (off a uniform grid, gappy, or too short to test).
+
+        Returns ``coef, inv, noise, h, sigma``, or a :class:`StepEstimate` when
+        too few samples are finite.
+        """
+        t_win, n_win = self.t, self.t.size
+        y = np.stack(self.rows)  # (channels, samples)
+        finite = None
+        if not (np.isfinite(y).all() and np.isfinite(t_win).all()):
+            finite = np.isfinite(y).all(axis=0) & np.isfinite(t_win)
+            self.flags.add("nan")
+        n_finite = n_win if finite is None else int(finite.sum())
+        if n_finite < self.needed:
+            return self.short(n_finite)
+        t, grid = t_win, None
+        if finite is not None:  # drop missing samples
+            grid = np.flatnonzero(finite)
+            t, y, grid = t_win[grid], y[:, grid], grid - grid[0]
+            self.t, self.rows = t, list(y)
+        if self.uniform:  # on the grid
+            tau = (np.arange(t.size) if grid is None else grid) * (1.0 / self.fs)
+        else:
+            tau = t - t[0]
+        omega = 2.0 * math.pi * self.f
+        dt = 1.0 / self.fs if self.uniform else None
+        coef, inv, residual = _whole_fit(tau, y, omega, s, dt, grid)
+        if finite is not None:  # the spectral noise estimate needs a regular grid: zeros in gaps
+            full = np.zeros((y.shape[0], n_win))
+            full[:, finite] = residual
+            residual = full
+        band = _band(n_win, self.f, self.fs_key, s.harmonics, s.noise_bins)
+        noise = _local_noise(residual, band)
+        if finite is not None:  # the zeros in the gaps hold no noise
+            noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
+        p = s.drift_order + 1
+        h, sigma = _frf(coef[p] - 1j * coef[p + 1], _var_factor(inv, s.drift_order), noise)
+        return coef, inv, noise, h, sigma
+
+
+def estimate_steps(
+    time_s: Sequence[NDArray[np.float64]],
+    command: Sequence[NDArray[np.float64]],
+    outputs: Sequence[Mapping[str, NDArray[np.float64]]],
+    frequency_hz: Sequence[float],
+    *,
+    planned: Sequence[tuple[int, int] | None] | None = None,
+    rig_flags: Sequence[Sequence[str]] | None = None,
+    tension_key: str | None = "tension",
+    settings: EstimatorSettings | None = None,
+) -> list[StepEstimate]:
+    """Estimate the FRFs of many steps (a sweep) from their samples, together.
+
+    Each argument holds one entry per step, as :func:`estimate_step` takes
+    it; every step has the same outputs. The estimates are those of
+    :func:`estimate_step`, step by step, found quicker: the steps' plans are
+    built together, and the small computations after the fits (steady-state
+    tests, THD, SNR) are done for all the steps at once.
+
+    Parameters
+    ----------
+    time_s, command : sequence of ndarray
+        Each step's sample times [s] and input U_F [m/s].
+    outputs : sequence of mapping
+        Each step's output name -> samples.
+    frequency_hz : sequence of float
+        Each step's excitation frequency [Hz].
+    planned : sequence of (int, int) or None, optional
+        Each step's planned sample range; default all.
+    rig_flags : sequence of sequence of str, optional
+        Each step's rig flags.
+    tension_key : str or None, optional
+        Which output is the tension, for the slack check.
+    settings : EstimatorSettings, optional
+
+    Returns
+    -------
+    list of StepEstimate
+    """
+    s = settings or _DEFAULT
+    count = len(time_s)
+    planned = [None] * count if planned is None else list(planned)
+    rig_flags = [()] * count if rig_flags is None else list(rig_flags)
+    columns = (command, outputs, frequency_hz, planned, rig_flags)
+    if any(len(c) != count for c in columns):
+        raise ValueError("estimate_steps: one entry per step in every argument")
+    steps = [_Step(*args, s) for args in zip(time_s, *columns, strict=True)]
+    if len({tuple(step.names) for step in steps}) > 1:
+        raise ValueError("estimate_steps: every step must have the same outputs")
+    keys = [step.key for step in steps if step.key is not None]
+    plans = dict(zip(keys, _PLANS.get(keys, s), strict=True)) if keys else {}
+    results: list[StepEstimate | None] = [None] * count
+    tested, whole = [], []  # (index, plan, coef, noise) and (index, fit)
+    for i, step in enumerate(steps):
+        plan = plans.get(step.key)
+        fit = _steady_fit(plan, step.rows) if plan is not None else None
+        if fit is not None:
+            tested.append((i, plan, *fit))
+            continue
+        fit = step.whole_fit(s)
+        if isinstance(fit, StepEstimate):
+            results[i] = fit
+        else:
+            whole.append((i, fit))
+    # the fit of each step's window: (index, first segment, coef, inv, noise, h, sigma)
+    chosen = []
+    if tested:
+        index, used, coefs, noise = zip(*tested, strict=True)
+        first, settled, h, sigma = _steady_state(used, coefs, np.array(noise), s)
+        for j, i in enumerate(index):
+            if not settled[j]:
+                steps[i].flags.add("unsettled")
+            f0 = int(first[j])
+            chosen.append((i, used[j].bounds[f0], coefs[j][f0], used[j].inv[f0], noise[j]))
+        hs, sigmas = list(h), list(sigma)
+    else:
+        hs, sigmas = [], []
+    for i, (coef, inv, noise, h1, sigma1) in whole:
+        chosen.append((i, 0, coef, inv, noise))
+        hs.append(h1)
+        sigmas.append(sigma1)
+    if not chosen:
+        return results
+    index, starts, coef, inv, noise = zip(*chosen, strict=True)
+    coef, inv, noise, h, sigma = map(np.array, (coef, inv, noise, hs, sigmas))
+    phasors = _phasors(coef, s.drift_order)  # (steps, harmonics, channels)
+    # THD of harmonics 2..5, each harmonic's power less what noise puts into its phasor
+    top = min(5, s.harmonics)
+    col = s.drift_order + 1 + 2 * np.arange(1, top)  # cos of harmonics 2..top
+    noise_power = (inv[:, col, col] + inv[:, col + 1, col + 1])[:, :, None] * noise[:, None, 1:]
+    power = np.maximum(np.abs(phasors[:, 1:top, 1:]) ** 2 - noise_power, 0.0)
+    thd = 100.0 * np.sqrt(power.sum(axis=1)) / np.maximum(np.abs(phasors[:, 0, 1:]), 1e-300)
+    snr = 20.0 * np.log10(np.maximum(np.abs(h), 1e-300) / np.maximum(sigma, 1e-300))
+    for i, start, h1, sigma1, snr1, thd1 in zip(
+        index, starts, h.tolist(), sigma.tolist(), snr.tolist(), thd.tolist(), strict=True
+    ):
+        step = steps[i]
+        t, rows = step.t[start:], [row[start:] for row in step.rows]
+        clipped, lowest = _clipped(rows[1:], 2.0 * math.pi * step.f, step.fs)
+        if clipped:
+            step.flags.add("clipped")
+        names = step.names
+        if tension_key in names and lowest[names.index(tension_key)] < s.slack_threshold_n:
+            step.flags.add("slack")
+        results[i] = StepEstimate(
+            frequency_hz=step.f,
+            values=dict(zip(names, h1, strict=True)),
+            sigma=dict(zip(names, sigma1, strict=True)),
+            snr_db=dict(zip(names, snr1, strict=True)),
+            thd_pct=dict(zip(names, thd1, strict=True)),
+            n_used=int(t.size),
+            window_start_s=float(t[0]),
+            window_stop_s=float(t[-1]),
+            flags=tuple(sorted(step.flags)),
+        )
+    return results
 
 
 def estimate_step(
@@ -709,107 +1122,16 @@ def estimate_step(
     grid, or within their own float resolution, are taken as that grid, and
     the steady-state test runs; otherwise, and when samples are missing, the
     whole window is fitted at the stamps as they are. The data-independent
-    part of the analysis is cached (see :func:`prepare_plans`).
+    part of the analysis is cached (see :func:`prepare_plans`); a sweep's
+    steps are estimated quicker together, by :func:`estimate_steps`.
     """
-    s = settings or EstimatorSettings()
-    names = list(outputs)
-    t_all = np.asarray(time_s, dtype=float)
-    a, b = planned if planned is not None else (0, t_all.size)
-    t_win = t_all[a:b]
-    y_win = np.empty((1 + len(names), t_win.size))  # (channels, samples)
-    for row, values in enumerate((command, *(outputs[k] for k in names))):
-        y_win[row] = np.asarray(values, dtype=float)[a:b]
-    n_win = t_win.size
-    fs = (n_win - 1) / (t_win[-1] - t_win[0]) if n_win > 1 else 1.0
-    omega = 2.0 * math.pi * frequency_hz
-    flags = {fl for fl in rig_flags if fl in ("slack", "clipped")}
-
-    # a sum is finite when every term is (one pass, no mask); if not, look closer
-    complete = math.isfinite(float(y_win.sum()) + float(t_win.sum())) or bool(
-        np.isfinite(y_win).all() and np.isfinite(t_win).all()
-    )
-    finite = None if complete else np.isfinite(y_win).all(axis=0) & np.isfinite(t_win)
-    if finite is not None:
-        flags.add("nan")
-    n_finite = n_win if finite is None else int(finite.sum())
-    period = fs / frequency_hz
-    if n_finite < max(4 * s.harmonics + 4, 2 * period):
-        nan = {k: math.nan for k in names}
-        return StepEstimate(
-            frequency_hz,
-            {k: complex(math.nan, math.nan) for k in names},
-            {k: math.inf for k in names},
-            nan,
-            nan,
-            n_finite,
-            float(t_win[0]) if n_win else math.nan,
-            float(t_win[-1]) if n_win else math.nan,
-            tuple(sorted(flags | {"short"})),
-        )
-    dt = 1.0 / fs
-    # Uniform: every time stamp within a milliradian of the highest harmonic of the
-    # grid t0 + k dt, or within the stamps' own float resolution (late or absolute
-    # clocks); then the samples are taken to lie on that grid.
-    deviation = (
-        float(np.max(np.abs(t_win - np.linspace(t_win[0], t_win[-1], n_win))))
-        if n_win > 2
-        else math.inf
-    )
-    resolution = 8.0 * float(np.spacing(max(abs(float(t_win[0])), abs(float(t_win[-1])))))
-    uniform = deviation <= max(1e-3 / (omega * s.harmonics), resolution)
-    fs_key = _rate_key(fs)
-    plan = None
-    if uniform and finite is None:
-        (plan,) = _PLANS.get([(n_win, fs_key, float(frequency_hz))], s)
-    first, t, y = 0, t_win, y_win
-    if plan is not None:
-        first, settled, coef, h, sigma, inv, noise = _steady_fit(plan, y, s)
-        bounds = plan.bounds
-        if not settled:
-            flags.add("unsettled")
-    else:  # too short to test, off a uniform grid, or gappy: the whole window
-        grid = None
-        if finite is not None:  # drop missing samples
-            grid = np.flatnonzero(finite)
-            t, y, grid = t_win[grid], y_win[:, grid], grid - grid[0]
-        bounds = (0, t.size)
-        if uniform:  # on the grid
-            tau = (np.arange(t.size) if grid is None else grid) * dt
-        else:
-            tau = t - t[0]
-        coef, inv, residual = _whole_fit(tau, y, omega, s, dt if uniform else None, grid)
-        if finite is not None:  # the spectral noise estimate needs a regular grid: zeros in gaps
-            full = np.zeros((y.shape[0], n_win))
-            full[:, finite] = residual
-            residual = full
-        band = _band(n_win, float(frequency_hz), fs_key, s.harmonics, s.noise_bins)
-        noise = _local_noise(residual, band)
-        if finite is not None:  # the zeros in the gaps hold no noise
-            noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
-    phasors = _phasors(coef, s.drift_order)
-    if plan is None:
-        h, sigma = _frf(phasors[0], _var_factor(inv, s.drift_order), noise)
-    t, y = t[bounds[first] :], y[:, bounds[first] :]
-    # THD of harmonics 2..5, each harmonic's power less what noise puts into its phasor
-    top = min(5, s.harmonics)
-    col = s.drift_order + 1 + 2 * np.arange(1, top)  # cos of harmonics 2..top
-    noise_power = (inv[col, col] + inv[col + 1, col + 1])[:, None] * noise[None, 1:]
-    power = np.maximum(np.abs(phasors[1:top, 1:]) ** 2 - noise_power, 0.0)
-    thd = 100.0 * np.sqrt(power.sum(axis=0)) / np.maximum(np.abs(phasors[0, 1:]), 1e-300)
-    clipped, lowest = _clipped(y[1:], omega, fs)
-    if clipped:
-        flags.add("clipped")
-    if tension_key in outputs and lowest[names.index(tension_key)] < s.slack_threshold_n:
-        flags.add("slack")
-    snr = 20.0 * np.log10(np.maximum(np.abs(h), 1e-300) / np.maximum(sigma, 1e-300))
-    return StepEstimate(
-        frequency_hz=float(frequency_hz),
-        values=dict(zip(names, h.tolist(), strict=True)),
-        sigma=dict(zip(names, sigma.tolist(), strict=True)),
-        snr_db=dict(zip(names, snr.tolist(), strict=True)),
-        thd_pct=dict(zip(names, thd.tolist(), strict=True)),
-        n_used=int(t.size),
-        window_start_s=float(t[0]),
-        window_stop_s=float(t[-1]),
-        flags=tuple(sorted(flags)),
-    )
+    return estimate_steps(
+        [time_s],
+        [command],
+        [outputs],
+        [frequency_hz],
+        planned=[planned],
+        rig_flags=[rig_flags],
+        tension_key=tension_key,
+        settings=settings,
+    )[0]
