@@ -16,7 +16,13 @@ from hypothesis import strategies as hs
 
 from sysid_jms.acquisition import SensorModel, SimulatedRig
 from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
-from sysid_jms.frf import EstimatorSettings, clear_plans, estimate_step, prepare_plans
+from sysid_jms.frf import (
+    EstimatorSettings,
+    clear_plans,
+    estimate_step,
+    estimate_steps,
+    prepare_plans,
+)
 from sysid_jms.model import frequency_response, preset
 
 FS = 5000.0
@@ -201,6 +207,55 @@ def test_plans_made_together_give_the_same_estimates_as_plans_made_one_by_one():
         for out in ("tension", "position"):
             assert together.values[out] == pytest.approx(one.values[out], rel=1e-12)
             assert together.sigma[out] == pytest.approx(one.sigma[out], rel=1e-12)
+
+
+def test_a_sweep_estimated_at_once_equals_its_steps_estimated_one_by_one():
+    """Every path at once: tested steps, a gappy one, one off the grid, one too short."""
+    seq, recs, _ = sim_sweep([1.0, 2.59, 7.3, 31.0, 80.0], seed=5)
+    rng = np.random.default_rng(8)
+    steps = []
+    for st, rec in zip(seq.steps, recs, strict=True):
+        a, b = st.measure_start, st.measure_start + st.n_measure
+        steps.append(
+            [
+                rec.time_s[a:b],
+                rec.command_mps[a:b],
+                rec.tension_n[a:b],
+                rec.position_m[a:b],
+                st.frequency_hz,
+            ]
+        )
+    steps[1][2] = steps[1][2].copy()
+    steps[1][2][rng.choice(steps[1][2].size, 50, replace=False)] = np.nan  # gappy
+    steps[2][0] = steps[2][0] + rng.normal(0.0, 2e-5, steps[2][0].size)  # jittered clock
+    steps.append([s[:30] for s in steps[4][:4]] + [80.0])  # too short to fit
+    steps[0][2] = steps[0][2] * (1 + 0.3 * np.exp(-steps[0][0] + steps[0][0][0]))  # transient
+    outputs = [{"tension": s[2], "position": s[3]} for s in steps]
+    clear_plans()
+    together = estimate_steps(
+        [s[0] for s in steps], [s[1] for s in steps], outputs, [s[4] for s in steps]
+    )
+    clear_plans()
+    for s, out, one in zip(steps, outputs, together, strict=True):
+        alone = estimate_step(s[0], s[1], out, s[4])
+        assert (one.n_used, one.flags) == (alone.n_used, alone.flags)
+        assert (one.window_start_s, one.window_stop_s) == (
+            alone.window_start_s,
+            alone.window_stop_s,
+        )
+        for name in ("tension", "position"):
+            for a, b in (
+                (one.values, alone.values),
+                (one.sigma, alone.sigma),
+                (one.thd_pct, alone.thd_pct),
+            ):
+                assert a[name] == pytest.approx(b[name], rel=1e-12, nan_ok=True)
+    assert "nan" in together[1].flags and "short" in together[5].flags
+    assert together[0].n_used < steps[0][0].size  # the transient was cut
+    with pytest.raises(ValueError, match="same outputs"):
+        estimate_steps(
+            [steps[3][0]] * 2, [steps[3][1]] * 2, [outputs[3], {"tension": steps[3][2]}], [31.0] * 2
+        )
 
 
 def test_estimates_from_many_threads_equal_the_sequential_ones():

@@ -258,6 +258,32 @@ def _nearest_run(offset: NDArray[np.float64], k: int) -> int:
     return int(np.argmax(reach <= best + 1e-9 * max(abs(best), 1e-300)))
 
 
+def _gram(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Return ``a @ a.T``, computed as a general product of two arrays.
+
+    numpy hands ``a @ a.T`` to BLAS's symmetric product (syrk), which for these
+    shapes (few rows, many columns) takes two to three times as long.
+    """
+    return a @ a.copy().T
+
+
+def _inverse_cholesky3(gram: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``L^-1`` of a 3 x 3 symmetric positive definite matrix, ``gram = L L'``."""
+    (a, b, c), (_, d, e), (_, _, f) = gram.tolist()
+    l11 = math.sqrt(a)
+    l21, l31 = b / l11, c / l11
+    l22 = math.sqrt(d - l21 * l21)
+    l32 = (e - l31 * l21) / l22
+    l33 = math.sqrt(f - l31 * l31 - l32 * l32)
+    return np.array(
+        [
+            [1.0 / l11, 0.0, 0.0],
+            [-l21 / (l11 * l22), 1.0 / l22, 0.0],
+            [(l21 * l32 - l22 * l31) / (l11 * l22 * l33), -l32 / (l22 * l33), 1.0 / l33],
+        ]
+    )
+
+
 def _orthonormal_quadratic(offset: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rows spanning 1, x, x^2 over sorted ``offset``, orthonormal (x scaled onto [-1, 1]).
 
@@ -270,18 +296,7 @@ def _orthonormal_quadratic(offset: NDArray[np.float64]) -> NDArray[np.float64]:
     basis[0], basis[1, :-1] = 1.0, x
     basis[1, -1] = 0.0
     np.multiply(basis[1], basis[1], out=basis[2])
-    (a, b, c), (_, d, e), (_, _, f) = (basis[:, :-1] @ basis[:, :-1].T).tolist()
-    l11 = math.sqrt(a)
-    l21, l31 = b / l11, c / l11
-    l22 = math.sqrt(d - l21 * l21)
-    l32 = (e - l31 * l21) / l22
-    l33 = math.sqrt(f - l31 * l31 - l32 * l32)
-    inverse = [  # L^-1, lower triangular
-        [1.0 / l11, 0.0, 0.0],
-        [-l21 / (l11 * l22), 1.0 / l22, 0.0],
-        [(l21 * l32 - l22 * l31) / (l11 * l22 * l33), -l32 / (l22 * l33), 1.0 / l33],
-    ]
-    return np.array(inverse) @ basis
+    return _inverse_cholesky3(_gram(basis[:, :-1])) @ basis
 
 
 @dataclass(frozen=True)
@@ -294,9 +309,11 @@ class _Band:
     nearest f among them (harmonics, and the bins near DC, left out) are read.
     ``offset`` holds their distance from f [Hz], increasing. The bins are read
     as products with ``weights`` (one column per statistic, zero off the
-    bins): their mean, then, with 64 bins or more, the projections of every
-    other bin (``even`` marks them) onto orthonormal 1, x, x^2 (x the offset),
-    for the F test of a curved spectrum at level ``f_critical``.
+    bins): their mean; then, with 64 bins or more, the sums over every other
+    bin of the power times 1, x and x^2 (x the offset, scaled onto [-1, 1]),
+    which ``linv`` (the inverse Cholesky factor of their Gram matrix) turns
+    into projections onto orthonormal 1, x, x^2, for the F test of a curved
+    spectrum at level ``f_critical``.
     """
 
     n: int
@@ -304,8 +321,8 @@ class _Band:
     offset: NDArray[np.float64] | None = None
     lo: int = 0
     hi: int = 0
-    weights: NDArray[np.float64] | None = None  # (hi - lo + 1, 1 or 4)
-    even: NDArray[np.float64] | None = None  # (hi - lo + 1,): 1 on every other bin
+    weights: NDArray[np.float64] | None = None  # (1 or 4, hi - lo + 1)
+    linv: NDArray[np.float64] | None = None  # (3, 3), lower triangular
     f_critical: float = math.inf
 
     @property
@@ -341,24 +358,28 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     # the bins actually read span lo .. hi
     lo, hi, at = lo + int(at[0]), lo + int(at[-1]), at - at[0]
     columns = 1 if k < 64 else 4
-    weights = np.zeros((hi - lo + 1, columns))
-    weights[at, 0] = 1.0 / k
-    even = None
-    if columns == 4:
-        weights[at[::2], 1:] = _orthonormal_quadratic(offset[::2])[:, :-1].T
-        even = np.zeros(hi - lo + 1)
-        even[at[::2]] = 1.0
-        even.setflags(write=False)
+    weights = np.zeros((columns, hi - lo + 1))
+    weights[0, at] = 1.0 / k
     bins = at + lo
-    for array in (bins, offset, weights):
-        array.setflags(write=False)  # a band is shared by every step of its plan
     if columns == 1:
+        for array in (bins, offset, weights):
+            array.setflags(write=False)  # a band is shared by every step of its plan
         return _Band(n, bins, offset, lo, hi, weights)
+    weights[1, at[::2]] = 1.0
+    x = np.arange(lo, hi + 1) * df - f
+    x *= 1.0 / max(-float(offset[0]), float(offset[-1]), 1e-300)
+    np.multiply(weights[1], x, out=weights[2])
+    np.multiply(weights[2], x, out=weights[3])
+    linv = _inverse_cholesky3(_gram(weights[1:]))
+    for array in (bins, offset, weights, linv):
+        array.setflags(write=False)  # a band is shared by every step of its plan
     f_critical = _f_isf(1e-4, 2, (k + 1) // 2 - 3)
-    return _Band(n, bins, offset, lo, hi, weights, even, f_critical)
+    return _Band(n, bins, offset, lo, hi, weights, linv, f_critical)
 
 
-def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float64]:
+def _local_noise(
+    residual: NDArray[np.float64], band: _Band, level: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
     """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
 
     The Hann-windowed periodogram of the residual (channels, samples; its last
@@ -371,22 +392,36 @@ def _local_noise(residual: NDArray[np.float64], band: _Band) -> NDArray[np.float
     The F test uses every other bin: neighbouring bins of a Hann periodogram
     are correlated, which would make it see colour in white noise; and its
     level is strict, as periodogram bins are heavy-tailed, not Gaussian.
+
+    A channel whose residual is at rounding level, its mean square within
+    1e-18 of its signal's power ``level`` (a command as sent), has no noise to
+    judge: its mean square is taken, and no spectrum.
     """
     residual = residual[:, residual.shape[1] - band.n :]
     if band.bins is None:
         return np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1)
+    out = np.empty(residual.shape[0])
+    if level is not None:
+        square = np.einsum("ij,ij->i", residual, residual) / band.n
+        exact = square <= 1e-18 * level
+        if exact.any():
+            out[exact] = square[exact]
+            if exact.all():
+                return out
+            out[~exact] = _local_noise(residual[~exact], band)
+            return out
     spec = np.fft.rfft(residual, axis=-1)[:, band.lo - 1 : band.hi + 2]
     # periodic Hann: 1/2 - cos/2, i.e. X[k]/2 - (X[k-1] + X[k+1])/4
     spec = spec[:, 1:-1] - 0.5 * (spec[:, :-2] + spec[:, 2:])
     p = spec.real**2 + spec.imag**2  # 4 times the windowed power, over lo .. hi
     power = 4.0 * band.window_power
-    stats = p @ band.weights  # the mean, then the mean, linear and quadratic parts
+    stats = p @ band.weights.T  # the mean, then the sums of p, p x, p x^2 over every other bin
     out = stats[:, 0] / power
-    if band.even is None:
+    if band.linv is None:
         return out
-    proj = stats[:, 1:] ** 2
+    proj = (stats[:, 1:] @ band.linv.T) ** 2  # onto the orthonormal 1, x, x^2
     explained = proj[:, 1] + proj[:, 2]
-    rss = np.maximum((p * p) @ band.even - proj.sum(axis=1), 1e-300)
+    rss = np.maximum((p * p) @ band.weights[1] - proj.sum(axis=1), 1e-300)
     dof = (band.bins.size + 1) // 2 - 3
     curved = explained / 2.0 > band.f_critical * rss / dof
     if curved.any():
@@ -448,7 +483,8 @@ class _Plan:
     that a block's products with B are its sub-blocks' products with the
     template times ``rcat``. The prefix is cut the same way.
 
-    ``inv`` and ``var_factor`` belong to the tested windows, ``band`` to the
+    ``inv`` and ``var_factor`` belong to the tested windows (``windows`` marks
+    the blocks in each; the first has the prefix too), ``band`` to the
     residual of the last third; ``later`` masks the pairs of starts compared.
     """
 
@@ -464,6 +500,7 @@ class _Plan:
     var_factor: NDArray[np.float64]
     band: _Band
     later: NDArray[np.bool_]  # (last, last + 1): where the column's start is later
+    windows: NDArray[np.float64]  # (tested, blocks): 1 on the blocks in each tested window
 
     @property
     def length(self) -> int:
@@ -533,7 +570,7 @@ def _build_plans(
     )
     rot = _shifts(tau0, np.repeat(span, n_subs), np.repeat(omega, n_subs), h, s.drift_order)
     rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))
-    own = np.array([template @ template.T for template in templates])
+    own = np.array([_gram(template) for template in templates])
     rotated = rot @ np.repeat(own, n_subs, axis=0) @ rot_t  # each whole sub-block's Gram
     heads, grams_t, rcats, at = [], [], [], 0
     for template, r, length, m in zip(templates, prefixes, lengths, n_subs, strict=True):
@@ -544,42 +581,45 @@ def _build_plans(
         at += m
     rotated = shifts @ np.repeat(np.array(grams_t), counts, axis=0)
     rotated = rotated @ np.ascontiguousarray(shifts.transpose(0, 2, 1))
-    windows, at = [], 0
+    c = p + 2 * h
+    windows, tested, marks, at = [], [], [], 0
     for head, count, (_, b, last, late) in zip(heads, counts, steps, strict=True):
+        starts = np.array([*range(last + 1), late])  # the tested windows' first segments
         lead = count - (len(b) - 2)  # blocks in the first segment
-        grams = np.empty((len(b) - 1, p + 2 * h, p + 2 * h))
-        grams[0] = head + rotated[at : at + lead].sum(axis=0)
-        grams[1:] = rotated[at + lead : at + count]
+        first_block = np.where(starts > 0, lead + starts - 1, 0)
+        in_window = (np.arange(count) >= first_block[:, None]).astype(float)
+        window = (in_window @ rotated[at : at + count].reshape(count, -1)).reshape(-1, c, c)
+        window[0] += head  # the whole step
+        windows.append(window)
+        tested.append(starts)
+        marks.append(in_window)
         at += count
-        suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # the window from segment j on
-        windows.append(suffix[list(range(last + 1)) + [late]])
     inverses = _spd_inverse(np.concatenate(windows))  # fairly well scaled
     at, start = 0, 0
-    for template, rcat, r, count, window, (key, b, last, late) in zip(
-        templates, rcats, prefixes, counts, windows, steps, strict=True
+    for template, rcat, r, count, starts, in_window, (key, b, last, _) in zip(
+        templates, rcats, prefixes, counts, tested, marks, steps, strict=True
     ):
-        inv = inverses[at : at + window.shape[0]]
-        at += window.shape[0]
+        inv = inverses[at : at + starts.size]
+        at += starts.size
         step_shifts = shifts[start : start + count]
         start += count
-        tested = np.array([*range(last + 1), late])
-        for a in (template, rcat, step_shifts, inv, tested):
+        for a in (template, rcat, step_shifts, inv, starts, in_window):
             a.setflags(write=False)
         band = _band(key[0] - b[last], key[2], key[1], h, s.noise_bins)
-        lead = count - (len(b) - 2)
         plans[key] = _Plan(
             tuple(b),
             last,
-            tested,
+            starts,
             template,
             rcat,
             r,
-            lead,
+            count - (len(b) - 2),
             step_shifts,
             inv,
             _var_factor(inv, s.drift_order),
             band,
             _later(last),
+            in_window,
         )
     return [plans.get(key) for key in keys]
 
@@ -594,8 +634,7 @@ def _sub_gram(samples: int, template, cumulative, rot) -> NDArray[np.float64]:
     whole, rest = divmod(samples, template.shape[1])
     out = cumulative[whole - 1].copy() if whole else np.zeros_like(cumulative[0])
     if rest:
-        part = template[:, :rest]
-        out += rot[whole] @ (part @ part.T) @ rot[whole].T
+        out += rot[whole] @ _gram(template[:, :rest]) @ rot[whole].T
     return out
 
 
@@ -671,7 +710,7 @@ class _PlanCache:
 _PLANS = _PlanCache(64)
 
 
-def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]]):
+def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]], s: EstimatorSettings):
     """Fit the tested windows of a step, and judge the noise over its last third.
 
     Returns ``coef`` (tested windows, columns, channels) and the noise variance
@@ -711,15 +750,12 @@ def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]]):
                 first[head_whole] = template[:, :head_rest] @ row[head_whole * sub : r]
     products = parts.reshape(channels, blocks, -1) @ rcat  # (channels, blocks, columns)
     xtb = plan.shifts @ products.transpose(1, 2, 0)  # (blocks, columns, channels)
-    xty = np.empty((len(b) - 1, c, channels))
-    xty[0] = xtb[:lead].sum(axis=0)
-    if r:
-        xty[0] += (head.reshape(channels, -1) @ rcat).T
-    xty[1:] = xtb[lead:]
-    suffix = np.cumsum(xty[::-1], axis=0)[::-1]
-    if not math.isfinite(float(suffix[0].sum())):  # a sample is missing (NaN) or infinite
+    sums = (plan.windows @ xtb.reshape(blocks, -1)).reshape(-1, c, channels)
+    if r:  # the first tested window, the whole step, has the prefix too
+        sums[0] += (head.reshape(channels, -1) @ rcat).T
+    if not math.isfinite(float(sums[0].sum())):  # a sample is missing (NaN) or infinite
         return None
-    coef = plan.inv @ suffix[plan.tested]
+    coef = plan.inv @ sums
     # the residual of the last third's fit: the coefficients rotated onto each
     # sub-block of each block, times the template
     at = lead + last - 1
@@ -730,7 +766,9 @@ def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]]):
     residual = np.empty((channels, blocks - at, length))
     for row, fit, out in zip(rows, fitted, residual, strict=True):
         np.subtract(row[r + at * length :].reshape(-1, length), fit[:, :length], out=out)
-    return coef, _local_noise(residual.reshape(channels, -1), plan.band)
+    p = s.drift_order + 1
+    level = 0.5 * (coef[last, p] ** 2 + coef[last, p + 1] ** 2)  # the fundamental's power
+    return coef, _local_noise(residual.reshape(channels, -1), plan.band, level)
 
 
 def _steady_state(plans: Sequence[_Plan], coefs, noise, s: EstimatorSettings):
@@ -783,7 +821,7 @@ def _steady_state(plans: Sequence[_Plan], coefs, noise, s: EstimatorSettings):
 def _whole_fit(tau, y, omega: float, s: EstimatorSettings, dt: float | None, grid):
     """Fit the whole window: ``coef`` (columns, channels), inverse normal equations, residual."""
     xt = _basis(tau, max(float(tau[-1]), 1e-12), omega, s.harmonics, s.drift_order, dt, grid)
-    inv = np.linalg.inv(xt @ xt.T)
+    inv = np.linalg.inv(_gram(xt))
     coef = inv @ (xt @ y.T)
     return coef, inv, y - coef.T @ xt
 
@@ -954,10 +992,10 @@ class _Step:
             full[:, finite] = residual
             residual = full
         band = _band(n_win, self.f, self.fs_key, s.harmonics, s.noise_bins)
-        noise = _local_noise(residual, band)
+        p = s.drift_order + 1
+        noise = _local_noise(residual, band, 0.5 * (coef[p] ** 2 + coef[p + 1] ** 2))
         if finite is not None:  # the zeros in the gaps hold no noise
             noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
-        p = s.drift_order + 1
         h, sigma = _frf(coef[p] - 1j * coef[p + 1], _var_factor(inv, s.drift_order), noise)
         return coef, inv, noise, h, sigma
 
@@ -1017,7 +1055,7 @@ def estimate_steps(
     tested, whole = [], []  # (index, plan, coef, noise) and (index, fit)
     for i, step in enumerate(steps):
         plan = plans.get(step.key)
-        fit = _steady_fit(plan, step.rows) if plan is not None else None
+        fit = _steady_fit(plan, step.rows, s) if plan is not None else None
         if fit is not None:
             tested.append((i, plan, *fit))
             continue
