@@ -342,6 +342,11 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     lo, hi = max(3, centre - reach), min(n // 2 - 1, centre + reach)
     if hi - lo < 16:
         return _Band(n, None)
+    # Away from both ends the nearest bins lie within half as many on either side
+    # (plus the harmonics' 7 bins each): only those are candidates, the same choice.
+    half = noise_bins // 2 + 16 * harmonics + 2
+    if centre - half > lo and centre + half < hi:
+        lo, hi = centre - half, centre + half
     freqs = np.arange(lo, hi + 1) * df
     # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
     # covers the spread of the window and of the fitted terms
@@ -378,7 +383,7 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
 
 
 def _local_noise(
-    residual: NDArray[np.float64], band: _Band, level: NDArray[np.float64] | None = None
+    residual: NDArray[np.float64], band: _Band, level: float | None = None
 ) -> NDArray[np.float64]:
     """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
 
@@ -393,23 +398,18 @@ def _local_noise(
     are correlated, which would make it see colour in white noise; and its
     level is strict, as periodogram bins are heavy-tailed, not Gaussian.
 
-    A channel whose residual is at rounding level, its mean square within
-    1e-18 of its signal's power ``level`` (a command as sent), has no noise to
-    judge: its mean square is taken, and no spectrum.
+    When the first channel's residual (the command's) is at rounding level,
+    its mean square within 1e-18 of the command's power ``level`` (a command
+    as sent), it has no noise to judge: its mean square is taken, and no
+    spectrum.
     """
     residual = residual[:, residual.shape[1] - band.n :]
     if band.bins is None:
         return np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1)
-    out = np.empty(residual.shape[0])
     if level is not None:
-        square = np.einsum("ij,ij->i", residual, residual) / band.n
-        exact = square <= 1e-18 * level
-        if exact.any():
-            out[exact] = square[exact]
-            if exact.all():
-                return out
-            out[~exact] = _local_noise(residual[~exact], band)
-            return out
+        square = float(residual[0] @ residual[0]) / band.n
+        if square <= 1e-18 * level:
+            return np.concatenate([[square], _local_noise(residual[1:], band)])
     spec = np.fft.rfft(residual, axis=-1)[:, band.lo - 1 : band.hi + 2]
     # periodic Hann: 1/2 - cos/2, i.e. X[k]/2 - (X[k-1] + X[k+1])/4
     spec = spec[:, 1:-1] - 0.5 * (spec[:, :-2] + spec[:, 2:])
@@ -549,7 +549,8 @@ def _build_plans(
     span = np.array([(key[0] - 1) / key[1] for key, *_ in steps])
     lengths = [b[2] - b[1] for _, b, *_ in steps]
     subs = [-(-length // -(-length // _SUB)) for length in lengths]  # even sub-blocks
-    templates = _templates(subs, dt, span, omega, h, p)
+    basis = _templates(subs, dt, span, omega, h, p)
+    templates = [basis[:, i, :sub] for i, sub in enumerate(subs)]
     # every block of every step (the prefix aside) is a rotation of its basis B
     prefixes = [b[1] % length for (_, b, *_), length in zip(steps, lengths, strict=True)]
     counts = [
@@ -570,16 +571,26 @@ def _build_plans(
     )
     rot = _shifts(tau0, np.repeat(span, n_subs), np.repeat(omega, n_subs), h, s.drift_order)
     rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))
-    own = np.array([_gram(template) for template in templates])
+    # the Gram matrices of each step's template over its first: sub, rest of B, and
+    # rest of the prefix samples (B's and the prefix's last, partial sub-blocks)
+    first = np.concatenate([[0], np.cumsum(n_subs)[:-1]])  # each step's first sub-block
+    whole_b, rest_b = np.divmod(lengths, subs)
+    whole_r, rest_r = np.divmod(prefixes, subs)
+    k = np.arange(basis.shape[2])
+    masks = k < np.array([subs, rest_b, rest_r])[:, :, None]  # (3, steps, samples)
+    cols = np.ascontiguousarray(basis.transpose(1, 0, 2))  # (steps, columns, samples)
+    rows = cols.copy().transpose(0, 2, 1)  # (a product broadcast over the masks is slow)
+    own, part_b, part_r = ((cols * mask[:, None, :]) @ rows for mask in masks)
     rotated = rot @ np.repeat(own, n_subs, axis=0) @ rot_t  # each whole sub-block's Gram
-    heads, grams_t, rcats, at = [], [], [], 0
-    for template, r, length, m in zip(templates, prefixes, lengths, n_subs, strict=True):
-        step = (template, np.cumsum(rotated[at : at + m], axis=0), rot[at : at + m])
-        heads.append(_sub_gram(r, *step))  # the prefix's Gram matrix
-        grams_t.append(_sub_gram(length, *step))
-        rcats.append(rot_t[at : at + m].reshape(-1, rot.shape[1]))
-        at += m
-    rotated = shifts @ np.repeat(np.array(grams_t), counts, axis=0)
+    cumulative = np.concatenate([np.zeros((1, *own.shape[1:])), np.cumsum(rotated, axis=0)])
+
+    def gram(whole, part):  # the first whole sub-blocks, then a part of the next, rotated
+        at = np.minimum(first + whole, rot.shape[0] - 1)  # (a part of none: any)
+        return cumulative[first + whole] - cumulative[first] + rot[at] @ part @ rot_t[at]
+
+    heads, grams_t = gram(whole_r, part_r), gram(whole_b, part_b)  # the prefix's, and B's
+    rcats = [rot_t[a : a + m].reshape(-1, rot.shape[1]) for a, m in zip(first, n_subs, strict=True)]
+    rotated = shifts @ np.repeat(grams_t, counts, axis=0)
     rotated = rotated @ np.ascontiguousarray(shifts.transpose(0, 2, 1))
     c = p + 2 * h
     windows, tested, marks, at = [], [], [], 0
@@ -624,36 +635,21 @@ def _build_plans(
     return [plans.get(key) for key in keys]
 
 
-def _sub_gram(samples: int, template, cumulative, rot) -> NDArray[np.float64]:
-    """Gram matrix of the basis over a step's first ``samples``, from its sub-blocks.
+def _templates(lengths, dt, span, omega, harmonics: int, p: int) -> NDArray[np.float64]:
+    """Build the basis (see :func:`_basis`) over each step's first samples, together.
 
-    ``cumulative[i]`` holds the sum of the Gram matrices of the whole
-    sub-blocks 0..i (each ``rot[i] @ template`` over the template's length);
-    a shorter rest takes the template's first columns.
+    Returns (columns, steps, samples): every step's basis over the longest of
+    ``lengths`` samples from its start; step i's template is its first
+    ``lengths[i]``. The fundamental's phasor is one complex exponential per
+    sample; the harmonics are its powers, by products.
     """
-    whole, rest = divmod(samples, template.shape[1])
-    out = cumulative[whole - 1].copy() if whole else np.zeros_like(cumulative[0])
-    if rest:
-        out += rot[whole] @ _gram(template[:, :rest]) @ rot[whole].T
-    return out
-
-
-def _templates(lengths, dt, span, omega, harmonics: int, p: int) -> list[NDArray[np.float64]]:
-    """Build the basis (see :func:`_basis`) over each step's first ``lengths`` samples, together.
-
-    The fundamental's phasor is one complex exponential per sample; the
-    harmonics are its powers, by products.
-    """
-    sizes = np.asarray(lengths)
-    starts = np.concatenate([[0], np.cumsum(sizes)])
-    which = np.repeat(np.arange(sizes.size), sizes)
-    k = np.arange(starts[-1]) - starts[which]  # each sample's index in its step
-    z = np.empty((harmonics, starts[-1]), dtype=complex)
-    z[0] = np.exp(1j * (k * (omega * dt)[which]))
+    k = np.arange(max(lengths))
+    z = np.empty((harmonics, len(lengths), k.size), dtype=complex)
+    z[0] = np.exp(1j * np.multiply.outer(omega * dt, k))
     for j in range(1, harmonics):
         np.multiply(z[j - 1], z[0], out=z[j])
-    xt = _fill_basis(np.empty((p + 2 * harmonics, starts[-1])), k * (dt / span)[which] - 0.5, z)
-    return [xt[:, starts[i] : starts[i + 1]] for i in range(sizes.size)]
+    xt = np.empty((p + 2 * harmonics, len(lengths), k.size))
+    return _fill_basis(xt, np.multiply.outer(dt / span, k) - 0.5, z)
 
 
 def _spd_inverse(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -767,7 +763,7 @@ def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]], s: EstimatorSe
     for row, fit, out in zip(rows, fitted, residual, strict=True):
         np.subtract(row[r + at * length :].reshape(-1, length), fit[:, :length], out=out)
     p = s.drift_order + 1
-    level = 0.5 * (coef[last, p] ** 2 + coef[last, p + 1] ** 2)  # the fundamental's power
+    level = 0.5 * float(coef[last, p, 0] ** 2 + coef[last, p + 1, 0] ** 2)  # the command's
     return coef, _local_noise(residual.reshape(channels, -1), plan.band, level)
 
 
@@ -993,7 +989,7 @@ class _Step:
             residual = full
         band = _band(n_win, self.f, self.fs_key, s.harmonics, s.noise_bins)
         p = s.drift_order + 1
-        noise = _local_noise(residual, band, 0.5 * (coef[p] ** 2 + coef[p + 1] ** 2))
+        noise = _local_noise(residual, band, 0.5 * float(coef[p, 0] ** 2 + coef[p + 1, 0] ** 2))
         if finite is not None:  # the zeros in the gaps hold no noise
             noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
         h, sigma = _frf(coef[p] - 1j * coef[p + 1], _var_factor(inv, s.drift_order), noise)
