@@ -399,3 +399,22 @@ def test_noise_bins_do_not_depend_on_the_rates_last_digits(n, f, fs, ulps):
         assert exact.bins is None and nudged.bins is None
     else:
         assert np.array_equal(exact.bins, nudged.bins)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=hs.integers(300, 5000),  # two periods at least: else no grid is looked for
+    start=hs.sampled_from([0.0, 12.5, 1.7e9]),
+    jitter=hs.sampled_from([0.0, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5]),
+    seed=hs.integers(0, 2**16),
+)
+def test_a_grid_is_taken_as_uniform_exactly_when_every_stamp_is_near_it(n, start, jitter, seed):
+    """The quick test of the stamps' spread never accepts a grid that the full one refuses."""
+    from sysid_jms.frf.estimator import _DEFAULT, _Step
+
+    fs, f = 5000.0, 40.0
+    t = start + np.arange(n) / fs + jitter * np.random.default_rng(seed).standard_normal(n)
+    step = _Step(t, np.zeros(n), {}, f, None, (), _DEFAULT)
+    deviation = np.max(np.abs(t - np.linspace(t[0], t[-1], n)))
+    tolerance = max(1e-3 / (2 * np.pi * f * _DEFAULT.harmonics), 8 * np.spacing(abs(t[-1])))
+    assert step.uniform == (deviation <= tolerance)

@@ -385,13 +385,20 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
 def _local_noise(
     residual: NDArray[np.float64], band: _Band, level: float | None = None
 ) -> NDArray[np.float64]:
-    """Noise variance per channel, white-equivalent, of the residual's spectrum at ``f``.
+    """Noise variance per channel of one residual (see :func:`_local_noises`)."""
+    return _local_noises([(residual, band, level)])[0]
 
-    The Hann-windowed periodogram of the residual (channels, samples; its last
-    ``band.n``) is read in the band's bins, and their mean is the estimate.
-    When a quadratic in frequency fits those bins better than chance allows (F
-    test), the spectrum is coloured across the band, and a quadratic through
-    the log-periodogram of the nearer half of the band, read at ``f``, is the
+
+def _local_noises(items) -> list[NDArray[np.float64]]:
+    """Noise variance per channel, white-equivalent, of residuals' spectra at their ``f``.
+
+    ``items`` holds ``(residual, band, level)``: a residual (channels,
+    samples), its noise bins and its command's power (or None). The
+    Hann-windowed periodogram of each residual (its last ``band.n``) is read
+    in the band's bins, and their mean is the estimate. When a quadratic in
+    frequency fits those bins better than chance allows (F test), the
+    spectrum is coloured across the band, and a quadratic through the
+    log-periodogram of the nearer half of the band, read at ``f``, is the
     estimate instead.
 
     The F test uses every other bin: neighbouring bins of a Hann periodogram
@@ -402,39 +409,66 @@ def _local_noise(
     its mean square within 1e-18 of the command's power ``level`` (a command
     as sent), it has no noise to judge: its mean square is taken, and no
     spectrum.
+
+    Each residual's spectrum is read on its own, and the tests are made for
+    all of them together.
     """
-    residual = residual[:, residual.shape[1] - band.n :]
-    if band.bins is None:
-        return np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1)
-    if level is not None:
-        square = float(residual[0] @ residual[0]) / band.n
-        if square <= 1e-18 * level:
-            return np.concatenate([[square], _local_noise(residual[1:], band)])
-    spec = np.fft.rfft(residual, axis=-1)[:, band.lo - 1 : band.hi + 2]
-    # periodic Hann: 1/2 - cos/2, i.e. X[k]/2 - (X[k-1] + X[k+1])/4
-    spec = spec[:, 1:-1] - 0.5 * (spec[:, :-2] + spec[:, 2:])
-    p = spec.real**2 + spec.imag**2  # 4 times the windowed power, over lo .. hi
-    power = 4.0 * band.window_power
-    stats = p @ band.weights.T  # the mean, then the sums of p, p x, p x^2 over every other bin
-    out = stats[:, 0] / power
-    if band.linv is None:
+    out = []
+    reads = []  # (item, first channel read, band, periodogram, its statistics)
+    for i, (residual, band, level) in enumerate(items):
+        residual = residual[:, residual.shape[1] - band.n :]
+        if band.bins is None:
+            out.append(np.einsum("ij,ij->i", residual, residual) / max(band.n - 1, 1))
+            continue
+        noise = np.empty(residual.shape[0])
+        out.append(noise)
+        first = 0
+        if level is not None:
+            square = float(residual[0] @ residual[0]) / band.n
+            if square <= 1e-18 * level:
+                noise[0], first = square, 1
+        if first == residual.shape[0]:
+            continue
+        spec = np.fft.rfft(residual[first:], axis=-1)[:, band.lo - 1 : band.hi + 2]
+        # periodic Hann: 1/2 - cos/2, i.e. X[k]/2 - (X[k-1] + X[k+1])/4
+        spec = spec[:, 1:-1] - 0.5 * (spec[:, :-2] + spec[:, 2:])
+        p = spec.real**2 + spec.imag**2  # 4 times the windowed power, over lo .. hi
+        # the mean, then the sums of p, p x, p x^2 over every other bin, and of p^2
+        stats = np.empty((p.shape[0], 5))
+        stats[:, : band.weights.shape[0]] = p @ band.weights.T
+        if band.linv is not None:
+            stats[:, 4] = (p * p) @ band.weights[1]
+        reads.append((i, first, band, p, stats))
+    if not reads:
         return out
-    proj = (stats[:, 1:] @ band.linv.T) ** 2  # onto the orthonormal 1, x, x^2
-    explained = proj[:, 1] + proj[:, 2]
-    rss = np.maximum((p * p) @ band.weights[1] - proj.sum(axis=1), 1e-300)
-    dof = (band.bins.size + 1) // 2 - 3
-    curved = explained / 2.0 > band.f_critical * rss / dof
-    if curved.any():
-        # Coloured: a quadratic through the log-periodogram of the nearer half of
-        # the bins, read at f. The log of an exponential variate is biased by
-        # Euler's gamma, which is put back.
-        half = band.bins.size // 2
-        j = _nearest_run(band.offset, half)
-        q = _orthonormal_quadratic(band.offset[j : j + half])
-        near = p[curved][:, band.bins[j : j + half] - band.lo]
-        logp = np.log(np.maximum(near, 1e-300))
-        level = (logp @ q[:, :-1].T) @ q[:, -1]
-        out[curved] = np.exp(level + np.euler_gamma) / power
+    stats = np.concatenate([read[4] for read in reads])
+    bands = [read[2] for read in reads for _ in range(read[4].shape[0])]
+    power = np.array([4.0 * band.window_power for band in bands])
+    mean = stats[:, 0] / power
+    tested = np.flatnonzero([band.linv is not None for band in bands])
+    if tested.size:
+        linv = np.array([bands[j].linv for j in tested])
+        proj = (linv @ stats[tested, 1:4, None])[:, :, 0] ** 2  # onto orthonormal 1, x, x^2
+        explained = proj[:, 1] + proj[:, 2]
+        rss = np.maximum(stats[tested, 4] - proj.sum(axis=1), 1e-300)
+        dof = np.array([(bands[j].bins.size + 1) // 2 - 3 for j in tested])
+        critical = np.array([bands[j].f_critical for j in tested])
+        periodograms = [row for read in reads for row in read[3]]
+        for j in tested[explained / 2.0 > critical * rss / dof]:
+            # Coloured: a quadratic through the log-periodogram of the nearer half of
+            # the bins, read at f. The log of an exponential variate is biased by
+            # Euler's gamma, which is put back.
+            band = bands[j]
+            half = band.bins.size // 2
+            k = _nearest_run(band.offset, half)
+            q = _orthonormal_quadratic(band.offset[k : k + half])
+            near = periodograms[j][band.bins[k : k + half] - band.lo]
+            level = (np.log(np.maximum(near, 1e-300)) @ q[:, :-1].T) @ q[:, -1]
+            mean[j] = np.exp(level + np.euler_gamma) / power[j]
+    at = 0
+    for i, first, _, p, _ in reads:
+        out[i][first:] = mean[at : at + p.shape[0]]
+        at += p.shape[0]
     return out
 
 
@@ -707,11 +741,12 @@ _PLANS = _PlanCache(64)
 
 
 def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]], s: EstimatorSettings):
-    """Fit the tested windows of a step, and judge the noise over its last third.
+    """Fit the tested windows of a step, and find the residual over its last third.
 
-    Returns ``coef`` (tested windows, columns, channels) and the noise variance
-    per channel, or None when a sample is not finite (the sums over the step
-    show it). :func:`_steady_state` then finds the steady state from them.
+    Returns ``coef`` (tested windows, columns, channels), the residual
+    (channels, samples) and the command's power, or None when a sample is not
+    finite (the sums over the step show it). :func:`_local_noises` judges the
+    noise from the residuals, and :func:`_steady_state` finds the steady state.
     """
     b, last, length = plan.bounds, plan.last, plan.length
     r, lead, channels = plan.prefix, plan.lead, len(rows)
@@ -764,7 +799,7 @@ def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]], s: EstimatorSe
         np.subtract(row[r + at * length :].reshape(-1, length), fit[:, :length], out=out)
     p = s.drift_order + 1
     level = 0.5 * float(coef[last, p, 0] ** 2 + coef[last, p + 1, 0] ** 2)  # the command's
-    return coef, _local_noise(residual.reshape(channels, -1), plan.band, level)
+    return coef, residual.reshape(channels, -1), level
 
 
 def _steady_state(plans: Sequence[_Plan], coefs, noise, s: EstimatorSettings):
@@ -927,14 +962,19 @@ class _Step:
         # missing stamp, NaN, makes the deviation NaN: not uniform.)
         self.uniform = False
         if n > 2 and n >= self.needed:  # (shorter is rejected later)
-            # |t - grid|, in one buffer (np.linspace costs several times more)
-            grid = np.arange(n, dtype=float)
-            grid *= (float(t[-1]) - float(t[0])) / (n - 1)
-            grid += t[0]
-            np.subtract(t, grid, out=grid)
-            deviation = float(np.abs(grid, out=grid).max())
             resolution = 8.0 * float(np.spacing(max(abs(float(t[0])), abs(float(t[-1])))))
-            self.uniform = deviation <= max(1e-3 / (2.0 * math.pi * f * s.harmonics), resolution)
+            tolerance = max(1e-3 / (2.0 * math.pi * f * s.harmonics), resolution)
+            # The grid's interval is the mean of the stamps' intervals, so no stamp is
+            # further from it than n times their spread: enough, most often.
+            d = np.diff(t)
+            if (float(d.max()) - float(d.min())) * n <= tolerance:
+                self.uniform = True
+            else:  # |t - grid|, in one buffer (np.linspace costs several times more)
+                grid = np.arange(n, dtype=float)
+                grid *= (float(t[-1]) - float(t[0])) / (n - 1)
+                grid += t[0]
+                np.subtract(t, grid, out=grid)
+                self.uniform = float(np.abs(grid, out=grid).max()) <= tolerance
 
     @property
     def key(self) -> tuple[int, float, float] | None:
@@ -1048,7 +1088,7 @@ def estimate_steps(
     keys = [step.key for step in steps if step.key is not None]
     plans = dict(zip(keys, _PLANS.get(keys, s), strict=True)) if keys else {}
     results: list[StepEstimate | None] = [None] * count
-    tested, whole = [], []  # (index, plan, coef, noise) and (index, fit)
+    tested, whole = [], []  # (index, plan, coef, residual, level) and (index, fit)
     for i, step in enumerate(steps):
         plan = plans.get(step.key)
         fit = _steady_fit(plan, step.rows, s) if plan is not None else None
@@ -1063,7 +1103,9 @@ def estimate_steps(
     # the fit of each step's window: (index, first segment, coef, inv, noise, h, sigma)
     chosen = []
     if tested:
-        index, used, coefs, noise = zip(*tested, strict=True)
+        index, used, coefs, residuals, levels = zip(*tested, strict=True)
+        items = zip(residuals, (plan.band for plan in used), levels, strict=True)
+        noise = _local_noises(list(items))
         first, settled, h, sigma = _steady_state(used, coefs, np.array(noise), s)
         for j, i in enumerate(index):
             if not settled[j]:
