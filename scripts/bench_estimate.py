@@ -6,8 +6,8 @@ timed on it. Accuracy is compared over it and four more recordings (seeds
 about 10 %. The truth is the specimen's frequency response. Each estimator
 sees the same planned measurement window of every step. Compared:
 
-- sysid_jms ``estimate_step`` (least squares with drift and harmonics, steady-state
-  test, spectral sigma);
+- sysid_jms ``estimate_steps`` (least squares with drift and harmonics, steady-state
+  test, spectral sigma; a sweep's steps at once, as ``estimate_archive`` does);
 - a per-step ``scipy.optimize.curve_fit`` of ``a sin(w t + phi) + c`` to the command
   and to each output (frequency known), H = ratio of the fitted phasors;
 - the same with the frequency fitted too: the four-parameter sine fit of IEEE
@@ -21,9 +21,8 @@ complex demodulation of every channel, the least any phasor estimate must do).
 
 sysid_jms is timed twice: a first estimate, with the steps' plans (the
 data-independent part: basis, inverse normal equations, noise bins) built
-together first, as ``estimate_archive`` does, and the same protocol again,
-with the plans cached, as for the second sweep of a run or every archive of
-a batch refit.
+together first, and the same protocol again, with the plans cached, as for
+the second sweep of a run or every archive of a batch refit.
 """
 
 from __future__ import annotations
@@ -100,6 +99,9 @@ def timed(fn):
 
 
 ACCURACY_SEEDS = 5  # recordings (seeds 0..4) over which accuracy is compared
+# timed runs of each method: a shared machine's load comes in bursts of seconds,
+# which a few more rounds (about a second each) step around
+ROUNDS = 9
 
 
 def record(seq, seed):
@@ -150,7 +152,7 @@ def main() -> None:
     def baseline(_):
         return [one_pass(t, ch, f) for (t, ch), f in zip(stacked, freqs, strict=True)]
 
-    # Speed on the first recording: the best of 5 runs, taken in turns (one run of
+    # Speed on the first recording: the best of ROUNDS runs, taken in turns (one run of
     # each method, then again) so that a change in the machine's load falls on all.
     methods = {
         "sysid_jms": ours_cold,
@@ -162,7 +164,7 @@ def main() -> None:
     }
     walls = {name: np.inf for name in methods}
     estimates = {}
-    for _ in range(5):
+    for _ in range(ROUNDS):
         for name, fn in methods.items():
             estimates[name], wall = timed(lambda fn=fn: fn(windows))
             walls[name] = min(walls[name], wall)

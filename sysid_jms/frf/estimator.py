@@ -27,7 +27,10 @@ On white noise sigma approaches the Cramer-Rao bound 2 sigma_n / sqrt(N |U|^2).
 Speed: the data-independent part of a step's analysis (basis, inverse normal
 equations of each tested window, noise bins) is a plan, cached per window
 length, sample rate, frequency and settings, so a protocol's later sweeps
-reuse it.
+reuse it. :func:`estimate_steps` takes a sweep's steps at once: their plans
+are built together, and the small computations after the fits are made for
+all the steps together, as each numpy call costs about as much as the
+arithmetic of a small step.
 """
 
 from __future__ import annotations
@@ -347,7 +350,7 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     half = noise_bins // 2 + 16 * harmonics + 2
     if centre - half > lo and centre + half < hi:
         lo, hi = centre - half, centre + half
-    freqs = np.arange(lo, hi + 1) * df
+    freqs, first = np.arange(lo, hi + 1) * df, lo
     # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
     # covers the spread of the window and of the fitted terms
     nearest = np.minimum(np.maximum(np.rint(freqs / f), 1.0), 2.0 * harmonics) * f
@@ -371,7 +374,7 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
             array.setflags(write=False)  # a band is shared by every step of its plan
         return _Band(n, bins, offset, lo, hi, weights)
     weights[1, at[::2]] = 1.0
-    x = np.arange(lo, hi + 1) * df - f
+    x = freqs[lo - first : hi - first + 1] - f
     x *= 1.0 / max(-float(offset[0]), float(offset[-1]), 1e-300)
     np.multiply(weights[1], x, out=weights[2])
     np.multiply(weights[2], x, out=weights[3])
@@ -598,32 +601,7 @@ def _build_plans(
         ]
     )
     shifts = _shifts(tau0, np.repeat(span, counts), np.repeat(omega, counts), h, s.drift_order)
-    # and every sub-block of B, a rotation of the template
-    n_subs = [-(-length // sub) for length, sub in zip(lengths, subs, strict=True)]
-    tau0 = np.concatenate(
-        [np.arange(m) * (sub * d) for m, sub, d in zip(n_subs, subs, dt, strict=True)]
-    )
-    rot = _shifts(tau0, np.repeat(span, n_subs), np.repeat(omega, n_subs), h, s.drift_order)
-    rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))
-    # the Gram matrices of each step's template over its first: sub, rest of B, and
-    # rest of the prefix samples (B's and the prefix's last, partial sub-blocks)
-    first = np.concatenate([[0], np.cumsum(n_subs)[:-1]])  # each step's first sub-block
-    whole_b, rest_b = np.divmod(lengths, subs)
-    whole_r, rest_r = np.divmod(prefixes, subs)
-    k = np.arange(basis.shape[2])
-    masks = k < np.array([subs, rest_b, rest_r])[:, :, None]  # (3, steps, samples)
-    cols = np.ascontiguousarray(basis.transpose(1, 0, 2))  # (steps, columns, samples)
-    rows = cols.copy().transpose(0, 2, 1)  # (a product broadcast over the masks is slow)
-    own, part_b, part_r = ((cols * mask[:, None, :]) @ rows for mask in masks)
-    rotated = rot @ np.repeat(own, n_subs, axis=0) @ rot_t  # each whole sub-block's Gram
-    cumulative = np.concatenate([np.zeros((1, *own.shape[1:])), np.cumsum(rotated, axis=0)])
-
-    def gram(whole, part):  # the first whole sub-blocks, then a part of the next, rotated
-        at = np.minimum(first + whole, rot.shape[0] - 1)  # (a part of none: any)
-        return cumulative[first + whole] - cumulative[first] + rot[at] @ part @ rot_t[at]
-
-    heads, grams_t = gram(whole_r, part_r), gram(whole_b, part_b)  # the prefix's, and B's
-    rcats = [rot_t[a : a + m].reshape(-1, rot.shape[1]) for a, m in zip(first, n_subs, strict=True)]
+    heads, grams_t, rcats = _sub_blocks(basis, subs, lengths, prefixes, dt, span, omega, s)
     rotated = shifts @ np.repeat(grams_t, counts, axis=0)
     rotated = rotated @ np.ascontiguousarray(shifts.transpose(0, 2, 1))
     c = p + 2 * h
@@ -667,6 +645,43 @@ def _build_plans(
             in_window,
         )
     return [plans.get(key) for key in keys]
+
+
+def _sub_blocks(basis, subs, lengths, prefixes, dt, span, omega, s: EstimatorSettings):
+    """Find the Gram matrices of each step's prefix and of its basis B, from sub-blocks.
+
+    Step i's B is cut into sub-blocks of ``subs[i]`` samples, the last one
+    shorter, sub-block j being ``R_j @ template`` (the basis over the step's
+    first ``subs[i]`` samples, in ``basis``; see :func:`_templates`). Returns
+    the Gram matrices of the prefix and of B (steps, columns, columns), and
+    each step's ``rcat``: its ``R_j'`` stacked by rows.
+    """
+    n_subs = [-(-length // sub) for length, sub in zip(lengths, subs, strict=True)]
+    tau0 = np.concatenate(
+        [np.arange(m) * (sub * d) for m, sub, d in zip(n_subs, subs, dt, strict=True)]
+    )
+    repeat = np.repeat(span, n_subs), np.repeat(omega, n_subs)
+    rot = _shifts(tau0, *repeat, s.harmonics, s.drift_order)
+    rot_t = np.ascontiguousarray(rot.transpose(0, 2, 1))
+    # the Gram matrices of each template over its first: sub, rest of B and rest of
+    # the prefix samples (the last, partial sub-blocks of B and of the prefix)
+    first = np.concatenate([[0], np.cumsum(n_subs)[:-1]])  # each step's first sub-block
+    whole_b, rest_b = np.divmod(lengths, subs)
+    whole_r, rest_r = np.divmod(prefixes, subs)
+    k = np.arange(basis.shape[2])
+    masks = k < np.array([subs, rest_b, rest_r])[:, :, None]  # (3, steps, samples)
+    cols = np.ascontiguousarray(basis.transpose(1, 0, 2))  # (steps, columns, samples)
+    rows = cols.copy().transpose(0, 2, 1)  # (a product broadcast over the masks is slow)
+    own, part_b, part_r = ((cols * mask[:, None, :]) @ rows for mask in masks)
+    rotated = rot @ np.repeat(own, n_subs, axis=0) @ rot_t  # each whole sub-block's Gram
+    cumulative = np.concatenate([np.zeros((1, *own.shape[1:])), np.cumsum(rotated, axis=0)])
+
+    def gram(whole, part):  # the first whole sub-blocks, then a part of the next, rotated
+        at = np.minimum(first + whole, rot.shape[0] - 1)  # (a part of none: any)
+        return cumulative[first + whole] - cumulative[first] + rot[at] @ part @ rot_t[at]
+
+    rcats = [rot_t[a : a + m].reshape(-1, rot.shape[1]) for a, m in zip(first, n_subs, strict=True)]
+    return gram(whole_r, part_r), gram(whole_b, part_b), rcats
 
 
 def _templates(lengths, dt, span, omega, harmonics: int, p: int) -> NDArray[np.float64]:
