@@ -352,10 +352,10 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
         lo, hi = centre - half, centre + half
     freqs, first = np.arange(lo, hi + 1) * df, lo
     # a bin is near some harmonic 1..2H when it is near the nearest one; the guard
-    # covers the spread of the window and of the fitted terms
+    # covers the spread of the window and of the fitted terms (a bin exactly at the
+    # guard's edge, as on whole-period grids, counts as inside, whatever the rate's
+    # last digits)
     nearest = np.minimum(np.maximum(np.rint(freqs / f), 1.0), 2.0 * harmonics) * f
-    # (a bin exactly at the guard's edge, as on whole-period grids, counts as inside,
-    # whatever the rate's last digits)
     idx = np.flatnonzero(np.abs(freqs - nearest) > 3 * df * (1 + 1e-9))
     if idx.size < 16:
         return _Band(n, None)
@@ -587,6 +587,7 @@ def _build_plans(
     lengths = [b[2] - b[1] for _, b, *_ in steps]
     subs = [-(-length // -(-length // _SUB)) for length in lengths]  # even sub-blocks
     basis = _templates(subs, dt, span, omega, h, p)
+    basis.setflags(write=False)  # (and the templates, its views) shared by the plans
     templates = [basis[:, i, :sub] for i, sub in enumerate(subs)]
     # every block of every step (the prefix aside) is a rotation of its basis B
     prefixes = [b[1] % length for (_, b, *_), length in zip(steps, lengths, strict=True)]
@@ -618,16 +619,20 @@ def _build_plans(
         marks.append(in_window)
         at += count
     inverses = _spd_inverse(np.concatenate(windows))  # fairly well scaled
+    var_factor = _var_factor(inverses, s.drift_order)
+    for a in (shifts, inverses, var_factor, *rcats):  # (and their views) shared
+        a.setflags(write=False)
     at, start = 0, 0
     for template, rcat, r, count, starts, in_window, (key, b, last, _) in zip(
         templates, rcats, prefixes, counts, tested, marks, steps, strict=True
     ):
         inv = inverses[at : at + starts.size]
+        factor = var_factor[at : at + starts.size]
         at += starts.size
         step_shifts = shifts[start : start + count]
         start += count
-        for a in (template, rcat, step_shifts, inv, starts, in_window):
-            a.setflags(write=False)
+        starts.setflags(write=False)
+        in_window.setflags(write=False)
         band = _band(key[0] - b[last], key[2], key[1], h, s.noise_bins)
         plans[key] = _Plan(
             tuple(b),
@@ -639,7 +644,7 @@ def _build_plans(
             count - (len(b) - 2),
             step_shifts,
             inv,
-            _var_factor(inv, s.drift_order),
+            factor,
             band,
             _later(last),
             in_window,
