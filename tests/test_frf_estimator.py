@@ -418,3 +418,11 @@ def test_a_grid_is_taken_as_uniform_exactly_when_every_stamp_is_near_it(n, start
     deviation = np.max(np.abs(t - np.linspace(t[0], t[-1], n)))
     tolerance = max(1e-3 / (2 * np.pi * f * _DEFAULT.harmonics), 8 * np.spacing(abs(t[-1])))
     assert step.uniform == (deviation <= tolerance)
+
+
+def test_samples_and_time_stamps_of_different_lengths_or_no_output_are_refused():
+    t = np.arange(2000) / FS
+    with pytest.raises(ValueError, match="a sample per time stamp"):
+        estimate_step(t, np.zeros(2000), {"tension": np.zeros(1999)}, 20.0)
+    with pytest.raises(ValueError, match="no output"):
+        estimate_step(t, np.zeros(2000), {}, 20.0)

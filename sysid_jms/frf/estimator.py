@@ -901,7 +901,7 @@ def _clipped(
     tops = [float(row.max()) for row in rows]
     bottoms = [float(row.min()) for row in rows]
     lowest = bottoms
-    if rows[0].size < 8:
+    if not rows or rows[0].size < 8:
         return False, lowest
     for row, top, bottom in zip(rows, tops, bottoms, strict=True):
         if top <= bottom:
@@ -938,6 +938,8 @@ def prepare_plans(
     -----
     Planning a sweep's steps together is quicker than one by one, as
     :func:`estimate_step` would; the estimates are the same.
+    :func:`estimate_steps` plans its steps together itself; this builds plans
+    ahead, e.g. while a rig plays the sweep.
     """
     s = settings or _DEFAULT
     _PLANS.get([(int(n), _rate_key(fs), float(f)) for n, fs, f in steps], s)
@@ -971,6 +973,8 @@ class _Step:
             np.asarray(v, dtype=float)[a:b] for v in (command, *(outputs[k] for k in self.names))
         ]
         n = t.size
+        if any(row.shape != t.shape for row in self.rows):
+            raise ValueError("estimate_step: the command and outputs need a sample per time stamp")
         self.fs = fs = (n - 1) / (t[-1] - t[0]) if n > 1 else 1.0
         self.fs_key = _rate_key(fs)
         self.f = f = float(frequency_hz)
@@ -1105,6 +1109,8 @@ def estimate_steps(
     steps = [_Step(*args, s) for args in zip(time_s, *columns, strict=True)]
     if len({tuple(step.names) for step in steps}) > 1:
         raise ValueError("estimate_steps: every step must have the same outputs")
+    if steps and not steps[0].names:
+        raise ValueError("estimate_steps: no output to estimate")
     keys = [step.key for step in steps if step.key is not None]
     plans = dict(zip(keys, _PLANS.get(keys, s), strict=True)) if keys else {}
     results: list[StepEstimate | None] = [None] * count
