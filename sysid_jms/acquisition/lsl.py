@@ -17,8 +17,8 @@ offset (``time_correction``) and places it on the step's sample grid; the rig's
 echoed index refines that offset when it agrees with the time stamps to within
 2 ms (see ``LslRig._slots``), and a disagreeing index is counted. Missing
 samples (dropped) stay NaN and are counted, as are samples that arrive later
-than ``late_s`` after they were due. When the rig stream falls
-silent for ``timeout_s``, or a limit is reached, the command is ramped to zero.
+than ``late_s`` after they were due. When the rig stream falls silent for
+``timeout_s``, or a limit is reached, the command is ramped to zero.
 """
 
 from __future__ import annotations

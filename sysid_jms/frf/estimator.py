@@ -232,6 +232,11 @@ def _phasors(coef: NDArray[np.float64], drift_order: int) -> NDArray[np.complex1
     return coef[..., p::2, :] - 1j * coef[..., p + 1 :: 2, :]
 
 
+def _command_power(coef: NDArray[np.float64], drift_order: int) -> float:
+    """Power of the command's fundamental (channel 0) in a fit's coefficients."""
+    return 0.5 * abs(complex(_phasors(coef, drift_order)[0, 0])) ** 2
+
+
 def _var_factor(inv: NDArray[np.float64], drift_order: int) -> NDArray[np.float64]:
     """``(X X')^-1 [cos1, cos1] + [sin1, sin1]``: the fundamental's variance per noise variance."""
     p = drift_order + 1
@@ -385,13 +390,6 @@ def _band(n: int, f: float, fs: float, harmonics: int, noise_bins: int) -> _Band
     return _Band(n, bins, offset, lo, hi, weights, linv, f_critical)
 
 
-def _local_noise(
-    residual: NDArray[np.float64], band: _Band, level: float | None = None
-) -> NDArray[np.float64]:
-    """Noise variance per channel of one residual (see :func:`_local_noises`)."""
-    return _local_noises([(residual, band, level)])[0]
-
-
 def _local_noises(items) -> list[NDArray[np.float64]]:
     """Noise variance per channel, white-equivalent, of residuals' spectra at their ``f``.
 
@@ -522,7 +520,7 @@ class _Plan:
 
     ``inv`` and ``var_factor`` belong to the tested windows (``windows`` marks
     the blocks in each; the first has the prefix too), ``band`` to the
-    residual of the last third; ``later`` masks the pairs of starts compared.
+    residual of the last third.
     """
 
     bounds: tuple[int, ...]
@@ -536,7 +534,6 @@ class _Plan:
     inv: NDArray[np.float64]
     var_factor: NDArray[np.float64]
     band: _Band
-    later: NDArray[np.bool_]  # (last, last + 1): where the column's start is later
     windows: NDArray[np.float64]  # (tested, blocks): 1 on the blocks in each tested window
 
     @property
@@ -546,14 +543,6 @@ class _Plan:
 
 #: Longest sub-block of a step's basis [samples] (see :class:`_Plan`).
 _SUB = 256
-
-
-@functools.lru_cache(maxsize=64)
-def _later(last: int) -> NDArray[np.bool_]:
-    """(last, last + 1): True where the column (a start) is later than the row."""
-    mask = np.triu(np.ones((last, last + 1), dtype=bool), 1)
-    mask.setflags(write=False)
-    return mask
 
 
 def _rate_key(fs: float) -> float:
@@ -606,10 +595,10 @@ def _build_plans(
     rotated = shifts @ np.repeat(grams_t, counts, axis=0)
     rotated = rotated @ np.ascontiguousarray(shifts.transpose(0, 2, 1))
     c = p + 2 * h
-    windows, tested, marks, at = [], [], [], 0
-    for head, count, (_, b, last, late) in zip(heads, counts, steps, strict=True):
+    leads = [count - (len(b) - 2) for count, (_, b, *_) in zip(counts, steps, strict=True)]
+    windows, tested, marks, at = [], [], [], 0  # (the blocks in the first segment: lead)
+    for head, count, lead, (_, _, last, late) in zip(heads, counts, leads, steps, strict=True):
         starts = np.array([*range(last + 1), late])  # the tested windows' first segments
-        lead = count - (len(b) - 2)  # blocks in the first segment
         first_block = np.where(starts > 0, lead + starts - 1, 0)
         in_window = (np.arange(count) >= first_block[:, None]).astype(float)
         window = (in_window @ rotated[at : at + count].reshape(count, -1)).reshape(-1, c, c)
@@ -623,8 +612,8 @@ def _build_plans(
     for a in (shifts, inverses, var_factor, *rcats):  # (and their views) shared
         a.setflags(write=False)
     at, start = 0, 0
-    for template, rcat, r, count, starts, in_window, (key, b, last, _) in zip(
-        templates, rcats, prefixes, counts, tested, marks, steps, strict=True
+    for template, rcat, r, count, lead, starts, in_window, (key, b, last, _) in zip(
+        templates, rcats, prefixes, counts, leads, tested, marks, steps, strict=True
     ):
         inv = inverses[at : at + starts.size]
         factor = var_factor[at : at + starts.size]
@@ -641,12 +630,11 @@ def _build_plans(
             template,
             rcat,
             r,
-            count - (len(b) - 2),
+            lead,
             step_shifts,
             inv,
             factor,
             band,
-            _later(last),
             in_window,
         )
     return [plans.get(key) for key in keys]
@@ -817,9 +805,7 @@ def _steady_fit(plan: _Plan, rows: Sequence[NDArray[np.float64]], s: EstimatorSe
     residual = np.empty((channels, blocks - at, length))
     for row, fit, out in zip(rows, fitted, residual, strict=True):
         np.subtract(row[r + at * length :].reshape(-1, length), fit[:, :length], out=out)
-    p = s.drift_order + 1
-    level = 0.5 * float(coef[last, p, 0] ** 2 + coef[last, p + 1, 0] ** 2)  # the command's
-    return coef, residual.reshape(channels, -1), level
+    return coef, residual.reshape(channels, -1), _command_power(coef[last], s.drift_order)
 
 
 def _steady_state(plans: Sequence[_Plan], coefs, noise, s: EstimatorSettings):
@@ -839,16 +825,17 @@ def _steady_state(plans: Sequence[_Plan], coefs, noise, s: EstimatorSettings):
     """
     count = len(plans)
     sizes = [plan.tested.size for plan in plans]
-    width, p = max(sizes), s.drift_order + 1
-    phasor = np.zeros((count, width, noise.shape[1]), dtype=complex)
+    width = max(sizes)
+    phasor = np.ones((count, width, noise.shape[1]), dtype=complex)  # pads: any finite value
     var_factor = np.ones((count, width))
-    lasts = np.array([plan.last for plan in plans])
-    later = np.zeros((count, int(lasts.max()), int(lasts.max()) + 1), dtype=bool)
     for i, (plan, coef, size) in enumerate(zip(plans, coefs, sizes, strict=True)):
-        phasor[i, :size] = coef[:, p] - 1j * coef[:, p + 1]
-        phasor[i, size:] = 1.0  # pads: any finite estimate
+        phasor[i, :size] = _phasors(coef, s.drift_order)[:, 0]
         var_factor[i, :size] = plan.var_factor
-        later[i, : plan.last, : plan.last + 1] = plan.later
+    # the pairs compared: each start a < last against every later start b <= last
+    lasts = np.array([plan.last for plan in plans])
+    a = np.arange(int(lasts.max()))[:, None]
+    b = np.arange(int(lasts.max()) + 1)
+    later = (a < b) & (b <= lasts[:, None, None])
     h, sigma = _frf(phasor, var_factor, noise[:, None, :])
     var = sigma**2
     n_out = h.shape[-1]
@@ -1052,11 +1039,11 @@ class _Step:
             full[:, finite] = residual
             residual = full
         band = _band(n_win, self.f, self.fs_key, s.harmonics, s.noise_bins)
-        p = s.drift_order + 1
-        noise = _local_noise(residual, band, 0.5 * float(coef[p, 0] ** 2 + coef[p + 1, 0] ** 2))
+        (noise,) = _local_noises([(residual, band, _command_power(coef, s.drift_order))])
         if finite is not None:  # the zeros in the gaps hold no noise
             noise *= band.n / max(int(np.count_nonzero(finite[n_win - band.n :])), 1)
-        h, sigma = _frf(coef[p] - 1j * coef[p + 1], _var_factor(inv, s.drift_order), noise)
+        fundamental = _phasors(coef, s.drift_order)[0]
+        h, sigma = _frf(fundamental, _var_factor(inv, s.drift_order), noise)
         return coef, inv, noise, h, sigma
 
 
