@@ -139,12 +139,12 @@ def test_measurements_are_placed_by_time_with_the_clock_error_taken_from_the_ech
     rng = np.random.default_rng(3)
     true = np.arange(n)
     stamps = t0 + (true + rng.normal(0.0, 0.03, n)) / fs  # jitter: 3 % of a sample
-    by_time = rig._slots(stamps, np.full(n, -1.0), t0, fs)  # the rig echoes no index
+    by_time, _ = rig._slots(stamps, np.full(n, -1.0), t0, fs)  # the rig echoes no index
     assert np.array_equal(by_time, true - 1)
-    placed = rig._slots(stamps, true.astype(float), t0, fs)
-    assert np.array_equal(placed, true) and rig._moved == n
+    placed, moved = rig._slots(stamps, true.astype(float), t0, fs)
+    assert np.array_equal(placed, true) and moved == n
     # an index that disagrees with the time stamps (beyond _SNAP_S, or at random) is
     # not trusted: the time stamps place the samples, and the mismatches get counted
-    assert np.array_equal(rig._slots(stamps, true + 50.0, t0, fs), true - 1)
+    assert np.array_equal(rig._slots(stamps, true + 50.0, t0, fs)[0], true - 1)
     noise = rng.integers(-3, 4, n).astype(float)
-    assert np.array_equal(rig._slots(stamps, true + noise, t0, fs), true - 1)
+    assert np.array_equal(rig._slots(stamps, true + noise, t0, fs)[0], true - 1)

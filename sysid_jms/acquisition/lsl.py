@@ -112,7 +112,6 @@ class LslRig(Rig):
         self._sequence_id: int | None = None
         self._correction = 0.0
         self._correction_at = -math.inf
-        self._moved = 0  # samples of the last chunk that the echoed indices moved
 
     def describe(self) -> dict[str, Any]:
         """Return the rig's description (stream names and timing settings)."""
@@ -225,9 +224,9 @@ class LslRig(Rig):
             if stamps:
                 last_heard = lsl.local_clock()
                 arr = np.asarray(data, dtype=float)
-                k = self._slots(stamps, arr[:, 2] - start, t0, fs)
+                k, moved = self._slots(stamps, arr[:, 2] - start, t0, fs)
                 ok = (k >= 0) & (k < n)
-                shifted += self._moved
+                shifted += moved
                 tension[k[ok]] = arr[ok, 0]
                 position[k[ok]] = arr[ok, 1]
                 echo[k[ok]] = arr[ok, 2]
@@ -262,7 +261,7 @@ class LslRig(Rig):
             sequence, index, u, tension, position, echo, latency, due, t0, shifted=shifted
         )
 
-    def _slots(self, stamps, said: np.ndarray, t0: float, fs: float) -> np.ndarray:
+    def _slots(self, stamps, said: np.ndarray, t0: float, fs: float) -> tuple[np.ndarray, int]:
         """Grid slots of a chunk of measurements, from their time stamps and echoed indices.
 
         Each measurement goes to the sample nearest its time stamp, mapped to
@@ -272,20 +271,19 @@ class LslRig(Rig):
         offset is refined by the rig's echoed indices (``said``, from the
         step's start; negative: none): their median distance from the time
         stamps, when it is within ``_SNAP_S`` and nine in ten of the chunk's
-        measurements agree with it to half a sample.
+        measurements agree with it to half a sample. Returns the slots, and how
+        many of them the indices moved.
         """
         pos = (np.asarray(stamps) + self._time_correction() - t0) * fs
         k = np.rint(pos).astype(int)
-        self._moved = 0
         told = said >= 0
         if told.any():
             gap = said[told] - pos[told]
             bias = float(np.median(gap))
             if abs(bias) <= _SNAP_S * fs and np.mean(np.abs(gap - bias) < 0.5) >= 0.9:
                 refined = np.rint(pos + bias).astype(int)
-                self._moved = int(np.count_nonzero(refined != k))
-                k = refined
-        return k
+                return refined, int(np.count_nonzero(refined != k))
+        return k, 0
 
     def _stop(self, sequence, index, pushed, due, t0, fs, why: str) -> None:
         """Ramp the command to zero (as far as the rig still listens) and raise RigError."""
@@ -337,7 +335,7 @@ class LslRig(Rig):
                 break
             if stamps:
                 arr = np.asarray(data, dtype=float)
-                k = self._slots(stamps, arr[:, 2] - start, t0, fs)
+                k, _ = self._slots(stamps, arr[:, 2] - start, t0, fs)
                 ok = (k >= 0) & (k < n)
                 ten[k[ok]] = arr[ok, 0]
                 pos[k[ok]] = arr[ok, 1]
