@@ -250,7 +250,7 @@ class _StepProgress:
 @click.option("--once", is_flag=True, help="Exit after serving one sweep.")
 def rig_emulator_command(specimen: str, seed: int, name: str, once: bool) -> None:
     """Serve the simulated elbow JMS over Lab Streaming Layer, in real time."""
-    from .acquisition.lsl import serve_emulator
+    from .acquisition.emulator import serve_emulator
     from .acquisition.sim import SPECIMENS
 
     if specimen not in SPECIMENS:

@@ -12,12 +12,17 @@ and also from the builtin that fits it, so callers can catch either::
     ├── ArchiveError(OSError)        an archive that cannot be written, read or resumed
     ├── FitError(ValueError)         a fit that cannot be set up (no data, bad --fix/--free)
     ├── MissingExtraError(ImportError) an optional dependency is not installed
-    └── RigError(RuntimeError)       the rig cannot run a sweep (missing extra, lost stream)
-        └── SafetyAbort              a limit was reached during a sweep; the command
-                                     was ramped down and the archive records why
+    └── RigError(RuntimeError)       the rig cannot run a sweep (no stream found, a stream
+        │                            of the wrong form, a bad rig option)
+        └── SafetyAbort              the sweep was stopped for safety: a limit was reached;
+            │                        the command was ramped down and the archive records why
+            └── RigFault             the rig's stream misbehaved (a NaN, a gap, a wrong
+                                     shape or type, time running backwards, a flood,
+                                     silence, or timing beyond tolerance): stopped likewise
 
 The CLI turns any :class:`SysidError` into one line ``error: <message>`` on
-stderr and exit code 2.
+stderr and exit code 2, or 3 for a :class:`RigError` (the rig stopped or
+could not start a sweep).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ __all__ = [
     "ProtocolError",
     "RecordingFormatError",
     "RigError",
+    "RigFault",
     "SafetyAbort",
     "SysidError",
 ]
@@ -73,6 +79,21 @@ class SafetyAbort(RigError):
 
     def __init__(self, reason: str, step: int) -> None:
         super().__init__(f"sweep aborted in step {step}: {reason}")
+        self.reason = reason
+        self.step = step
+
+
+class RigFault(SafetyAbort):
+    """The rig's stream misbehaved, so the limits could not be checked; the command was ramped down.
+
+    A NaN or non-number, a measurement of the wrong shape, time stamps running
+    backwards, more samples than were commanded, a gap or silence longer than
+    the tolerance, or too many dropped or late samples. Same attributes as
+    :class:`SafetyAbort`.
+    """
+
+    def __init__(self, reason: str, step: int) -> None:
+        RigError.__init__(self, f"sweep stopped in step {step}, rig fault: {reason}")
         self.reason = reason
         self.step = step
 

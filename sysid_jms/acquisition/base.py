@@ -5,7 +5,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,10 +48,15 @@ class Recording:
     flags : tuple of str
         Conditions seen during the step, e.g. ``"slack"``, ``"clipped"``.
     abort_reason : str or None
-        Set when a safety limit stopped the step; the arrays then hold the
-        samples up to the abort and the ramp to zero after it.
+        Set when the step was stopped for safety; the arrays then hold the
+        samples up to the stop and the ramp to zero after it.
     abort_index : int or None
-        Index of the first sample past the limit.
+        Index of the first sample past the limit, or of the fault.
+    abort_kind : {"limit", "fault"} or None
+        Why the step was stopped: a safety limit was reached, or the rig's
+        stream misbehaved (see :class:`~sysid_jms.exceptions.RigFault`).
+    extra : dict
+        Rig statistics of the step (plain numbers), e.g. an LSL rig's timing.
     """
 
     step: int
@@ -65,8 +70,11 @@ class Recording:
     abort_reason: str | None = None
     abort_index: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    abort_kind: Literal["limit", "fault"] | None = None
 
     def __post_init__(self) -> None:
+        if (self.abort_reason is None) != (self.abort_kind is None):
+            raise ValueError("Recording.abort_reason and abort_kind are set together")
         n = self.time_s.shape
         if len(n) != 1:
             raise ValueError(f"Recording.time_s must be 1-D, got shape {n}")

@@ -369,5 +369,6 @@ class SimulatedRig(Rig):
             flags=tuple(sorted(flags | {"aborted"})),
             abort_reason=hit[1],
             abort_index=hit[0],
+            abort_kind="limit",
             **data,
         )
