@@ -75,12 +75,18 @@ class SafetyAbort(RigError):
         What happened, naming the limit, e.g. ``"tension 163.2 N above max_tension_n 150 N"``.
     step : int
         Index of the step during which it happened.
+    detail : str
+        What was done about it, e.g. which archive keeps how many steps ("" if unknown).
     """
 
-    def __init__(self, reason: str, step: int) -> None:
-        super().__init__(f"sweep aborted in step {step}: {reason}")
+    _what = "sweep aborted"
+
+    def __init__(self, reason: str, step: int, detail: str = "") -> None:
+        tail = f"; {detail}" if detail else ""
+        super().__init__(f"{self._what} in step {step}: {reason}{tail}")
         self.reason = reason
         self.step = step
+        self.detail = detail
 
 
 class RigFault(SafetyAbort):
@@ -92,10 +98,7 @@ class RigFault(SafetyAbort):
     :class:`SafetyAbort`.
     """
 
-    def __init__(self, reason: str, step: int) -> None:
-        RigError.__init__(self, f"sweep stopped in step {step}, rig fault: {reason}")
-        self.reason = reason
-        self.step = step
+    _what = "rig fault, sweep stopped"
 
 
 class RecordingFormatError(InputFileError):

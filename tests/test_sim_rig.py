@@ -126,4 +126,5 @@ def test_over_tension_aborts():
     seq = build_sequence(parse_protocol(text))
     rec = SimulatedRig(specimen=stiff_specimen(3.0)).play(seq, 0)
     assert rec.abort_reason is not None and "above max_tension_n 55 N" in rec.abort_reason
+    assert rec.abort_kind == "limit"  # the same guard as a live rig's stream
     assert rec.tension_n[rec.abort_index] > 55.0

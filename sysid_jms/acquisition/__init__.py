@@ -5,7 +5,8 @@ Third stage of the data flow; it uses the model and the excitation.
 
 from __future__ import annotations
 
-from .base import CHANNEL_UNITS, CHANNELS, Recording, Rig, first_violation
+from .base import CHANNEL_UNITS, CHANNELS, Recording, Rig
+from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
 from .select import open_rig
 from .sim import SPECIMENS, SensorModel, SimulatedRig
 from .streaming import StreamingSpecimen
@@ -16,9 +17,12 @@ __all__ = [
     "SPECIMENS",
     "Recording",
     "Rig",
+    "SampleGuard",
     "SensorModel",
     "SimulatedRig",
+    "Stop",
+    "StreamTolerance",
     "StreamingSpecimen",
-    "first_violation",
     "open_rig",
+    "stop_ramp",
 ]

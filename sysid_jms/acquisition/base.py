@@ -10,9 +10,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ..excitation import Limits, StepSequence
+from ..excitation import StepSequence
 
-__all__ = ["CHANNELS", "CHANNEL_UNITS", "Recording", "Rig", "first_violation"]
+__all__ = ["CHANNELS", "CHANNEL_UNITS", "Recording", "Rig"]
 
 #: Recorded channels, in archive order, with their units.
 CHANNEL_UNITS: dict[str, str] = {
@@ -94,68 +94,6 @@ class Recording:
         return {name: getattr(self, name) for name in CHANNELS}
 
 
-def first_violation(
-    limits: Limits,
-    *,
-    tension_n: NDArray[np.float64],
-    command_mps: NDArray[np.float64],
-    displacement_m: NDArray[np.float64],
-    alpha: float,
-) -> tuple[int, str] | None:
-    """Find the first sample that breaks a safety limit.
-
-    Parameters
-    ----------
-    limits : Limits
-        The protocol's limits.
-    tension_n : ndarray
-        Measured tension [N].
-    command_mps, displacement_m : ndarray
-        Antagonist velocity command [m/s] and displacement [m]; the agonist's
-        are alpha times these.
-    alpha : float
-        Decoupling gain.
-
-    Returns
-    -------
-    (int, str) or None
-        The sample index and a reason naming the limit, or None.
-    """
-    gain = max(1.0, abs(alpha))
-    checks = [
-        (
-            tension_n > limits.max_tension_n,
-            "tension {:.4g} N above max_tension_n {:g} N",
-            tension_n,
-            limits.max_tension_n,
-        ),
-        (
-            tension_n < limits.min_tension_n,
-            "tension {:.4g} N below the slack margin min_tension_n {:g} N",
-            tension_n,
-            limits.min_tension_n,
-        ),
-        (
-            gain * np.abs(command_mps) > limits.max_velocity_mps,
-            "actuator velocity {:.4g} m/s above max_velocity_mps {:g} m/s",
-            gain * np.abs(command_mps),
-            limits.max_velocity_mps,
-        ),
-        (
-            gain * np.abs(displacement_m) > limits.max_displacement_m,
-            "actuator displacement {:.4g} m above max_displacement_m {:g} m",
-            gain * np.abs(displacement_m),
-            limits.max_displacement_m,
-        ),
-    ]
-    best: tuple[int, str] | None = None
-    for mask, template, values, limit in checks:
-        hits = np.flatnonzero(mask)
-        if hits.size and (best is None or hits[0] < best[0]):
-            best = (int(hits[0]), template.format(float(values[hits[0]]), limit))
-    return best
-
-
 class Rig(ABC):
     """A rig that plays the steps of a sweep and records them.
 
@@ -177,12 +115,24 @@ class Rig(ABC):
     ) -> None:
         self.close()
 
+    def start(self, sequence: StepSequence) -> None:  # noqa: B027 - nothing to do by default
+        """Get ready to play ``sequence`` (open streams, check the rig); before any archive.
+
+        Raises
+        ------
+        RigError
+            If the rig cannot play it; nothing has been commanded.
+        """
+
     @abstractmethod
     def play(self, sequence: StepSequence, index: int) -> Recording:
         """Play step ``index`` of ``sequence`` and return what was recorded.
 
-        A rig must check the protocol's limits while playing; on a violation it
-        ramps the command to zero and returns a Recording with ``abort_reason``.
+        A rig checks every sample against the protocol's limits with a
+        :class:`~sysid_jms.acquisition.safety.SampleGuard`; when the guard stops
+        the step (a limit, or a fault of the rig's stream), the rig ramps the
+        command to zero and returns a Recording with ``abort_reason`` and
+        ``abort_kind``.
         """
 
     @abstractmethod

@@ -1,4 +1,4 @@
-"""Live sweeps over Lab Streaming Layer: the LSL rig adapter and the rig emulator.
+"""Live sweeps over Lab Streaming Layer: the LSL rig adapter.
 
 Streams (see docs/lsl.md). For a rig named NAME (default ``sysid_jms_rig``):
 
@@ -15,10 +15,15 @@ Streams (see docs/lsl.md). For a rig named NAME (default ``sysid_jms_rig``):
 The toolkit maps each measurement's timestamp to its own clock with LSL's clock
 offset (``time_correction``) and places it on the step's sample grid; the rig's
 echoed index refines that offset when it agrees with the time stamps to within
-2 ms (see ``LslRig._slots``), and a disagreeing index is counted. Missing
-samples (dropped) stay NaN and are counted, as are samples that arrive later
-than ``late_s`` after they were due. When the rig stream falls silent for
-``timeout_s``, or a limit is reached, the command is ramped to zero.
+2 ms (see ``LslRig._slots``), and a disagreeing index is counted. Every
+chunk that arrives goes through the step's
+:class:`~sysid_jms.acquisition.safety.SampleGuard`: a limit, or a stream that
+no longer lets the limits be checked (a NaN, a gap, a wrong shape, time
+running backwards, a flood, silence, too many dropped or late samples), stops
+the step: the rig is told to hold still (``abort`` marker), the command is
+ramped to zero, and the step's record carries the cause. Missing samples stay
+NaN and are counted. The emulator that serves the simulated elbow over these
+streams is :mod:`sysid_jms.acquisition.emulator`.
 """
 
 from __future__ import annotations
@@ -32,8 +37,9 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import MissingExtraError, RigError
-from ..excitation import StepSequence, ramp_down_from, sample_segments
-from .base import Recording, Rig, first_violation
+from ..excitation import StepSequence, sample_segments
+from .base import Recording, Rig
+from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
 
 __all__ = ["DEFAULT_RIG_NAME", "LslRig", "import_pylsl"]
 
@@ -78,12 +84,13 @@ class LslRig(Rig):
         Rig name: the prefix of the three streams.
     resolve_timeout_s : float, optional
         How long to wait for the rig's measurement stream.
-    timeout_s : float, optional
-        Silence of the rig stream after which the sweep stops.
     lead_s : float, optional
         How far ahead of their due time command samples are sent.
-    late_s : float, optional
-        A measurement arriving more than this after its due time counts as late.
+    tolerance : StreamTolerance, optional
+        What the rig stream may do before it is a fault: how late a
+        measurement may be, the longest gap, the dropped and late fractions.
+    pylsl : module, optional
+        The LSL binding (default: ``import pylsl``); tests pass a stand-in.
     """
 
     kind = "lsl"
@@ -93,16 +100,15 @@ class LslRig(Rig):
         name: str = DEFAULT_RIG_NAME,
         *,
         resolve_timeout_s: float = 15.0,
-        timeout_s: float = 2.0,
         lead_s: float = 0.25,
-        late_s: float = 0.5,
+        tolerance: StreamTolerance | None = None,
+        pylsl: Any = None,
     ) -> None:
-        self.pylsl = import_pylsl()
+        self.pylsl = pylsl if pylsl is not None else import_pylsl()
         self.name = name
         self.resolve_timeout_s = resolve_timeout_s
-        self.timeout_s = timeout_s
         self.lead_s = lead_s
-        self.late_s = late_s
+        self.tolerance = tolerance or StreamTolerance()
         self._outlet: Any = None
         self._markers: Any = None
         self._inlet: Any = None
@@ -112,6 +118,7 @@ class LslRig(Rig):
 
     def describe(self) -> dict[str, Any]:
         """Return the rig's description (stream names and timing settings)."""
+        t = self.tolerance
         return {
             "kind": self.kind,
             "name": self.name,
@@ -120,10 +127,16 @@ class LslRig(Rig):
                 f"{self.name}_markers",
                 f"{self.name}_measurements",
             ],
-            "timeout_s": self.timeout_s,
             "lead_s": self.lead_s,
-            "late_s": self.late_s,
+            "late_s": t.late_s,
+            "max_gap_s": t.max_gap_s,
+            "max_dropped_fraction": t.max_dropped_fraction,
+            "max_late_fraction": t.max_late_fraction,
         }
+
+    def start(self, sequence: StepSequence) -> None:
+        """Open the streams and find the rig's measurement stream, checking its form."""
+        self._open(sequence)
 
     def _open(self, sequence: StepSequence) -> None:
         if self._sequence_id == id(sequence):
@@ -167,96 +180,126 @@ class LslRig(Rig):
                 f"no LSL stream {self.name}_measurements found within "
                 f"{self.resolve_timeout_s:g} s: is the rig (or sysid-jms rig-emulator) running?"
             )
+        self._check_form(found[0], sequence.sample_rate_hz)
         self._inlet = lsl.StreamInlet(found[0], max_buflen=360, recover=False)
         self._inlet.open_stream(timeout=self.resolve_timeout_s)
         self._time_correction(force=True)
         self._sequence_id = id(sequence)
 
+    def _check_form(self, info: Any, fs: float) -> None:
+        """Refuse, before anything is commanded, a measurement stream of the wrong form."""
+        lsl = self.pylsl
+        name = f"{self.name}_measurements"
+        count = info.channel_count()
+        fmt = info.channel_format()
+        rate = info.nominal_srate()
+        numeric = {lsl.cf_double64: "double64", lsl.cf_float32: "float32"}
+        problem = ""
+        if count != 3:
+            problem = f"has {count} channel(s)"
+        elif fmt not in numeric:
+            problem = "carries no numbers (its channel format is not float32 or double64)"
+        elif not (isinstance(rate, (int, float)) and abs(rate - fs) <= 1e-6 * fs):
+            problem = f"runs at {rate!r} Hz, the sweep at {fs:g} Hz"
+        if problem:
+            self.close()
+            raise RigError(
+                f"the rig stream {name} {problem}; expected 3 numeric channels (tension_n, "
+                f"position_m, sample_index) at the sweep's rate; nothing was commanded"
+            )
+
     def _time_correction(self, force: bool = False) -> float:
         now = time.monotonic()
         if force or now - self._correction_at > 1.0:
-            # keep the last offset if the rig is slow to answer (pylsl errors are RuntimeErrors)
-            with contextlib.suppress(RuntimeError, OSError):
-                self._correction = float(self._inlet.time_correction(timeout=1.0))
+            # keep the last offset if the rig is slow to answer (pylsl errors are RuntimeErrors),
+            # or answers nonsense
+            with contextlib.suppress(RuntimeError, OSError, TypeError, ValueError):
+                value = float(self._inlet.time_correction(timeout=1.0))
+                if math.isfinite(value) and abs(value) < 1e6:
+                    self._correction = value
             self._correction_at = now
         return self._correction
 
     def play(self, sequence: StepSequence, index: int) -> Recording:
-        """Stream step ``index`` to the rig and record its measurements, aligned on the grid."""
+        """Stream step ``index`` to the rig and record its measurements, aligned on the grid.
+
+        Every chunk of measurements goes through the step's safety guard; when
+        it stops the step (a limit or a fault), the rig is told to hold still,
+        the command is ramped to zero, and the Recording carries the cause.
+        """
         self._open(sequence)
         lsl = self.pylsl
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
-        u = sequence.command(start, step.n_samples)
-        n = u.size
-        tension = np.full(n, np.nan)
-        position = np.full(n, np.nan)
-        echo = np.full(n, -1.0)
-        latency = np.full(n, np.nan)
+        n = step.n_samples
+        u = sequence.command(start, n)
+        guard = SampleGuard(
+            sequence.protocol.limits,
+            alpha=sequence.alpha,
+            command_mps=u,
+            displacement_m=sequence.displacement(start, n),
+            sample_rate_hz=fs,
+            tolerance=self.tolerance,
+        )
         t0 = lsl.local_clock() + self.lead_s
-        due = t0 + np.arange(n) / fs
         self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
-        pushed = shifted = 0
-        last_heard = lsl.local_clock()
-        abort: tuple[int, str] | None = None
-        checked = 0
-        while True:
-            now = lsl.local_clock()
-            upto = min(n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
-            if upto > pushed:
-                block = np.column_stack(
-                    [
-                        u[pushed:upto],
-                        sequence.alpha * u[pushed:upto],
-                        start + np.arange(pushed, upto),
-                    ]
-                )
-                self._outlet.push_chunk(block.tolist(), list(due[pushed:upto]))
-                pushed = upto
+        shifted = 0
+
+        def locate(stamps: np.ndarray, said: np.ndarray) -> np.ndarray:
+            nonlocal shifted
+            slots, moved = self._slots(stamps, said - start, t0, fs)
+            shifted += moved
+            return slots
+
+        try:
+            stop = self._run_step(sequence, guard, u, start, t0, locate)
+        except BaseException as exc:  # Ctrl-C, or a bug: the rig still stops, then it goes on
+            self._send_stop(
+                sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
+            )
+            raise
+        if stop is not None:
+            return self._stopped(sequence, index, guard, stop, t0, shifted)
+        self._markers.push_sample([f"step_end {index}"])
+        return self._recording(sequence, index, guard, u, t0, shifted)
+
+    def _run_step(
+        self, sequence, guard: SampleGuard, u, start: int, t0: float, locate
+    ) -> Stop | None:
+        """Send the step's commands and take its measurements until done or stopped."""
+        lsl = self.pylsl
+        fs = sequence.sample_rate_hz
+        n = guard.n
+        stop: Stop | None = None
+        while stop is None:
+            # what arrived is checked before anything more is sent
             try:
                 data, stamps = self._inlet.pull_chunk(timeout=0.02, max_samples=4096)
             except lsl.util.LostError:
-                self._stop(sequence, index, pushed, due, t0, fs, "its stream was lost")
-            if stamps:
-                last_heard = lsl.local_clock()
-                arr = np.asarray(data, dtype=float)
-                k, moved = self._slots(stamps, arr[:, 2] - start, t0, fs)
-                ok = (k >= 0) & (k < n)
-                shifted += moved
-                tension[k[ok]] = arr[ok, 0]
-                position[k[ok]] = arr[ok, 1]
-                echo[k[ok]] = arr[ok, 2]
-                latency[k[ok]] = last_heard - due[k[ok]]
-            # safety: check the contiguous run of samples received so far
-            got = np.flatnonzero(np.isnan(tension[checked:]))
-            ready = checked + (got[0] if got.size else n - checked)
-            if ready > checked and abort is None:
-                hit = first_violation(
-                    sequence.protocol.limits,
-                    tension_n=tension[checked:ready],
-                    command_mps=u[checked:ready],
-                    displacement_m=sequence.displacement(start + checked, ready - checked),
-                    alpha=sequence.alpha,
-                )
-                if hit is not None:
-                    abort = (checked + hit[0], hit[1])
-                    break
-                checked = ready
-            if checked >= n or (pushed >= n and now > due[-1] + self.late_s + 0.5):
+                stop = guard.fault(f"the rig stream {self.name}_measurements was lost")
                 break
-            if now - last_heard > self.timeout_s and now > t0:
-                self._stop(
-                    sequence, index, pushed, due, t0, fs, f"no sample for {self.timeout_s:g} s"
-                )
-        if abort is not None:
-            return self._finish_abort(
-                sequence, index, abort, pushed, due, fs, tension, position, echo, latency
-            )
-        self._markers.push_sample([f"step_end {index}"])
-        return self._recording(
-            sequence, index, u, tension, position, echo, latency, due, t0, shifted=shifted
-        )
+            now = lsl.local_clock()
+            now_slot = (now - t0) * fs
+            stop = guard.receive(data, stamps, now_slot=now_slot, locate=locate)
+            if stop is not None:
+                break
+            stop = guard.judge(now_slot)
+            if stop is not None or guard.complete or guard.judged >= n:
+                stop = stop or guard.finish()
+                break
+            upto = min(n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
+            if upto > guard.pushed:
+                lo = guard.pushed
+                stop = guard.sent(upto)
+                if stop is None:
+                    self._push(sequence, u[lo:upto], start + lo, t0 + np.arange(lo, upto) / fs)
+        return stop
+
+    def _push(self, sequence: StepSequence, u: np.ndarray, first: int, due: np.ndarray) -> None:
+        """Send command samples (antagonist, agonist, global index), stamped with their due time."""
+        block = np.column_stack([u, sequence.alpha * u, first + np.arange(u.size)])
+        self._outlet.push_chunk(block.tolist(), due.tolist())
 
     def _slots(self, stamps, said: np.ndarray, t0: float, fs: float) -> tuple[np.ndarray, int]:
         """Grid slots of a chunk of measurements, from their time stamps and echoed indices.
@@ -271,130 +314,123 @@ class LslRig(Rig):
         measurements agree with it to half a sample. Returns the slots, and how
         many of them the indices moved.
         """
-        pos = (np.asarray(stamps) + self._time_correction() - t0) * fs
-        k = np.rint(pos).astype(int)
+        # absurd stamps or indices (not finite, or huge) become integers far outside the step
+        with np.errstate(all="ignore"):
+            pos = np.clip(
+                (np.asarray(stamps, dtype=float) + self._time_correction() - t0) * fs, -1e12, 1e12
+            )
+            said = np.clip(said, -1.0, 1e12)
+        pos[np.isnan(pos)] = -1e12
+        k = np.rint(pos).astype(np.int64)
+        said = np.where(np.isnan(said), -1.0, said)
         told = said >= 0
         if told.any():
             gap = said[told] - pos[told]
             bias = float(np.median(gap))
             if abs(bias) <= _SNAP_S * fs and np.mean(np.abs(gap - bias) < 0.5) >= 0.9:
-                refined = np.rint(pos + bias).astype(int)
+                refined = np.rint(pos + bias).astype(np.int64)
                 return refined, int(np.count_nonzero(refined != k))
         return k, 0
 
-    def _stop(self, sequence, index, pushed, due, t0, fs, why: str) -> None:
-        """Ramp the command to zero (as far as the rig still listens) and raise RigError."""
-        step = sequence.steps[index]
-        with contextlib.suppress(RuntimeError, OSError):  # best effort: the error below is the news
-            self._ramp_down(
-                sequence,
-                step.start_sample + pushed,
-                due[pushed - 1] if pushed else t0,
-                fs,
-                sequence.segments,
-                step.n_ramp_down,
-            )
-            self._markers.push_sample([f"abort rig stream silent: {why}"])
-        raise RigError(
-            f"the rig stream {self.name}_measurements fell silent ({why}) during step "
-            f"{index}; the command was ramped to zero"
-        )
+    def _send_stop(
+        self, sequence: StepSequence, index: int, pushed: int, t0: float, reason: str
+    ) -> tuple[np.ndarray, bool]:
+        """Tell the rig to hold still, then send the ramp to zero after the ``pushed`` samples.
 
-    def _ramp_down(self, sequence, global_sample, last_due, fs, segments, n_down) -> np.ndarray:
-        _, ramp = ramp_down_from(segments, global_sample, n_down, fs)
-        cmd = sample_segments((ramp,), ramp.start_sample, ramp.n_samples, fs)
-        stamps = last_due + (1 + np.arange(cmd.size)) / fs
-        block = np.column_stack(
-            [cmd, sequence.alpha * cmd, ramp.start_sample + np.arange(cmd.size)]
-        )
-        self._outlet.push_chunk(block.tolist(), list(stamps))
-        return cmd
-
-    def _finish_abort(
-        self, sequence, index, abort, pushed, due, fs, tension, position, echo, latency
-    ) -> Recording:
+        Best effort on a failing stream: the stop itself is the news, and is
+        recorded. Returns the ramp's commands and whether the streams took them.
+        """
         step = sequence.steps[index]
+        fs = sequence.sample_rate_hz
+        _, ramp = stop_ramp(sequence.segments, step.start_sample + pushed, step.n_ramp_down, fs)
+        down = sample_segments((ramp,), ramp.start_sample, ramp.n_samples, fs)
+        try:
+            self._markers.push_sample([f"abort {reason}"])
+            self._push(sequence, down, ramp.start_sample, t0 + (pushed + np.arange(down.size)) / fs)
+        except (RuntimeError, OSError):
+            return down, False
+        return down, True
+
+    def _stopped(self, sequence, index, guard, stop: Stop, t0: float, shifted: int) -> Recording:
+        """Hold still, ramp the command to zero, record the ramp, and return the stopped step."""
+        step = sequence.steps[index]
+        fs = sequence.sample_rate_hz
         start = step.start_sample
-        cmd_down = self._ramp_down(
-            sequence, start + pushed, due[pushed - 1], fs, sequence.segments, step.n_ramp_down
-        )
-        self._markers.push_sample([f"abort {abort[1]}"])
+        pushed = guard.pushed
+        lsl = self.pylsl
+        cmd_down, alive = self._send_stop(sequence, index, pushed, t0, stop.reason)
+        last_due = t0 + (pushed - 1) / fs
         u = np.concatenate([sequence.command(start, pushed), cmd_down])
         n = u.size
-        t_end = due[pushed - 1] + (cmd_down.size + 1) / fs + self.late_s
-        ten = np.concatenate([tension[:pushed], np.full(cmd_down.size, np.nan)])
-        pos = np.concatenate([position[:pushed], np.full(cmd_down.size, np.nan)])
-        t0 = due[0]
-        while self.pylsl.local_clock() < t_end:  # record the ramp down too
+        ten = np.concatenate([guard.tension_n[:pushed], np.full(cmd_down.size, np.nan)])
+        pos = np.concatenate([guard.position_m[:pushed], np.full(cmd_down.size, np.nan)])
+        t_end = last_due + (cmd_down.size + 1) / fs + self.tolerance.late_s
+        while alive and lsl.local_clock() < t_end:  # record the ramp down too, as far as it comes
             try:
                 data, stamps = self._inlet.pull_chunk(timeout=0.05, max_samples=4096)
-            except self.pylsl.util.LostError:
-                break
-            if stamps:
                 arr = np.asarray(data, dtype=float)
+                if not len(stamps) or arr.ndim != 2 or arr.shape[1] != 3:
+                    continue
                 k, _ = self._slots(stamps, arr[:, 2] - start, t0, fs)
-                ok = (k >= 0) & (k < n)
-                ten[k[ok]] = arr[ok, 0]
-                pos[k[ok]] = arr[ok, 1]
-        rec = self._recording(
-            sequence,
-            index,
-            u,
-            ten,
-            pos,
-            np.full(n, -1.0),
-            np.full(n, np.nan),
-            t0 + np.arange(n) / fs,
-            t0,
-        )
+            except (lsl.util.LostError, RuntimeError, OSError, TypeError, ValueError):
+                break
+            ok = (k >= pushed) & (k < n)
+            ten[k[ok]] = arr[ok, 0]
+            pos[k[ok]] = arr[ok, 1]
+        stats = self._statistics(guard, start, shifted)
+        flags = {"aborted", *self._flags(stats)}
         return Recording(
             index,
             fs,
-            rec.time_s,
-            rec.command_mps,
-            rec.agonist_command_mps,
-            rec.tension_n,
-            rec.position_m,
-            tuple(sorted({*rec.flags, "aborted"})),
-            abort[1],
-            abort[0],
-            rec.extra,
-            "limit",
+            step.start_sample / fs + np.arange(n) / fs,
+            u,
+            sequence.alpha * u,
+            ten,
+            pos,
+            tuple(sorted(flags)),
+            stop.reason,
+            stop.index,
+            stats,
+            stop.kind,
         )
 
-    def _recording(self, sequence, index, u, tension, position, echo, latency, due, t0, shifted=0):
-        step = sequence.steps[index]
-        fs = sequence.sample_rate_hz
-        n = u.size
-        missing = np.isnan(tension)
-        got = ~missing
-        expected = step.start_sample + np.arange(n)
-        stats = {
-            "samples_expected": int(n),
-            "samples_received": int(got.sum()),
-            "samples_dropped": int(missing.sum()),
-            "samples_late": int(np.sum(latency[got] > self.late_s)),
-            "index_mismatch": int(np.sum(got & (echo >= 0) & (echo != expected))),
+    def _statistics(self, guard: SampleGuard, start: int, shifted: int) -> dict[str, Any]:
+        """Return the step's timing statistics, for the archive's ``rig_*`` attributes."""
+        got = guard.received
+        slot = np.flatnonzero(got)
+        latency = (guard.arrival[got] - slot) / guard.sample_rate_hz
+        said = guard.echoed[got]  # the global sample index the rig echoed (-1: none)
+        return {
+            **guard.statistics(),
+            "index_mismatch": int(np.sum((said >= 0) & (said != start + slot))),
             "samples_shifted": int(shifted),
-            "latency_mean_s": float(np.nanmean(latency)) if got.any() else math.nan,
-            "latency_max_s": float(np.nanmax(latency)) if got.any() else math.nan,
+            "latency_mean_s": float(latency.mean()) if latency.size else math.nan,
+            "latency_max_s": float(latency.max()) if latency.size else math.nan,
             "clock_offset_s": self._correction,
         }
+
+    @staticmethod
+    def _flags(stats: dict[str, Any]) -> set[str]:
         flags = set()
         if stats["samples_dropped"]:
             flags.add("dropped")
         if stats["samples_late"]:
             flags.add("late")
-        time_s = step.start_sample / fs + np.arange(n) / fs
+        return flags
+
+    def _recording(self, sequence, index, guard: SampleGuard, u, t0, shifted) -> Recording:
+        step = sequence.steps[index]
+        fs = sequence.sample_rate_hz
+        stats = self._statistics(guard, step.start_sample, shifted)
         return Recording(
             index,
             fs,
-            time_s,
+            step.start_sample / fs + np.arange(u.size) / fs,
             u,
             sequence.alpha * u,
-            tension,
-            position,
-            tuple(sorted(flags)),
+            guard.tension_n,
+            guard.position_m,
+            tuple(sorted(self._flags(stats))),
             extra=stats,
         )
 

@@ -22,9 +22,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
-from ..excitation import Segment, StepSequence, ramp_down_from, sample_segments
+from ..excitation import Segment, StepSequence, sample_segments
 from ..model import PRESETS, Parameters, balance, physical_matrices
-from .base import Recording, Rig, first_violation
+from .base import Recording, Rig
+from .safety import SampleGuard, Stop, stop_ramp
 
 __all__ = ["SPECIMENS", "SensorModel", "SimulatedRig"]
 
@@ -331,44 +332,55 @@ class SimulatedRig(Rig):
         )
 
     def play(self, sequence: StepSequence, index: int) -> Recording:
-        """Simulate step ``index`` (from the exact state at its start) and record it."""
+        """Simulate step ``index`` (from the exact state at its start) and record it.
+
+        The whole step goes through the same safety guard as a live rig's
+        stream, as one chunk: a limit (or a non-finite reading) replays the
+        step up to that sample and ramps the command to zero from there.
+        """
         started = time.monotonic()
         step = sequence.steps[index]
         plan = self._plan(sequence)
         n = step.n_samples
         data, flags = self._measure(plan, sequence, step.start_sample, n, index)
-        displacement = sequence.displacement(step.start_sample, n)
-        hit = first_violation(
+        guard = SampleGuard(
             sequence.protocol.limits,
-            tension_n=data["tension_n"],
-            command_mps=data["command_mps"],
-            displacement_m=displacement,
             alpha=sequence.alpha,
+            command_mps=data["command_mps"],
+            displacement_m=sequence.displacement(step.start_sample, n),
+            sample_rate_hz=sequence.sample_rate_hz,
         )
-        if hit is not None:
-            return self._abort(sequence, index, hit)
+        slots = np.arange(n)
+        rows = np.column_stack([data["tension_n"], data["position_m"], slots])
+        stop = (
+            guard.sent(n)
+            or guard.receive(rows, data["time_s"], now_slot=slots, locate=lambda t, i: slots)
+            or guard.finish()
+        )
+        if stop is not None:
+            return self._abort(sequence, index, stop)
         if self.speed is not None:
             time.sleep(
                 max(0.0, n / sequence.sample_rate_hz / self.speed - (time.monotonic() - started))
             )
         return Recording(index, sequence.sample_rate_hz, flags=tuple(sorted(flags)), **data)
 
-    def _abort(self, sequence: StepSequence, index: int, hit: tuple[int, str]) -> Recording:
+    def _abort(self, sequence: StepSequence, index: int, stop: Stop) -> Recording:
         """Replay the step up to the violation, then ramp the command to zero."""
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
-        at = step.start_sample + hit[0]
-        kept, down = ramp_down_from(sequence.segments, at, step.n_ramp_down, fs)
+        at = step.start_sample + stop.index
+        kept, down = stop_ramp(sequence.segments, at, step.n_ramp_down, fs)
         n_down = down.n_samples
         plan = self._plan(sequence, (*kept, down))
-        n = hit[0] + n_down + int(np.ceil(self.specimen.tau * fs))
+        n = stop.index + n_down + int(np.ceil(self.specimen.tau * fs))
         data, flags = self._measure(plan, sequence, step.start_sample, n, index)
         return Recording(
             index,
             fs,
             flags=tuple(sorted(flags | {"aborted"})),
-            abort_reason=hit[1],
-            abort_index=hit[0],
-            abort_kind="limit",
+            abort_reason=stop.reason,
+            abort_index=stop.index,
+            abort_kind=stop.kind,
             **data,
         )

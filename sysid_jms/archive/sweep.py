@@ -6,7 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..acquisition import Recording, Rig
-from ..exceptions import SafetyAbort
+from ..exceptions import RigFault, SafetyAbort
 from ..excitation import Protocol, Step, build_sequence
 from .store import ArchiveWriter
 
@@ -51,11 +51,17 @@ def record_sweep(
     ------
     ArchiveError
         If the archive exists (without resume) or cannot be resumed.
+    RigError
+        If the rig cannot play the sweep; raised before the archive is touched.
     SafetyAbort
         If a limit was reached; the command was ramped down, the completed
         steps are kept and the archive records the cause.
+    RigFault
+        If the rig's stream misbehaved (NaN, gap, wrong shape, time running
+        backwards, flood, silence, timing beyond tolerance); handled likewise.
     """
     sequence = build_sequence(protocol)
+    rig.start(sequence)  # a rig that cannot play refuses before any archive is made
     if resume:
         writer, first = ArchiveWriter.resume(path, protocol=protocol)
     else:
@@ -74,7 +80,13 @@ def record_sweep(
             recording = rig.play(sequence, step.index)
             if recording.abort_reason is not None:
                 writer.write_abort(step, recording)
-                raise SafetyAbort(recording.abort_reason, step.index)
+                stopped = RigFault if recording.abort_kind == "fault" else SafetyAbort
+                raise stopped(
+                    recording.abort_reason,
+                    step.index,
+                    f"the command was ramped down to zero; {path} keeps {step.index} "
+                    "completed steps and records the cause",
+                )
             writer.write_step(step, recording)
             if on_step is not None:
                 on_step(step, recording)
