@@ -147,6 +147,8 @@ def staged_path(
         tmp = folder / target.name
         try:
             yield tmp
+        except SysidError:
+            raise  # already one line (the project's errors are OSErrors too: not re-worded)
         except OSError as exc:
             raise error(f"cannot write {label}: {describe_os_error(exc)}") from None
         try:

@@ -1,9 +1,19 @@
-"""The HDF5 archive: schema, plain content, refusal to overwrite, resume, a real kill -9."""
+"""The HDF5 archive: schema, plain content, refusal to overwrite, resume, kill -9, full disks.
+
+Crash tests run sweeps in children forked from one prepared interpreter (the
+``forker`` fixture: importing sysid_jms takes seconds, forking a millisecond),
+each running ``sysid_jms.cli.main`` as ``python -m sysid_jms`` would, killed with
+SIGKILL at random moments, or under RLIMIT_FSIZE (CPython ignores SIGXFSZ, so
+writes beyond the limit fail with EFBIG, as on a full disk).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import random
+import select
 import signal
 import subprocess
 import sys
@@ -14,8 +24,16 @@ import numpy as np
 import pytest
 from helpers import PROTOCOLS, ROOT, protocol_text
 
-from sysid_jms.acquisition import CHANNELS, SimulatedRig
-from sysid_jms.archive import SCHEMA_VERSION, read_info, read_step, record_sweep
+from sysid_jms.acquisition import CHANNELS, Recording, SimulatedRig
+from sysid_jms.archive import (
+    SCHEMA_VERSION,
+    ArchiveWriter,
+    being_written,
+    iter_steps,
+    read_info,
+    read_step,
+    record_sweep,
+)
 from sysid_jms.cli import main
 from sysid_jms.exceptions import ArchiveError, SafetyAbort
 from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
@@ -76,7 +94,7 @@ def test_refuses_to_overwrite_and_leaves_the_file_untouched(smoke_archive, tmp_p
     other = tmp_path / "other.h5"
     other.write_bytes(b"not hdf5 at all")
     assert main(["info", str(other)]) == 2
-    assert "not a readable HDF5 archive" in capsys.readouterr().err
+    assert "not a readable HDF5 file" in capsys.readouterr().err
     assert other.read_bytes() == b"not hdf5 at all"
 
 
@@ -157,11 +175,15 @@ def test_kill_9_mid_sweep_then_info_and_resume(tmp_path):
         "40",
     ]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seen = []
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # wait for a few steps on disk
-            if out.exists() and out.stat().st_size > 1_500_000:
-                break
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # read the archive as it is written: a few steps
+            if out.exists():
+                live = read_info(out)
+                seen.append((len(live.steps), live.being_written))
+                if len(live.steps) >= 3:
+                    break
             assert proc.poll() is None, "sweep ended before it could be killed"
             time.sleep(0.05)
         os.kill(proc.pid, signal.SIGKILL)
@@ -169,8 +191,10 @@ def test_kill_9_mid_sweep_then_info_and_resume(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert seen and all(busy for _, busy in seen), "a sweep holds its archive's write lock"
+    assert [n for n, _ in seen] == sorted(n for n, _ in seen)
     info = read_info(out)  # the killed file opens
-    assert not info.complete and info.abort_reason is None
+    assert not info.complete and info.abort_reason is None and not info.being_written
     done = len(info.steps)
     assert 1 <= done < 24
     before = snapshot(out)
@@ -218,3 +242,398 @@ def test_shipped_example_archives_still_read(name):
     assert info.complete and info.schema_version == 1 and len(info.steps) == 16
     tension, position = estimate_archive(path)
     assert tension.ok.all() and position.ok.all()
+
+
+# -- abort kind, being written, resume refusals ---------------------------------------------
+
+
+def a_stop(kind):
+    """A recording of a stopped step, and its step."""
+    seq = build_sequence(load_protocol(SMOKE))
+    rec = SimulatedRig(seed=1).play(seq, 0)
+    stopped = Recording(
+        **{
+            **rec.__dict__,
+            "abort_reason": "tension 1 N over",
+            "abort_index": 10,
+            "abort_kind": kind,
+        }
+    )
+    return seq.steps[0], stopped
+
+
+def new_writer(path):
+    return ArchiveWriter.create(
+        path, protocol=load_protocol(SMOKE), n_steps=5, rig_description={"kind": "sim"}, seed=1
+    )
+
+
+@pytest.mark.parametrize("kind", ["limit", "fault"])
+def test_abort_kind_is_recorded_and_old_archives_read_as_limit(tmp_path, kind, capsys):
+    path = tmp_path / "stopped.h5"
+    step, rec = a_stop(kind)
+    with new_writer(path) as w:
+        w.write_abort(step, rec)
+    info = read_info(path)
+    assert info.abort_kind == kind and info.abort_reason == "step 0: tension 1 N over"
+    assert main(["info", str(path), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["abort_kind"] == kind and d["being_written"] is False
+    cause = "a rig fault" if kind == "fault" else "a safety abort"
+    with pytest.raises(ArchiveError, match=cause):
+        ArchiveWriter.resume(path, protocol=load_protocol(SMOKE))
+    with h5py.File(path, "r+") as f:  # as written before the kind was recorded
+        del f["abort"].attrs["kind"]
+    assert read_info(path).abort_kind == "limit"
+    assert read_info(ROOT / "data" / "elbow_fe_dedicated_example.h5").abort_kind is None
+
+
+def test_a_second_writer_is_refused_while_one_writes(tmp_path):
+    path = tmp_path / "busy.h5"
+    with new_writer(path):
+        assert being_written(path) and read_info(path).being_written
+        with pytest.raises(ArchiveError, match="being written by another process"):
+            ArchiveWriter.resume(path, protocol=load_protocol(SMOKE))
+        with pytest.raises(ArchiveError, match="already exists; refusing to overwrite it"):
+            new_writer(path)  # a zero-step archive, but someone is writing it
+    assert not being_written(path) and not being_written(tmp_path / "missing.h5")
+    writer, first = ArchiveWriter.resume(path, protocol=load_protocol(SMOKE))
+    writer.close()
+    assert first == 0
+
+
+def test_resume_refuses_a_symlink(tmp_path):
+    real = tmp_path / "real.h5"
+    new_writer(real).close()
+    link = tmp_path / "link.h5"
+    link.symlink_to(real)
+    with pytest.raises(ArchiveError, match="symbolic link"):
+        ArchiveWriter.resume(link, protocol=load_protocol(SMOKE))
+
+
+# -- stubs: what a kill before the first step leaves; a new sweep replaces only those ----------
+
+
+def unflushed_stub(path, *, datasets):
+    """The bytes a kill within milliseconds of ``h5py.File(path, "x")`` left (the old creation)."""
+    scratch = path.with_name("scratch.h5")
+    f = h5py.File(scratch, "x")
+    for key in ("format", "schema_version", "created_utc", "complete"):
+        f.attrs[key] = "x"
+    if datasets:
+        f.create_dataset("protocol", data=SMOKE.read_text(), dtype=h5py.string_dtype())
+        f.create_group("steps")
+    path.write_bytes(scratch.read_bytes())  # what is on disk before the first flush
+    f.close()
+    scratch.unlink()
+
+
+@pytest.mark.parametrize(
+    "stub", ["empty file", "bare superblock", "unflushed header", "zero steps", "cut first step"]
+)
+def test_a_stub_is_replaced_by_a_new_sweep(tmp_path, stub):
+    path = tmp_path / "run.h5"
+    if stub == "empty file":
+        path.write_bytes(b"")
+    elif stub in ("bare superblock", "unflushed header"):
+        unflushed_stub(path, datasets=stub == "unflushed header")
+        with pytest.raises(ArchiveError):
+            read_info(path)  # it does not open
+    else:
+        w = new_writer(path)
+        if stub == "cut first step":
+            w._f["steps"].create_group("0000").create_dataset("time_s", data=np.arange(9.0))
+            w._h.flush()
+        w.close()
+        assert read_info(path).steps == ()
+    record_sweep(load_protocol(SMOKE), path, rig=SimulatedRig(seed=2), seed=2)
+    info = read_info(path)
+    assert info.complete and len(info.steps) == 5 and info.seed == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.h5"]
+
+
+def test_anything_else_is_never_replaced(smoke_archive, tmp_path):
+    cases = {}
+    cases["complete.h5"] = smoke_archive.read_bytes()
+    cases["words.h5"] = b"precious notes" * 100
+    one = tmp_path / "one.h5"  # one completed step, then killed
+    with new_writer(one) as w:
+        seq = build_sequence(load_protocol(SMOKE))
+        w.write_step(seq.steps[0], SimulatedRig(seed=1).play(seq, 0))
+    cases["one.h5"] = one.read_bytes()
+    stopped = tmp_path / "stopped.h5"  # stopped in its first step: it records why
+    with new_writer(stopped) as w:
+        w.write_abort(*a_stop("limit"))
+    cases["stopped.h5"] = stopped.read_bytes()
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["x"] = np.arange(3.0)
+    cases["other.h5"] = other.read_bytes()
+    big = tmp_path / "big.h5"  # looks unflushed, but too large to hold nothing
+    unflushed_stub(big, datasets=False)
+    cases["big.h5"] = big.read_bytes() + bytes(100_000)
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+    empty = tmp_path / "empty.h5"
+    empty.write_bytes(b"")
+    (tmp_path / "link.h5").symlink_to(empty)  # a symlink, even to a stub
+    (tmp_path / "folder.h5").mkdir()
+    for name in [*cases, "link.h5", "folder.h5"]:
+        with pytest.raises(ArchiveError, match="already exists; refusing to overwrite it"):
+            record_sweep(load_protocol(SMOKE), tmp_path / name, rig=SimulatedRig())
+        if name in cases:
+            assert (tmp_path / name).read_bytes() == cases[name], name
+    assert (tmp_path / "link.h5").is_symlink() and empty.read_bytes() == b""
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_a_stub_that_changes_while_being_replaced_is_put_back(tmp_path, monkeypatch):
+    from sysid_jms.archive import store
+
+    path = tmp_path / "run.h5"
+    path.write_bytes(b"")
+    answers = iter(["an empty file", None])  # a stub when checked; not any more once moved
+    monkeypatch.setattr(store, "_stub_reason", lambda p: next(answers))
+    with pytest.raises(ArchiveError, match="already exists; refusing to overwrite it"):
+        new_writer(path)
+    assert path.exists() and path.read_bytes() == b""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.h5"]
+
+
+# -- a prepared interpreter that forks sweeps to kill them or fill their disk ---------------------
+
+FORKER = r"""
+import json, os, resource, sys
+from sysid_jms.cli import main
+print("ready", flush=True)
+for line in sys.stdin:
+    job = json.loads(line)
+    pid = os.fork()
+    if pid == 0:
+        log = os.open(job["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(log, 1)
+        os.dup2(log, 2)
+        if job["fsize"]:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (job["fsize"], job["fsize"]))
+        try:
+            code = main(job["argv"])
+        except BaseException:
+            import traceback
+            traceback.print_exc()
+            code = 99
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)  # a forked child leaves without the parent's clean-up
+    print(pid, flush=True)
+    print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
+"""
+
+
+class Forker:
+    """One interpreter with sysid_jms imported, forking a child per command."""
+
+    def __init__(self, folder):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        self.folder = folder
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", FORKER],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+        )
+        self._buffer = b""
+        assert self._line(120) == "ready"
+
+    def _line(self, timeout):
+        deadline = time.monotonic() + timeout
+        while b"\n" not in self._buffer:
+            left = deadline - time.monotonic()
+            ready, _, _ = select.select([self.proc.stdout], [], [], max(left, 0))
+            assert ready, "the forked sweep did not answer in time"
+            chunk = os.read(self.proc.stdout.fileno(), 4096)
+            assert chunk, "the forking interpreter died"
+            self._buffer += chunk
+        line, self._buffer = self._buffer.split(b"\n", 1)
+        return line.decode()
+
+    def start(self, argv, *, fsize=None):
+        """Start ``sysid-jms ARGV`` in a child; return its pid."""
+        self.log = self.folder / f"log{time.monotonic_ns()}.txt"
+        job = {"argv": [str(a) for a in argv], "log": str(self.log), "fsize": fsize}
+        self.proc.stdin.write((json.dumps(job) + "\n").encode())
+        self.proc.stdin.flush()
+        return int(self._line(60))
+
+    def wait(self):
+        """Return the child's exit code (negative: the signal that ended it) and its output."""
+        code = int(self._line(120))
+        return code, self.log.read_text(errors="replace")
+
+    def run(self, argv, *, fsize=None):
+        self.start(argv, fsize=fsize)
+        return self.wait()
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait(timeout=30)
+        self.proc.stdout.close()
+
+
+@pytest.fixture(scope="module")
+def forker(tmp_path_factory):
+    f = Forker(tmp_path_factory.mktemp("logs"))
+    yield f
+    f.close()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted sweep of seed 3, and its channels."""
+    path = tmp_path_factory.mktemp("ref") / "ref.h5"
+    record_sweep(load_protocol(SMOKE), path, rig=SimulatedRig(seed=3), seed=3)
+    return {s.index: read_step(path, s.index) for s in read_info(path).steps}
+
+
+def same_as(path, reference):
+    info = read_info(path)
+    assert info.complete and [s.index for s in info.steps] == sorted(reference)
+    for index, channels in reference.items():
+        data = read_step(path, index)
+        for ch in CHANNELS:
+            assert np.array_equal(data[ch], channels[ch]), (path, index, ch)
+
+
+@pytest.mark.slow
+def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(
+    forker, reference, tmp_path, capsys
+):
+    sweep = ["sweep", SMOKE, "--seed", "3", "--speed", "40", "--out"]
+    began = time.monotonic()
+    code, log = forker.run([*sweep, tmp_path / "whole.h5"])
+    length = time.monotonic() - began
+    assert code == 0, log
+    same_as(tmp_path / "whole.h5", reference)
+    rng = random.Random(20261216)
+    outcomes = []
+    for trial in range(15):
+        folder = tmp_path / f"trial{trial}"
+        folder.mkdir()
+        out = folder / "run.h5"
+        pid = forker.start([*sweep, out])
+        if trial % 3 == 0:  # within milliseconds of the archive's creation
+            deadline = time.monotonic() + 60
+            while not any(folder.iterdir()) and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            time.sleep(rng.uniform(0.0, 0.06))
+        else:
+            time.sleep(rng.uniform(0.0, length))
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        forker.wait()
+        if not out.exists():  # killed before publication: at most the private folder is left
+            assert all(p.name.startswith(".run.h5.") for p in folder.iterdir())
+            outcomes.append("nothing")
+            continue
+        info = read_info(out)  # every archive that exists opens
+        if info.complete:
+            outcomes.append("complete")
+        elif not info.steps and trial % 2:  # a stub: a new sweep replaces it
+            record_sweep(load_protocol(SMOKE), out, rig=SimulatedRig(seed=3), seed=3)
+            outcomes.append("replaced")
+        else:
+            assert main(["sweep", str(SMOKE), "--out", str(out), "--resume"]) == 0
+            outcomes.append(f"resumed from {len(info.steps)}")
+        same_as(out, reference)
+    capsys.readouterr()
+    assert any(o.startswith("resumed") for o in outcomes), outcomes
+
+
+@pytest.mark.slow
+def test_a_full_disk_ends_a_sweep_with_one_line_and_keeps_its_steps(forker, reference, tmp_path):
+    """Red team: ENOSPC during a sweep ended in a segmentation fault (exit 139)."""
+    kept = []
+    for limit in (4_000, 300_000, 1_500_000):
+        out = tmp_path / f"run{limit}.h5"
+        code, log = forker.run(["sweep", SMOKE, "--out", out, "--seed", "3"], fsize=limit)
+        errors = [line for line in log.splitlines() if line.startswith("error: ")]
+        assert code == 2, (code, log)  # not -11 (SIGSEGV), not a traceback
+        assert "Traceback" not in log and len(errors) == 1, log
+        assert f"cannot write archive '{out}': File too large" in errors[0]
+        if not out.exists():  # the header did not fit: nothing was published
+            assert limit == 4_000 and not list(tmp_path.glob(f".{out.name}*"))
+            continue
+        info = read_info(out)
+        assert f"(it keeps {len(info.steps)} completed step" in errors[0]
+        kept.append(len(info.steps))
+        for step in info.steps:
+            data = read_step(out, step.index)
+            assert all(np.array_equal(data[ch], reference[step.index][ch]) for ch in CHANNELS)
+        code, log = forker.run(["sweep", SMOKE, "--out", out, "--resume"])
+        assert code == 0, log
+        same_as(out, reference)
+    assert kept == sorted(kept) and kept[-1] >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("what", ["import", "estimate csv", "estimate h5"])
+def test_a_full_disk_fails_imports_and_frf_files_with_one_line(
+    forker, smoke_archive, tmp_path, what
+):
+    if what == "import":
+        import pandas as pd
+
+        frames = [
+            pd.DataFrame({k: d[k] for k in ("time_s", "command_mps", "tension_n", "position_m")})
+            for _, d in list(iter_steps(smoke_archive))[-2:]  # two short steps
+        ]
+        src = tmp_path / "rec.csv"
+        pd.concat(frames).to_csv(src, index=False)
+        out = tmp_path / "imported.h5"
+        argv = ["import", src, "--alpha", "1.5", "--out", out]
+    else:
+        out = tmp_path / ("frf.csv" if what == "estimate csv" else "frf.h5")
+        argv = ["estimate", smoke_archive, "--out", out]
+    code, log = forker.run(argv, fsize=2_000)
+    errors = [line for line in log.splitlines() if line.startswith("error: ")]
+    assert code == 2 and len(errors) == 1 and "Traceback" not in log, log
+    assert "File too large" in errors[0] and str(out) in errors[0]
+    assert not out.exists() and not list(tmp_path.glob(".*partial"))
+    code, log = forker.run(argv)
+    assert code == 0 and out.exists(), log
+
+
+def test_a_failed_write_breaks_the_writer_once_and_keeps_the_steps(tmp_path, monkeypatch):
+    """Any write error (here EBADF from a read-only descriptor, as EROFS would be) is one line."""
+    from sysid_jms._hdf5 import HDF5Writer
+
+    monkeypatch.setattr(HDF5Writer, "reserve", lambda self, n: None)  # the write itself fails
+    path = tmp_path / "run.h5"
+    seq = build_sequence(load_protocol(SMOKE))
+    rig = SimulatedRig(seed=1)
+    w = new_writer(path)
+    w.write_step(seq.steps[0], rig.play(seq, 0))
+    readonly = os.open(path, os.O_RDONLY)
+    os.dup2(readonly, w._h.fd)  # from now on every write fails
+    os.close(readonly)
+    with pytest.raises(ArchiveError) as failed:
+        w.write_step(seq.steps[1], rig.play(seq, 1))
+    assert str(failed.value).endswith("(it keeps 1 completed step)")
+    assert len(str(failed.value).splitlines()) == 1
+    with pytest.raises(ArchiveError, match="it keeps 1 completed step"):
+        w.finish()  # broken: refused at once, no second error from HDF5
+    w.close()
+    w.close()
+    info = read_info(path)
+    assert [s.index for s in info.steps] == [0] and not info.complete
+
+
+def test_the_sweep_command_replaces_a_stub_and_refuses_the_rest(smoke_archive, tmp_path, capsys):
+    stub = tmp_path / "stub.h5"
+    stub.write_bytes(b"")  # what a kill before HDF5 wrote its superblock left
+    assert main(["sweep", str(SMOKE), "--out", str(stub), "--seed", "4"]) == 0
+    assert read_info(stub).complete and read_info(stub).seed == 4
+    capsys.readouterr()
+    assert main(["sweep", str(SMOKE), "--out", str(stub)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "already exists; refusing to overwrite it" in err[0]

@@ -149,3 +149,128 @@ def test_synthetic_frf_noise_has_the_stated_sigma():
     z = np.abs(frf.value - truth) ** 2 / frf.sigma**2
     assert z.mean() == pytest.approx(1.0, abs=0.1)
     np.testing.assert_allclose(frf.sigma, 1e-2 * np.abs(truth) + 1e-3)
+
+
+# -- FRF files: written through sysid_jms._files, read with every type and shape checked -------
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".h5"])
+def test_a_short_step_round_trips(tmp_path, suffix):
+    """The estimator's point for a step too short: NaN value, infinite sigma, flagged."""
+    short = make(
+        value=np.array([1 + 1j, complex(np.nan, np.nan), 2j]),
+        sigma=np.array([0.1, np.inf, 0.3]),
+        flags=((), ("short",), ()),
+    )
+    back = read_frf(write_frf([short], tmp_path / f"frf{suffix}"))[0]
+    assert back.flags == short.flags and np.isnan(back.value[1]) and np.isinf(back.sigma[1])
+    np.testing.assert_array_equal(back.value[[0, 2]], short.value[[0, 2]])
+
+
+def test_writing_never_follows_a_planted_symlink_or_leaves_a_partial(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    for suffix in (".csv", ".h5"):
+        planted = tmp_path / f"planted{suffix}"
+        planted.symlink_to(victim)
+        with pytest.raises(InputFileError, match="already exists; refusing to overwrite it"):
+            write_frf([make()], planted)
+        stale = tmp_path / f".frf{suffix}.partial"  # the old fixed temporary name, planted
+        stale.symlink_to(victim)
+        assert write_frf([make()], tmp_path / f"frf{suffix}").exists()
+        assert stale.is_symlink()
+    assert victim.read_text() == "keep me"
+    assert not [p for p in tmp_path.iterdir() if p.is_dir()]
+
+
+def frf_csv(tmp_path, edit):
+    path = write_frf([make(), make(output="position")], tmp_path / "ok.csv")
+    frame = pd.read_csv(path, keep_default_na=False, dtype=str)
+    edit(frame)
+    bad = tmp_path / "bad.csv"
+    frame.to_csv(bad, index=False)
+    return bad
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda f: f.__setitem__("frequency_hz", "fast"), "column frequency_hz has a non-numeric"),
+        (lambda f: f.__setitem__("n_used", "1.5"), "column n_used must hold whole numbers"),
+        (lambda f: f.__setitem__("frequency_hz", "-1"), "frequency_hz must be finite and above 0"),
+        (lambda f: f.__setitem__("sigma", "-1"), "sigma must be >= 0"),
+        (lambda f: f.__setitem__("re", "nan"), "has a non-finite value or sigma but no flag"),
+        (lambda f: f.__setitem__("alpha", ["1", "2"] * 3), "one finite number per dataset"),
+        (lambda f: f.__setitem__("output", "torque"), "unknown output"),
+    ],
+)
+def test_forged_csv_frf_files_are_one_line(tmp_path, capsys, edit, needle):
+    bad = frf_csv(tmp_path, edit)
+    with pytest.raises(InputFileError, match="is not a readable FRF file") as info:
+        read_frf(bad)
+    assert needle in str(info.value) and len(str(info.value).splitlines()) == 1
+    assert main(["fit", str(bad), "--out", str(tmp_path / "FIT.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+
+
+def h5_forge(tmp_path, forge):
+    import h5py
+
+    path = write_frf([make(), make(output="position")], tmp_path / "ok.h5")
+    with h5py.File(path, "r+") as f:
+        forge(f)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("forge", "needle"),
+    [
+        (lambda f: f.attrs.__setitem__("format", "other"), "HDF5 but not a sysid_jms FRF file"),
+        (lambda f: f.attrs.__setitem__("schema_version", 9), "FRF schema version 9"),
+        (lambda f: f["frf/000"].attrs.__setitem__("alpha", "x"), "'alpha' must be a number"),
+        (
+            lambda f: f["frf/000"].attrs.__setitem__("dataset", np.arange(2)),
+            "'dataset' must be text",
+        ),
+        (lambda f: f["frf/000"].attrs.__setitem__("flags", "[1]"), "'flags' must be a JSON list"),
+        (
+            lambda f: (
+                f["frf/000"].__delitem__("sigma"),
+                f["frf/000"].create_dataset("sigma", data=np.ones((3, 2))),
+            ),
+            "'sigma' must be a 1-D",
+        ),
+        (
+            lambda f: (
+                f["frf/000"].__delitem__("re"),
+                f["frf/000"].create_dataset("re", data=np.ones(4)),
+            ),
+            "must be a 1-D",
+        ),
+        (lambda f: f["frf/001"].__delitem__("im"), "'im' is missing"),
+        (lambda f: f.__delitem__("frf"), "'frf' is missing"),
+        (
+            lambda f: (
+                f["frf/000"].__delitem__("step"),
+                f["frf/000"].create_dataset("step", data=np.ones(3)),
+            ),
+            "'step' must be a 1-D numeric dataset",
+        ),
+    ],
+)
+def test_forged_h5_frf_files_are_one_line(tmp_path, forge, needle):
+    path = h5_forge(tmp_path, forge)
+    with pytest.raises(InputFileError) as info:
+        read_frf(path)
+    assert needle in str(info.value) and len(str(info.value).splitlines()) == 1
+
+
+def test_fifo_and_missing_frf_files(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "frf.csv")
+    with pytest.raises(InputFileError, match="not a regular file"):
+        read_frf(tmp_path / "frf.csv")
+    with pytest.raises(InputFileError, match="no FRF file at"):
+        read_frf(tmp_path / "none.csv")

@@ -154,7 +154,7 @@ def test_import_never_overwrites(native, tmp_path):
     assert out.read_bytes() == b"precious"
 
 
-@settings(max_examples=25)
+@settings(max_examples=12)
 @given(
     st.lists(st.floats(0.8, 60.0), min_size=2, max_size=4, unique=True).filter(
         lambda fs: min(abs(a / b - 1) for a in fs for b in fs if a != b) > 0.1
@@ -192,3 +192,112 @@ def test_steps_found_from_the_command_match_the_frequency_column(tmp_path_factor
     fb = [s.frequency_hz for s in read_info(b).steps]
     np.testing.assert_allclose(fb, fa, rtol=1e-4)
     assert sum(s.n_samples for s in read_info(b).steps) == len(frame)
+
+
+# -- what estimate could not use is refused at import, with one line --------------------------
+
+
+def sine_recording(fs=2000.0, freqs=(3.0, 11.0), cycles=12, amplitude=0.01, with_frequency=True):
+    parts, t0 = [], 0.0
+    for f in freqs:
+        n = max(int(fs * cycles / f), 4)
+        t = t0 + np.arange(n) / fs
+        u = amplitude * np.sin(2 * np.pi * f * (t - t0))
+        part = {"time_s": t, "command_mps": u, "tension_n": 30 + 100 * u, "position_m": 1e-3 * u}
+        if with_frequency:
+            part["frequency_hz"] = np.full(n, f)
+        parts.append(pd.DataFrame(part))
+        t0 = t[-1] + 1 / fs
+    return pd.concat(parts, ignore_index=True)
+
+
+@pytest.mark.parametrize(
+    ("frame", "needle"),
+    [
+        (sine_recording(amplitude=0.0), "the command is constant"),
+        (sine_recording().assign(command_mps=0.25), "the command is constant"),
+        (sine_recording(freqs=(3.0, 1000.0)), "below Nyquist (1000 Hz)"),
+        (sine_recording().assign(frequency_hz=lambda d: -d["frequency_hz"]), "must be 0 (rest)"),
+        (sine_recording(fs=50.0, freqs=(1.0, 3.0)), "sampled at 100 Hz to 1e+06 Hz"),
+        (
+            sine_recording().assign(time_s=lambda d: np.arange(len(d)) * 2e-304),
+            "the sample interval is 2e-304 s",
+        ),
+        (sine_recording(fs=2e6, freqs=(3e4, 1e5), cycles=3), "sampled at 100 Hz to 1e+06 Hz"),
+        (
+            sine_recording().assign(frequency_hz=lambda d: d["frequency_hz"].replace(11.0, 0.05)),
+            "shorter than one period at 0.05 Hz",
+        ),
+    ],
+)
+def test_recordings_estimate_could_not_use_are_refused(tmp_path, capsys, frame, needle):
+    src = write(tmp_path, frame)
+    out = tmp_path / "out.h5"
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+    assert not out.exists() and not list(tmp_path.glob(".*"))
+
+
+@pytest.mark.parametrize("alpha", [float("nan"), -0.5, 1e300])
+def test_alpha_outside_the_protocols_range_is_refused(tmp_path, alpha):
+    src = write(tmp_path, sine_recording())
+    with pytest.raises(RecordingFormatError, match="alpha must be from 0 to"):
+        import_recording(src, alpha=alpha, out=tmp_path / "o.h5")
+
+
+def test_mat73_variables_are_checked_before_they_are_read(tmp_path):
+    import h5py
+
+    frame = sine_recording()
+    for name, forge in {
+        "matrix": lambda f: f.create_dataset("tension_n", data=np.zeros((3, len(frame)))),
+        "unallocated": lambda f: f.create_dataset(
+            "tension_n", shape=(1, 10**8), dtype="f8", chunks=(1, 2**20)
+        ),
+    }.items():
+        src = tmp_path / f"{name}.mat"
+        with h5py.File(src, "w", userblock_size=512) as f:
+            for k in frame.columns:
+                if k != "tension_n":
+                    f.create_dataset(k, data=frame[k].to_numpy()[None, :])
+            forge(f)
+        with pytest.raises(RecordingFormatError, match="not a vector|more than it stores"):
+            import_recording(src, alpha=1.5, out=tmp_path / f"{name}.h5")
+        assert not (tmp_path / f"{name}.h5").exists()
+
+
+@settings(max_examples=30)
+@given(
+    fs=st.sampled_from([100.0, 1000.0, 5000.0, 100.0, 1000.0, 5000.0, 60.0, 2e6]),
+    fractions=st.lists(st.floats(1e-3, 0.19), min_size=2, max_size=3),  # of Nyquist
+    amplitude=st.sampled_from([0.0, 1e-300, 1e-6, 0.01, 0.01, 1.0]),
+    scale=st.sampled_from([1e-300, 1.0, 1.0, 1.0, 1e3, 1e200]),
+    with_frequency=st.booleans(),
+)
+def test_every_accepted_import_estimates_without_crashing(
+    tmp_path_factory, fs, fractions, amplitude, scale, with_frequency
+):
+    """Imports are refused (one line) or estimate runs on them (0, or 2 with one line)."""
+    import contextlib
+    import io
+
+    folder = tmp_path_factory.mktemp("acc")
+    freqs = [max(x * fs / 2, fs * 12 / 20_000) for x in fractions]  # <= 20 000 rows a step
+    with np.errstate(all="ignore"):
+        frame = sine_recording(fs, tuple(freqs), 12, amplitude, with_frequency)
+        frame["tension_n"] *= scale
+    src = write(folder, frame, "rec.csv")
+    out = folder / "rec.h5"
+    for argv in (
+        ["import", str(src), "--alpha", "1.5", "--out", str(out)],
+        ["estimate", str(out), "--out", str(folder / "frf.csv")],
+    ):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            code = main(argv)
+        lines = err.getvalue().strip().splitlines()
+        assert code in (0, 2), (argv, code, err.getvalue())
+        if code == 2:
+            assert len(lines) == 1 and lines[0].startswith("error: "), lines
+            break

@@ -7,29 +7,64 @@ frequency; rows with 0 are rest between steps). Without ``frequency_hz`` the
 steps and their frequencies are found from the command's zero crossings. Every
 row is kept: a step runs from the end of the previous one to its own end, and
 its planned window is the part where the command's amplitude is steady. The
-archive is marked ``imported`` and keeps the source's SHA-256. Everything is
-validated before anything is written, and the archive is written under a
-temporary name and renamed at the end.
+archive is marked ``imported`` and keeps the source's SHA-256.
+
+Everything is validated before anything is written, and what ``estimate``
+could not use is refused: a sample rate outside what protocols accept (100 Hz
+to 1 MHz), a step frequency not positive, or whose 5th harmonic (the highest an
+estimate fits) is at or above Nyquist, a step whose
+command is constant (all zero, say) or of an amplitude below 1e-12 m/s, a step
+shorter than one period, a value beyond 1e9. The
+source is read through :func:`sysid_jms._files.open_regular` (a FIFO or a
+device is refused before a byte is read; a MAT v7.3 file through
+:mod:`sysid_jms._hdf5`, so nothing outside it is read), and the archive is
+written through :func:`sysid_jms._files.staged_path`: it appears complete, or
+not at all.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
+from .._files import open_regular, sha256_file, staged_path
+from .._hdf5 import Typed, looks_like_hdf5, open_hdf5_fd, plausible_size
 from ..acquisition import Recording
 from ..exceptions import ArchiveError, RecordingFormatError
 from ..excitation import Step
-from .store import ArchiveWriter
+from ..excitation.protocol import HARMONICS, MAX_ALPHA, MAX_SAMPLE_RATE_HZ, MIN_SAMPLE_RATE_HZ
+from .store import MAX_ABS_SAMPLE, MAX_SAMPLES, MIN_COMMAND_MPS, ArchiveWriter
 
-__all__ = ["REQUIRED_COLUMNS", "import_recording", "read_recording"]
+__all__ = [
+    "REQUIRED_COLUMNS",
+    "import_recording",
+    "read_recording",
+]
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("time_s", "command_mps", "tension_n", "position_m")
+#: What a corrupt MAT file makes scipy raise.
+_MAT_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    TypeError,
+    OSError,
+    EOFError,
+    KeyError,
+    IndexError,
+    AttributeError,
+    OverflowError,
+    MemoryError,
+    NotImplementedError,
+    UnicodeDecodeError,
+    struct.error,
+    zlib.error,
+)
 
 
 @dataclass(frozen=True)
@@ -56,17 +91,13 @@ def read_recording(path: str | Path) -> dict[str, np.ndarray]:
         NaNs, or time stamps that are not increasing and regular.
     """
     path = Path(path)
-    if not path.exists():
-        raise RecordingFormatError(f"no recording at {str(path)!r}")
-    if path.stat().st_size == 0:
-        raise RecordingFormatError(f"{path.name}: the file is empty")
     suffix = path.suffix.lower()
-    if suffix == ".csv":
-        data = _read_csv(path)
-    elif suffix == ".mat":
-        data = _read_mat(path)
-    else:
+    if suffix not in (".csv", ".mat"):
         raise RecordingFormatError(f"{path.name}: recordings are .csv or .mat, not {suffix!r}")
+    with open_regular(path, error=RecordingFormatError, what="recording") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            raise RecordingFormatError(f"{path.name}: the file is empty")
+        data = _read_csv(fh, path) if suffix == ".csv" else _read_mat(fh, path)
     missing = [c for c in REQUIRED_COLUMNS if c not in data]
     if missing:
         raise RecordingFormatError(
@@ -87,6 +118,12 @@ def read_recording(path: str | Path) -> dict[str, np.ndarray]:
                 f"{path.name}: column {name} has NaN or missing values "
                 f"({bad.size} rows, first at data row {bad[0] + 1})"
             )
+        huge = np.flatnonzero(np.abs(values) > MAX_ABS_SAMPLE)
+        if huge.size and name != "time_s":
+            raise RecordingFormatError(
+                f"{path.name}: column {name} has values beyond {MAX_ABS_SAMPLE:g} "
+                f"(first {values[huge[0]]:g} at data row {huge[0] + 1})"
+            )
     t = data["time_s"]
     if n < 3:
         raise RecordingFormatError(f"{path.name}: only {n} rows")
@@ -98,34 +135,49 @@ def read_recording(path: str | Path) -> dict[str, np.ndarray]:
             f"({t[back[0]]:g} s then {t[back[0] + 1]:g} s)"
         )
     step = float(np.median(dt))
+    rate = 1.0 / step
+    if not MIN_SAMPLE_RATE_HZ * (1 - 1e-9) <= rate <= MAX_SAMPLE_RATE_HZ * (1 + 1e-9):
+        raise RecordingFormatError(
+            f"{path.name}: the sample interval is {step:g} s ({rate:g} Hz); recordings are "
+            f"sampled at {MIN_SAMPLE_RATE_HZ:g} Hz to {MAX_SAMPLE_RATE_HZ:g} Hz"
+        )
     off = np.flatnonzero(np.abs(dt - step) > 0.01 * step)
     if off.size:
         raise RecordingFormatError(
             f"{path.name}: time_s is irregular: the sample interval is {step:g} s, but "
             f"{dt[off[0]]:g} s at data row {off[0] + 2} ({off.size} irregular intervals)"
         )
+    if "frequency_hz" in data:
+        freq = data["frequency_hz"]
+        bad = np.flatnonzero((freq < 0) | (freq >= rate / 2))
+        if bad.size:
+            raise RecordingFormatError(
+                f"{path.name}: frequency_hz is {freq[bad[0]]:g} Hz at data row {bad[0] + 1}; "
+                f"it must be 0 (rest) or above 0 and below Nyquist ({rate / 2:g} Hz)"
+            )
     return data
 
 
-def _read_csv(path: Path) -> dict[str, np.ndarray]:
+def _read_csv(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
     import pandas as pd
 
     try:
-        frame = pd.read_csv(path)
+        frame = pd.read_csv(fh)
     except pd.errors.EmptyDataError:
         raise RecordingFormatError(f"{path.name}: the file is empty") from None
-    except (pd.errors.ParserError, UnicodeDecodeError, OSError) as exc:
-        raise RecordingFormatError(f"{path.name}: not a readable CSV file ({exc})") from None
+    except (pd.errors.ParserError, UnicodeDecodeError, OSError, ValueError) as exc:
+        reason = " ".join(str(exc).split())[:200]
+        raise RecordingFormatError(f"{path.name}: not a readable CSV file ({reason})") from None
     out = {}
     for name in frame.columns:
         if name in (*REQUIRED_COLUMNS, "frequency_hz"):
             values = pd.to_numeric(frame[name], errors="coerce").to_numpy(dtype=float)
-            text = frame[name].astype(str)
             bad = np.flatnonzero(np.isnan(values) & ~frame[name].isna().to_numpy())
             if bad.size:
+                text = str(frame[name].iloc[bad[0]])
                 raise RecordingFormatError(
                     f"{path.name}: column {name} has a non-numeric value "
-                    f"{text.iloc[bad[0]]!r} at data row {bad[0] + 1}"
+                    f"{text[:40]!r} at data row {bad[0] + 1}"
                 )
             out[name] = values
     if not out and len(frame.columns):
@@ -133,17 +185,17 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _read_mat(path: Path) -> dict[str, np.ndarray]:
+def _read_mat(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
     """Read the numeric variables of a MAT file, v4 to v7 (scipy) or v7.3 (HDF5)."""
-    import h5py
     import scipy.io
 
-    if h5py.is_hdf5(path):
-        return _read_mat73(path)
+    if looks_like_hdf5(fh.fileno()):
+        return _read_mat73(fh, path)
     try:
-        mat = scipy.io.loadmat(path, squeeze_me=True)
-    except (ValueError, TypeError, OSError) as exc:
-        raise RecordingFormatError(f"{path.name}: not a readable MAT file ({exc})") from None
+        mat = scipy.io.loadmat(fh, squeeze_me=True)
+    except (*_MAT_ERRORS, scipy.io.matlab.MatReadError) as exc:
+        reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise RecordingFormatError(f"{path.name}: not a readable MAT file ({reason})") from None
     out = {}
     for name, value in mat.items():
         if name.startswith("__"):
@@ -155,29 +207,59 @@ def _read_mat(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _read_mat73(path: Path) -> dict[str, np.ndarray]:
+_MATLAB_NUMERIC = frozenset(
+    {"double", "single", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64"}
+)
+
+
+def _read_mat73(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
     """Read the numeric variables of a MAT v7.3 file: an HDF5 file, one dataset each.
 
     MATLAB names each variable's class in a ``MATLAB_class`` attribute; only
-    real numeric arrays (vectors, stored as 1 x N or N x 1) are taken.
+    real numeric vectors (stored as 1 x N or N x 1) are taken. The file is
+    opened through :func:`sysid_jms._hdf5.open_hdf5_fd`: a link, external
+    storage or virtual dataset anywhere in it is refused before anything is
+    read, and a variable is checked (type, shape, stored size) before it is.
     """
     import h5py
 
-    numeric = {"double", "single", "int8", "int16", "int32", "int64"}
-    numeric |= {"uint8", "uint16", "uint32", "uint64"}
+    label = f"recording {str(path)!r}"
     out = {}
-    try:
-        with h5py.File(path, "r") as f:
-            for name, node in f.items():
-                if not isinstance(node, h5py.Dataset) or name.startswith("#"):
-                    continue
-                kind = node.attrs.get("MATLAB_class", b"double")
-                kind = kind.decode() if isinstance(kind, bytes) else str(kind)
-                if kind not in numeric or node.dtype.kind not in "fiu":
-                    continue  # text, logicals, complex, structs, cells
+    with open_hdf5_fd(fh.fileno(), label, error=RecordingFormatError) as f:
+        for name in f:
+            if name.startswith("#"):
+                continue
+            node = Typed(f, label, RecordingFormatError).member(name, object, "a variable")
+            if not isinstance(node, h5py.Dataset):
+                continue
+            try:
+                kind = Typed(node, f"{label}: {name}", RecordingFormatError).str(
+                    "MATLAB_class", "double"
+                )
+            except RecordingFormatError:
+                continue  # not a variable MATLAB would call numeric
+            dtype = node.dtype
+            if kind not in _MATLAB_NUMERIC or dtype.kind not in "fiu" or dtype.fields:
+                continue  # text, logicals, complex, structs, cells
+            wanted = name in (*REQUIRED_COLUMNS, "frequency_hz")
+            if len(node.shape) > 2 or sum(d > 1 for d in node.shape) > 1:
+                if wanted:
+                    raise RecordingFormatError(
+                        f"{path.name}: variable {name} has shape {node.shape}, not a vector"
+                    )
+                continue
+            if node.size > MAX_SAMPLES or not plausible_size(node):
+                raise RecordingFormatError(
+                    f"{path.name}: variable {name} claims {node.size} values, more than it "
+                    "stores (or than an import takes)"
+                )
+            try:
                 out[name] = np.asarray(node[()], dtype=float).ravel()
-    except OSError as exc:
-        raise RecordingFormatError(f"{path.name}: not a readable MAT file ({exc})") from None
+            except (OSError, RuntimeError, ValueError) as exc:
+                reason = " ".join(str(exc).split())[:200]
+                raise RecordingFormatError(
+                    f"{path.name}: variable {name} cannot be read ({reason})"
+                ) from None
     return out
 
 
@@ -276,7 +358,7 @@ def import_recording(source: str | Path, *, alpha: float, out: str | Path) -> Pa
     source : str or Path
         The recording (see the module docstring for its columns).
     alpha : float
-        Decoupling gain the recording was made with.
+        Decoupling gain the recording was made with (0 to the protocols' largest).
     out : str or Path
         The archive to create; it must not exist.
 
@@ -287,15 +369,16 @@ def import_recording(source: str | Path, *, alpha: float, out: str | Path) -> Pa
     Raises
     ------
     RecordingFormatError
-        If the recording cannot be imported; nothing is written.
+        If the recording cannot be imported, or ``estimate`` could not use it;
+        nothing is written.
     ArchiveError
-        If ``out`` exists or cannot be written.
+        If ``out`` exists or cannot be written (nothing appears at ``out``).
     """
     source, out = Path(source), Path(out)
-    if not math.isfinite(alpha):
-        raise RecordingFormatError(f"alpha must be finite, got {alpha!r}")
-    if out.exists():
-        raise ArchiveError(f"{str(out)!r} already exists; refusing to overwrite it")
+    if isinstance(alpha, bool) or not (math.isfinite(alpha) and 0.0 <= alpha <= MAX_ALPHA):
+        raise RecordingFormatError(f"alpha must be from 0 to {MAX_ALPHA:g}, got {alpha!r}")
+    if os.path.lexists(out):  # early, before reading: the publication never overwrites either
+        raise ArchiveError(f"archive {str(out)!r} already exists; refusing to overwrite it")
     data = read_recording(source)
     t, c = data["time_s"], data["command_mps"]
     if "frequency_hz" in data:
@@ -308,49 +391,80 @@ def import_recording(source: str | Path, *, alpha: float, out: str | Path) -> Pa
             "(steps of different excitation frequency)"
         )
     fs = 1.0 / float(np.median(np.diff(t)))
-    digest = hashlib.sha256(source.read_bytes()).hexdigest()
-    tmp = out.with_name(f".{out.name}.partial")
-    tmp.unlink(missing_ok=True)
-    writer = ArchiveWriter.create_imported(
-        tmp,
-        alpha=alpha,
-        sample_rate_hz=fs,
-        n_steps=len(steps),
-        source_name=source.name,
-        source_sha256=digest,
-    )
-    try:
+    planned = [_plan_step(source, i, a, b, f, t, c, fs) for i, (a, b, f) in enumerate(steps)]
+    digest = sha256_file(source, error=RecordingFormatError)
+    with staged_path(out, error=ArchiveError, what="archive") as tmp:
+        writer = ArchiveWriter.create_imported(
+            tmp,
+            alpha=alpha,
+            sample_rate_hz=fs,
+            n_steps=len(planned),
+            source_name=source.name,
+            source_sha256=digest,
+            publish_as=out,
+        )
         with writer:
-            for i, (a, b, f) in enumerate(steps):
-                lo, hi = _steady_part(c[a:b], t[a:b], f)
-                amp = float(np.abs(c[a + lo : a + hi]).max())
-                step = Step(
-                    index=i,
-                    frequency_hz=f,
-                    requested_hz=f,
-                    amplitude_mps=amp,
-                    displacement_m=amp / (2 * math.pi * f),
-                    start_sample=a,
-                    n_ramp=lo,
-                    n_settle=0,
-                    n_measure=hi - lo,
-                    predicted_tension_n=math.nan,
-                    capped=False,
-                    n_ramp_down=(b - a) - hi,
-                )
-                rec = Recording(
-                    step=i,
-                    sample_rate_hz=fs,
-                    time_s=t[a:b],
-                    command_mps=c[a:b],
-                    agonist_command_mps=alpha * c[a:b],
-                    tension_n=data["tension_n"][a:b],
-                    position_m=data["position_m"][a:b],
-                )
-                writer.write_step(step, rec)
+            for step in planned:
+                writer.write_step(step, _recording(step, data, alpha, fs))
             writer.finish()
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return out
+
+
+def _plan_step(
+    source: Path, i: int, a: int, b: int, f: float, t: np.ndarray, c: np.ndarray, fs: float
+) -> Step:
+    """Check one found step, and return it as a Step (its planned window the steady part)."""
+    where = f"{source.name}: step {i} (rows {a + 1} to {b})"
+    if not (math.isfinite(f) and 0.0 < f < fs / 2):
+        raise RecordingFormatError(
+            f"{where}: frequency {f:g} Hz; it must be above 0 and below Nyquist ({fs / 2:g} Hz)"
+        )
+    if f * HARMONICS >= fs / 2:
+        raise RecordingFormatError(
+            f"{where}: frequency {f:g} Hz; an estimate fits its harmonics up to the "
+            f"{HARMONICS}th, which must stay below Nyquist ({fs / 2:g} Hz): at most "
+            f"{fs / 2 / HARMONICS:g} Hz"
+        )
+    duration = (b - a) / fs
+    if f * duration < 1.0:
+        raise RecordingFormatError(
+            f"{where}: {duration:g} s is shorter than one period at {f:g} Hz"
+        )
+    if not np.ptp(c[a:b]) > 0:
+        raise RecordingFormatError(f"{where}: the command is constant ({c[a]:g} m/s)")
+    lo, hi = _steady_part(c[a:b], t[a:b], f)
+    amp = float(np.abs(c[a + lo : a + hi]).max())
+    if not amp >= MIN_COMMAND_MPS:
+        raise RecordingFormatError(
+            f"{where}: the command's amplitude is {amp:g} m/s where it should be steady, "
+            f"below {MIN_COMMAND_MPS:g} m/s"
+        )
+    return Step(
+        index=i,
+        frequency_hz=f,
+        requested_hz=f,
+        amplitude_mps=amp,
+        displacement_m=amp / (2 * math.pi * f),
+        start_sample=a,
+        n_ramp=lo,
+        n_settle=0,
+        n_measure=hi - lo,
+        predicted_tension_n=math.nan,
+        capped=False,
+        n_ramp_down=(b - a) - hi,
+    )
+
+
+def _recording(step: Step, data: dict[str, np.ndarray], alpha: float, fs: float) -> Recording:
+    """Return the rows of one step as the Recording a rig would have made of them."""
+    rows = slice(step.start_sample, step.start_sample + step.n_samples)
+    c = data["command_mps"][rows]
+    return Recording(
+        step=step.index,
+        sample_rate_hz=fs,
+        time_s=data["time_s"][rows],
+        command_mps=c,
+        agonist_command_mps=alpha * c,
+        tension_n=data["tension_n"][rows],
+        position_m=data["position_m"][rows],
+    )

@@ -1,4 +1,4 @@
-"""The HDF5 archive: schema, crash-safe writing, reading and resuming.
+"""The HDF5 archive: schema, crash-safe writing, validated reading and resuming.
 
 Layout (schema version 1, see docs/archive-format.md)::
 
@@ -10,19 +10,31 @@ Layout (schema version 1, see docs/archive-format.md)::
     /rig                  attr description (JSON text of the rig's describe())
     /steps/NNNN           one group per completed step: attrs (index, frequency_hz, ...,
                           flags, complete) and the channel datasets (float64, units attr)
-    /abort                present after a safety abort: the partial step and the ramp down
+    /abort                present after a stop: the partial step and the ramp down;
+                          attrs step, abort_index, reason, flags, kind ("limit" or "fault")
 
 Every completed step is written and then flushed before the next begins; a
 step's ``complete`` attribute is written last, so a reader ignores a step that
 a crash cut short. The file holds only datasets and attributes of numbers and
 strings: nothing pickled, nothing executable.
+
+Reading is in :mod:`sysid_jms.archive.reader` (its names are re-exported
+here). Writing goes through
+:class:`sysid_jms._hdf5.HDF5Writer` (a failed write is reported once and
+cannot crash the process); a new archive is created in a private folder,
+flushed, then published without overwriting anything.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
-from collections.abc import Iterator
-from dataclasses import dataclass
+import os
+import shutil
+import stat
+import struct
+import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -30,30 +42,60 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .._files import describe_os_error, open_regular, publish, staged_path
+from .._hdf5 import HDF5_SIGNATURE, HDF5Writer, Typed, open_hdf5_fd
 from ..acquisition import CHANNEL_UNITS, CHANNELS, Recording
 from ..exceptions import ArchiveError
 from ..excitation import Protocol, Step
 from ..model import PARAMETER_SPECS
+from .reader import (
+    ABORT_KINDS,
+    FORMAT_NAME,
+    MAX_ABS_SAMPLE,
+    MAX_SAMPLES,
+    MIN_COMMAND_MPS,
+    SCHEMA_VERSION,
+    ArchiveInfo,
+    StepInfo,
+    _check_format,
+    _label,
+    _read,
+    being_written,
+    iter_steps,
+    read_info,
+    read_protocol_text,
+    read_step,
+)
 
 __all__ = [
+    "ABORT_KINDS",
     "FORMAT_NAME",
+    "MAX_ABS_SAMPLE",
+    "MAX_SAMPLES",
+    "MIN_COMMAND_MPS",
     "SCHEMA_VERSION",
     "ArchiveInfo",
     "ArchiveWriter",
     "StepInfo",
+    "being_written",
     "iter_steps",
     "read_info",
+    "read_protocol_text",
     "read_step",
 ]
 
-FORMAT_NAME = "sysid_jms.archive"
-SCHEMA_VERSION = 1
 _DATASET_OPTIONS: dict[str, Any] = {
     "compression": "gzip",
     "compression_opts": 4,
     "shuffle": True,
     "fletcher32": True,
 }
+#: A file HDF5 created and never flushed (what a kill within the first
+#: milliseconds left, before archives were created in a private folder): a
+#: version 0 superblock whose end-of-file address is still HDF5's first one.
+_UNFLUSHED_EOF = 2048
+_STUB_MAX_BYTES = 64 * 1024
+_OPEN_FLAGS = os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
 
 
 def _software_version() -> str:
@@ -62,241 +104,172 @@ def _software_version() -> str:
     return __version__
 
 
-@dataclass(frozen=True)
-class StepInfo:
-    """What the archive says of one completed step.
+# -- writing -------------------------------------------------------------------------------
 
-    Attributes
-    ----------
-    index : int
-    frequency_hz : float
-    amplitude_mps : float
-    n_samples : int
-    n_ramp : int
-        Samples of the ramp up at the start of the step (0 when unknown).
-    measure_start : int
-        First sample of the planned measurement window.
-    n_measure : int
-    flags : tuple of str
+
+def _stub_reason(path: Path) -> str | None:
+    """Say why the file at ``path`` is a stub that a new sweep may replace, or None.
+
+    A stub holds no completed step and no record of a stop: an empty file, a
+    file HDF5 created and never flushed (see ``_UNFLUSHED_EOF``), or an archive
+    that is neither complete nor aborted and holds no completed step. A file
+    another process is writing is never a stub.
     """
-
-    index: int
-    frequency_hz: float
-    amplitude_mps: float
-    n_samples: int
-    n_ramp: int
-    measure_start: int
-    n_measure: int
-    flags: tuple[str, ...]
-
-    @property
-    def planned_window(self) -> tuple[int, int]:
-        """Sample range of the planned measurement window (after ramp and settling)."""
-        return self.measure_start, self.measure_start + self.n_measure
-
-    def to_dict(self) -> dict[str, Any]:
-        """Return a plain-JSON dict."""
-        return {
-            "index": self.index,
-            "frequency_hz": self.frequency_hz,
-            "amplitude_mps": self.amplitude_mps,
-            "n_samples": self.n_samples,
-            "n_ramp": self.n_ramp,
-            "measure_start": self.measure_start,
-            "n_measure": self.n_measure,
-            "flags": list(self.flags),
-        }
-
-
-@dataclass(frozen=True)
-class ArchiveInfo:
-    """Summary of an archive (``sysid-jms info``).
-
-    Attributes
-    ----------
-    path : str
-    schema_version : int
-    complete : bool
-    abort_reason : str or None
-    alpha : float
-    sample_rate_hz : float
-    protocol_name : str
-    protocol_sha256 : str
-    n_steps_planned : int
-    steps : tuple of StepInfo
-    created_utc : str
-    software_version : str
-    rig_kind : str
-    imported : bool
-    seed : int or None
-    """
-
-    path: str
-    schema_version: int
-    complete: bool
-    abort_reason: str | None
-    alpha: float
-    sample_rate_hz: float
-    protocol_name: str
-    protocol_sha256: str
-    n_steps_planned: int
-    steps: tuple[StepInfo, ...]
-    created_utc: str
-    software_version: str
-    rig_kind: str
-    imported: bool
-    seed: int | None
-
-    def to_dict(self) -> dict[str, Any]:
-        """Return a plain-JSON dict."""
-        return {
-            "path": self.path,
-            "schema_version": self.schema_version,
-            "complete": self.complete,
-            "abort_reason": self.abort_reason,
-            "alpha": self.alpha,
-            "sample_rate_hz": self.sample_rate_hz,
-            "protocol_name": self.protocol_name,
-            "protocol_sha256": self.protocol_sha256,
-            "n_steps_planned": self.n_steps_planned,
-            "n_steps_complete": len(self.steps),
-            "steps": [s.to_dict() for s in self.steps],
-            "created_utc": self.created_utc,
-            "software_version": self.software_version,
-            "rig_kind": self.rig_kind,
-            "imported": self.imported,
-            "seed": self.seed,
-        }
-
-
-def _open(path: str | Path, mode: str) -> h5py.File:
-    path = Path(path)
-    if not path.exists():
-        raise ArchiveError(f"no archive at {str(path)!r}")
     try:
-        f = h5py.File(path, mode)
+        st = os.lstat(path)
+    except OSError:
+        return None
+    if not stat.S_ISREG(st.st_mode) or being_written(path):
+        return None
+    if st.st_size == 0:
+        return "an empty file"
+    try:
+        with open_regular(path, error=ArchiveError) as fh:
+            head = fh.read(48)
+    except ArchiveError:
+        return None
+    if not head.startswith(HDF5_SIGNATURE):
+        return None
+    if not _opens_as_hdf5(path):
+        unflushed = (
+            len(head) == 48
+            and head[8] == 0  # superblock version 0
+            and head[13] == 8  # 8-byte addresses
+            and struct.unpack_from("<Q", head, 40)[0] == _UNFLUSHED_EOF
+        )
+        return "an archive never flushed" if unflushed and st.st_size <= _STUB_MAX_BYTES else None
+    try:
+        info = read_info(path)
+    except ArchiveError:
+        return None
+    if info.complete or info.abort_kind is not None or info.steps or info.being_written:
+        return None
+    return "an archive without a completed step"
+
+
+def _opens_as_hdf5(path: Path) -> bool:
+    """Return whether HDF5 can open the file at all (its superblock and root group)."""
+    try:
+        with open_regular(path, error=ArchiveError) as fh, h5py.File(fh, "r", locking=False):
+            return True
+    except (OSError, RuntimeError, ValueError):  # ArchiveError is an OSError
+        return False
+
+
+def _exists_error(path: Path) -> ArchiveError:
+    return ArchiveError(f"{_label(path)} already exists; refusing to overwrite it")
+
+
+def _set_aside_stub(path: Path) -> Path | None:
+    """Move a stub at ``path`` into a private folder beside it, checked again there.
+
+    Returns the moved file (None if nothing is at ``path`` any more).
+
+    Raises
+    ------
+    ArchiveError
+        If what is at ``path`` is not a stub ("already exists; refusing to overwrite it").
+    """
+    if _stub_reason(path) is None:
+        raise _exists_error(path)
+    try:
+        folder = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".stub", dir=path.parent))
     except OSError as exc:
-        raise ArchiveError(f"{str(path)!r} is not a readable HDF5 archive ({exc})") from None
-    if f.attrs.get("format") != FORMAT_NAME:
-        f.close()
-        raise ArchiveError(f"{str(path)!r} is HDF5 but not a sysid_jms archive")
-    version = int(f.attrs.get("schema_version", -1))
-    if version > SCHEMA_VERSION:
-        f.close()
-        raise ArchiveError(
-            f"{str(path)!r} has schema version {version}; this sysid_jms reads up to "
-            f"{SCHEMA_VERSION}: upgrade sysid_jms"
-        )
-    return f
+        raise ArchiveError(f"cannot write {_label(path)}: {describe_os_error(exc)}") from None
+    moved = folder / path.name
+    try:
+        os.rename(path, moved)  # into a fresh private folder: nothing there to replace
+    except FileNotFoundError:
+        shutil.rmtree(folder, ignore_errors=True)
+        return None
+    except OSError as exc:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise ArchiveError(f"cannot replace {_label(path)}: {describe_os_error(exc)}") from None
+    if _stub_reason(moved) is None:  # it changed in between: put it back
+        _put_back(moved, path, keep=True)
+        raise _exists_error(path)
+    return moved
 
 
-def _step_names(f: h5py.File) -> list[str]:
-    """Names of the completed step groups, in order."""
-    steps = f.get("steps")
-    if steps is None:
-        return []
-    return sorted(name for name in steps if bool(steps[name].attrs.get("complete", False)))
+def _put_back(moved: Path, path: Path, *, keep: bool) -> None:
+    """Return a set-aside file to ``path`` (never replacing); else drop it, or keep it if asked."""
+    try:
+        publish(moved, path)
+    except OSError:
+        if keep:
+            raise ArchiveError(
+                f"{_label(path)} changed while it was being replaced; what was there is "
+                f"kept at {str(moved)!r}"
+            ) from None
+    shutil.rmtree(moved.parent, ignore_errors=True)
 
 
-def _text(value: Any) -> str:
-    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+def _create_fd(tmp: Path) -> int:
+    """Create ``tmp`` exclusively and take its write lock."""
+    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | _OPEN_FLAGS, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
-def read_info(path: str | Path) -> ArchiveInfo:
-    """Read an archive's summary.
-
-    Raises
-    ------
-    ArchiveError
-        If the file is missing, not HDF5, not a sysid_jms archive, or too new.
-    """
-    with _open(path, "r") as f:
-        a = f.attrs
-        steps = []
-        for name in _step_names(f):
-            s = f["steps"][name].attrs
-            steps.append(
-                StepInfo(
-                    index=int(s["index"]),
-                    frequency_hz=float(s["frequency_hz"]),
-                    amplitude_mps=float(s["amplitude_mps"]),
-                    n_samples=int(s["n_samples"]),
-                    n_ramp=int(s.get("n_ramp", 0)),
-                    measure_start=int(s["measure_start"]),
-                    n_measure=int(s["n_measure"]),
-                    flags=tuple(json.loads(_text(s["flags"]))),
-                )
-            )
-        reason = _text(a.get("abort_reason", ""))
-        seed = int(a["seed"]) if int(a.get("seed", -1)) >= 0 else None
-        return ArchiveInfo(
-            path=str(path),
-            schema_version=int(a["schema_version"]),
-            complete=bool(a["complete"]),
-            abort_reason=reason or None,
-            alpha=float(a["alpha"]),
-            sample_rate_hz=float(a["sample_rate_hz"]),
-            protocol_name=_text(a["protocol_name"]),
-            protocol_sha256=_text(a["protocol_sha256"]),
-            n_steps_planned=int(a["n_steps_planned"]),
-            steps=tuple(steps),
-            created_utc=_text(a["created_utc"]),
-            software_version=_text(a["software_version"]),
-            rig_kind=_text(a["rig_kind"]),
-            imported=bool(a.get("imported", False)),
-            seed=seed,
-        )
+def _open_fd_for_resume(path: Path) -> int:
+    """Open an existing archive for writing: a regular file, not a symlink, not locked."""
+    label = _label(path)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NONBLOCK | _OPEN_FLAGS)
+    except FileNotFoundError:
+        raise ArchiveError(f"no archive at {str(path)!r}") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ArchiveError(f"{label} is a symbolic link; give the file itself") from None
+        reason = describe_os_error(exc)
+        raise ArchiveError(f"cannot open {label} to continue it: {reason}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ArchiveError(f"{label} is not a regular file")
+        os.set_blocking(fd, True)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ArchiveError(f"{label} is being written by another process") from None
+        except OSError:
+            pass  # a file system without locks
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
-def iter_steps(path: str | Path) -> Iterator[tuple[StepInfo, dict[str, np.ndarray]]]:
-    """Yield every completed step's summary and channels, opening the file once.
-
-    Raises
-    ------
-    ArchiveError
-        If the archive cannot be read, or a step's data fail their checksums.
-    """
-    info = read_info(path)
-    with _open(path, "r") as f:
-        for step in info.steps:
-            group = f["steps"][f"{step.index:04d}"]
-            try:
-                yield step, {ch: group[ch][()] for ch in CHANNELS}
-            except (OSError, KeyError) as exc:
-                raise ArchiveError(f"{str(path)!r}: step {step.index} is damaged ({exc})") from None
-
-
-def read_step(path: str | Path, index: int) -> dict[str, np.ndarray]:
-    """Read the channels of one completed step.
-
-    Returns
-    -------
-    dict
-        Channel name (see :data:`~sysid_jms.acquisition.CHANNELS`) -> float64 array.
-
-    Raises
-    ------
-    ArchiveError
-        If the archive cannot be read or holds no completed step ``index``.
-    """
-    with _open(path, "r") as f:
-        name = f"{index:04d}"
-        if name not in _step_names(f):
-            raise ArchiveError(f"{str(path)!r} holds no completed step {index}")
-        group = f["steps"][name]
-        return {ch: group[ch][()] for ch in CHANNELS}
+def _seed_attr(seed: int | None) -> Any:
+    if seed is None:
+        return -1
+    if isinstance(seed, bool) or not 0 <= int(seed) < 2**64:
+        raise ArchiveError(f"an archive records seeds from 0 to 2**64 - 1, got {seed!r}")
+    return np.uint64(seed) if seed >= 2**63 else int(seed)
 
 
 class ArchiveWriter:
     """Writes a sweep into an archive, one flushed step at a time.
 
     Use :meth:`create` for a new archive (it refuses to touch an existing
-    file) or :meth:`resume` to continue an incomplete one.
+    file, except a stub with no completed step) or :meth:`resume` to
+    continue an incomplete one. After a failed write (a full or read-only
+    disk) the writer is broken: every later write raises, and closing keeps
+    the completed steps readable.
     """
 
-    def __init__(self, f: h5py.File, path: Path) -> None:
-        self._f = f
+    def __init__(
+        self, handle: HDF5Writer, path: Path, done: int, *, name: Path | None = None
+    ) -> None:
+        self._h = handle
+        self._f = handle.file
         self.path = path
+        self._name = path if name is None else name  # what messages call the archive
+        self._done = done
+        self._failure: str | None = None
 
     @classmethod
     def _new(
@@ -307,39 +280,53 @@ class ArchiveWriter:
         protocol_text: str,
         nominal: dict[str, float],
         rig_description: dict[str, Any],
-        hint: str = "",
+        replace_stub: bool = False,
+        publish_as: str | Path | None = None,
     ) -> ArchiveWriter:
-        """Create the file exclusively (never truncating) and write its header."""
+        """Create the archive in a private folder, write and flush its header, publish it.
+
+        The h5py handle stays open across the publication, so a kill at any
+        moment leaves either nothing at ``path`` or an archive that opens.
+        With ``publish_as``, ``path`` is a fresh private path that the caller
+        publishes later: the archive is created there directly.
+        """
         path = Path(path)
-        if path.exists():
-            raise ArchiveError(f"{str(path)!r} already exists; refusing to overwrite it{hint}")
+        if publish_as is not None:
+            try:
+                handle = HDF5Writer(_create_fd(path), create=True)
+            except OSError as exc:
+                label = _label(publish_as)
+                raise ArchiveError(f"cannot write {label}: {describe_os_error(exc)}") from None
+            writer = cls(handle, path, 0, name=Path(publish_as))
+            try:
+                _write_header(handle.file, attrs, protocol_text, nominal, rig_description)
+                handle.flush()
+            except OSError as exc:
+                raise writer._broken(exc) from None
+            except BaseException:
+                handle.close()
+                raise
+            return writer
+        aside = None
+        if os.path.lexists(path):
+            if not replace_stub:
+                raise _exists_error(path)
+            aside = _set_aside_stub(path)
+        handle = None
         try:
-            f = h5py.File(path, "x")  # exclusive create: never truncates
-        except (OSError, FileExistsError) as exc:
-            raise ArchiveError(f"cannot create archive {str(path)!r}: {exc}") from None
-        header = {
-            "format": FORMAT_NAME,
-            "schema_version": SCHEMA_VERSION,
-            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "software_version": _software_version(),
-            "complete": False,
-            "abort_reason": "",
-            "imported": False,
-            "rig_kind": str(rig_description.get("kind", "unknown")),
-            **attrs,
-        }
-        for key, value in header.items():
-            f.attrs[key] = value
-        f.create_dataset("protocol", data=protocol_text, dtype=h5py.string_dtype())
-        group = f.create_group("nominal_parameters")
-        for name, value in nominal.items():
-            group.attrs[name] = value
-        if nominal:
-            group.attrs["units"] = json.dumps({k: s.unit for k, s in PARAMETER_SPECS.items()})
-        f.create_group("rig").attrs["description"] = json.dumps(rig_description, sort_keys=True)
-        f.create_group("steps")
-        f.flush()
-        return cls(f, path)
+            with staged_path(path, error=ArchiveError, what="archive") as tmp:
+                handle = HDF5Writer(_create_fd(tmp), create=True)
+                _write_header(handle.file, attrs, protocol_text, nominal, rig_description)
+                handle.sync()
+        except BaseException:
+            if handle is not None:
+                handle.close()
+            if aside is not None:
+                _put_back(aside, path, keep=False)
+            raise
+        if aside is not None:
+            shutil.rmtree(aside.parent, ignore_errors=True)
+        return cls(handle, path, 0)
 
     @classmethod
     def create(
@@ -351,12 +338,19 @@ class ArchiveWriter:
         rig_description: dict[str, Any],
         seed: int | None,
     ) -> ArchiveWriter:
-        """Create a new archive for a sweep; refuse if anything exists at ``path``.
+        """Create a new archive for a sweep; refuse if anything but a stub exists at ``path``.
+
+        A stub (an empty file, or an archive with no completed step, neither
+        complete nor stopped, that no process is writing: what a sweep killed
+        before its first step leaves) is replaced atomically: it is moved
+        aside, checked again, the new archive is published, and the stub is
+        deleted.
 
         Raises
         ------
         ArchiveError
-            If the path exists or cannot be created.
+            ``"archive '<path>' already exists; refusing to overwrite it"`` if
+            anything else is at ``path``, or one line if it cannot be created.
         """
         attrs = {
             "protocol_name": protocol.name,
@@ -364,8 +358,8 @@ class ArchiveWriter:
             "alpha": protocol.alpha,
             "sample_rate_hz": protocol.sample_rate_hz,
             "pretension_n": protocol.pretension_n,
-            "n_steps_planned": n_steps,
-            "seed": -1 if seed is None else int(seed),
+            "n_steps_planned": int(n_steps),
+            "seed": _seed_attr(seed),
         }
         return cls._new(
             path,
@@ -373,7 +367,7 @@ class ArchiveWriter:
             protocol_text=protocol.source_text,
             nominal=protocol.nominal.to_dict(),
             rig_description=rig_description,
-            hint=" (use --resume to continue an incomplete archive)",
+            replace_stub=True,
         )
 
     @classmethod
@@ -386,8 +380,23 @@ class ArchiveWriter:
         n_steps: int,
         source_name: str,
         source_sha256: str,
+        publish_as: str | Path | None = None,
     ) -> ArchiveWriter:
         """Create an archive for a recording imported from elsewhere (no protocol).
+
+        Parameters
+        ----------
+        path : str or Path
+            The archive to create.
+        alpha, sample_rate_hz : float
+        n_steps : int
+        source_name, source_sha256 : str
+            The recording's file name and SHA-256.
+        publish_as : str or Path, optional
+            When given, ``path`` is a fresh temporary path (from
+            :func:`sysid_jms._files.staged_path`) that the caller publishes as
+            ``publish_as`` once the archive is finished; it is created there
+            directly, and messages name ``publish_as``.
 
         Raises
         ------
@@ -403,11 +412,18 @@ class ArchiveWriter:
             "alpha": float(alpha),
             "sample_rate_hz": float(sample_rate_hz),
             "pretension_n": float("nan"),
-            "n_steps_planned": n_steps,
+            "n_steps_planned": int(n_steps),
             "seed": -1,
         }
         rig = {"kind": "imported", "source_name": source_name, "source_sha256": source_sha256}
-        return cls._new(path, attrs=attrs, protocol_text="", nominal={}, rig_description=rig)
+        return cls._new(
+            path,
+            attrs=attrs,
+            protocol_text="",
+            nominal={},
+            rig_description=rig,
+            publish_as=publish_as,
+        )
 
     @classmethod
     def resume(cls, path: str | Path, *, protocol: Protocol) -> tuple[ArchiveWriter, int]:
@@ -422,47 +438,64 @@ class ArchiveWriter:
         Raises
         ------
         ArchiveError
-            If the archive is complete, was aborted, or was recorded with a
-            different protocol text.
+            If the archive is complete, was stopped, was recorded with a
+            different protocol text, is being written by another process, or
+            cannot be read (as :func:`read_info`).
         """
         path = Path(path)
-        f = _open(path, "r+")
+        fd = _open_fd_for_resume(path)
+        label = _label(path)
         try:
-            if bool(f.attrs["complete"]):
-                raise ArchiveError(f"{str(path)!r} is already complete; nothing to resume")
-            if _text(f.attrs.get("abort_reason", "")):
-                raise ArchiveError(
-                    f"{str(path)!r} was stopped by a safety abort "
-                    f"({_text(f.attrs['abort_reason'])}); start a new archive"
-                )
-            if _text(f.attrs["protocol_sha256"]) != protocol.sha256:
-                raise ArchiveError(
-                    f"{str(path)!r} was recorded with a different protocol "
-                    f"({_text(f.attrs['protocol_name'])!r}); resume with the same file"
-                )
-            done = _step_names(f)
-            expected = [f"{i:04d}" for i in range(len(done))]
-            if done != expected:
-                raise ArchiveError(f"{str(path)!r} has gaps in its steps: {done}")
-            for name in list(f["steps"]):  # a step a crash cut short
-                if name not in done:
-                    del f["steps"][name]
-            f.flush()
+            with open_hdf5_fd(fd, label, error=ArchiveError) as f:  # checked before any write
+                _check_format(f, path)
+                contents = _read(f, path)
+                _check_resumable(contents.info, path, protocol)
         except BaseException:
-            f.close()
+            os.close(fd)
             raise
-        return cls(f, path), len(done)
+        done = len(contents.info.steps)
+        try:
+            handle = HDF5Writer(fd, create=False)
+        except OSError as exc:
+            raise ArchiveError(f"cannot open {label} to continue it: {exc}") from None
+        writer = cls(handle, path, done)
+        try:
+            for name in contents.partial:  # a step a crash cut short
+                del handle.file["steps"][name]
+            handle.flush()
+        except OSError as exc:
+            raise writer._broken(exc) from None
+        except BaseException:
+            writer.close()
+            raise
+        return writer, done
 
     @property
     def seed(self) -> int | None:
         """Seed recorded at creation, or None."""
-        seed = int(self._f.attrs["seed"])
+        seed = Typed(self._f, _label(self.path), ArchiveError).int("seed", -1, minimum=-1)
         return None if seed < 0 else seed
 
     @property
     def rig_description(self) -> dict[str, Any]:
         """The rig description recorded at creation."""
-        return json.loads(_text(self._f["rig"].attrs["description"]))
+        rig = Typed(self._f, _label(self.path), ArchiveError).member("rig", h5py.Group, "a group")
+        value = Typed(rig, f"{_label(self.path)}: /rig", ArchiveError).json("description")
+        if not isinstance(value, dict):
+            raise ArchiveError(f"{_label(self.path)}: /rig description is not a JSON object")
+        return value
+
+    def _usable(self) -> None:
+        if self._failure is not None:
+            raise ArchiveError(f"cannot write {_label(self._name)}: {self._failure}")
+
+    def _broken(self, exc: OSError) -> ArchiveError:
+        """Mark the writer broken after a failed write, close it, and return the one-line error."""
+        reason = describe_os_error(exc)
+        kept = f"{self._done} completed step{'s' if self._done != 1 else ''}"
+        self._failure = f"{reason} (it keeps {kept})"
+        self._h.close()
+        return ArchiveError(f"cannot write {_label(self._name)}: {self._failure}")
 
     def _write_channels(self, group: h5py.Group, recording: Recording) -> None:
         for name, values in recording.channels().items():
@@ -471,58 +504,152 @@ class ArchiveWriter:
             )
             ds.attrs["units"] = CHANNEL_UNITS[name]
 
+    def _reserve(self, recording: Recording) -> None:
+        """Allocate room for a step first, so that a full disk fails before HDF5 writes it."""
+        raw = 8 * recording.n_samples * len(CHANNELS)
+        self._h.reserve(raw + raw // 64 + (256 << 10))
+
     def write_step(self, step: Step, recording: Recording) -> None:
-        """Write one completed step and flush it to disk."""
-        group = self._f["steps"].create_group(f"{step.index:04d}")
-        self._write_channels(group, recording)
-        a = group.attrs
-        a["index"] = step.index
-        a["frequency_hz"] = step.frequency_hz
-        a["requested_hz"] = step.requested_hz
-        a["amplitude_mps"] = step.amplitude_mps
-        a["displacement_m"] = step.displacement_m
-        a["predicted_tension_n"] = step.predicted_tension_n
-        a["capped"] = step.capped
-        a["n_samples"] = recording.n_samples
-        a["n_ramp"] = step.n_ramp
-        a["n_settle"] = step.n_settle
-        a["measure_start"] = step.measure_start
-        a["n_measure"] = step.n_measure
-        a["flags"] = json.dumps(list(recording.flags))
-        for key, value in recording.extra.items():  # e.g. an LSL rig's timing statistics
-            a[f"rig_{key}"] = value
-        self._f.flush()
-        a["complete"] = True  # last: a reader ignores a step without it
-        self._f.flush()
+        """Write one completed step and flush it to disk.
+
+        Raises
+        ------
+        ArchiveError
+            If the file cannot be written (the steps completed before stay readable).
+        """
+        self._usable()
+        try:
+            self._reserve(recording)
+            group = self._f["steps"].create_group(f"{step.index:04d}")
+            self._write_channels(group, recording)
+            a = group.attrs
+            a["index"] = step.index
+            a["frequency_hz"] = step.frequency_hz
+            a["requested_hz"] = step.requested_hz
+            a["amplitude_mps"] = step.amplitude_mps
+            a["displacement_m"] = step.displacement_m
+            a["predicted_tension_n"] = step.predicted_tension_n
+            a["capped"] = step.capped
+            a["n_samples"] = recording.n_samples
+            a["n_ramp"] = step.n_ramp
+            a["n_settle"] = step.n_settle
+            a["measure_start"] = step.measure_start
+            a["n_measure"] = step.n_measure
+            a["flags"] = json.dumps(list(recording.flags))
+            for key, value in recording.extra.items():  # e.g. an LSL rig's timing statistics
+                a[f"rig_{key}"] = value
+            self._h.flush()
+            a["complete"] = True  # last: a reader ignores a step without it
+            self._h.flush()
+        except OSError as exc:
+            raise self._broken(exc) from None
+        self._done += 1
 
     def write_abort(self, step: Step, recording: Recording) -> None:
-        """Record a safety abort: the partial step with its ramp down, and the cause."""
-        group = self._f.create_group("abort")
-        self._write_channels(group, recording)
-        group.attrs["step"] = step.index
-        group.attrs["abort_index"] = -1 if recording.abort_index is None else recording.abort_index
-        group.attrs["reason"] = recording.abort_reason or ""
-        group.attrs["flags"] = json.dumps(list(recording.flags))
-        self._f.attrs["abort_reason"] = f"step {step.index}: {recording.abort_reason}"
-        self._f.flush()
+        """Record a stop: the partial step with its ramp down, the cause and its kind.
+
+        Raises
+        ------
+        ArchiveError
+            If the file cannot be written (the steps completed before stay readable).
+        """
+        self._usable()
+        kind = recording.abort_kind or "limit"
+        try:
+            self._reserve(recording)
+            group = self._f.create_group("abort")
+            self._write_channels(group, recording)
+            group.attrs["step"] = step.index
+            index = recording.abort_index
+            group.attrs["abort_index"] = -1 if index is None else index
+            group.attrs["reason"] = recording.abort_reason or ""
+            group.attrs["flags"] = json.dumps(list(recording.flags))
+            group.attrs["kind"] = kind
+            self._f.attrs["abort_reason"] = f"step {step.index}: {recording.abort_reason}"
+            self._h.flush()
+        except OSError as exc:
+            raise self._broken(exc) from None
 
     def finish(self) -> None:
-        """Mark the archive complete (only after every planned step) and close it."""
-        done = len(_step_names(self._f))
+        """Mark the archive complete (only after every planned step), flush it to disk, close it.
+
+        Raises
+        ------
+        ArchiveError
+            If steps are missing, or the file cannot be written.
+        """
+        self._usable()
         planned = int(self._f.attrs["n_steps_planned"])
-        if done != planned:
-            raise ArchiveError(f"cannot mark complete: {done} of {planned} steps recorded")
-        self._f.attrs["complete"] = True
-        self._f.flush()
-        self.close()
+        if self._done != planned:
+            raise ArchiveError(f"cannot mark complete: {self._done} of {planned} steps recorded")
+        try:
+            self._f.attrs["complete"] = True
+            self._h.sync()
+        except OSError as exc:
+            raise self._broken(exc) from None
+        failed = self._h.close()
+        if failed is not None:
+            raise self._broken(failed)
 
     def close(self) -> None:
-        """Close the file (an incomplete archive stays resumable)."""
-        if self._f.id.valid:
-            self._f.close()
+        """Close the file (an incomplete archive stays resumable); never raises."""
+        self._h.close()
 
     def __enter__(self) -> ArchiveWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _check_resumable(info: ArchiveInfo, path: Path, protocol: Protocol) -> None:
+    """Refuse to continue an archive that is complete, stopped, of another protocol, or gappy."""
+    label = str(path)
+    if info.complete:
+        raise ArchiveError(f"{label!r} is already complete; nothing to resume")
+    if info.abort_reason or info.abort_kind:
+        cause = "a rig fault" if info.abort_kind == "fault" else "a safety abort"
+        raise ArchiveError(
+            f"{label!r} was stopped by {cause} ({info.abort_reason}); start a new archive"
+        )
+    if info.protocol_sha256 != protocol.sha256:
+        raise ArchiveError(
+            f"{label!r} was recorded with a different protocol "
+            f"({info.protocol_name!r}); resume with the same file"
+        )
+    indices = [s.index for s in info.steps]
+    if indices != list(range(len(indices))):
+        raise ArchiveError(f"{label!r} has gaps in its steps: {indices}")
+    if len(indices) > info.n_steps_planned:
+        raise ArchiveError(f"{label!r} holds {len(indices)} steps but plans {info.n_steps_planned}")
+
+
+def _write_header(
+    f: h5py.File,
+    attrs: dict[str, Any],
+    protocol_text: str,
+    nominal: dict[str, float],
+    rig_description: dict[str, Any],
+) -> None:
+    """Write a new archive's root attributes, protocol, nominal parameters, rig and steps group."""
+    header = {
+        "format": FORMAT_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "software_version": _software_version(),
+        "complete": False,
+        "abort_reason": "",
+        "imported": False,
+        "rig_kind": str(rig_description.get("kind", "unknown")),
+        **attrs,
+    }
+    for key, value in header.items():
+        f.attrs[key] = value
+    f.create_dataset("protocol", data=protocol_text, dtype=h5py.string_dtype())
+    group = f.create_group("nominal_parameters")
+    for name, value in nominal.items():
+        group.attrs[name] = value
+    if nominal:
+        group.attrs["units"] = json.dumps({k: s.unit for k, s in PARAMETER_SPECS.items()})
+    f.create_group("rig").attrs["description"] = json.dumps(rig_description, sort_keys=True)
+    f.create_group("steps")

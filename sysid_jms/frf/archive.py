@@ -1,4 +1,15 @@
-"""Estimating the FRFs of a whole archive: one FrequencyResponse per measured output."""
+"""Estimating the FRFs of a whole archive: one FrequencyResponse per measured output.
+
+Before estimating, each step is checked for what the estimator needs (the
+archive reader has already checked types and shapes): its frequency's
+harmonics up to the highest fitted (5th) below Nyquist (an aliased harmonic
+makes the regression singular); time
+stamps finite, increasing, at the archive's sample rate (median interval
+within 1 %); no infinite sample, none beyond :data:`MAX_ABS_SAMPLE`; a command
+that moves (peak at least :data:`MIN_COMMAND_MPS`) in the planned window.
+Missing samples (NaN) of the outputs and the command are allowed: the
+estimator leaves them out. Anything else is one ArchiveError line.
+"""
 
 from __future__ import annotations
 
@@ -6,14 +17,52 @@ from pathlib import Path
 
 import numpy as np
 
-from ..archive import iter_steps, read_info
+from ..archive import MAX_ABS_SAMPLE, MIN_COMMAND_MPS, StepInfo, iter_steps, read_info
 from .estimator import EstimatorSettings, estimate_steps
 from .response import FrequencyResponse
 
-__all__ = ["MEASURED_OUTPUTS", "describe_input", "estimate_archive", "load_frfs"]
+__all__ = [
+    "MAX_ABS_SAMPLE",
+    "MEASURED_OUTPUTS",
+    "MIN_COMMAND_MPS",
+    "describe_input",
+    "estimate_archive",
+    "load_frfs",
+]
 
 #: Archive channel of each measured output.
 MEASURED_OUTPUTS: dict[str, str] = {"tension": "tension_n", "position": "position_m"}
+
+
+def _check_samples(
+    path: str | Path, step: StepInfo, data: dict[str, np.ndarray], fs: float
+) -> None:
+    """Refuse a step whose samples the estimator cannot use (one ArchiveError line)."""
+    from ..exceptions import ArchiveError
+
+    where = f"archive {str(path)!r}: step {step.index}"
+    for name, values in data.items():
+        if np.isinf(values).any():
+            raise ArchiveError(f"{where}: {name} holds infinite values")
+        finite = values[np.isfinite(values)]
+        if finite.size and float(np.abs(finite).max()) > MAX_ABS_SAMPLE:
+            raise ArchiveError(f"{where}: {name} holds values beyond {MAX_ABS_SAMPLE:g}")
+    t = data["time_s"]
+    if not np.isfinite(t).all():
+        raise ArchiveError(f"{where}: time_s has missing (NaN) time stamps")
+    dt = np.diff(t)
+    if dt.size and not (dt > 0).all():
+        raise ArchiveError(f"{where}: time_s is not increasing")
+    if dt.size and abs(float(np.median(dt)) * fs - 1.0) > 0.01:
+        raise ArchiveError(f"{where}: time_s steps by {float(np.median(dt)):g} s, not 1/{fs:g} Hz")
+    a, b = step.planned_window if step.n_measure else (0, step.n_samples)
+    command = data["command_mps"][a:b]
+    peak = float(np.nanmax(np.abs(command))) if np.isfinite(command).any() else 0.0
+    if not peak >= MIN_COMMAND_MPS:
+        raise ArchiveError(
+            f"{where}: the command's peak in the planned window is {peak:g} m/s, too small "
+            "to estimate from"
+        )
 
 
 def estimate_archive(
@@ -47,16 +96,40 @@ def estimate_archive(
     info = read_info(path)
     if not info.steps:
         raise ArchiveError(f"{str(path)!r} holds no completed step to estimate")
+    harmonics = (settings or EstimatorSettings()).harmonics
+    for step in info.steps:  # an aliased harmonic makes the regression singular
+        if step.frequency_hz * harmonics >= info.sample_rate_hz / 2:
+            raise ArchiveError(
+                f"archive {str(path)!r}: step {step.index} at {step.frequency_hz:g} Hz: an "
+                f"estimate fits harmonics up to the {harmonics}th, which must stay below "
+                f"Nyquist ({info.sample_rate_hz / 2:g} Hz)"
+            )
     steps = list(iter_steps(path))
-    estimates = estimate_steps(
+    for step, data in steps:
+        _check_samples(path, step, data, info.sample_rate_hz)
+    columns = (
         [data["time_s"] for _, data in steps],
         [data["command_mps"] for _, data in steps],
         [{name: data[ch] for name, ch in MEASURED_OUTPUTS.items()} for _, data in steps],
         [step.frequency_hz for step, _ in steps],
-        planned=[step.planned_window if step.n_measure else None for step, _ in steps],
-        rig_flags=[step.flags for step, _ in steps],
-        settings=settings,
     )
+    planned = [step.planned_window if step.n_measure else None for step, _ in steps]
+    flags = [step.flags for step, _ in steps]
+    try:
+        estimates = estimate_steps(*columns, planned=planned, rig_flags=flags, settings=settings)
+    except np.linalg.LinAlgError:  # a window too short for the drift and harmonics fitted
+        singular = []
+        for i, (step, _) in enumerate(steps):
+            one = [[c[i]] for c in columns]
+            try:
+                estimate_steps(*one, planned=[planned[i]], rig_flags=[flags[i]], settings=settings)
+            except np.linalg.LinAlgError:
+                singular.append(step.index)
+        raise ArchiveError(
+            f"archive {str(path)!r}: the estimate's regression is singular in step(s) "
+            f"{', '.join(map(str, singular)) or '?'} (too few samples for the drift and "
+            "harmonics it fits)"
+        ) from None
     rows = [(step.index, est) for (step, _), est in zip(steps, estimates, strict=True)]
     name = dataset or Path(path).stem
     out = []
@@ -81,6 +154,18 @@ def estimate_archive(
     return out
 
 
+def _hdf5_format(path: Path) -> str | None:
+    """Return the ``format`` attribute of an HDF5 input (opened safely), or None."""
+    from .._hdf5 import Typed, open_hdf5
+    from ..exceptions import InputFileError
+
+    with open_hdf5(path, what="file") as f:
+        try:
+            return Typed(f, f"file {str(path)!r}", InputFileError).str("format", None)
+        except InputFileError:
+            return None
+
+
 def load_frfs(
     path: str | Path, *, settings: EstimatorSettings | None = None
 ) -> list[FrequencyResponse]:
@@ -89,57 +174,44 @@ def load_frfs(
     Raises
     ------
     InputFileError
-        If the file is neither an FRF file nor a readable archive.
+        If the file is neither an FRF file nor a readable archive (ArchiveError
+        for an archive that cannot be read).
     """
-    import h5py
-
     from ..archive import FORMAT_NAME
-    from ..exceptions import InputFileError
     from .io import read_frf
 
     path = Path(path)
-    if not path.exists():
-        raise InputFileError(f"no such file {str(path)!r}")
-    if path.suffix.lower() in (".h5", ".hdf5"):
-        try:
-            with h5py.File(path, "r") as f:
-                kind = f.attrs.get("format")
-        except OSError:
-            raise InputFileError(f"{str(path)!r} is not a readable HDF5 file") from None
-        if kind == FORMAT_NAME:
-            return estimate_archive(path, settings=settings)
+    if path.suffix.lower() in (".h5", ".hdf5") and _hdf5_format(path) == FORMAT_NAME:
+        return estimate_archive(path, settings=settings)
     return read_frf(path)
 
 
 def describe_input(path: str | Path) -> dict[str, object]:
-    """Provenance of an input file: its SHA-256 and, for an archive, what it holds."""
-    import hashlib
+    """Provenance of an input file: its SHA-256 and, for an archive, what it holds.
 
-    import h5py
-
-    from ..archive import FORMAT_NAME
+    Raises
+    ------
+    InputFileError
+        If the file is not a readable regular file (ArchiveError for an
+        archive that cannot be read).
+    """
+    from .._files import sha256_file
+    from ..archive import FORMAT_NAME, read_protocol_text
 
     path = Path(path)
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    out: dict[str, object] = {"path": str(path), "sha256": digest.hexdigest(), "kind": "frf"}
-    if path.suffix.lower() in (".h5", ".hdf5"):
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("format") == FORMAT_NAME:
-                info = read_info(path)
-                protocol = f["protocol"][()]
-                out.update(
-                    kind="archive",
-                    protocol_name=info.protocol_name,
-                    protocol_sha256=info.protocol_sha256,
-                    protocol_text=protocol.decode() if isinstance(protocol, bytes) else protocol,
-                    alpha=info.alpha,
-                    seed=info.seed,
-                    rig_kind=info.rig_kind,
-                    imported=info.imported,
-                    created_utc=info.created_utc,
-                    software_version=info.software_version,
-                )
+    out: dict[str, object] = {"path": str(path), "sha256": sha256_file(path), "kind": "frf"}
+    if path.suffix.lower() in (".h5", ".hdf5") and _hdf5_format(path) == FORMAT_NAME:
+        info = read_info(path)
+        out.update(
+            kind="archive",
+            protocol_name=info.protocol_name,
+            protocol_sha256=info.protocol_sha256,
+            protocol_text=read_protocol_text(path),
+            alpha=info.alpha,
+            seed=info.seed,
+            rig_kind=info.rig_kind,
+            imported=info.imported,
+            created_utc=info.created_utc,
+            software_version=info.software_version,
+        )
     return out

@@ -1,19 +1,28 @@
 """FRF files: CSV (one row per point and output) and HDF5 (one group per dataset and output).
 
-Both are written atomically (to a temporary name, then renamed), refuse to
-overwrite, and read back into the same FrequencyResponse records.
+Both are written through :mod:`sysid_jms._files` (a temporary file in a
+private folder, published without overwriting anything; CSV via
+``write_with``, HDF5 via ``staged_path`` and a guarded HDF5 writer, so a full
+disk is one error line), and read back into the same FrequencyResponse
+records. Reading checks every column, attribute and dataset for its type and
+shape before building a record, and opens HDF5 files through
+:func:`sysid_jms._hdf5.open_hdf5` (nothing outside the file is read).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import IO, Any
 
 import h5py
 import numpy as np
 
+from .._files import open_regular, staged_path, write_with
+from .._hdf5 import HDF5Writer, Typed, open_hdf5
 from ..exceptions import InputFileError
 from .response import CSV_COLUMNS, FrequencyResponse
 
@@ -31,6 +40,9 @@ _ARRAYS = (
     "window_start_s",
     "window_stop_s",
 )
+_INTEGER_ARRAYS = ("n_used", "step")
+#: Most points one FRF may hold.
+_MAX_POINTS = 1_000_000
 
 
 def _kind(path: Path) -> str:
@@ -48,39 +60,48 @@ def write_frf(frfs: Sequence[FrequencyResponse], path: str | Path) -> Path:
     Raises
     ------
     InputFileError
-        If the path exists, has another suffix, or cannot be written.
+        If the path exists, has another suffix, or cannot be written (one
+        line; nothing appears at ``path``).
     """
     path = Path(path)
     kind = _kind(path)
-    if path.exists():
-        raise InputFileError(f"{str(path)!r} already exists; refusing to overwrite it")
-    tmp = path.with_name(f".{path.name}.partial")
-    try:
-        if kind == "csv":
-            import pandas as pd
+    if kind == "csv":
+        import pandas as pd
 
-            frame = pd.concat([f.to_pandas() for f in frfs], ignore_index=True)
-            frame.to_csv(tmp, index=False, float_format="%.17g")
-        else:
-            with h5py.File(tmp, "w") as h5:
-                h5.attrs["format"] = FRF_FORMAT
-                h5.attrs["schema_version"] = FRF_SCHEMA_VERSION
-                for i, f in enumerate(frfs):
-                    g = h5.create_group(f"frf/{i:03d}")
-                    g.attrs["dataset"] = f.dataset
-                    g.attrs["alpha"] = f.alpha
-                    g.attrs["output"] = f.output
-                    g.attrs["unit"] = f.unit
-                    g.create_dataset("re", data=f.value.real)
-                    g.create_dataset("im", data=f.value.imag)
-                    for name in _ARRAYS:
-                        g.create_dataset(name, data=getattr(f, name))
-                    g.attrs["flags"] = json.dumps([list(fl) for fl in f.flags])
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputFileError(f"cannot write {str(path)!r}: {exc}") from None
+        frame = pd.concat([f.to_pandas() for f in frfs], ignore_index=True)
+        return write_with(
+            path,
+            lambda fh: frame.to_csv(fh, index=False, float_format="%.17g"),
+            text=True,
+            what="FRF file",
+        )
+    with staged_path(path, what="FRF file") as tmp:
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+        writer = HDF5Writer(fd, create=True)
+        try:
+            _write_h5(writer.file, frfs)
+            writer.sync()
+        finally:
+            failed = writer.close()
+        if failed is not None:
+            raise failed
     return path
+
+
+def _write_h5(h5: h5py.File, frfs: Sequence[FrequencyResponse]) -> None:
+    h5.attrs["format"] = FRF_FORMAT
+    h5.attrs["schema_version"] = FRF_SCHEMA_VERSION
+    for i, f in enumerate(frfs):
+        g = h5.create_group(f"frf/{i:03d}")
+        g.attrs["dataset"] = f.dataset
+        g.attrs["alpha"] = f.alpha
+        g.attrs["output"] = f.output
+        g.attrs["unit"] = f.unit
+        g.create_dataset("re", data=f.value.real)
+        g.create_dataset("im", data=f.value.imag)
+        for name in _ARRAYS:
+            g.create_dataset(name, data=getattr(f, name))
+        g.attrs["flags"] = json.dumps([list(fl) for fl in f.flags])
 
 
 def read_frf(path: str | Path) -> list[FrequencyResponse]:
@@ -94,48 +115,80 @@ def read_frf(path: str | Path) -> list[FrequencyResponse]:
     Raises
     ------
     InputFileError
-        If the file is missing, unreadable, or not an FRF file.
+        If the file is missing, unreadable, not an FRF file, or holds a value
+        of the wrong type or shape (one line naming it).
     """
     path = Path(path)
     kind = _kind(path)
-    if not path.exists():
-        raise InputFileError(f"no FRF file at {str(path)!r}")
-    try:
-        return _read_csv(path) if kind == "csv" else _read_h5(path)
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputFileError(f"{str(path)!r} is not a readable FRF file: {exc}") from None
+    if kind == "h5":
+        with open_hdf5(path, what="FRF file") as h5:
+            return _read_h5(h5, path)
+    with open_regular(path, what="FRF file") as fh:
+        try:
+            return _read_csv(fh)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            reason = " ".join(str(exc).split())[:300]
+            raise InputFileError(f"{str(path)!r} is not a readable FRF file: {reason}") from None
 
 
-def _read_csv(path: Path) -> list[FrequencyResponse]:
+def _numbers(values: Any, name: str, *, integer: bool = False) -> np.ndarray:
+    """Return a column as float64 (or int64), refusing text and, for integers, fractions."""
     import pandas as pd
 
-    frame = pd.read_csv(path, keep_default_na=False, na_values=[""], dtype={"flags": str})
+    column = pd.Series(values)
+    out = pd.to_numeric(column, errors="coerce").to_numpy(dtype=float)
+    spelled_nan = column.astype(str).str.strip().str.lower().isin(["nan", ""]).to_numpy()
+    bad = np.flatnonzero(np.isnan(out) & column.notna().to_numpy() & ~spelled_nan)
+    if bad.size:
+        shown = str(column.iloc[bad[0]])[:40]
+        raise ValueError(f"column {name} has a non-numeric value {shown!r}")
+    if integer:
+        finite = np.isfinite(out)
+        if not finite.all() or np.any(out != np.round(out)) or np.any(np.abs(out) > 2**53):
+            raise ValueError(f"column {name} must hold whole numbers")
+        return out.astype(np.int64)
+    return out
+
+
+def _read_csv(fh: IO[bytes]) -> list[FrequencyResponse]:
+    import pandas as pd
+
+    frame = pd.read_csv(
+        fh, keep_default_na=False, na_values=[""], dtype={"flags": str, "dataset": str}
+    )
     missing = [c for c in CSV_COLUMNS if c not in frame.columns]
     if missing:
         raise ValueError(f"missing column(s) {', '.join(missing)}")
+    if len(frame) > _MAX_POINTS:
+        raise ValueError(f"more than {_MAX_POINTS} rows")
     out = []
-    for (dataset, output), part in frame.groupby(["dataset", "output"], sort=False):
+    for (dataset, output), part in frame.groupby(["dataset", "output"], sort=False, dropna=False):
         n = len(part)
 
-        def col(name, default, part=part, n=n):
-            return part[name].to_numpy() if name in part else np.full(n, default)
+        def col(name, default, integer=False, part=part, n=n):
+            if name not in part:
+                return np.full(n, default)
+            return _numbers(part[name], name, integer=integer)
 
+        alpha = _numbers(part["alpha"], "alpha")
+        if not (np.isfinite(alpha).all() and np.all(alpha == alpha[0])):
+            raise ValueError(f"column alpha must be one finite number per dataset ({dataset})")
         out.append(
-            FrequencyResponse(
+            _checked(
                 dataset=str(dataset),
-                alpha=float(part["alpha"].iloc[0]),
+                alpha=float(alpha[0]),
                 output=str(output),
-                frequency_hz=part["frequency_hz"].to_numpy(float),
-                value=part["re"].to_numpy(float) + 1j * part["im"].to_numpy(float),
-                sigma=part["sigma"].to_numpy(float),
-                snr_db=part["snr_db"].to_numpy(float),
-                thd_pct=part["thd_pct"].to_numpy(float),
-                n_used=part["n_used"].to_numpy(np.int64),
+                frequency_hz=_numbers(part["frequency_hz"], "frequency_hz"),
+                value=_numbers(part["re"], "re") + 1j * _numbers(part["im"], "im"),
+                sigma=_numbers(part["sigma"], "sigma"),
+                snr_db=_numbers(part["snr_db"], "snr_db"),
+                thd_pct=_numbers(part["thd_pct"], "thd_pct"),
+                n_used=_numbers(part["n_used"], "n_used", integer=True),
                 flags=tuple(
-                    tuple(x for x in str(v).split(";") if x) if isinstance(v, str) else ()
+                    tuple(x for x in v.split(";") if x) if isinstance(v, str) else ()
                     for v in part["flags"]
                 ),
-                step=col("step", -1),
+                step=col("step", -1, integer=True),
                 window_start_s=col("window_start_s", np.nan),
                 window_stop_s=col("window_stop_s", np.nan),
             )
@@ -143,21 +196,77 @@ def _read_csv(path: Path) -> list[FrequencyResponse]:
     return out
 
 
-def _read_h5(path: Path) -> list[FrequencyResponse]:
+def _checked(**fields: Any) -> FrequencyResponse:
+    """Build a record, refusing what a fit could not use (ValueError naming the field)."""
+    f = fields["frequency_hz"]
+    if not (np.isfinite(f).all() and np.all(f > 0)):
+        raise ValueError("frequency_hz must be finite and above 0")
+    if not math.isfinite(fields["alpha"]):
+        raise ValueError("alpha must be finite")
+    value, sigma = np.asarray(fields["value"]), np.asarray(fields["sigma"])
+    if value.shape == f.shape and sigma.shape == f.shape:
+        unusable = ~np.isfinite(value) | ~np.isfinite(sigma)
+        unflagged = [i for i in np.flatnonzero(unusable) if not fields["flags"][i]]
+        if unflagged:
+            raise ValueError(
+                f"point {unflagged[0]} ({f[unflagged[0]]:g} Hz) has a non-finite value or sigma "
+                "but no flag"
+            )
+    return FrequencyResponse(**fields)
+
+
+def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
+    label = f"FRF file {str(path)!r}"
+    root = Typed(h5, label, InputFileError)
+    try:
+        kind = root.str("format", None)
+    except InputFileError:
+        kind = None
+    if kind != FRF_FORMAT:
+        raise InputFileError(f"{str(path)!r} is HDF5 but not a sysid_jms FRF file")
+    version = root.int("schema_version", minimum=1)
+    if version > FRF_SCHEMA_VERSION:
+        raise InputFileError(
+            f"{str(path)!r} has FRF schema version {version}; this sysid_jms reads up to "
+            f"{FRF_SCHEMA_VERSION}: upgrade sysid_jms"
+        )
+    groups = Typed(root.member("frf", h5py.Group, "a group"), f"{label}: /frf", InputFileError)
     out = []
-    with h5py.File(path, "r") as h5:
-        if h5.attrs.get("format") != FRF_FORMAT:
-            raise ValueError("HDF5 but not a sysid_jms FRF file")
-        for name in sorted(h5["frf"]):
-            g = h5["frf"][name]
+    for name in sorted(groups.obj):
+        g = Typed(
+            groups.member(name, h5py.Group, "a group"), f"{label}: /frf/{name}", InputFileError
+        )
+        n = _length(g)
+        flags = g.json("flags")
+        if not (
+            isinstance(flags, list)
+            and len(flags) == n
+            and all(isinstance(fl, list) and all(isinstance(x, str) for x in fl) for fl in flags)
+        ):
+            raise g.fail(f"attribute 'flags' must be a JSON list of {n} lists of strings")
+        arrays = {k: g.read(k, n, kinds="fiu") for k in _ARRAYS if k not in _INTEGER_ARRAYS}
+        for k in _INTEGER_ARRAYS:
+            values = g.read(k, n, kinds="iu")
+            arrays[k] = values.astype(np.int64)
+        try:
             out.append(
-                FrequencyResponse(
-                    dataset=str(g.attrs["dataset"]),
-                    alpha=float(g.attrs["alpha"]),
-                    output=str(g.attrs["output"]),
-                    value=g["re"][()] + 1j * g["im"][()],
-                    flags=tuple(tuple(fl) for fl in json.loads(g.attrs["flags"])),
-                    **{k: g[k][()] for k in _ARRAYS},
+                _checked(
+                    dataset=g.str("dataset"),
+                    alpha=g.float("alpha"),
+                    output=g.str("output"),
+                    value=g.read("re", n, kinds="fiu") + 1j * g.read("im", n, kinds="fiu"),
+                    flags=tuple(tuple(fl) for fl in flags),
+                    **arrays,
                 )
             )
+        except ValueError as exc:
+            raise g.fail(str(exc)) from None
     return out
+
+
+def _length(g: Typed) -> int:
+    """Return the number of points of one FRF group (its 1-D ``frequency_hz``'s length)."""
+    ds = g.member("frequency_hz", h5py.Dataset, "a dataset")
+    if len(ds.shape) != 1 or ds.shape[0] > _MAX_POINTS:
+        raise g.fail(f"'frequency_hz' must be a 1-D dataset of at most {_MAX_POINTS} values")
+    return int(ds.shape[0])

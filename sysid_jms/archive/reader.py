@@ -1,0 +1,391 @@
+"""Reading archives: the schema's records, and every attribute and channel checked first.
+
+Files are opened through :func:`sysid_jms._hdf5.open_hdf5`: a regular file,
+read-only and without the HDF5 file lock (so an archive that a sweep is
+writing can be read: the steps whose ``complete`` attribute is set), walked
+once for anything reaching outside it. Every attribute's type and range, and
+every completed step's channels (present, 1-D, float, ``n_samples`` long,
+storing what they claim) are checked before a sample is read; anything else
+is one ArchiveError naming the archive, the object and what was expected.
+The layout is in :mod:`sysid_jms.archive.store` and docs/archive-format.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import re
+import stat
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from .._hdf5 import Typed, open_hdf5
+from ..acquisition import CHANNELS
+from ..exceptions import ArchiveError
+
+__all__ = [
+    "ABORT_KINDS",
+    "FORMAT_NAME",
+    "MAX_ABS_SAMPLE",
+    "MAX_SAMPLES",
+    "MAX_STEPS",
+    "MIN_COMMAND_MPS",
+    "SCHEMA_VERSION",
+    "ArchiveInfo",
+    "StepInfo",
+    "being_written",
+    "iter_steps",
+    "read_info",
+    "read_protocol_text",
+    "read_step",
+]
+
+FORMAT_NAME = "sysid_jms.archive"
+SCHEMA_VERSION = 1
+#: Most samples a step may hold (an archive claiming more is refused before reading).
+MAX_SAMPLES = 1 << 27
+#: Most steps an archive may plan.
+MAX_STEPS = 100_000
+#: Why a sweep was stopped: a safety limit, or a rig fault.
+ABORT_KINDS = ("limit", "fault")
+#: Largest magnitude of any sample (SI units) that an estimate, or an import, accepts.
+MAX_ABS_SAMPLE = 1e9
+#: Smallest command amplitude [m/s] in a step's planned window that an estimate accepts.
+MIN_COMMAND_MPS = 1e-12
+_STEP_NAME = re.compile(r"[0-9]{4,6}")
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What the archive says of one completed step.
+
+    Attributes
+    ----------
+    index : int
+    frequency_hz : float
+    amplitude_mps : float
+    n_samples : int
+    n_ramp : int
+        Samples of the ramp up at the start of the step (0 when unknown).
+    measure_start : int
+        First sample of the planned measurement window.
+    n_measure : int
+    flags : tuple of str
+    """
+
+    index: int
+    frequency_hz: float
+    amplitude_mps: float
+    n_samples: int
+    n_ramp: int
+    measure_start: int
+    n_measure: int
+    flags: tuple[str, ...]
+
+    @property
+    def planned_window(self) -> tuple[int, int]:
+        """Sample range of the planned measurement window (after ramp and settling)."""
+        return self.measure_start, self.measure_start + self.n_measure
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return a plain-JSON dict."""
+        return {
+            "index": self.index,
+            "frequency_hz": self.frequency_hz,
+            "amplitude_mps": self.amplitude_mps,
+            "n_samples": self.n_samples,
+            "n_ramp": self.n_ramp,
+            "measure_start": self.measure_start,
+            "n_measure": self.n_measure,
+            "flags": list(self.flags),
+        }
+
+
+@dataclass(frozen=True)
+class ArchiveInfo:
+    """Summary of an archive (``sysid-jms info``).
+
+    Attributes
+    ----------
+    path : str
+    schema_version : int
+    complete : bool
+    abort_reason : str or None
+    alpha : float
+    sample_rate_hz : float
+    protocol_name : str
+    protocol_sha256 : str
+    n_steps_planned : int
+    steps : tuple of StepInfo
+    created_utc : str
+    software_version : str
+    rig_kind : str
+    imported : bool
+    seed : int or None
+    abort_kind : {"limit", "fault"} or None
+        Why the sweep was stopped, when it was ("limit" for archives written
+        before the kind was recorded).
+    being_written : bool
+        Another process held the archive's write lock when it was read: the
+        steps listed are those complete at that moment.
+    """
+
+    path: str
+    schema_version: int
+    complete: bool
+    abort_reason: str | None
+    alpha: float
+    sample_rate_hz: float
+    protocol_name: str
+    protocol_sha256: str
+    n_steps_planned: int
+    steps: tuple[StepInfo, ...]
+    created_utc: str
+    software_version: str
+    rig_kind: str
+    imported: bool
+    seed: int | None
+    abort_kind: str | None = None
+    being_written: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return a plain-JSON dict."""
+        return {
+            "path": self.path,
+            "schema_version": self.schema_version,
+            "complete": self.complete,
+            "abort_reason": self.abort_reason,
+            "abort_kind": self.abort_kind,
+            "being_written": self.being_written,
+            "alpha": self.alpha,
+            "sample_rate_hz": self.sample_rate_hz,
+            "protocol_name": self.protocol_name,
+            "protocol_sha256": self.protocol_sha256,
+            "n_steps_planned": self.n_steps_planned,
+            "n_steps_complete": len(self.steps),
+            "steps": [s.to_dict() for s in self.steps],
+            "created_utc": self.created_utc,
+            "software_version": self.software_version,
+            "rig_kind": self.rig_kind,
+            "imported": self.imported,
+            "seed": self.seed,
+        }
+
+
+def being_written(path: str | Path) -> bool:
+    """Return whether another process holds the write lock of the archive at ``path``.
+
+    A sweep (and HDF5 itself, for any file opened for writing) holds an
+    exclusive ``flock`` on the file while it writes; this tries a shared one,
+    without waiting, on a fresh descriptor. Missing files, and anything but a
+    regular file, are not being written.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError:
+        return False
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        except OSError:  # a file system without locks
+            return False
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
+def _label(path: str | Path) -> str:
+    return f"archive {str(path)!r}"
+
+
+def _check_format(f: h5py.File, path: str | Path) -> None:
+    """Refuse an HDF5 file that is not a sysid_jms archive, or one of a newer schema."""
+    root = Typed(f, _label(path), ArchiveError)
+    try:
+        kind = root.str("format", None)
+    except ArchiveError:
+        kind = None
+    if kind != FORMAT_NAME:
+        raise ArchiveError(f"{str(path)!r} is HDF5 but not a sysid_jms archive")
+    version = root.int("schema_version", minimum=1)
+    if version > SCHEMA_VERSION:
+        raise ArchiveError(
+            f"{str(path)!r} has schema version {version}; this sysid_jms reads up to "
+            f"{SCHEMA_VERSION}: upgrade sysid_jms"
+        )
+
+
+@contextlib.contextmanager
+def _opened(path: str | Path) -> Iterator[h5py.File]:
+    with open_hdf5(path, error=ArchiveError, what="archive") as f:
+        _check_format(f, path)
+        yield f
+
+
+@dataclass(frozen=True)
+class _Contents:
+    """An archive's checked summary, its completed step groups, and the names of cut ones."""
+
+    info: ArchiveInfo
+    groups: dict[int, h5py.Group]
+    partial: list[str]
+
+
+def _read(f: h5py.File, path: str | Path) -> _Contents:
+    """Check and read everything but the samples (every channel is checked, not read)."""
+    label = _label(path)
+    root = Typed(f, label, ArchiveError)
+    fs = root.float("sample_rate_hz", above=0.0)
+    steps: list[StepInfo] = []
+    groups: dict[int, h5py.Group] = {}
+    partial: list[str] = []
+    if "steps" in f:
+        group = Typed(root.member("steps", h5py.Group, "a group"), f"{label}: /steps", ArchiveError)
+        for name in sorted(group.obj):
+            if not _STEP_NAME.fullmatch(name):
+                raise group.fail(f"{name!r} is not a step (steps are named 0000, 0001, ...)")
+            node = group.member(name, h5py.Group, "a step group")
+            step = Typed(node, f"{label}: /steps/{name}", ArchiveError)
+            if not step.bool("complete", False):
+                partial.append(name)
+                continue
+            steps.append(_step_info(step, name, fs))
+            groups[steps[-1].index] = node
+    reason = root.str("abort_reason", "")
+    kind = None
+    if "abort" in f:
+        abort = Typed(root.member("abort", h5py.Group, "a group"), f"{label}: /abort", ArchiveError)
+        kind = abort.str("kind", "limit")
+        if kind not in ABORT_KINDS:
+            raise abort.fail(f"attribute 'kind' must be 'limit' or 'fault', got {kind!r}")
+    elif reason:
+        kind = "limit"
+    seed = root.int("seed", -1, minimum=-1, maximum=2**64 - 1)
+    info = ArchiveInfo(
+        path=str(path),
+        schema_version=root.int("schema_version", minimum=1, maximum=SCHEMA_VERSION),
+        complete=root.bool("complete"),
+        abort_reason=reason or None,
+        alpha=root.float("alpha"),
+        sample_rate_hz=fs,
+        protocol_name=root.str("protocol_name"),
+        protocol_sha256=root.str("protocol_sha256"),
+        n_steps_planned=root.int("n_steps_planned", minimum=0, maximum=MAX_STEPS),
+        steps=tuple(steps),
+        created_utc=root.str("created_utc"),
+        software_version=root.str("software_version"),
+        rig_kind=root.str("rig_kind"),
+        imported=root.bool("imported", False),
+        seed=None if seed < 0 else seed,
+        abort_kind=kind,
+    )
+    return _Contents(info, groups, partial)
+
+
+def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
+    """Check one completed step's attributes and its channels' shapes and types."""
+    index = step.int("index", minimum=0, maximum=MAX_STEPS)
+    if index != int(name):
+        raise step.fail(f"attribute 'index' is {index}, but the step is named {name!r}")
+    n = step.int("n_samples", minimum=1, maximum=MAX_SAMPLES)
+    frequency = step.float("frequency_hz", above=0.0)
+    if frequency >= fs / 2:
+        raise step.fail(
+            f"attribute 'frequency_hz' is {frequency:g} Hz, at or above Nyquist ({fs / 2:g} Hz)"
+        )
+    start = step.int("measure_start", minimum=0, maximum=n)
+    flags = step.json("flags")
+    if not isinstance(flags, list) or not all(isinstance(x, str) for x in flags):
+        raise step.fail("attribute 'flags' must be a JSON list of strings")
+    for channel in CHANNELS:
+        step.vector(channel, n)
+    return StepInfo(
+        index=index,
+        frequency_hz=frequency,
+        amplitude_mps=step.float("amplitude_mps", minimum=0.0),
+        n_samples=n,
+        n_ramp=step.int("n_ramp", 0, minimum=0, maximum=n),
+        measure_start=start,
+        n_measure=step.int("n_measure", minimum=0, maximum=n - start),
+        flags=tuple(flags),
+    )
+
+
+def read_info(path: str | Path) -> ArchiveInfo:
+    """Read an archive's summary (checking every attribute and channel, reading no samples).
+
+    Raises
+    ------
+    ArchiveError
+        If the file is missing, not a regular file, not HDF5, not a
+        sysid_jms archive, too new, reaching outside itself, or holds an
+        attribute or channel of the wrong type, shape or range.
+    """
+    busy = being_written(path)
+    with _opened(path) as f:
+        info = _read(f, path).info
+    return replace(info, being_written=True) if busy else info
+
+
+def iter_steps(path: str | Path) -> Iterator[tuple[StepInfo, dict[str, np.ndarray]]]:
+    """Yield every completed step's summary and channels (float64), opening the file once.
+
+    Raises
+    ------
+    ArchiveError
+        As :func:`read_info`, or if a step's data fail their checksums.
+    """
+    with _opened(path) as f:
+        contents = _read(f, path)
+        for step in contents.info.steps:
+            group = Typed(
+                contents.groups[step.index],
+                f"{_label(path)}: /steps/{step.index:04d}",
+                ArchiveError,
+            )
+            yield step, {ch: group.read(ch, step.n_samples) for ch in CHANNELS}
+
+
+def read_step(path: str | Path, index: int) -> dict[str, np.ndarray]:
+    """Read the channels of one completed step.
+
+    Returns
+    -------
+    dict
+        Channel name (see :data:`~sysid_jms.acquisition.CHANNELS`) -> float64 array.
+
+    Raises
+    ------
+    ArchiveError
+        As :func:`read_info`, or if the archive holds no completed step ``index``.
+    """
+    with _opened(path) as f:
+        contents = _read(f, path)
+        if index not in contents.groups:
+            raise ArchiveError(f"{str(path)!r} holds no completed step {index}")
+        step = next(s for s in contents.info.steps if s.index == index)
+        group = Typed(contents.groups[index], f"{_label(path)}: /steps/{index:04d}", ArchiveError)
+        return {ch: group.read(ch, step.n_samples) for ch in CHANNELS}
+
+
+def read_protocol_text(path: str | Path) -> str:
+    """Return the protocol's TOML text that an archive keeps ("" for an imported one).
+
+    Raises
+    ------
+    ArchiveError
+        As :func:`read_info`, or if ``/protocol`` is not a text dataset.
+    """
+    with _opened(path) as f:
+        return Typed(f, _label(path), ArchiveError).text("protocol")
