@@ -2,14 +2,16 @@
 
 Exit codes: 0 success; 1 ``refit`` finished but some archives failed (summary.csv
 says which and why); 2 bad input (any :class:`~sysid_jms.exceptions.SysidError`
-or usage error: one line ``error: <message>`` on stderr); 3 the rig stopped the
-sweep (a safety abort or a lost rig; the archive keeps every completed step).
-Nothing else is caught, so a real bug still shows its traceback.
+or usage error, a numeric option out of its range included: one line
+``error: <message>`` on stderr); 3 the rig stopped the sweep (a safety abort or
+a lost rig; the archive keeps every completed step). Nothing else is caught, so
+a real bug still shows its traceback.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -26,9 +28,9 @@ from .exceptions import (
     InputFileError,
     ParameterError,
     RigError,
-    SafetyAbort,
     SysidError,
 )
+from .excitation.protocol import MAX_ALPHA
 from .model import (
     PARAMETER_SPECS,
     PoleZeroAnalysis,
@@ -40,10 +42,39 @@ from .model import (
 
 __all__ = ["cli", "console_main", "main"]
 
+#: The largest seed: seeds are stored as int64 archive attributes (``run`` checks
+#: seed + i for its protocols too).
+_MAX_SEED = 2**63 - 1
+_SEED = click.IntRange(min=0, max=_MAX_SEED)
+
+
+class _Finite(click.FloatRange):
+    """A float option within a closed range; NaN and infinities are refused."""
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        """Return the value as a float, or fail (exit 2) naming the range."""
+        number = click.FloatRange.convert(self, value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{number!r} is not a finite number", param, ctx)
+        return number
+
+
+#: Decoupling gains the commands accept: those a protocol accepts (docs/protocols.md).
+_ALPHA = _Finite(min=0.0, max=MAX_ALPHA)
+
 
 def _console() -> Console:
     """Return a console for tables: the terminal's width, or 120 columns into a pipe or file."""
     return Console() if sys.stdout.isatty() else Console(width=120)
+
+
+def _progress_options() -> dict[str, Any]:
+    """Return where progress bars go: stderr, on a terminal only.
+
+    Never into a log or a pipe, where an error must stay the one line on stderr.
+    """
+    console = Console(stderr=True)
+    return {"console": console, "disable": not console.is_terminal}
 
 
 def _out_option(help_text: str, *, folder: bool = False) -> Any:
@@ -61,10 +92,10 @@ def cli() -> None:
 @cli.command("model")
 @click.option(
     "--alpha",
-    type=float,
+    type=_ALPHA,
     default=0.0,
     show_default=True,
-    help="Decoupling gain (x_AG = alpha x_ANT); 0 is dedicated control.",
+    help="Decoupling gain (x_AG = alpha x_ANT), 0 to 5; 0 is dedicated control.",
 )
 @click.option(
     "--preset", "preset_name", default=None, help="Parameter preset: table1 (default) or damped."
@@ -109,19 +140,11 @@ def model_command(
 @_out_option("CSV file to write (refuses to overwrite).")
 def excitation_command(protocol_file: str, out: str) -> None:
     """Write a protocol's command sequence as CSV for a lab's own controller."""
+    from ._files import write_with
     from .excitation import build_sequence, load_protocol
 
     sequence = build_sequence(load_protocol(protocol_file))
-    target = Path(out)
-    if target.exists():
-        raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
-    tmp = target.with_name(f".{target.name}.partial")
-    try:
-        sequence.to_frame().to_csv(tmp, index=False, float_format="%.9g")
-        os.replace(tmp, target)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputFileError(f"cannot write {out!r}: {exc.strerror}") from None
+    write_with(out, sequence.write_csv, text=True)
     click.echo(
         f"{out}: {len(sequence.steps)} steps, {sequence.n_samples} samples, "
         f"{sequence.total_duration_s:.1f} s at {sequence.sample_rate_hz:g} Hz"
@@ -133,9 +156,9 @@ def excitation_command(protocol_file: str, out: str) -> None:
 @_out_option("Archive to write (HDF5); never overwritten.")
 @click.option(
     "--seed",
-    type=click.IntRange(min=0),
+    type=_SEED,
     default=None,
-    help="Seed of the simulated rig (default 0; a resume uses the archive's).",
+    help="Seed of the simulated rig, 0 to 2**63-1 (default 0; a resume uses the archive's).",
 )
 @click.option("--resume", is_flag=True, help="Continue an incomplete archive.")
 @click.option(
@@ -143,9 +166,10 @@ def excitation_command(protocol_file: str, out: str) -> None:
 )
 @click.option(
     "--speed",
-    type=click.FloatRange(min=0.0, min_open=True),
+    type=_Finite(min=0.1, max=1e6),
     default=None,
-    help="Simulated rig only: play at most this many times real time (default: no limit).",
+    help="Simulated rig only: play at most this many times real time, 0.1 to 1e6 "
+    "(default: no limit).",
 )
 def sweep_command(
     protocol_file: str,
@@ -166,11 +190,6 @@ def sweep_command(
         if seed is not None and recorded is not None and seed != recorded:
             raise ArchiveError(f"{out!r} was recorded with --seed {recorded}, not {seed}")
         seed = recorded
-    elif Path(out).exists():
-        raise ArchiveError(
-            f"{out!r} already exists; refusing to overwrite it "
-            "(use --resume to continue an incomplete archive)"
-        )
     seed = 0 if seed is None else seed
     with (
         _StepProgress(protocol.name) as progress,
@@ -186,15 +205,21 @@ def sweep_command(
                 on_step=progress.step,
                 on_start=progress.start,
             )
-        except SafetyAbort as exc:
-            kept = len(read_info(out).steps)
-            raise SafetyAbort(
-                f"{exc.reason}; the command was ramped down to zero; "
-                f"{out} keeps {kept} completed steps and records the cause",
-                exc.step,
-            ) from None
+        except ArchiveError as exc:
+            if resume:
+                raise
+            raise _with_hint(exc, "use --resume to continue an incomplete archive") from None
     info = read_info(out)
     click.echo(f"{out}: complete, {len(info.steps)} steps, seed {info.seed}")
+
+
+def _with_hint(exc: SysidError, hint: str) -> SysidError:
+    """Add the CLI's hint to the library's refusal to use an output that exists."""
+    message = str(exc)
+    refused = "already exists" in message or "not empty" in message
+    if not refused or "--resume" in message:
+        return exc
+    return type(exc)(f"{message} ({hint})")
 
 
 class _StepProgress:
@@ -222,7 +247,7 @@ class _StepProgress:
             BarColumn(),
             TextColumn("{task.completed}/{task.total} steps"),
             TimeRemainingColumn(),
-            console=Console(stderr=True),
+            **_progress_options(),
         )
         self._progress.start()
         self._task = self._progress.add_task(self.name, total=total, completed=first)
@@ -240,7 +265,7 @@ class _StepProgress:
     show_default=True,
     help="Specimen of the simulated rig (elbow_mech, table1, damped).",
 )
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--seed", type=_SEED, default=0, show_default=True, help="0 to 2**63-1.")
 @click.option(
     "--name",
     default="sysid_jms_rig",
@@ -278,13 +303,16 @@ def info_command(archive: str, as_json: bool) -> None:
         return
     console = _console()
     state = "complete" if info.complete else ("ABORTED" if info.abort_reason else "incomplete")
+    if info.being_written:
+        state += ", being written by another process right now"
     console.print(
         f"{archive}: {state}, protocol {info.protocol_name!r}, alpha {info.alpha:g}, "
         f"{info.sample_rate_hz:g} Hz, {len(info.steps)}/{info.n_steps_planned} steps, "
         f"rig {info.rig_kind}, schema v{info.schema_version}, created {info.created_utc}"
     )
     if info.abort_reason:
-        console.print(f"abort: {info.abort_reason}")
+        kind = {"limit": "safety limit", "fault": "rig fault"}.get(info.abort_kind or "", "stop")
+        console.print(f"abort ({kind}): {info.abort_reason}")
     table = Table()
     for col in ("step", "frequency [Hz]", "amplitude [m/s]", "samples", "flags"):
         table.add_column(col, justify="right" if col != "flags" else "left")
@@ -306,7 +334,7 @@ def estimate_command(archive: str, out: str) -> None:
     """Estimate the tension and position FRFs of an archive, with sigma and flags."""
     from .frf import estimate_archive, write_frf
 
-    if Path(out).exists():
+    if os.path.lexists(out):  # fails fast; the write itself never overwrites either
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
     frfs = estimate_archive(archive)
     write_frf(frfs, out)
@@ -339,7 +367,9 @@ def estimate_command(archive: str, out: str) -> None:
 
 @cli.command("import")
 @click.argument("recording", type=click.Path(dir_okay=False))
-@click.option("--alpha", type=float, required=True, help="Decoupling gain of the recording.")
+@click.option(
+    "--alpha", type=_ALPHA, required=True, help="Decoupling gain of the recording, 0 to 5."
+)
 @_out_option("Archive to create (HDF5); never overwritten.")
 def import_command(recording: str, alpha: float, out: str) -> None:
     """Import a CSV or MAT recording made elsewhere as an archive."""
@@ -393,7 +423,7 @@ def fit_command(
     from .batch import fit_inputs
     from .fit import FitSettings
 
-    if Path(out).exists():
+    if os.path.lexists(out):  # fails fast; the write itself never overwrites either
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
     settings = FitSettings.from_cli(
         fixed=dict(parse_assignment(a) for a in fixes),
@@ -414,10 +444,15 @@ def fit_command(
 @click.option("--rig", "rig_name", default=None, metavar="sim", help="Override the protocols' rig.")
 @click.option(
     "--seed",
-    type=click.IntRange(min=0),
-    default=0,
-    show_default=True,
-    help="Seed of the simulated rig (protocol i uses seed + i).",
+    type=_SEED,
+    default=None,
+    help="Seed of the simulated rig; protocol i uses seed + i, at most 2**63-1 "
+    "(default 0; --resume uses the archives').",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue a killed run in its folder: keep complete archives, resume the rest.",
 )
 @click.option("--fix", "fixes", multiple=True, metavar="NAME=VALUE", help="As for fit.")
 @click.option("--free", "frees", multiple=True, metavar="NAME", help="As for fit.")
@@ -425,7 +460,8 @@ def run_command(
     protocols: tuple[str, ...],
     out: str,
     rig_name: str | None,
-    seed: int,
+    seed: int | None,
+    resume: bool,
     fixes: tuple[str, ...],
     frees: tuple[str, ...],
 ) -> None:
@@ -442,15 +478,21 @@ def run_command(
             progress.name = name
             progress.start(first, total)
 
-        outputs = identify(
-            protocols,
-            out,
-            rig=rig_name,
-            seed=seed,
-            settings=settings,
-            on_sweep=started,
-            on_step=progress.step,
-        )
+        try:
+            outputs = identify(
+                protocols,
+                out,
+                rig=rig_name,
+                seed=seed,
+                settings=settings,
+                resume=resume,
+                on_sweep=started,
+                on_step=progress.step,
+            )
+        except InputFileError as exc:
+            if resume:
+                raise
+            raise _with_hint(exc, "use --resume to continue a killed run in it") from None
     _print_fit(outputs.result, str(outputs.fit))
     click.echo(f"report: {outputs.report}")
 
@@ -478,15 +520,33 @@ def report_command(sources: tuple[str, ...], out: str, fmt: str | None) -> None:
 @_out_option("Folder for the result folders and summary.csv.", folder=True)
 @click.option(
     "--workers",
-    type=click.IntRange(min=1),
+    type=click.IntRange(min=1, max=256),
     default=None,
-    help="Local worker processes (default: one per core).",
+    help="Local worker processes, 1 to 256 (default: one per core).",
 )
 @click.option(
     "--scheduler",
     default=None,
     metavar="ADDRESS",
     help="Run on a Dask distributed cluster at this address instead.",
+)
+@click.option(
+    "--connect-timeout",
+    "connect_timeout",
+    type=_Finite(min=0.1, max=3600.0),
+    default=10.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="Dask: give up reaching the scheduler after this long.",
+)
+@click.option(
+    "--worker-timeout",
+    "worker_timeout",
+    type=_Finite(min=0.1, max=86400.0),
+    default=60.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="Dask: fail the unfinished archives once the cluster has had no worker this long.",
 )
 @click.option("--fix", "fixes", multiple=True, metavar="NAME=VALUE", help="As for fit.")
 @click.option("--free", "frees", multiple=True, metavar="NAME", help="As for fit.")
@@ -497,6 +557,8 @@ def refit_command(
     out: str,
     workers: int | None,
     scheduler: str | None,
+    connect_timeout: float,
+    worker_timeout: float,
     fixes: tuple[str, ...],
     frees: tuple[str, ...],
     start_name: str,
@@ -516,7 +578,7 @@ def refit_command(
     settings.start_parameters()
     total = len(find_archives(paths, exclude=Path(out)))
     with Progress(
-        TextColumn("refit"), BarColumn(), MofNCompleteColumn(), console=Console(stderr=True)
+        TextColumn("refit"), BarColumn(), MofNCompleteColumn(), **_progress_options()
     ) as progress:
         task = progress.add_task("refit", total=total)
         rows = refit(
@@ -527,15 +589,18 @@ def refit_command(
             scheduler=scheduler,
             force=force,
             on_done=lambda row: progress.advance(task),
+            connect_timeout_s=connect_timeout,
+            worker_timeout_s=worker_timeout,
         )
     counts = {k: sum(r.status == k for r in rows) for k in ("ok", "skipped", "failed")}
+    busy = sum(r.status == "skipped" and bool(r.error) for r in rows)
     click.echo(
-        f"{out}/summary.csv: {counts['ok']} fitted, {counts['skipped']} skipped "
-        f"(already done), {counts['failed']} failed"
+        f"{out}/summary.csv: {counts['ok']} fitted, {counts['skipped'] - busy} skipped "
+        f"(already done), {busy} being written, {counts['failed']} failed"
     )
     for r in rows:
-        if r.status == "failed":
-            click.echo(f"failed: {r.path}: {r.error}")
+        if r.error:
+            click.echo(f"{r.status}: {r.path}: {r.error}")
     return 1 if counts["failed"] else 0
 
 

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import os
 import re
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -14,11 +18,13 @@ import pytest
 from helpers import PROTOCOLS
 
 from sysid_jms.acquisition import SimulatedRig
-from sysid_jms.archive import record_sweep
-from sysid_jms.batch import SUMMARY_COLUMNS, refit, refit_one
+from sysid_jms.archive import iter_steps, read_info, record_sweep
+from sysid_jms.batch import SUMMARY_COLUMNS, RefitRow, identify, refit, refit_one
+from sysid_jms.batch.refit import BEING_WRITTEN
 from sysid_jms.cli import main
-from sysid_jms.excitation import parse_protocol
-from sysid_jms.fit import FitResult
+from sysid_jms.exceptions import ArchiveError
+from sysid_jms.excitation import load_protocol, parse_protocol
+from sysid_jms.fit import FitResult, FitSettings
 from sysid_jms.report import write_report
 
 # A short sweep: 12 frequencies, 1 kHz sampling, a few seconds each.
@@ -76,11 +82,24 @@ def test_run_writes_archives_frfs_fit_and_report(run_dir):
     assert all(re.fullmatch(r"[0-9a-f]{64}", i["sha256"]) for i in inputs)
 
 
-def test_run_refuses_a_folder_that_holds_something(run_dir, capsys):
+def test_run_refuses_a_folder_that_holds_something(run_dir, capsys, tmp_path):
     before = sorted(p.name for p in run_dir.iterdir())
     assert main(["run", str(PROTOCOLS / "smoke.toml"), "--out", str(run_dir)]) == 2
-    assert "not empty" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not empty" in err[0] and "(use --resume to continue" in err[0]
     assert sorted(p.name for p in run_dir.iterdir()) == before
+    # resuming a finished run keeps everything and writes nothing
+    stamps = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()}
+    protocols = [str(PROTOCOLS / f"elbow_fe_{m}.toml") for m in ("dedicated", "decoupled")]
+    assert main(["run", *protocols, "--out", str(run_dir), "--resume"]) == 0
+    assert {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()} == stamps
+    # ... but not with another seed, or another protocol of the same name
+    assert main(["run", *protocols, "--out", str(run_dir), "--resume", "--seed", "5"]) == 2
+    assert "recorded with seed 0, not 5" in capsys.readouterr().err
+    other = tmp_path / "elbow_fe_dedicated.toml"
+    other.write_text(Path(protocols[0]).read_text().replace("count = 24", "count = 23"))
+    assert main(["run", str(other), protocols[1], "--out", str(run_dir), "--resume"]) == 2
+    assert "another text of protocol 'elbow_fe_dedicated'" in capsys.readouterr().err
 
 
 def test_report_html_is_self_contained_and_complete(run_dir):
@@ -280,3 +299,326 @@ def test_write_report_from_fit_json_files(run_dir, tmp_path):
     assert page.count("<caption>Parameters</caption>") == 2
     data = json.loads((run_dir / "FIT.json").read_text())
     assert np.isfinite(data["statistics"]["redchi"])
+
+
+# -- refit never stops and never hangs ------------------------------------------------------
+
+
+def _raising_task(archive, out, settings, force):
+    """A task that fails in a way refit_one never would."""
+    raise RuntimeError(f"boom in {Path(archive).name}")
+
+
+def test_every_per_file_problem_is_a_row_and_scans_skip_hidden_files(shelf, tmp_path, capsys):
+    _, good = shelf
+    shelf_dir = tmp_path / "in"
+    (shelf_dir / ".partial-dir").mkdir(parents=True)
+    (shelf_dir / "ok.h5").write_bytes(good[1].read_bytes())
+    (shelf_dir / ".hidden.h5").write_bytes(good[1].read_bytes())
+    (shelf_dir / ".partial-dir" / "inside.h5").write_bytes(good[1].read_bytes())
+    forged = shelf_dir / "forged.h5"
+    forged.write_bytes(good[1].read_bytes())
+    with h5py.File(forged, "r+") as f:  # a step attribute stored as an array
+        f["steps/0001"].attrs["frequency_hz"] = np.array([1.0, 2.0])
+    (shelf_dir / "zero.h5").symlink_to("/dev/zero")
+    os.mkfifo(shelf_dir / "pipe.h5")  # no writer: a plain open would hang
+    busy = shelf_dir / "busy.h5"
+    busy.write_bytes(good[1].read_bytes())
+    out = tmp_path / "out"
+    with open(busy, "rb") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # what a sweep writing it holds
+        code = main(["refit", str(shelf_dir), "--out", str(out), "--workers", "2"])
+    stdout = capsys.readouterr().out
+    assert code == 1  # some failed
+    with (out / "summary.csv").open() as fh:
+        table = {Path(r["path"]).name: r for r in csv.DictReader(fh)}
+    assert sorted(table) == ["busy.h5", "forged.h5", "ok.h5", "pipe.h5", "zero.h5"]
+    assert table["ok.h5"]["status"] == "ok"
+    assert table["busy.h5"]["status"] == "skipped"
+    assert table["busy.h5"]["error"] == BEING_WRITTEN and table["busy.h5"]["result_dir"] == ""
+    for name in ("forged.h5", "pipe.h5", "zero.h5"):
+        assert table[name]["status"] == "failed" and "\n" not in table[name]["error"]
+    assert "not a regular file" in table["pipe.h5"]["error"]
+    assert "not a regular file" in table["zero.h5"]["error"]
+    assert "frequency_hz" in table["forged.h5"]["error"]
+    assert "1 fitted, 0 skipped (already done), 1 being written, 3 failed" in stdout
+    assert "skipped: " in stdout and "being written" in stdout
+
+
+def test_refit_one_turns_any_exception_into_a_row(shelf, tmp_path, monkeypatch):
+    refit_module = sys.modules["sysid_jms.batch.refit"]  # the package's `refit` is the function
+    _, good = shelf
+
+    def broken(path):
+        raise TypeError("unsupported operand type(s) for +: 'int' and\nan array")
+
+    monkeypatch.setattr(refit_module, "read_info", broken)
+    row = refit_one(str(good[0]), str(tmp_path), {**FitSettings().to_dict()}, False)
+    assert row.status == "failed"
+    assert row.error == "TypeError: unsupported operand type(s) for +: 'int' and an array"
+    # a task that raises (or a result that cannot travel back) is a row too
+    rows = refit(good[:2], tmp_path / "o", workers=1, task=_raising_task)
+    assert [r.status for r in rows] == ["failed", "failed"]
+    assert rows[0].error == "RuntimeError: boom in good0.h5"
+    assert (tmp_path / "o" / "summary.csv").is_file()
+
+
+def test_result_folders_and_summary_are_published_never_followed(shelf, tmp_path):
+    _, good = shelf
+    out = tmp_path / "out"
+    out.mkdir()
+    victim = tmp_path / "victim.csv"
+    victim.write_text("keep me")
+    (out / "summary.csv").symlink_to(victim)  # replaced (rewritten by design), never followed
+    (first,) = refit(good[:1], out, workers=1)
+    assert first.status == "ok" and victim.read_text() == "keep me"
+    assert (out / "summary.csv").is_file() and not (out / "summary.csv").is_symlink()
+    folder = Path(first.result_dir)
+    old_inode = folder.stat().st_ino
+    # a stale result (its FIT.json damaged) is refitted, the old folder moved aside first
+    (folder / "FIT.json").unlink()
+    (folder / "FIT.json").write_text("{ not json")
+    (again,) = refit(good[:1], out, workers=1)
+    assert again.status == "ok" and folder.stat().st_ino != old_inode
+    assert again.values == first.values
+    assert FitResult.read_json(folder / "FIT.json").statistics["chi2"] == first.values["chi2"]
+    assert sorted(p.name for p in out.iterdir()) == [folder.name, "summary.csv"]  # no leftovers
+
+
+def _quick_task(archive, out, settings, force):
+    """A task that succeeds at once (the Dask tests are about waiting, not fitting)."""
+    return RefitRow(archive, "ok", "", "", {})
+
+
+def _dummy_shelf(root, n):
+    root.mkdir()
+    for i in range(n):
+        (root / f"a{i}.h5").write_text("never opened by the quick task")
+    return root
+
+
+def test_dask_a_cluster_without_workers_fails_the_rows_after_the_worker_timeout(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    shelf_dir = _dummy_shelf(tmp_path / "in", 3)
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+        rows = refit(
+            [shelf_dir],
+            tmp_path / "out",
+            scheduler=cluster.scheduler_address,
+            task=_quick_task,
+            worker_timeout_s=0.5,
+        )
+    assert [r.status for r in rows] == ["failed"] * 3
+    assert {r.error for r in rows} == {"no Dask worker for 0.5 s; not fitted"}
+    assert (tmp_path / "out" / "summary.csv").is_file()
+
+
+def test_dask_workers_that_all_leave_mid_batch_do_not_hang_it(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    shelf_dir = _dummy_shelf(tmp_path / "in", 6)
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster:
+        seen = []
+
+        def first_done_then_no_workers(row):
+            seen.append(row)
+            if len(seen) == 1:
+                cluster.scale(0)
+
+        rows = refit(
+            [shelf_dir],
+            tmp_path / "out",
+            scheduler=cluster.scheduler_address,
+            task=_slow_task,
+            worker_timeout_s=0.5,
+            on_done=first_done_then_no_workers,
+        )
+    statuses = [r.status for r in rows]
+    assert statuses.count("ok") >= 1 and statuses.count("failed") >= 1
+    assert set(statuses) == {"ok", "failed"} and len(seen) == 6
+    assert {r.error for r in rows if r.status == "failed"} == {
+        "no Dask worker for 0.5 s; not fitted"
+    }
+
+
+def _slow_task(archive, out, settings, force):
+    import time
+
+    time.sleep(0.3)
+    return _quick_task(archive, out, settings, force)
+
+
+@pytest.mark.parametrize(
+    ("address", "needle"),
+    [
+        ("tcp://127.0.0.1:1", "cannot reach the Dask scheduler at 'tcp://127.0.0.1:1' within 1 s"),
+        ("nonsense", "cannot use the Dask scheduler at 'nonsense': "),
+        ("http://host:80", "cannot use the Dask scheduler at 'http://host:80': "),
+    ],
+)
+def test_dask_a_bad_or_unreachable_scheduler_is_one_line(tmp_path, capsys, address, needle):
+    pytest.importorskip("distributed")
+    shelf_dir = _dummy_shelf(tmp_path / "in", 1)
+    argv = ["refit", str(shelf_dir), "--out", str(tmp_path / "o"), "--scheduler", address]
+    assert main([*argv, "--connect-timeout", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {needle}")
+
+
+# -- run --resume after kill -9 ---------------------------------------------------------------
+
+#: Plays the run's sweeps on a simulated rig slowed to a few times real time, printing
+#: each completed step, so that the test can kill it in the middle of a sweep.
+_SLOW_RUN = """
+import sys
+
+import sysid_jms.batch.pipeline as pipeline
+from sysid_jms.acquisition import open_rig
+
+out, seed, speed, *protocols = sys.argv[1:]
+
+
+def slow_rig(*args, **kwargs):
+    return open_rig(*args, **kwargs, speed=float(speed))
+
+
+pipeline.open_rig = slow_rig
+pipeline.identify(
+    protocols,
+    out,
+    seed=int(seed),
+    on_sweep=lambda name, first, n: print("sweep", name, flush=True),
+    on_step=lambda step, recording: print("step", step.index, flush=True),
+)
+"""
+
+
+def _resume_protocols(folder):
+    """Two short sweeps (4 steps of about 1.2 s each), dedicated and decoupled."""
+    paths = []
+    for name, alpha in (("resume_a", 0), ("resume_b", 1.5)):
+        text = (
+            SHORT.replace("count = 12", "count = 4")
+            .replace("alpha = 1.5", f"alpha = {alpha}")
+            .replace("settle_auto = true", "settle_auto = false")
+            .replace('name = "elbow_fe_decoupled"', f'name = "{name}"')
+        )
+        if alpha == 0:
+            text = text.replace('mode = "decoupled"', 'mode = "dedicated"')
+        path = folder / f"{name}.toml"
+        path.write_text(text)
+        paths.append(path)
+    return paths
+
+
+def _killed_run(tmp_path, protocols, seed, kill_after):
+    """Start a slow run, kill -9 it once it printed the lines ``kill_after``; return its folder."""
+    out = tmp_path / "killed"
+    script = tmp_path / "slow_run.py"
+    script.write_text(_SLOW_RUN)
+    argv = [sys.executable, str(script), str(out), str(seed), "4", *map(str, protocols)]
+    lines = []
+    with subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, cwd=tmp_path) as proc:
+        try:
+            for line in proc.stdout:
+                lines.append(line.strip())
+                if lines[-len(kill_after) :] == kill_after:
+                    proc.send_signal(signal.SIGKILL)
+                    break
+        finally:
+            proc.kill()
+            proc.wait(timeout=60)
+    assert lines[-len(kill_after) :] == kill_after, lines  # killed mid-run, not after it
+    return out
+
+
+@pytest.fixture
+def quick_report(monkeypatch):
+    """The run's report, reduced to a stub (the real one is tested above, and takes long)."""
+    from sysid_jms._files import write_text
+
+    written = []
+
+    def stub(sources, out, fmt=None):
+        written.append(Path(out).name)
+        return write_text(out, "<!DOCTYPE html>stub")
+
+    monkeypatch.setattr(sys.modules["sysid_jms.batch.pipeline"], "write_report", stub)
+    return written
+
+
+def _assert_same_as_uninterrupted(out, protocols, seed, tmp_path):
+    """Each archive holds the channels an uninterrupted sweep with seed + i records."""
+    for i, path in enumerate(protocols):
+        archive = out / f"{path.stem}.h5"
+        fresh = tmp_path / f"fresh_{path.stem}.h5"
+        record_sweep(load_protocol(path), fresh, rig=SimulatedRig(seed=seed + i), seed=seed + i)
+        info = read_info(archive)
+        assert info.complete and info.seed == seed + i
+        resumed, reference = list(iter_steps(archive)), list(iter_steps(fresh))
+        assert [s for s, _ in resumed] == [s for s, _ in reference]
+        for (_, got), (_, want) in zip(resumed, reference, strict=True):
+            assert got.keys() == want.keys()
+            for channel in want:
+                np.testing.assert_array_equal(got[channel], want[channel], err_msg=channel)
+
+
+@pytest.mark.slow
+def test_a_run_killed_mid_sweep_resumes_to_what_an_uninterrupted_run_records(
+    tmp_path, capsys, quick_report
+):
+    protocols = _resume_protocols(tmp_path)
+    out = _killed_run(tmp_path, protocols, 7, ["sweep resume_b", "step 0"])
+    assert read_info(out / "resume_a.h5").complete
+    assert not read_info(out / "resume_b.h5").complete  # killed in its second step
+    assert "FIT.json" not in {p.name for p in out.iterdir()}
+    argv = ["run", *map(str, protocols), "--out", str(out)]
+    assert main(argv) == 2  # not without --resume
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("(use --resume to continue a killed run in it)")
+    stamp = (out / "resume_a.h5").stat().st_mtime_ns
+    assert main([*argv, "--resume"]) == 0  # no --seed: the archives' (7) is used
+    assert (out / "resume_a.h5").stat().st_mtime_ns == stamp  # the complete archive is kept
+    visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert visible == ["FIT.json", "frf.csv", "report.html", "resume_a.h5", "resume_b.h5"]
+    _assert_same_as_uninterrupted(out, protocols, 7, tmp_path)
+    assert FitResult.read_json(out / "FIT.json").statistics["n_points"] > 0
+
+
+class _Crash(Exception):
+    """Stands for a crash in the middle of a sweep."""
+
+
+def test_a_run_stopped_in_its_first_sweep_resumes_and_writes_what_is_missing(
+    tmp_path, quick_report
+):
+    protocols = _resume_protocols(tmp_path)
+    out = tmp_path / "run"
+
+    def crash_after_two(step, recording):
+        if step.index == 1:
+            raise _Crash
+
+    with pytest.raises(_Crash):
+        identify(protocols, out, seed=3, on_step=crash_after_two)
+    assert sorted(p.name for p in out.iterdir()) == ["resume_a.h5"]
+    assert len(read_info(out / "resume_a.h5").steps) == 2
+    (out / "resume_b.h5").write_text("not an archive")  # neither an archive nor a stub
+    with pytest.raises(ArchiveError, match="resume_b.h5"):
+        identify(protocols, out, resume=True)
+    assert read_info(out / "resume_a.h5").complete  # resumed before the bad file was met
+    assert (out / "resume_b.h5").read_text() == "not an archive"  # and that one is untouched
+    (out / "resume_b.h5").write_bytes(b"")  # an empty stub, as a kill at its creation leaves
+    outputs = identify(protocols, out, resume=True)  # resumed, stub replaced, rest written
+    _assert_same_as_uninterrupted(out, protocols, 3, tmp_path)
+    assert quick_report == ["report.html"] and outputs.report.read_text().endswith("stub")
+    # only what is missing is written again
+    stamps = {p: (out / p).stat().st_mtime_ns for p in ("FIT.json", "frf.csv", "resume_b.h5")}
+    (out / "report.html").unlink()
+    identify(protocols, out, resume=True)
+    assert quick_report == ["report.html", "report.html"]
+    assert {p: (out / p).stat().st_mtime_ns for p in stamps} == stamps
+    (out / "frf.csv").unlink()
+    identify(protocols, out, resume=True)
+    assert (out / "frf.csv").is_file() and quick_report == ["report.html"] * 2

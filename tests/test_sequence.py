@@ -20,7 +20,8 @@ from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
 def protocols(draw):
     fs = draw(st.sampled_from([1000.0, 2000.0, 4096.0, 5000.0]))
     # rounded before they must be unique: the protocol text holds 6 decimals
-    rounded = st.floats(0.5, min(120.0, fs / 4)).map(lambda f: round(f, 6))
+    # below sample_rate_hz / 10 (harmonics up to the 5th below Nyquist), with room to snap
+    rounded = st.floats(0.5, min(120.0, 0.09 * fs)).map(lambda f: round(f, 6))
     freqs = draw(st.lists(rounded, min_size=1, max_size=5, unique=True))
     snap = draw(st.booleans())
     measure_cycles = draw(st.floats(1.0, 12.0))
@@ -142,3 +143,40 @@ def test_excitation_csv(tmp_path, capsys):
     code = main(["excitation", str(PROTOCOLS / "smoke.toml"), "--out", str(out)])
     assert code == 2 and out.read_bytes() == before
     assert "already exists" in capsys.readouterr().err
+
+
+def test_excitation_csv_is_written_in_blocks_that_join_up(tmp_path, monkeypatch):
+    import sysid_jms.excitation.sequence as sequence_module
+
+    seq = build_sequence(load_protocol(PROTOCOLS / "smoke.toml"))
+    monkeypatch.setattr(sequence_module, "_CSV_BLOCK", 7001)  # blocks cut through steps
+    out = tmp_path / "blocks.csv"
+    assert main(["excitation", str(PROTOCOLS / "smoke.toml"), "--out", str(out)]) == 0
+    df = pd.read_csv(out)
+    whole = seq.to_frame()
+    assert list(df.columns) == list(whole.columns) and len(df) == len(whole) == seq.n_samples
+    np.testing.assert_array_equal(df["step"], whole["step"])
+    np.testing.assert_allclose(df["time_s"], whole["time_s"], rtol=1e-8)
+    np.testing.assert_allclose(df["frequency_hz"], whole["frequency_hz"], rtol=1e-8)
+    np.testing.assert_allclose(
+        df["antagonist_command_mps"], whole["antagonist_command_mps"], rtol=1e-8, atol=1e-15
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocks.csv"]  # nothing left beside it
+
+
+def test_excitation_never_writes_through_a_planted_symlink(tmp_path, capsys):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    out = tmp_path / "cmd.csv"
+    out.symlink_to(victim)
+    assert main(["excitation", str(PROTOCOLS / "smoke.toml"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "already exists" in err[0]
+    assert victim.read_text() == "keep me" and out.is_symlink()
+    # a planted file at the old fixed temporary name is neither used nor touched
+    (tmp_path / ".new.csv.partial").symlink_to(victim)
+    assert (
+        main(["excitation", str(PROTOCOLS / "smoke.toml"), "--out", str(tmp_path / "new.csv")]) == 0
+    )
+    assert victim.read_text() == "keep me"
+    assert pd.read_csv(tmp_path / "new.csv").shape[1] == 5

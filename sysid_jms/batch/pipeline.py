@@ -1,21 +1,33 @@
-"""The main job: sweep each protocol, estimate, fit jointly, and report, into one folder."""
+"""The main job: sweep each protocol, estimate, fit jointly, and report, into one folder.
+
+A killed run can be continued in its folder (``resume=True``): complete
+archives are kept, incomplete ones are resumed from their first missing step,
+missing ones are recorded, and then ``frf.csv``, ``FIT.json`` and
+``report.html`` are written if they are missing. The simulated rig draws each
+step from its own stream (seed, step), so a resumed run records the same
+samples as an uninterrupted one with the same seed.
+"""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..acquisition import open_rig
-from ..archive import record_sweep
-from ..exceptions import InputFileError
-from ..excitation import Step, load_protocol
+from ..archive import read_info, record_sweep
+from ..exceptions import ArchiveError, InputFileError, ParameterError
+from ..excitation import Protocol, Step, load_protocol
 from ..fit import FitResult, FitSettings
-from ..frf import estimate_archive, write_frf
+from ..frf import FrequencyResponse, estimate_archive, write_frf
 from ..report import write_report
 from .jobs import fit_inputs
 
-__all__ = ["RunOutputs", "identify"]
+__all__ = ["MAX_SEED", "RunOutputs", "identify"]
+
+#: The largest seed: seeds are stored as int64 archive attributes.
+MAX_SEED = 2**63 - 1
 
 
 @dataclass(frozen=True)
@@ -43,12 +55,13 @@ def identify(
     out_dir: str | Path,
     *,
     rig: str | None = None,
-    seed: int = 0,
+    seed: int | None = None,
     settings: FitSettings | None = None,
+    resume: bool = False,
     on_sweep: Callable[[str, int, int], None] | None = None,
     on_step: Callable[[Step, object], None] | None = None,
 ) -> RunOutputs:
-    """Run a whole identification into ``out_dir`` (which must be new or empty).
+    """Run a whole identification into ``out_dir`` (new or empty, unless resuming).
 
     Parameters
     ----------
@@ -59,8 +72,14 @@ def identify(
     rig : str, optional
         Override the protocols' rig (``sim``).
     seed : int, optional
-        Seed of the simulated rig; protocol ``i`` uses ``seed + i``.
+        Seed of the simulated rig; protocol ``i`` uses ``seed + i``, so
+        ``seed + len(protocols) - 1`` must not exceed :data:`MAX_SEED`.
+        Default 0; when resuming, the seed the archives recorded.
     settings : FitSettings, optional
+    resume : bool, optional
+        Continue a killed run in ``out_dir``: keep complete archives, resume
+        incomplete ones, record missing ones, then write whichever of
+        ``frf.csv``, ``FIT.json`` and ``report.html`` is missing.
     on_sweep, on_step : callable, optional
         Progress callbacks: (protocol name, first step, steps) and (step, recording).
 
@@ -71,34 +90,143 @@ def identify(
     Raises
     ------
     InputFileError
-        If ``out_dir`` exists and is not empty.
+        If ``out_dir`` is not a folder, or (without ``resume``) is not empty.
+    ParameterError
+        If the seed is out of range.
+    ArchiveError
+        On resume, if an archive holds another protocol or seed, was stopped by
+        a safety abort, or is being written by another process.
     """
     out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputFileError(f"{str(out)!r} exists and is not empty; choose a new folder")
+    if os.path.lexists(out) and not out.is_dir():
+        raise InputFileError(f"{str(out)!r} exists and is not a folder")
+    if not resume and out.is_dir() and any(out.iterdir()):
+        raise InputFileError(
+            f"{str(out)!r} exists and is not empty; choose a new folder, or resume the run in it"
+        )
     loaded = [load_protocol(p) for p in protocols]  # every protocol checked before any sweep
     names = [p.name for p in loaded]
     if len(set(names)) != len(names):
         raise InputFileError(f"two protocols share a name ({', '.join(names)}); rename one")
-    out.mkdir(parents=True, exist_ok=True)
-    archives = []
-    for i, protocol in enumerate(loaded):
-        path = out / f"{protocol.name}.h5"
-        with open_rig(protocol.rig, override=rig, seed=seed + i) as r:
-            record_sweep(
-                protocol,
-                path,
-                rig=r,
-                seed=seed + i,
-                on_step=on_step,
-                on_start=(lambda first, n, name=protocol.name: on_sweep(name, first, n))
-                if on_sweep
-                else None,
-            )
-        archives.append(path)
-    frfs = [frf for a in archives for frf in estimate_archive(a)]
-    frf_path = write_frf(frfs, out / "frf.csv")
-    result = fit_inputs(archives, settings or FitSettings(), frfs=frfs)
-    fit_path = result.write_json(out / "FIT.json")
-    report = write_report([fit_path], out / "report.html")
+    paths = [out / f"{p.name}.h5" for p in loaded]
+    if seed is None:
+        seed = _recorded_seed(paths) if resume else 0
+    _check_seed(seed, len(loaded))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputFileError(f"cannot create {str(out)!r}: {exc.strerror or exc}") from None
+    for i, (protocol, path) in enumerate(zip(loaded, paths, strict=True)):
+        state, unreadable = "create", None
+        if resume and os.path.lexists(path):
+            state, unreadable = _state(path, protocol, seed + i)
+        if state == "keep":
+            continue
+        try:
+            with open_rig(protocol.rig, override=rig, seed=seed + i) as r:
+                record_sweep(
+                    protocol,
+                    path,
+                    rig=r,
+                    seed=seed + i,
+                    resume=state == "resume",
+                    on_step=on_step,
+                    on_start=(lambda first, n, name=protocol.name: on_sweep(name, first, n))
+                    if on_sweep
+                    else None,
+                )
+        except ArchiveError as exc:
+            if unreadable is not None and not _reads(path):
+                raise unreadable from None  # not a stub a new sweep may replace: say why
+            raise exc from None
+    return _results(paths, out, settings or FitSettings())
+
+
+def _results(archives: list[Path], out: Path, settings: FitSettings) -> RunOutputs:
+    """Write frf.csv, FIT.json and report.html, each only if it is missing."""
+    frf_path, fit_path, report = out / "frf.csv", out / "FIT.json", out / "report.html"
+    frfs: list[FrequencyResponse] | None = None
+    if not os.path.lexists(frf_path) or not os.path.lexists(fit_path):
+        frfs = [frf for a in archives for frf in estimate_archive(a)]
+    if not os.path.lexists(frf_path):
+        write_frf(frfs or [], frf_path)
+    if os.path.lexists(fit_path):
+        result = FitResult.read_json(fit_path)
+    else:
+        result = fit_inputs(archives, settings, frfs=frfs)
+        result.write_json(fit_path)
+    if not os.path.lexists(report):
+        write_report([fit_path], report)
     return RunOutputs(tuple(archives), frf_path, fit_path, report, result)
+
+
+def _check_seed(seed: int, n_protocols: int) -> None:
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ParameterError(f"the seed must be a whole number >= 0, got {seed!r}")
+    last = seed + max(n_protocols - 1, 0)
+    if last > MAX_SEED:
+        raise ParameterError(
+            f"the seed must be at most {MAX_SEED} - {n_protocols - 1} = "
+            f"{MAX_SEED - n_protocols + 1} (protocol i uses seed + i, stored as int64), "
+            f"got {seed}"
+        )
+
+
+def _recorded_seed(paths: list[Path]) -> int:
+    """Return the run's seed as its archives recorded it (protocol i holds seed + i), or 0."""
+    found = {}
+    for i, path in enumerate(paths):
+        if os.path.lexists(path):
+            _check_not_being_written(path)
+            try:
+                recorded = read_info(path).seed
+            except ArchiveError:  # a stub that does not read: _state decides
+                continue
+            if recorded is not None:
+                found[path] = recorded - i
+    bases = set(found.values())
+    if len(bases) > 1:
+        raise ArchiveError(
+            "the archives were recorded with seeds of different runs: "
+            + ", ".join(f"{p.name} {s + paths.index(p)}" for p, s in found.items())
+        )
+    return bases.pop() if bases else 0
+
+
+def _reads(path: Path) -> bool:
+    try:
+        read_info(path)
+    except ArchiveError:
+        return False
+    return True
+
+
+def _check_not_being_written(path: Path) -> None:
+    from ..archive import being_written
+
+    if being_written(path):
+        raise ArchiveError(
+            f"{str(path)!r} is being written by another process; let that run finish first"
+        )
+
+
+def _state(path: Path, protocol: Protocol, seed: int) -> tuple[str, ArchiveError | None]:
+    """Say what a resumed run does with an existing archive: keep, resume or create it.
+
+    An archive that does not read (a stub a kill left before its header was
+    flushed) is created again: the archive writer replaces a stub, and refuses
+    anything else; the read error is returned to say why.
+    """
+    _check_not_being_written(path)
+    try:
+        info = read_info(path)
+    except ArchiveError as exc:
+        return "create", exc
+    if info.protocol_sha256 != protocol.sha256:
+        raise ArchiveError(
+            f"{str(path)!r} was recorded with another text of protocol {protocol.name!r}; "
+            "resume with the protocol files of the run"
+        )
+    if info.seed is not None and info.seed != seed:
+        raise ArchiveError(f"{str(path)!r} was recorded with seed {info.seed}, not {seed}")
+    return ("keep" if info.complete else "resume"), None

@@ -4,17 +4,21 @@ Each archive is estimated and fitted on its own (in a worker process, or on a
 Dask cluster). Its result folder holds ``FIT.json``, ``frf.csv`` and
 ``job.json`` (the archive's SHA-256 and the settings' key). A folder whose
 ``job.json`` matches is skipped unless ``force``: re-running a batch is cheap
-and never fits twice. A folder is written under a temporary name and renamed
-into place, so a kill never leaves a half-written result, and a task that runs
-twice (after a worker died) writes the same folder once. A file that is
-corrupt, truncated, incomplete or foreign becomes a failed row with its reason;
-it never stops the batch.
+and never fits twice. A folder is built in a staged folder and published
+without overwriting (an old one is first moved aside by a rename), so a kill
+never leaves a half-written result, and a task that runs twice (after a worker
+died) publishes the same folder once. Any per-file problem (a corrupt,
+truncated, incomplete or foreign file, a device or FIFO, an attribute of the
+wrong type) becomes a failed row with a one-line reason; an archive that a
+sweep is writing right now is skipped ("being written"). Nothing stops the
+batch, and on a Dask cluster that has no worker left the remaining archives
+fail after a set time instead of waiting forever.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import hashlib
 import io
 import json
 import os
@@ -23,100 +27,88 @@ import uuid
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._files import (
+    describe_os_error,
+    open_regular,
+    publish,
+    sha256_file,
+    staged_path,
+    write_text,
+)
 from ..archive import read_info
 from ..exceptions import InputFileError, SysidError
 from ..fit import FitSettings
 from ..frf import estimate_archive, write_frf
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS
+from .cluster import CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S, connect, run_on_cluster
 from .jobs import fit_inputs
+from .rows import SUMMARY_COLUMNS, RefitRow, reason_of
 
-__all__ = ["RefitRow", "SUMMARY_COLUMNS", "find_archives", "refit", "refit_one"]
+__all__ = [
+    "BEING_WRITTEN",
+    "CONNECT_TIMEOUT_S",
+    "RefitRow",
+    "SUMMARY_COLUMNS",
+    "WORKER_TIMEOUT_S",
+    "find_archives",
+    "refit",
+    "refit_one",
+]
 
-_BASE_COLUMNS = ("path", "status", "error", "result_dir", "chi2", "redchi", "n_points")
-#: summary.csv columns: one row per archive; parameter columns carry their units.
-SUMMARY_COLUMNS: tuple[str, ...] = _BASE_COLUMNS + tuple(
-    col
-    for name in PARAMETER_NAMES
-    for col in (
-        f"{name} [{PARAMETER_SPECS[name].unit}]",
-        f"{name} stderr [{PARAMETER_SPECS[name].unit}]",
-    )
-)
+#: The reason of a row skipped because a sweep is recording its archive.
+BEING_WRITTEN = "being written (a sweep is recording it; refit it once it is complete)"
+_MAX_JSON_BYTES = 64 << 20
 
 
-@dataclass(frozen=True)
-class RefitRow:
-    """The outcome for one archive.
-
-    Attributes
-    ----------
-    path : str
-    status : {"ok", "failed", "skipped"}
-    error : str
-        Why it failed (one line), or "".
-    result_dir : str
-    values : dict
-        Column -> value for the statistics and parameters (empty on failure).
-    """
-
-    path: str
-    status: str
-    error: str
-    result_dir: str
-    values: dict[str, Any]
-
-    def as_csv_row(self) -> dict[str, Any]:
-        """Return the row keyed by :data:`SUMMARY_COLUMNS`."""
-        row = {
-            "path": self.path,
-            "status": self.status,
-            "error": self.error,
-            "result_dir": self.result_dir,
-        }
-        row.update(self.values)
-        return {c: row.get(c, "") for c in SUMMARY_COLUMNS}
+def _hidden(name: str) -> bool:
+    return name.startswith(".")
 
 
 def find_archives(paths: Sequence[str | Path], *, exclude: Path | None = None) -> list[Path]:
     """Files given directly, and every ``.h5``/``.hdf5`` file found in folders (recursively).
+
+    Folder scans skip hidden files and folders (names starting with ``.``,
+    such as the private temporary folders of a write in progress), the
+    ``exclude`` folder, and do not follow symlinked folders. A file given
+    directly is always taken (a bad one becomes a failed row).
 
     Raises
     ------
     InputFileError
         If a path does not exist, or nothing is found.
     """
+    skip = exclude.resolve() if exclude is not None else None
     found: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            for q in sorted(p.rglob("*")):
-                inside = exclude is not None and exclude.resolve() in q.resolve().parents
-                if q.is_file() and q.suffix.lower() in (".h5", ".hdf5") and not inside:
-                    found.append(q)
-        elif p.exists():
+            for root, dirs, files in os.walk(p):
+                here = Path(root)
+                dirs[:] = sorted(d for d in dirs if not _hidden(d) and (here / d).resolve() != skip)
+                found += [
+                    here / f
+                    for f in sorted(files)
+                    if not _hidden(f) and Path(f).suffix.lower() in (".h5", ".hdf5")
+                ]
+        elif os.path.lexists(p):
             found.append(p)
         else:
             raise InputFileError(f"no such file or folder {str(p)!r}")
-    unique = list(dict.fromkeys(q.resolve() for q in found))
+    unique: dict[Path, Path] = {}
+    for q in found:
+        unique.setdefault(q.resolve(), Path(os.path.abspath(q)))
     if not unique:
         raise InputFileError("no archives found (folders are searched for .h5 and .hdf5 files)")
-    return unique
+    return list(unique.values())
 
 
 def _result_name(archive: Path) -> str:
+    import hashlib
+
     digest = hashlib.sha256(str(archive.resolve()).encode()).hexdigest()[:8]
     return f"{archive.stem}-{digest}"
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _values(fit_json: dict[str, Any]) -> dict[str, Any]:
@@ -130,6 +122,24 @@ def _values(fit_json: dict[str, Any]) -> dict[str, Any]:
         stderr = p["stderr"] if p["stderr"] is not None else float("inf")
         out[f"{name} stderr [{unit}]"] = stderr if p["vary"] else ""
     return out
+
+
+def _read_json(path: Path) -> Any:
+    with open_regular(path, what="result file") as fh:
+        data = fh.read(_MAX_JSON_BYTES + 1)
+    if len(data) > _MAX_JSON_BYTES:
+        raise InputFileError(f"{str(path)!r} is too large")
+    return json.loads(data)
+
+
+def _existing(target: Path, job: dict[str, Any]) -> dict[str, Any] | None:
+    """Return the values of a published result made by the same job, or None."""
+    try:
+        if _read_json(target / "job.json") != job:
+            return None
+        return _values(_read_json(target / "FIT.json"))
+    except Exception:  # noqa: BLE001 - an unreadable old result is just refitted
+        return None
 
 
 def refit_one(archive: str, out_dir: str, settings: dict[str, Any], force: bool) -> RefitRow:
@@ -152,59 +162,75 @@ def refit_one(archive: str, out_dir: str, settings: dict[str, Any], force: bool)
         Never raises for a bad archive: the row says what went wrong.
     """
     path = Path(archive)
-    target = Path(out_dir) / _result_name(path)
     try:
-        fs = FitSettings(
-            free=tuple(settings["free"]),
-            fixed=tuple(settings["fixed"].items()),
-            start=settings["start"],
-            include_flagged=settings["include_flagged"],
-            profile=settings["profile"],
+        return _refit_one(path, Path(out_dir) / _result_name(path), settings, force)
+    except Exception as exc:  # noqa: BLE001 - one bad file is a failed row, never the batch's end
+        return RefitRow(str(path), "failed", reason_of(exc), "", {})
+
+
+def _refit_one(path: Path, target: Path, settings: dict[str, Any], force: bool) -> RefitRow:
+    from ..archive import being_written
+
+    fs = FitSettings(
+        free=tuple(settings["free"]),
+        fixed=tuple(settings["fixed"].items()),
+        start=settings["start"],
+        include_flagged=settings["include_flagged"],
+        profile=settings["profile"],
+    )
+    with open_regular(path, what="archive"):  # a device or FIFO is refused unread
+        pass
+    if being_written(path):
+        return RefitRow(str(path), "skipped", BEING_WRITTEN, "", {})
+    job = {"archive": str(path), "archive_sha256": sha256_file(path), "settings_key": fs.key()}
+    if not force and os.path.lexists(target):
+        values = _existing(target, job)
+        if values is not None:
+            return RefitRow(str(path), "skipped", "", str(target), values)
+    info = read_info(path)
+    if not info.complete:
+        why = info.abort_reason or "a sweep that was interrupted"
+        raise InputFileError(
+            f"incomplete archive ({len(info.steps)} of {info.n_steps_planned} steps: {why})"
         )
-        digest = _sha256(path)
-        job = {"archive": str(path), "archive_sha256": digest, "settings_key": fs.key()}
-        done = target / "job.json"
-        if not force and done.exists() and json.loads(done.read_text()) == job:
-            return RefitRow(
-                str(path),
-                "skipped",
-                "",
-                str(target),
-                _values(json.loads((target / "FIT.json").read_text())),
-            )
-        info = read_info(path)
-        if not info.complete:
-            why = info.abort_reason or "a sweep that was interrupted"
-            raise InputFileError(
-                f"incomplete archive ({len(info.steps)} of {info.n_steps_planned} steps: {why})"
-            )
-        frfs = estimate_archive(path)
-        result = fit_inputs([path], fs, frfs=frfs)
-        tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex}.partial")
-        tmp.mkdir(parents=True)
-        try:
-            write_frf(frfs, tmp / "frf.csv")
-            result.write_json(tmp / "FIT.json")
-            (tmp / "job.json").write_text(json.dumps(job))
-            _swap_in(tmp, target)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
-        return RefitRow(str(path), "ok", "", str(target), _values(result.to_dict()))
-    except (SysidError, OSError, ValueError, KeyError) as exc:
-        message = " ".join(str(exc).split()) or type(exc).__name__
-        return RefitRow(str(path), "failed", message, "", {})
+    frfs = estimate_archive(path)
+    result = fit_inputs([path], fs, frfs=frfs)
+    _publish(target, job, lambda folder: _write_result(folder, frfs, result, job))
+    return RefitRow(str(path), "ok", "", str(target), _values(result.to_dict()))
 
 
-def _swap_in(tmp: Path, target: Path) -> None:
-    """Put a finished result folder in place atomically (replacing an old one)."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.{uuid.uuid4().hex}.old")
-        os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, target)
+def _write_result(folder: Path, frfs: Any, result: Any, job: dict[str, Any]) -> None:
+    folder.mkdir()
+    write_frf(frfs, folder / "frf.csv")
+    result.write_json(folder / "FIT.json")
+    write_text(folder / "job.json", json.dumps(job))
+
+
+def _publish(target: Path, job: dict[str, Any], build: Callable[[Path], None]) -> None:
+    """Build a result folder in a staged folder, and publish it without overwriting.
+
+    A folder already at ``target`` (an old result, or ``force``) is first moved
+    aside by a rename, and removed once the new one is in place (or put back
+    if the new one cannot be written). If another task of the same job
+    published first, its folder is kept.
+    """
+    aside = None
+    if os.path.lexists(target):
+        aside = target.with_name(f".{target.name}.{uuid.uuid4().hex}.old")
+        os.rename(target, aside)
+    try:
+        with staged_path(target, what="result folder") as folder:
+            build(folder)
+    except SysidError:
+        if aside is not None:  # put the old result back, unless a twin task published
+            with contextlib.suppress(OSError):
+                publish(aside, target)
+                aside = None
+        if _existing(target, job) is None:  # not the same job, published by a twin task
+            raise
+    finally:
+        if aside is not None:
+            shutil.rmtree(aside, ignore_errors=True)
 
 
 def _write_summary(rows: Iterable[RefitRow], out_dir: Path) -> Path:
@@ -213,11 +239,7 @@ def _write_summary(rows: Iterable[RefitRow], out_dir: Path) -> Path:
     writer.writeheader()
     for row in rows:
         writer.writerow(row.as_csv_row())
-    path = out_dir / "summary.csv"
-    tmp = out_dir / f".summary.csv.{uuid.uuid4().hex}.partial"
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)
-    return path
+    return write_text(out_dir / "summary.csv", buf.getvalue(), replace=True, what="summary")
 
 
 Task = Callable[[str, str, dict[str, Any], bool], RefitRow]
@@ -233,6 +255,8 @@ def refit(
     force: bool = False,
     on_done: Callable[[RefitRow], None] | None = None,
     task: Task = refit_one,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
+    worker_timeout_s: float = WORKER_TIMEOUT_S,
 ) -> list[RefitRow]:
     """Re-estimate and re-fit every archive found, in parallel; write summary.csv.
 
@@ -253,18 +277,35 @@ def refit(
         Called with each row as it completes (progress).
     task : callable, optional
         The per-archive task (:func:`refit_one`); replaceable for tests.
+    connect_timeout_s : float, optional
+        Dask only: how long to try reaching the scheduler.
+    worker_timeout_s : float, optional
+        Dask only: how long the cluster may have no worker at all before the
+        unfinished archives become failed rows.
 
     Returns
     -------
     list of RefitRow
         In the order of the archives found.
+
+    Raises
+    ------
+    InputFileError
+        If nothing is found, ``out_dir`` cannot be made, the scheduler cannot
+        be reached, or summary.csv cannot be written.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputFileError(f"cannot create {str(out)!r}: {describe_os_error(exc)}") from None
     archives = [str(a) for a in find_archives(paths, exclude=out)]
     plain = (settings or FitSettings()).to_dict()
     if scheduler is not None:
-        rows = _run_dask(archives, str(out), plain, force, scheduler, on_done, task)
+        client = connect(scheduler, connect_timeout_s)
+        rows = run_on_cluster(
+            client, archives, str(out), plain, force, on_done, task, worker_timeout_s
+        )
     else:
         rows = _run_local(
             archives, str(out), plain, force, workers or os.cpu_count() or 1, on_done, task
@@ -273,8 +314,18 @@ def refit(
     return rows
 
 
+def _failed(archive: str, exc: BaseException) -> RefitRow:
+    return RefitRow(archive, "failed", reason_of(exc), "", {})
+
+
 def _run_local(archives, out, plain, force, workers, on_done, task) -> list[RefitRow]:
     results: dict[str, RefitRow] = {}
+
+    def record(a: str, row: RefitRow) -> None:
+        results[a] = row
+        if on_done:
+            on_done(row)
+
     for _attempt in range(3):  # a worker that dies breaks the pool: start a new one
         pending = [a for a in archives if a not in results]
         if not pending:
@@ -286,37 +337,16 @@ def _run_local(archives, out, plain, force, workers, on_done, task) -> list[Refi
                     done, _ = wait(futures, return_when=FIRST_COMPLETED)
                     for fut in done:
                         a = futures.pop(fut)
-                        results[a] = fut.result()
-                        if on_done:
-                            on_done(results[a])
+                        try:
+                            row = fut.result()
+                        except BrokenProcessPool:
+                            raise
+                        except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot travel
+                            row = _failed(a, exc)
+                        record(a, row)
         except BrokenProcessPool:
             continue
     for a in archives:
         if a not in results:
-            results[a] = RefitRow(a, "failed", "its worker process died three times", "", {})
-            if on_done:
-                on_done(results[a])
-    return [results[a] for a in archives]
-
-
-def _run_dask(archives, out, plain, force, scheduler, on_done, task) -> list[RefitRow]:
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise InputFileError("--scheduler needs Dask: pip install 'sysid_jms[dask]'") from None
-    with Client(scheduler, timeout="30s") as client:
-        n = len(archives)
-        futures = client.map(
-            task, archives, [out] * n, [plain] * n, [force] * n, pure=False, retries=2
-        )
-        index = {f.key: a for f, a in zip(futures, archives, strict=True)}
-        results: dict[str, RefitRow] = {}
-        for fut in as_completed(futures):
-            a = index[fut.key]
-            try:
-                results[a] = fut.result()
-            except Exception as exc:  # noqa: BLE001 - a lost task is a failed row, not a crash
-                results[a] = RefitRow(a, "failed", f"task lost on the cluster: {exc}", "", {})
-            if on_done:
-                on_done(results[a])
+            record(a, RefitRow(a, "failed", "its worker process died three times", "", {}))
     return [results[a] for a in archives]

@@ -6,12 +6,17 @@ Second stage of the data flow; it uses only the model.
 from __future__ import annotations
 
 from .protocol import (
+    HARMONICS,
+    MAX_ALPHA,
+    MIN_FREQUENCY_HZ,
+    NAME_PATTERN,
     Amplitude,
     FrequencyGrid,
     Limits,
     Protocol,
     RigSpec,
     Timing,
+    highest_frequency_hz,
     load_protocol,
     parse_protocol,
 )
@@ -25,6 +30,10 @@ from .sequence import (
 )
 
 __all__ = [
+    "HARMONICS",
+    "MAX_ALPHA",
+    "MIN_FREQUENCY_HZ",
+    "NAME_PATTERN",
     "Amplitude",
     "FrequencyGrid",
     "Limits",
@@ -35,6 +44,7 @@ __all__ = [
     "StepSequence",
     "Timing",
     "build_sequence",
+    "highest_frequency_hz",
     "load_protocol",
     "parse_protocol",
     "ramp_down_from",

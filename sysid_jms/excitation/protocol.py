@@ -2,13 +2,17 @@
 
 Every key is checked: an unknown key or a bad value raises ProtocolError with
 a message naming the key, e.g. ``[timing].settle_cycles must be >= 1, got 0``.
-The keys are documented in docs/protocols.md.
+Every number has a lower and an upper bound, and every string a bounded
+length; the name is a plain file name (the archive of a ``run`` is
+``<out>/<name>.h5``). The keys and their bounds are documented in
+docs/protocols.md.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,22 +20,68 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .._files import open_regular
 from .._toml import tomllib
 from ..exceptions import InputFileError, ParameterError, ProtocolError
-from ..model import PARAMETER_NAMES, Parameters, preset
+from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, preset
 
 __all__ = [
     "Amplitude",
     "FrequencyGrid",
+    "HARMONICS",
     "Limits",
+    "MAX_ALPHA",
+    "MAX_PROTOCOL_BYTES",
+    "MAX_SAMPLE_RATE_HZ",
+    "MIN_FREQUENCY_HZ",
+    "MIN_SAMPLE_RATE_HZ",
+    "NAME_PATTERN",
     "Protocol",
     "RigSpec",
     "Timing",
+    "highest_frequency_hz",
     "load_protocol",
     "parse_protocol",
 ]
 
 _MISSING: Any = object()
+
+#: A protocol's name: a plain file name (letters, digits, ``._-``, not starting
+#: with a dot or a dash, at most 64 characters), so ``<name>.h5`` stays in its folder.
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}"
+#: The decoupling gain's upper bound; the ideal gain is about k_ant/k_ag (0.6-0.7
+#: for the elbow), and the paper over-compensates at 1.5 (docs/protocols.md).
+MAX_ALPHA = 5.0
+#: The lowest excitation frequency [Hz]: one period is then 10 s.
+MIN_FREQUENCY_HZ = 0.1
+#: The estimate fits a step's harmonics up to this one, and each must stay below Nyquist: a
+#: step's frequency is below sample_rate_hz / (2 HARMONICS) (500 Hz at 5 kHz sampling).
+HARMONICS = 5
+#: Sample rates a protocol (and an imported recording) may have [Hz].
+MIN_SAMPLE_RATE_HZ = 100.0
+MAX_SAMPLE_RATE_HZ = 1e6
+#: The largest protocol file read.
+MAX_PROTOCOL_BYTES = 1 << 20
+_MAX_COUNT = 10_000
+_MAX_TEXT = 4096
+_MAX_WORD = 128
+#: Bounds of the [nominal] overrides, by unit (a wider range than any rig needs,
+#: narrow enough that the model's polynomials stay finite).
+_NOMINAL_RANGE = {
+    "N/m": (1.0, 1e8),
+    "kg": (1e-6, 1e3),
+    "N s/m": (0.0, 1e6),
+    "s": (0.0, 0.1),
+}
+
+
+def _show(value: Any) -> str:
+    """Return a short repr of a value for an error message (one line, at most ~40 characters)."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer too long for str()
+        return "a number too large to print"
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 class _Section:
@@ -49,9 +99,11 @@ class _Section:
         return f"[{name}]" if name else "top level"
 
     def key(self, key: str) -> str:
+        """Return a key as messages name it, e.g. ``[timing].ramp_s``."""
         return f"[{self.name}].{key}" if self.name else key
 
     def get(self, key: str, default: Any = _MISSING) -> Any:
+        """Return a key's raw value (or the default); a missing required key is an error."""
         self.used.add(key)
         if key in self.data:
             return self.data[key]
@@ -64,59 +116,78 @@ class _Section:
         key: str,
         default: Any = _MISSING,
         *,
+        maximum: float,
         minimum: float | None = None,
         above: float | None = None,
-        maximum: float | None = None,
         integer: bool = False,
     ) -> Any:
+        """Read a number within bounds; every number has an upper bound."""
         value = self.get(key, default)
         if value is None:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ProtocolError(f"{self.key(key)} must be a number, got {value!r}")
-        if integer and not (isinstance(value, int) or float(value).is_integer()):
-            raise ProtocolError(f"{self.key(key)} must be a whole number, got {value!r}")
-        value = int(value) if integer else float(value)
-        if not math.isfinite(value):
-            raise ProtocolError(f"{self.key(key)} must be finite, got {value!r}")
+            raise ProtocolError(f"{self.key(key)} must be a number, got {_show(value)}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ProtocolError(f"{self.key(key)} must be finite, got {_show(value)}")
+        if integer and isinstance(value, float) and not value.is_integer():
+            raise ProtocolError(f"{self.key(key)} must be a whole number, got {_show(value)}")
+        # compared before any conversion: an int beyond a float's range compares exactly
         if minimum is not None and value < minimum:
-            raise ProtocolError(f"{self.key(key)} must be >= {minimum:g}, got {value!r}")
+            raise ProtocolError(f"{self.key(key)} must be >= {minimum:g}, got {_show(value)}")
         if above is not None and value <= above:
-            raise ProtocolError(f"{self.key(key)} must be > {above:g}, got {value!r}")
-        if maximum is not None and value > maximum:
-            raise ProtocolError(f"{self.key(key)} must be <= {maximum:g}, got {value!r}")
-        return value
+            raise ProtocolError(f"{self.key(key)} must be > {above:g}, got {_show(value)}")
+        if value > maximum:
+            raise ProtocolError(f"{self.key(key)} must be <= {maximum:g}, got {_show(value)}")
+        return int(value) if integer else float(value)
 
     def choice(self, key: str, options: tuple[str, ...], default: Any = _MISSING) -> Any:
+        """Read one of a few strings."""
         value = self.get(key, default)
-        if value not in options:
+        if not isinstance(value, str) or value not in options:
             raise ProtocolError(
-                f"{self.key(key)} must be one of {', '.join(options)}, got {value!r}"
+                f"{self.key(key)} must be one of {', '.join(options)}, got {_show(value)}"
             )
         return value
 
     def boolean(self, key: str, default: Any = _MISSING) -> bool:
+        """Read true or false."""
         value = self.get(key, default)
         if not isinstance(value, bool):
-            raise ProtocolError(f"{self.key(key)} must be true or false, got {value!r}")
+            raise ProtocolError(f"{self.key(key)} must be true or false, got {_show(value)}")
         return value
 
-    def string(self, key: str, default: Any = _MISSING) -> Any:
+    def string(self, key: str, default: Any = _MISSING, *, max_length: int = _MAX_WORD) -> Any:
+        """Read a string of at most ``max_length`` characters, without control characters."""
         value = self.get(key, default)
-        if value is not None and not isinstance(value, str):
-            raise ProtocolError(f"{self.key(key)} must be a string, got {value!r}")
+        if value is None:
+            return None
+        if not isinstance(value, str):
+            raise ProtocolError(f"{self.key(key)} must be a string, got {_show(value)}")
+        if len(value) > max_length:
+            raise ProtocolError(
+                f"{self.key(key)} must be at most {max_length} characters, got {len(value)}"
+            )
+        if max_length <= _MAX_WORD and not value.isprintable():
+            raise ProtocolError(f"{self.key(key)} must be printable text, got {_show(value)}")
         return value
 
     def section(self, key: str) -> _Section:
+        """Open a sub-table (an absent one reads as empty)."""
         return _Section(self.get(key, {}), f"{self.name}.{key}" if self.name else key)
 
     def done(self) -> None:
+        """Refuse any key that was not read."""
         unknown = sorted(set(self.data) - self.used)
         if unknown:
             raise ProtocolError(
-                f"unknown key {self.key(unknown[0])}; allowed in {self._label(self.name)}: "
-                f"{', '.join(sorted(self.used))}"
+                f"unknown key {self.key(_key_text(unknown[0]))}; allowed in "
+                f"{self._label(self.name)}: {', '.join(sorted(self.used))}"
             )
+
+
+def _key_text(key: str) -> str:
+    """Return a key for a message: plain keys as they are, others quoted and shortened."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", key) else _show(key)
 
 
 @dataclass(frozen=True)
@@ -300,33 +371,44 @@ class Protocol:
         return hashlib.sha256(self.source_text.encode("utf-8")).hexdigest()
 
 
+def highest_frequency_hz(sample_rate_hz: float) -> float:
+    """Return the highest step frequency [Hz] whose harmonics up to the 5th stay below Nyquist."""
+    return sample_rate_hz / (2.0 * HARMONICS)
+
+
 def _frequencies(sec: _Section, sample_rate_hz: float) -> FrequencyGrid:
     spacing = sec.choice("spacing", ("log", "linear", "list"))
-    nyquist = sample_rate_hz / 2.0
+    top = highest_frequency_hz(sample_rate_hz)
+    below = (
+        f"below {top:g} Hz (sample_rate_hz / {2 * HARMONICS}, so that harmonics up to the "
+        f"{HARMONICS}th stay below Nyquist)"
+    )
     snap = sec.boolean("snap", True)
     if spacing == "list":
         raw = sec.get("values_hz")
+        key = sec.key("values_hz")
         if not isinstance(raw, list) or not raw:
-            raise ProtocolError(f"{sec.key('values_hz')} must be a non-empty list of numbers")
+            raise ProtocolError(f"{key} must be a non-empty list of numbers")
+        if len(raw) > _MAX_COUNT:
+            raise ProtocolError(f"{key} must hold at most {_MAX_COUNT} frequencies, got {len(raw)}")
         values = []
         for i, v in enumerate(raw):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ProtocolError(f"{sec.key('values_hz')}[{i}] must be a number, got {v!r}")
-            if not 0.0 < v < nyquist:
+                raise ProtocolError(f"{key}[{i}] must be a number, got {_show(v)}")
+            if not MIN_FREQUENCY_HZ <= v < top:
                 raise ProtocolError(
-                    f"{sec.key('values_hz')}[{i}] must be > 0 and below Nyquist "
-                    f"{nyquist:g} Hz, got {v!r}"
+                    f"{key}[{i}] must be >= {MIN_FREQUENCY_HZ:g} Hz and {below}, got {_show(v)}"
                 )
             values.append(float(v))
         if len(set(values)) != len(values):
-            raise ProtocolError(f"{sec.key('values_hz')} repeats a frequency")
+            raise ProtocolError(f"{key} repeats a frequency")
         sec.done()
         return FrequencyGrid("list", min(values), max(values), len(values), tuple(values), snap)
-    start = sec.number("start_hz", above=0.0)
-    stop = sec.number("stop_hz", above=start)
-    if stop >= nyquist:
-        raise ProtocolError(f"{sec.key('stop_hz')} must be below Nyquist {nyquist:g} Hz")
-    count = sec.number("count", minimum=2, maximum=10000, integer=True)
+    start = sec.number("start_hz", minimum=MIN_FREQUENCY_HZ, maximum=top)
+    stop = sec.number("stop_hz", above=start, maximum=top)
+    if stop >= top:
+        raise ProtocolError(f"{sec.key('stop_hz')} must be {below}")
+    count = sec.number("count", minimum=2, maximum=_MAX_COUNT, integer=True)
     sec.done()
     return FrequencyGrid(spacing, start, stop, count, (), snap)
 
@@ -339,7 +421,11 @@ def _nominal(sec: _Section) -> Parameters:
     overrides = {}
     for name in PARAMETER_NAMES:
         if name in sec.data:
-            overrides[name] = sec.number(name)
+            low, high = _NOMINAL_RANGE[PARAMETER_SPECS[name].unit]
+            if PARAMETER_SPECS[name].strictly_positive:
+                overrides[name] = sec.number(name, minimum=low, maximum=high)
+            else:
+                overrides[name] = sec.number(name, minimum=0.0, maximum=high)
     sec.done()
     try:
         return base.replace(**overrides)
@@ -366,10 +452,15 @@ def parse_protocol(text: str, *, source: str = "<protocol>") -> Protocol:
     ProtocolError
         On invalid TOML, an unknown key, or a bad value; the message names the key.
     """
+    if len(text) > MAX_PROTOCOL_BYTES:
+        raise ProtocolError(f"{source}: longer than {MAX_PROTOCOL_BYTES} characters")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ProtocolError(f"{source}: not valid TOML: {exc}") from None
+        raise ProtocolError(f"{source}: not valid TOML: {' '.join(str(exc).split())}") from None
+    except (ValueError, RecursionError) as exc:  # e.g. an integer of 5000 digits, deep nesting
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+        raise ProtocolError(f"{source}: not valid TOML: {' '.join(reason.split())}") from None
     try:
         return _parse(data, text)
     except ProtocolError as exc:
@@ -390,6 +481,20 @@ _TOP_LEVEL_KEYS = (
     "rig",
     "nominal",
 )
+#: Upper bounds of forces [N], velocities [m/s] and displacements [m] (docs/protocols.md).
+_MAX_FORCE_N = 1e4
+_MAX_VELOCITY_MPS = 10.0
+_MAX_DISPLACEMENT_M = 1.0
+
+
+def _name(top: _Section) -> str:
+    name = top.string("name", max_length=_MAX_WORD)
+    if not re.fullmatch(NAME_PATTERN, name):
+        raise ProtocolError(
+            f"name must be a plain file name (letters, digits and ._- , not starting with "
+            f"a dot or dash, at most 64 characters), got {_show(name)}"
+        )
+    return name
 
 
 def _parse(data: dict[str, Any], text: str) -> Protocol:
@@ -397,53 +502,60 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
     unknown = sorted(set(data) - set(_TOP_LEVEL_KEYS))
     if unknown:
         raise ProtocolError(
-            f"unknown key {unknown[0]}; allowed at top level: {', '.join(_TOP_LEVEL_KEYS)}"
+            f"unknown key {_key_text(unknown[0])}; allowed at top level: "
+            f"{', '.join(_TOP_LEVEL_KEYS)}"
         )
-    name = top.string("name")
-    description = top.string("description", "")
-    sample_rate = top.number("sample_rate_hz", minimum=100.0, maximum=1e6)
+    name = _name(top)
+    description = top.string("description", "", max_length=_MAX_TEXT)
+    sample_rate = top.number(
+        "sample_rate_hz", minimum=MIN_SAMPLE_RATE_HZ, maximum=MAX_SAMPLE_RATE_HZ
+    )
     mode = top.choice("mode", ("dedicated", "decoupled"), None) if "mode" in data else None
-    alpha = top.number("alpha", 0.0 if mode != "decoupled" else _MISSING, minimum=0.0)
+    alpha = top.number(
+        "alpha", 0.0 if mode != "decoupled" else _MISSING, minimum=0.0, maximum=MAX_ALPHA
+    )
     if mode == "dedicated" and alpha != 0.0:
         raise ProtocolError(f"alpha must be 0 in dedicated mode, got {alpha!r}")
     if mode == "decoupled" and alpha == 0.0:
         raise ProtocolError("alpha must be > 0 in decoupled mode")
-    pretension = top.number("pretension_n", above=0.0)
+    pretension = top.number("pretension_n", above=0.0, maximum=_MAX_FORCE_N)
 
     frequencies = _frequencies(top.section("frequencies"), sample_rate)
 
     sec = top.section("timing")
     timing = Timing(
-        settle_cycles=sec.number("settle_cycles", 5.0, minimum=1.0),
-        settle_min_s=sec.number("settle_min_s", 0.5, minimum=0.0),
+        settle_cycles=sec.number("settle_cycles", 5.0, minimum=1.0, maximum=1000.0),
+        settle_min_s=sec.number("settle_min_s", 0.5, minimum=0.0, maximum=600.0),
         settle_auto=sec.boolean("settle_auto", True),
-        settle_decay=sec.number("settle_decay", 1e-3, above=0.0, maximum=0.5),
-        measure_cycles=sec.number("measure_cycles", 10.0, minimum=1.0),
-        measure_min_s=sec.number("measure_min_s", 1.0, minimum=0.0),
-        ramp_s=sec.number("ramp_s", 0.1, minimum=0.0),
-        ramp_cycles=sec.number("ramp_cycles", 1.0, minimum=1.0),
+        settle_decay=sec.number("settle_decay", 1e-3, minimum=1e-9, maximum=0.5),
+        measure_cycles=sec.number("measure_cycles", 10.0, minimum=1.0, maximum=1000.0),
+        measure_min_s=sec.number("measure_min_s", 1.0, minimum=0.0, maximum=600.0),
+        ramp_s=sec.number("ramp_s", 0.1, minimum=0.0, maximum=60.0),
+        ramp_cycles=sec.number("ramp_cycles", 1.0, minimum=1.0, maximum=100.0),
     )
     sec.done()
 
     sec = top.section("amplitude")
     amp_mode = sec.choice("mode", ("command", "tension"))
     if amp_mode == "command":
-        amplitude = Amplitude("command", sec.number("command_mps", above=0.0), None, None)
+        amplitude = Amplitude(
+            "command", sec.number("command_mps", above=0.0, maximum=_MAX_VELOCITY_MPS), None, None
+        )
     else:
         amplitude = Amplitude(
             "tension",
             None,
-            sec.number("tension_n", above=0.0),
-            sec.number("max_command_mps", None, above=0.0),
+            sec.number("tension_n", above=0.0, maximum=_MAX_FORCE_N),
+            sec.number("max_command_mps", None, above=0.0, maximum=_MAX_VELOCITY_MPS),
         )
     sec.done()
 
     sec = top.section("limits")
     limits = Limits(
-        max_tension_n=sec.number("max_tension_n", above=0.0),
-        min_tension_n=sec.number("min_tension_n", above=0.0),
-        max_velocity_mps=sec.number("max_velocity_mps", above=0.0),
-        max_displacement_m=sec.number("max_displacement_m", above=0.0),
+        max_tension_n=sec.number("max_tension_n", above=0.0, maximum=_MAX_FORCE_N),
+        min_tension_n=sec.number("min_tension_n", above=0.0, maximum=_MAX_FORCE_N),
+        max_velocity_mps=sec.number("max_velocity_mps", above=0.0, maximum=_MAX_VELOCITY_MPS),
+        max_displacement_m=sec.number("max_displacement_m", above=0.0, maximum=_MAX_DISPLACEMENT_M),
     )
     sec.done()
     if limits.min_tension_n >= limits.max_tension_n:
@@ -487,19 +599,28 @@ def load_protocol(path: str | Path) -> Protocol:
     Parameters
     ----------
     path : str or Path
-        A TOML protocol file.
+        A TOML protocol file (a regular file of at most :data:`MAX_PROTOCOL_BYTES`).
 
     Raises
     ------
     InputFileError
-        If the file cannot be read.
+        If the file is missing, unreadable, not a regular file (a FIFO or a
+        device is refused before it is read), too large, or not UTF-8.
     ProtocolError
         If its content is invalid.
     """
     path = Path(path)
+    with open_regular(path, what="protocol") as fh:
+        try:
+            data = fh.read(MAX_PROTOCOL_BYTES + 1)
+        except OSError as exc:
+            raise InputFileError(f"cannot read protocol {str(path)!r}: {exc.strerror}") from None
+    if len(data) > MAX_PROTOCOL_BYTES:
+        raise InputFileError(
+            f"cannot read protocol {str(path)!r}: larger than {MAX_PROTOCOL_BYTES} bytes"
+        )
     try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
-        raise InputFileError(f"cannot read protocol {str(path)!r}: {reason}") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputFileError(f"cannot read protocol {str(path)!r}: not UTF-8 text") from None
     return parse_protocol(text, source=str(path))

@@ -20,19 +20,24 @@ integrates exactly.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import IO, TYPE_CHECKING, Literal
 
 import numpy as np
 
 from ..exceptions import ProtocolError
 from ..model import frequency_response, poles
-from .protocol import Protocol
+from .protocol import HARMONICS, Protocol, highest_frequency_hz
 
 if TYPE_CHECKING:
     import pandas as pd
 
 __all__ = [
+    "MAX_STEP_S",
+    "MAX_STEP_SAMPLES",
+    "MAX_SWEEP_S",
+    "MAX_SWEEP_SAMPLES",
     "Segment",
     "Step",
     "StepSequence",
@@ -42,6 +47,14 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
+#: Longest step [s], and most samples in one step (a step's channels are held in memory).
+MAX_STEP_S = 1200.0
+MAX_STEP_SAMPLES = 10_000_000
+#: Longest sweep [s] (12 h), and most samples in a sweep.
+MAX_SWEEP_S = 43_200.0
+MAX_SWEEP_SAMPLES = 500_000_000
+#: Samples per block when the command is written out as CSV.
+_CSV_BLOCK = 200_000
 
 
 @dataclass(frozen=True)
@@ -188,26 +201,43 @@ class StepSequence:
             self.segments, start_sample, n_samples, self.sample_rate_hz, what="displacement"
         )
 
-    def to_frame(self) -> pd.DataFrame:
-        """Return the whole command as a table with unit-bearing column names.
+    def to_frame(self, start_sample: int = 0, n_samples: int | None = None) -> pd.DataFrame:
+        """Return the command as a table with unit-bearing column names.
+
+        Parameters
+        ----------
+        start_sample, n_samples : int, optional
+            A range of global samples (default: the whole sweep).
 
         Columns: ``time_s``, ``step``, ``frequency_hz``,
         ``antagonist_command_mps``, ``agonist_command_mps``.
         """
         import pandas as pd
 
-        n = self.n_samples
-        u = self.command(0, n)
-        counts = [s.n_samples for s in self.steps]
+        if n_samples is None:
+            n_samples = self.n_samples - start_sample
+        index = np.arange(start_sample, start_sample + n_samples)
+        starts = np.array([s.start_sample for s in self.steps])
+        step = np.searchsorted(starts, index, side="right") - 1
+        u = self.command(start_sample, n_samples)
         return pd.DataFrame(
             {
-                "time_s": np.arange(n) / self.sample_rate_hz,
-                "step": np.repeat(np.arange(len(self.steps)), counts),
-                "frequency_hz": np.repeat([s.frequency_hz for s in self.steps], counts),
+                "time_s": index / self.sample_rate_hz,
+                "step": step,
+                "frequency_hz": np.array([s.frequency_hz for s in self.steps])[step],
                 "antagonist_command_mps": u,
                 "agonist_command_mps": self.alpha * u,
             }
         )
+
+    def write_csv(self, fh: IO[str]) -> None:
+        """Write the whole command as CSV (the columns of :meth:`to_frame`), block by block.
+
+        Memory stays bounded whatever the sweep's length.
+        """
+        for start in range(0, self.n_samples, _CSV_BLOCK):
+            frame = self.to_frame(start, min(_CSV_BLOCK, self.n_samples - start))
+            frame.to_csv(fh, index=False, header=start == 0, float_format="%.9g")
 
 
 def sample_segments(
@@ -289,13 +319,20 @@ def _settle_floor_s(protocol: Protocol) -> float:
         for r in poles(protocol.nominal)
         if r.kind == "pair"
     ]
-    slowest = min(rates)
-    if slowest <= 0.0:
+    slowest = min(rates) if rates else 0.0
+    if not slowest > 0.0:  # also a NaN from a degenerate model
         raise ProtocolError(
             "[timing].settle_auto needs a damped nominal model, but its slowest mode "
             "is undamped; set settle_auto = false or use a damped [nominal] preset"
         )
-    return math.log(1.0 / protocol.timing.settle_decay) / slowest
+    floor = math.log(1.0 / protocol.timing.settle_decay) / slowest
+    if not floor <= MAX_STEP_S:
+        raise ProtocolError(
+            f"[timing].settle_auto: the nominal model's slowest mode needs {floor:.4g} s to "
+            f"decay to settle_decay, more than the {MAX_STEP_S:g} s a step may last; "
+            "set settle_auto = false, raise settle_decay or use a more damped [nominal] model"
+        )
+    return floor
 
 
 def _periods(seconds: float, f: float) -> int:
@@ -328,8 +365,11 @@ def build_sequence(protocol: Protocol) -> StepSequence:
     ------
     ProtocolError
         If a step would exceed a limit (velocity, displacement, tension or
-        slack margin through the nominal model); the message names the step
-        and the limit.
+        slack margin through the nominal model), last longer than
+        :data:`MAX_STEP_S` or hold more than :data:`MAX_STEP_SAMPLES`, if the
+        sweep would exceed :data:`MAX_SWEEP_S` or :data:`MAX_SWEEP_SAMPLES`,
+        or if a step's amplitude is zero, subnormal or not finite; the message
+        names the step and the limit.
     """
     fs = protocol.sample_rate_hz
     t = protocol.timing
@@ -337,14 +377,44 @@ def build_sequence(protocol: Protocol) -> StepSequence:
     settle_floor = _settle_floor_s(protocol) if t.settle_auto else 0.0
 
     plans = []
-    for f_req in requested:
+    total = 0.0
+    for i, f_req in enumerate(requested):
         f = float(f_req)
-        measure_periods = _periods(max(t.measure_cycles / f, t.measure_min_s), f)
+        where = f"step {i} ({f:.4g} Hz)"
+        measure_s = max(t.measure_cycles / f, t.measure_min_s)
+        ramp_s = max(t.ramp_s, t.ramp_cycles / f)
+        settle_s = max(t.settle_cycles / f, t.settle_min_s, settle_floor)
+        # each window is rounded up to whole periods: at most one period more
+        step_s = 2 * ramp_s + settle_s + measure_s + 4 / f
+        if step_s > MAX_STEP_S:
+            raise ProtocolError(
+                f"{where} would last about {step_s:.4g} s, more than {MAX_STEP_S:g} s per "
+                "step; shorten [timing] or raise the lowest frequency"
+            )
+        if step_s * fs > MAX_STEP_SAMPLES:
+            raise ProtocolError(
+                f"{where} would hold about {step_s * fs:.4g} samples, more than "
+                f"{MAX_STEP_SAMPLES:g} per step; shorten [timing] or lower sample_rate_hz"
+            )
+        total += step_s
+        if total > MAX_SWEEP_S or total * fs > MAX_SWEEP_SAMPLES:
+            raise ProtocolError(
+                f"the sweep would last more than {MAX_SWEEP_S:g} s or hold more than "
+                f"{MAX_SWEEP_SAMPLES:g} samples (reached at step {i}); use fewer frequencies "
+                "or shorter [timing]"
+            )
+        measure_periods = _periods(measure_s, f)
         n_measure = 0
         if protocol.frequencies.snap:
-            n_measure = int(math.ceil(max(t.measure_cycles / f, t.measure_min_s) * fs))
+            n_measure = int(math.ceil(measure_s * fs))
             measure_periods = max(1, round(f * n_measure / fs))
             f = measure_periods * fs / n_measure
+            if f >= highest_frequency_hz(fs):
+                raise ProtocolError(
+                    f"{where}: snapped to {f:.6g} Hz, at or above {highest_frequency_hz(fs):g} Hz "
+                    f"(sample_rate_hz / {2 * HARMONICS}); lower the frequency or lengthen the "
+                    "measurement"
+                )
         ramp_periods = _periods(max(t.ramp_s, t.ramp_cycles / f), f)
         settle_periods = _periods(max(t.settle_cycles / f, t.settle_min_s, settle_floor), f)
         plans.append((float(f_req), f, ramp_periods, settle_periods, measure_periods, n_measure))
@@ -368,6 +438,7 @@ def build_sequence(protocol: Protocol) -> StepSequence:
             if amp.max_command_mps is not None and velocity > amp.max_command_mps:
                 velocity, capped = amp.max_command_mps, True
         d = velocity / omega
+        _check_amplitude(i, f, velocity, d, float(g))
         # Each step starts at phase 0 with zero amplitude: the previous step ended
         # within half a sample of phase 0, also at zero amplitude, so command and
         # displacement stay continuous. Each window ends as close as a sample
@@ -405,6 +476,18 @@ def build_sequence(protocol: Protocol) -> StepSequence:
             sample += n
         steps.append(step)
     return StepSequence(protocol, tuple(steps), tuple(segments))
+
+
+def _check_amplitude(index: int, f: float, velocity: float, d: float, gain: float) -> None:
+    """Refuse a step whose amplitude is zero, subnormal or not finite (nothing would move)."""
+    tiny = sys.float_info.min
+    finite = math.isfinite(velocity) and math.isfinite(d) and math.isfinite(gain)
+    if not (finite and velocity >= tiny and d >= tiny):
+        raise ProtocolError(
+            f"step {index} ({f:.4g} Hz): the command amplitude {velocity:.4g} m/s "
+            f"(displacement {d:.4g} m) is zero, subnormal or not finite; the nominal model's "
+            f"tension gain there is {gain:.4g} N s/m: check [amplitude] and [nominal]"
+        )
 
 
 def _check_step(protocol: Protocol, step: Step) -> None:
