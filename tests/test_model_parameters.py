@@ -15,7 +15,11 @@ names = st.sampled_from(PARAMETER_NAMES)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 
 
-@given(names, st.floats(min_value=1e-300, max_value=1e300))
+# the documented ranges (docs/model.md), written out here: what the model's arithmetic handles
+RANGES = {"N/m": (1e-3, 1e12), "kg": (1e-9, 1e6), "N s/m": (0.0, 1e9), "s": (0.0, 10.0)}
+
+
+@given(names, st.floats(min_value=1e-3, max_value=10.0))
 def test_assignment_round_trips_any_valid_value(name, value):
     assert parse_assignment(f"{name}={value!r}") == (name, value)
     assert parse_assignment(f"  {name} = {value:.17g} ") == (name, value)
@@ -24,7 +28,8 @@ def test_assignment_round_trips_any_valid_value(name, value):
 @given(names, finite)
 def test_assignment_accepts_exactly_the_admissible_range(name, value):
     spec = PARAMETER_SPECS[name]
-    ok = value > 0 if spec.strictly_positive else value >= 0
+    low, high = RANGES[spec.unit]
+    ok = (value > 0 if spec.strictly_positive else value >= 0) and low <= value <= high
     if ok:
         assert parse_assignment(f"{name}={value!r}")[1] == value
     else:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,9 @@ import lmfit
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import FitError, ParameterError
+from .._files import write_text
+from .._json import read_json as read_json_file
+from ..exceptions import FitError, InputFileError, ParameterError
 from ..frf import FrequencyResponse
 from ..model import (
     OUTPUTS,
@@ -38,6 +39,7 @@ from ..model import (
     poles,
     zeros,
 )
+from ._schema import InvalidFitJson, check_fit_json
 from .core import DEFAULT_FREE, FitProblem, initial_guess, lmfit_parameters, prepare
 
 __all__ = ["FitResult", "fit"]
@@ -82,51 +84,55 @@ class FitResult:
     def from_dict(cls, data: Mapping[str, Any]) -> FitResult:
         """Rebuild a result from FIT.json content (as written by :meth:`to_dict`).
 
+        Every key the report and the CLI use is checked for its type and range
+        (schema version 1); keys not known are kept and never used.
+
         Raises
         ------
         FitError
-            If the content is not a sysid_jms FIT.json.
+            One line naming the first key path that is missing or wrong, and
+            what was expected there.
         """
-        if data.get("format") != "sysid_jms.fit":
-            raise FitError("not a sysid_jms FIT.json (no format 'sysid_jms.fit')")
         try:
-            return cls(
-                **{
-                    f: data[f]
-                    for f in (
-                        "parameters",
-                        "correlation",
-                        "identifiability",
-                        "statistics",
-                        "datasets",
-                    )
-                },
-                derived=data.get("derived", {}),
-                provenance=data.get("provenance", {}),
-            )
-        except KeyError as exc:
-            raise FitError(f"FIT.json misses the key {exc}") from None
+            return cls._checked(data)
+        except InvalidFitJson as exc:
+            raise FitError(f"not a valid FIT.json: {exc}") from None
+
+    @classmethod
+    def _checked(cls, data: Any) -> FitResult:
+        clean = check_fit_json(data)
+        return cls(
+            parameters=clean["parameters"],
+            correlation=clean["correlation"],
+            identifiability=clean["identifiability"],
+            statistics=clean["statistics"],
+            datasets=clean["datasets"],
+            derived=clean["derived"],
+            provenance=clean["provenance"],
+        )
 
     @classmethod
     def read_json(cls, path: str | Path) -> FitResult:
         """Read a FIT.json.
 
+        Only a regular file is read (a FIFO or a device is refused before a
+        byte is read), of at most 64 MiB, as strict UTF-8 JSON (no NaN or
+        Infinity literals).
+
         Raises
         ------
         InputFileError
-            If the file cannot be read or parsed.
+            If the file is missing, not a regular file, too large, unreadable,
+            not UTF-8 or not JSON.
         FitError
-            If it is JSON but not a FIT.json.
+            If it is JSON but not a valid FIT.json: the message names the file,
+            the key path and what was expected.
         """
-        from ..exceptions import InputFileError
-
+        data = read_json_file(path, error=InputFileError, what="FIT.json")
         try:
-            data = json.loads(Path(path).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
-            raise InputFileError(f"cannot read {str(path)!r}: {exc}") from None
-        if not isinstance(data, dict):
-            raise FitError(f"{str(path)!r} is not a FIT.json")
-        return cls.from_dict(data)
+            return cls._checked(data)
+        except InvalidFitJson as exc:
+            raise FitError(f"FIT.json {str(path)!r}: {exc}") from None
 
     @property
     def values(self) -> Parameters:
@@ -150,20 +156,16 @@ class FitResult:
         )
 
     def write_json(self, path: str | Path) -> Path:
-        """Write FIT.json atomically; refuse to overwrite."""
-        from ..exceptions import InputFileError
+        """Write FIT.json atomically; never overwrite anything (a symlink included).
 
-        path = Path(path)
-        if path.exists():
-            raise InputFileError(f"{str(path)!r} already exists; refusing to overwrite it")
-        tmp = path.with_name(f".{path.name}.partial")
-        try:
-            tmp.write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
-            os.replace(tmp, path)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise InputFileError(f"cannot write {str(path)!r}: {exc.strerror}") from None
-        return path
+        Raises
+        ------
+        InputFileError
+            One line, if something exists at ``path`` or it cannot be written
+            (a read-only folder, a full disk).
+        """
+        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
+        return write_text(path, text, error=InputFileError)
 
 
 def _plain(obj: Any) -> Any:

@@ -9,14 +9,15 @@ parallel with ``k_theta``) and the actuator command delay ``tau`` [s].
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import numbers
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .._json import describe, loads_strict, read_capped
 from .._toml import tomllib
 from ..exceptions import InputFileError, ParameterError
 
@@ -36,6 +37,11 @@ __all__ = [
 class ParameterSpec:
     """What one model parameter is: its unit, meaning and admissible range.
 
+    The range is what the model's arithmetic handles, far wider than any rig:
+    beyond it the state-space matrices overflow or lose every digit (a probe
+    of 3000 random sets inside these ranges, alpha up to 1e3, found no
+    failure; 1e300 N/m overflowed).
+
     Attributes
     ----------
     name : str
@@ -46,42 +52,64 @@ class ParameterSpec:
         One phrase saying what it is.
     strictly_positive : bool
         True when the value must be > 0; otherwise it must be >= 0.
+    minimum : float
+        Smallest admissible value of a strictly positive parameter [unit].
+    maximum : float
+        Largest admissible value [unit].
     """
 
     name: str
     unit: str
     description: str
     strictly_positive: bool
+    minimum: float = 0.0
+    maximum: float = math.inf
 
     def check(self, value: object) -> float:
         """Return ``value`` as a float, or raise ParameterError naming the parameter and limit."""
         is_number = isinstance(value, numbers.Real) and not isinstance(value, bool)
         if not is_number:
-            raise ParameterError(f"parameter {self.name}: expected a number, got {value!r}")
-        number = float(value)  # type: ignore[arg-type]
+            raise ParameterError(f"parameter {self.name}: expected a number, got {describe(value)}")
+        try:
+            number = float(value)  # type: ignore[arg-type]
+        except OverflowError:
+            number = math.inf
         if not math.isfinite(number):
-            raise ParameterError(f"parameter {self.name}: must be finite, got {number!r}")
+            raise ParameterError(f"parameter {self.name}: must be finite, got {describe(value)}")
         if self.strictly_positive and number <= 0.0:
             raise ParameterError(f"parameter {self.name}: must be > 0 {self.unit}, got {number!r}")
         if number < 0.0:
             raise ParameterError(f"parameter {self.name}: must be >= 0 {self.unit}, got {number!r}")
+        if self.strictly_positive and number < self.minimum:
+            raise ParameterError(
+                f"parameter {self.name}: must be >= {self.minimum:g} {self.unit}, got {number!r}"
+            )
+        if number > self.maximum:
+            raise ParameterError(
+                f"parameter {self.name}: must be <= {self.maximum:g} {self.unit}, got {number!r}"
+            )
         return number
 
 
+_STIFFNESS = {"minimum": 1e-3, "maximum": 1e12}  # [N/m]
+_MASS = {"minimum": 1e-9, "maximum": 1e6}  # [kg]
+_DAMPING = {"maximum": 1e9}  # [N s/m]
 PARAMETER_SPECS: dict[str, ParameterSpec] = {
     spec.name: spec
     for spec in (
-        ParameterSpec("k_ag", "N/m", "agonist stiffness", True),
-        ParameterSpec("k_ant", "N/m", "antagonist stiffness", True),
-        ParameterSpec("k_lc", "N/m", "load cell stiffness", True),
-        ParameterSpec("k_theta", "N/m", "moment arm (FE angle) stiffness", True),
-        ParameterSpec("m_el", "kg", "elbow mass", True),
-        ParameterSpec("m_lc", "kg", "load cell mass", True),
-        ParameterSpec("c_el", "N s/m", "joint damping (parallel to k_theta)", False),
-        ParameterSpec("c_ag", "N s/m", "agonist damping (parallel to k_ag)", False),
-        ParameterSpec("c_ant", "N s/m", "antagonist damping (parallel to k_ant)", False),
-        ParameterSpec("c_lc", "N s/m", "load cell damping (parallel to k_lc)", False),
-        ParameterSpec("tau", "s", "pure delay of the actuator commands", False),
+        ParameterSpec("k_ag", "N/m", "agonist stiffness", True, **_STIFFNESS),
+        ParameterSpec("k_ant", "N/m", "antagonist stiffness", True, **_STIFFNESS),
+        ParameterSpec("k_lc", "N/m", "load cell stiffness", True, **_STIFFNESS),
+        ParameterSpec("k_theta", "N/m", "moment arm (FE angle) stiffness", True, **_STIFFNESS),
+        ParameterSpec("m_el", "kg", "elbow mass", True, **_MASS),
+        ParameterSpec("m_lc", "kg", "load cell mass", True, **_MASS),
+        ParameterSpec("c_el", "N s/m", "joint damping (parallel to k_theta)", False, **_DAMPING),
+        ParameterSpec("c_ag", "N s/m", "agonist damping (parallel to k_ag)", False, **_DAMPING),
+        ParameterSpec(
+            "c_ant", "N s/m", "antagonist damping (parallel to k_ant)", False, **_DAMPING
+        ),
+        ParameterSpec("c_lc", "N s/m", "load cell damping (parallel to k_lc)", False, **_DAMPING),
+        ParameterSpec("tau", "s", "pure delay of the actuator commands", False, maximum=10.0),
     )
 }
 PARAMETER_NAMES: tuple[str, ...] = tuple(PARAMETER_SPECS)
@@ -229,11 +257,20 @@ def parse_assignment(text: str) -> tuple[str, float]:
     return name, PARAMETER_SPECS[name].check(value)
 
 
+#: A FIT.json's format and the schema versions read (as in sysid_jms.fit, which model
+#: cannot import: it is a later stage).
+_FIT_FORMAT = "sysid_jms.fit"
+_FIT_VERSIONS = (1,)
+
+
 def load_parameters(path: str | Path) -> Parameters:
     """Read a complete parameter set from a TOML or JSON file.
 
     The file holds the names at top level or in a ``parameters`` table; each
-    value is a number or a ``{"value": number}`` record (so a FIT.json loads).
+    value is a number or a ``{"value": number}`` record (so a FIT.json loads:
+    its format and schema version are checked, and only the values are used).
+    Only a regular file of at most 64 MiB is read (a FIFO or a device is
+    refused before a byte is read); JSON is strict (no NaN or Infinity).
 
     Parameters
     ----------
@@ -248,22 +285,73 @@ def load_parameters(path: str | Path) -> Parameters:
         If its content is not a valid parameter set.
     """
     path = Path(path)
+    label = f"params file {str(path)!r}"
+    if not os.path.lexists(path):
+        raise InputFileError(f"cannot read {label}: no such file")
+    raw = read_capped(path, error=InputFileError, what="params file")
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise InputFileError(f"cannot read params file {str(path)!r}: {exc.strerror}") from None
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputFileError(f"cannot parse {label}: not UTF-8 text (byte {exc.start})") from None
     try:
         if path.suffix.lower() == ".json":
-            data = json.loads(raw.decode("utf-8"))
+            data = loads_strict(text)
         else:
-            data = tomllib.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise InputFileError(f"cannot parse params file {str(path)!r}: {exc}") from None
+            data = tomllib.loads(text)
+    except RecursionError:
+        raise InputFileError(f"cannot parse {label}: nested too deeply") from None
+    except ValueError as exc:  # tomllib.TOMLDecodeError is a ValueError
+        raise InputFileError(f"cannot parse {label}: {exc}") from None
+    if isinstance(data, Mapping) and data.get("format") == _FIT_FORMAT:
+        _check_fit_version(data, path)
+        if "parameters" not in data:
+            raise ParameterError(f"{path}: a FIT.json without 'parameters'")
+        if not isinstance(data["parameters"], Mapping):
+            got = describe(data["parameters"])
+            raise ParameterError(f"{path}: parameters: expected an object, got {got}")
     if isinstance(data, Mapping) and isinstance(data.get("parameters"), Mapping):
         data = data["parameters"]
     if not isinstance(data, Mapping):
-        raise InputFileError(f"params file {str(path)!r} holds no table of parameters")
+        raise InputFileError(f"{label} holds no table of parameters")
     try:
-        return Parameters.from_mapping(data)
+        return Parameters.from_mapping(_plain_values(data))
     except ParameterError as exc:
         raise ParameterError(f"{path}: {exc}") from None
+
+
+def _check_fit_version(data: Mapping[str, Any], path: Path) -> None:
+    version = data.get("schema_version")
+    if isinstance(version, int) and not isinstance(version, bool) and version > _FIT_VERSIONS[-1]:
+        raise ParameterError(
+            f"{path}: FIT.json schema_version {version} is newer than this sysid_jms reads "
+            f"({', '.join(map(str, _FIT_VERSIONS))}); update sysid_jms"
+        )
+    if isinstance(version, bool) or version not in _FIT_VERSIONS:
+        raise ParameterError(
+            f"{path}: FIT.json schema_version: expected one of "
+            f"{', '.join(map(str, _FIT_VERSIONS))}, got {describe(version)}"
+        )
+
+
+def _plain_values(data: Mapping[str, Any]) -> dict[str, Any]:
+    """Check names and unwrap records, so that messages stay short and floats never overflow."""
+    plain: dict[str, Any] = {}
+    for name, value in data.items():
+        if name not in PARAMETER_SPECS:
+            text = repr(name) if len(repr(name)) <= 40 else repr(name)[:36] + "..."
+            raise ParameterError(f"unknown parameter {text}; known: {', '.join(PARAMETER_NAMES)}")
+        if isinstance(value, Mapping):
+            if "value" not in value:
+                raise ParameterError(f"parameter {name}: record has no 'value' key")
+            value = value["value"]
+        is_number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+        if not is_number:
+            raise ParameterError(f"parameter {name}: expected a number, got {describe(value)}")
+        try:
+            value = float(value)
+        except OverflowError:
+            raise ParameterError(
+                f"parameter {name}: must be finite, got {describe(value)}"
+            ) from None
+        plain[name] = value
+    return plain

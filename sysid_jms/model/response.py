@@ -26,10 +26,19 @@ Output = Literal["tension", "applied", "position"]
 OUTPUTS: tuple[Output, ...] = ("tension", "applied", "position")
 
 
+#: Largest decoupling gain the model computes with (the ideal one is about k_ant / k_ag ~ 0.7).
+MAX_ALPHA_MODEL = 1e3
+
+
 def _check_alpha(alpha: float) -> float:
-    alpha = float(alpha)
+    try:
+        alpha = float(alpha)
+    except (TypeError, ValueError, OverflowError):
+        raise ParameterError(f"alpha must be a number, got {alpha!r:.40}") from None
     if not np.isfinite(alpha):
         raise ParameterError(f"alpha must be finite, got {alpha!r}")
+    if abs(alpha) > MAX_ALPHA_MODEL:
+        raise ParameterError(f"alpha must lie within +-{MAX_ALPHA_MODEL:g}, got {alpha!r}")
     return alpha
 
 

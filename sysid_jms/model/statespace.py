@@ -7,14 +7,17 @@ keeps the delay exact and is what fits use.
 
 from __future__ import annotations
 
-import control
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.linalg
 from numpy.polynomial import Polynomial
 
 from ..exceptions import ParameterError
 from .parameters import Parameters
 from .response import OUTPUTS, _check_alpha, transfer_parts
+
+if TYPE_CHECKING:  # python-control is heavy (about 2.5 s to import): imported where it is used
+    import control
 
 __all__ = [
     "PHYSICAL_OUTPUTS",
@@ -34,6 +37,8 @@ _DEFAULT_PADE_ORDER = 4
 
 
 def _delay_block(tau: float, pade_order: int) -> control.TransferFunction | None:
+    import control
+
     if tau == 0.0:
         return None
     if not (isinstance(pade_order, int) and 1 <= pade_order <= 10):
@@ -108,6 +113,8 @@ def balance(
     scale : ndarray
         The diagonal of T.
     """
+    import scipy.linalg
+
     _, (scale, _) = scipy.linalg.matrix_balance(a, permute=False, separate=True)
     return (
         a * scale[np.newaxis, :] / scale[:, np.newaxis],
@@ -141,6 +148,8 @@ def state_space(
     control.StateSpace
         1 input (``u_f``), 3 outputs (``tension``, ``applied``, ``position``).
     """
+    import control
+
     a, b, c, d = physical_matrices(params, alpha=alpha)
     a_z, b_z, c_z, _ = balance(a, b, c[:3])
     plant = control.ss(
@@ -174,6 +183,8 @@ def transfer_function(
     -------
     control.TransferFunction
     """
+    import control
+
     alpha = _check_alpha(alpha)
     s = Polynomial([0.0, 1.0])
     parts = transfer_parts(params, s, alpha)

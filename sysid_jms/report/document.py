@@ -204,6 +204,18 @@ def build_document(fits: list[tuple[str, FitResult]]) -> list[Block]:
     return blocks
 
 
+def _for_plots(ds: dict[str, Any]) -> dict[str, Any]:
+    """Return the dataset as the figures take it.
+
+    Its name escaped (a ``$`` would start matplotlib's mathtext), and an unknown
+    sigma (null, for a point that was not fitted) as infinite, as in
+    :func:`_frf_of` (a NaN would make the complex residual's division invalid).
+    """
+    p = ds["points"]
+    sigma = [math.inf if s is None else s for s in p["sigma"]]
+    return {**ds, "dataset": ds["dataset"].replace("$", r"\$"), "points": {**p, "sigma": sigma}}
+
+
 def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
     fitted, nominal = fit.values, _nominal(fit)
     st = fit.statistics
@@ -259,8 +271,8 @@ def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
         out.append(Block("text", f"Note: {note}."))
     for ds in fit.datasets:
         fig, ax = _figure(5.5, rows=2)
-        plot_bode_magnitude(ds, fitted=fitted, nominal=nominal, ax=ax[0, 0])
-        plot_bode_phase(ds, fitted=fitted, nominal=nominal, ax=ax[1, 0])
+        plot_bode_magnitude(_for_plots(ds), fitted=fitted, nominal=nominal, ax=ax[0, 0])
+        plot_bode_phase(_for_plots(ds), fitted=fitted, nominal=nominal, ax=ax[1, 0])
         out.append(
             Block(
                 "figure",
@@ -273,7 +285,7 @@ def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
         2.6 * math.ceil(len(fit.datasets) / 2), rows=math.ceil(len(fit.datasets) / 2), cols=2
     )
     for ax, ds in zip(axes.flat, fit.datasets, strict=False):
-        plot_residuals(ds, ax=ax)
+        plot_residuals(_for_plots(ds), ax=ax)
     for ax in list(axes.flat)[len(fit.datasets) :]:
         ax.set_visible(False)
     out.append(

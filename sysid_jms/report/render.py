@@ -8,11 +8,14 @@ import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import IO
 
+import numpy as np
 from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
 
-from ..exceptions import InputFileError
+from .._files import write_text, write_with
+from ..exceptions import FitError, InputFileError
 from ..fit import FitResult
 from .document import Block, build_document
 
@@ -37,17 +40,22 @@ caption { text-align: left; font-weight: bold; padding: .3rem 0; }
 def load_fits(sources: Sequence[str | Path]) -> list[tuple[str, FitResult]]:
     """Read the fits to report: FIT.json files, or run folders that hold one.
 
+    Each is read with :meth:`FitResult.read_json`: a regular file of at most
+    64 MiB, strict JSON, every key the report uses checked.
+
     Raises
     ------
     InputFileError
-        If a source is neither.
+        If a source is neither, or cannot be read.
+    FitError
+        If a FIT.json is not valid (the message names the file and key path).
     """
     fits = []
     for src in sources:
         path = Path(src)
         if path.is_dir():
             path = path / "FIT.json"
-            if not path.exists():
+            if not os.path.lexists(path):
                 raise InputFileError(f"{str(src)!r} holds no FIT.json")
         fits.append(
             (
@@ -108,17 +116,33 @@ def _text_page(pdf: PdfPages, lines: list[str], title: str = "") -> None:
     fig = Figure(figsize=(8.27, 11.69))
     y = 0.96
     if title:
-        fig.text(0.06, y, title, fontsize=13, weight="bold", va="top")
+        fig.text(0.06, y, title, fontsize=13, weight="bold", va="top", parse_math=False)
         y -= 0.04
     for line in lines:
-        fig.text(0.06, y, line, fontsize=7.5, family="monospace", va="top")
+        fig.text(0.06, y, line, fontsize=7.5, family="monospace", va="top", parse_math=False)
         y -= 0.016
     pdf.savefig(fig)
 
 
-def write_pdf(blocks: Sequence[Block], path: Path) -> None:
-    """Write blocks as a PDF: text and tables as monospaced pages, figures as they are."""
-    with PdfPages(path) as pdf:
+def write_pdf(blocks: Sequence[Block], path: str | Path) -> Path:
+    """Write blocks as a PDF: text and tables as monospaced pages, figures as they are.
+
+    The file is written atomically and never overwrites anything.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    InputFileError
+        If something exists at ``path`` or it cannot be written.
+    """
+    return write_with(path, lambda fh: _pdf(blocks, fh), error=InputFileError)
+
+
+def _pdf(blocks: Sequence[Block], fh: IO[bytes]) -> None:
+    with PdfPages(fh) as pdf:
         lines: list[str] = []
         title = ""
 
@@ -153,7 +177,7 @@ def write_pdf(blocks: Sequence[Block], path: Path) -> None:
                 lines.append("")
             elif b.kind == "figure" and b.figure is not None:
                 flush()
-                b.figure.suptitle(b.text, fontsize=8)
+                b.figure.suptitle(b.text, fontsize=8, parse_math=False)
                 pdf.savefig(b.figure)
         flush()
 
@@ -173,22 +197,35 @@ def write_report(sources: Sequence[str | Path], out: str | Path, *, fmt: str | N
     Returns
     -------
     Path
+
+    Raises
+    ------
+    InputFileError
+        If a source cannot be read, or ``out`` exists or cannot be written.
+    FitError
+        If a FIT.json is not valid.
     """
     out = Path(out)
     fmt = fmt or ("pdf" if out.suffix.lower() == ".pdf" else "html")
     if fmt not in ("html", "pdf"):
         raise InputFileError(f"unknown report format {fmt!r}; use html or pdf")
-    if out.exists():
+    # fail before the slow part (publishing checks again, atomically, and never overwrites)
+    if os.path.lexists(out):
         raise InputFileError(f"{str(out)!r} already exists; refusing to overwrite it")
-    blocks = build_document(load_fits(sources))
-    tmp = out.with_name(f".{out.name}.partial")
+    if not out.parent.is_dir():
+        raise InputFileError(f"cannot write {str(out)!r}: no folder {str(out.parent)!r}")
+    fits = load_fits(sources)
+    # Numbers that are valid in a FIT.json but absurd (1e300 N/m) overflow the
+    # model or the plots: one line, rather than warnings or a traceback.
     try:
-        if fmt == "html":
-            tmp.write_text(render_html(blocks), encoding="utf-8")
-        else:
-            write_pdf(blocks, tmp)
-        os.replace(tmp, out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputFileError(f"cannot write {str(out)!r}: {exc.strerror}") from None
-    return out
+        with np.errstate(divide="raise", over="raise", invalid="raise"):
+            blocks = build_document(fits)
+            if fmt == "pdf":
+                return write_pdf(blocks, out)
+            return write_text(out, render_html(blocks), error=InputFileError)
+    except (FloatingPointError, OverflowError, np.linalg.LinAlgError) as exc:
+        names = ", ".join(repr(str(s)) for s in sources[:3]) + (", ..." if len(sources) > 3 else "")
+        raise FitError(
+            f"cannot report {names}: its values are beyond what the model and the plots "
+            f"can compute ({' '.join(str(exc).split())})"
+        ) from None
