@@ -8,11 +8,14 @@ command CSVs, refit results and summaries):
   folder (mode 0700) beside the target, on the same file system;
 - it is then published with a no-overwrite primitive: ``link(2)`` (which fails
   when anything, a symlink included, exists at the target), or
-  ``renameat2(RENAME_NOREPLACE)`` where hard links are not supported. A file
-  that appeared at the target in between is never replaced;
+  ``renameat2(RENAME_NOREPLACE)`` where hard links are not supported and for
+  folders (where that is missing too, a folder's plain rename, which cannot
+  replace a file or a non-empty folder). A file that appeared at the target in
+  between is never replaced;
 - on any error the temporary folder is removed (quietly: on a read-only or full
   disk the clean-up may fail too) and the caller gets one line naming the file
-  and the cause.
+  and the cause. A kill -9 in the middle leaves only that hidden folder
+  (``.NAME.*.partial``), never a partial file at the target.
 
 ``replace=True`` is only for files a command owns and rewrites by design (a
 batch's ``summary.csv``): the publication is then an atomic ``rename(2)``,
@@ -109,7 +112,17 @@ def publish(tmp: str | Path, target: str | Path, *, replace: bool = False) -> No
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
             return
-    _renameat2_noreplace(tmp, target)
+    try:
+        _renameat2_noreplace(tmp, target)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSYS, errno.EINVAL) or not tmp.is_dir():
+            raise
+        # no renameat2 (not glibc, or a file system that refuses the flag): a folder's plain
+        # rename fails onto a file or a non-empty folder, so at worst an empty folder that
+        # appeared in between is replaced, and nothing in it is lost
+        if os.path.lexists(target):
+            raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(target)) from None
+        os.rename(tmp, target)
 
 
 @contextlib.contextmanager

@@ -30,6 +30,10 @@ class LostError(RuntimeError):
     pass
 
 
+class LslTimeoutError(RuntimeError):  # pylsl.util.TimeoutError: not the builtin one
+    pass
+
+
 @dataclass
 class Script:
     """How the fake rig forges its measurement stream (global sample indices)."""
@@ -46,6 +50,9 @@ class Script:
     silence_from: int | None = None
     lost_from: int | None = None
     interrupt_from: int | None = None  # Ctrl-C once this sample was commanded
+    error_from: int | None = None  # pull_chunk raises a RuntimeError (not LostError) from here
+    push_error_at: int | None = None  # push_chunk raises once for the chunk holding this sample
+    extra_stamp: set[int] = field(default_factory=set)  # chunks with these get one stamp too many
     channels: int = 3
     channel_format: str = "double64"
     rate_factor: float = 1.0  # the stream's nominal rate against the sweep's
@@ -97,7 +104,7 @@ class FakeLsl:
     def __init__(self, script: Script | None = None) -> None:
         self.script = script or Script()
         self.now = 1000.0
-        self.util = SimpleNamespace(LostError=LostError)
+        self.util = SimpleNamespace(LostError=LostError, TimeoutError=LslTimeoutError)
         self.commands: list[tuple[float, int, float]] = []  # (time sent, global index, command)
         self.markers: list[tuple[float, str]] = []
         self.delivered: list[tuple[float, Any]] = []  # (time pulled, rows)
@@ -105,7 +112,7 @@ class FakeLsl:
         self.events: list[tuple[Any, ...]] = []
         self._queue: deque[tuple[float, Any, float]] = deque()  # (arrival, rows, stamp)
         self._rate = 0.0
-        self._mark = 0
+        self.failed_push: int | None = None  # first sample of the chunk whose push failed
 
     # -- pylsl's names ---------------------------------------------------------------------------
 
@@ -169,6 +176,8 @@ class FakeLsl:
         if s.interrupt_from is not None and last >= s.interrupt_from:
             s.interrupt_from = None
             raise KeyboardInterrupt
+        if s.error_from is not None and last >= s.error_from:
+            raise RuntimeError("an internal error in liblsl")
         if not (self._queue and self._queue[0][0] <= self.now):
             self.now += timeout
         else:
@@ -185,6 +194,15 @@ class FakeLsl:
             else:  # a forged chunk: whatever was scripted, as it is
                 data.append(rows)
                 stamps.append(stamp)
+        if any(
+            isinstance(q[1], list)
+            and q[1]
+            and isinstance(q[1][0], list)
+            and len(q[1][0]) > 2
+            and q[1][0][2] in s.extra_stamp
+            for q in ready
+        ):
+            stamps.append(self.now)
         if data:
             self.delivered.append((self.now, data))
             self.events.append(("deliver", data))
@@ -197,6 +215,11 @@ class _Outlet:
         self.info = info
 
     def push_chunk(self, rows, stamps):
+        s = self.fake.script
+        if s.push_error_at is not None and any(int(r[2]) == s.push_error_at for r in rows):
+            s.push_error_at = None
+            self.fake.failed_push = int(rows[0][2])
+            raise RuntimeError("the outlet could not send")
         for row, due in zip(rows, stamps, strict=True):
             self.fake._command(row, due)
 

@@ -323,6 +323,9 @@ class FakeLsl:
     class util:
         LostError = LostError
 
+        class TimeoutError(RuntimeError):  # noqa: A001 - pylsl's own, not the builtin
+            pass
+
     def __init__(self, chunks, then="lost"):
         self.chunks = list(chunks)  # (arrival time, rows, stamps)
         self.then = then

@@ -282,8 +282,8 @@ def always(test):
 @given(mutations=st.lists(mutation, min_size=1, max_size=3))
 def test_info_and_estimate_on_forged_archives(base, tmp_path_factory, mutations):
     folder = tmp_path_factory.mktemp("forged")
+    path = forged_copy(base, folder, mutations)  # forging may itself touch the outside files
     with watched(base), bounded(60):
-        path = forged_copy(base, folder, mutations)
         check(["info", path], mutations)
         check(["info", path, "--json"], mutations)
         check(["estimate", path, "--out", folder / "frf.csv"], mutations)
@@ -295,6 +295,6 @@ def test_info_and_estimate_on_forged_archives(base, tmp_path_factory, mutations)
 @given(mutations=st.lists(mutation, min_size=1, max_size=2))
 def test_fit_on_forged_archives(base, tmp_path_factory, mutations):
     folder = tmp_path_factory.mktemp("forged")
+    path = forged_copy(base, folder, mutations)  # forging may itself touch the outside files
     with watched(base), bounded(120):
-        path = forged_copy(base, folder, mutations)
         check(["fit", path, "--out", folder / "FIT.json"], mutations)

@@ -177,6 +177,51 @@ def test_a_stream_of_the_wrong_form_is_refused_before_anything_moves(
     assert fake.commands == [] and not out.exists()
 
 
+def test_a_malformed_chunk_during_the_ramp_down_still_records_the_stop(
+    tmp_path, monkeypatch, capsys
+):
+    # a limit at sample 500, then (while the command ramps down) a chunk with one stamp too many
+    script = Script(tension={500: 500.0}, extra_stamp=set(range(700, 1400)))
+    code, lines, out, fake = sweep(tmp_path, script, monkeypatch, capsys)
+    assert code == 3 and len(lines) == 1 and "above max_tension_n" in lines[0]
+    info = read_info(out)
+    assert info.abort_kind == "limit" and "above max_tension_n" in info.abort_reason
+    ramp_after_stop(fake)
+
+
+def test_other_stream_errors_are_faults_that_are_recorded(tmp_path, monkeypatch, capsys):
+    code, lines, out, fake = sweep(tmp_path, Script(error_from=600), monkeypatch, capsys)
+    assert code == 3 and len(lines) == 1 and "failed (an internal error in liblsl)" in lines[0]
+    assert read_info(out).abort_kind == "fault"
+    ramp_after_stop(fake)
+
+
+def test_a_failed_push_is_a_fault_and_the_ramp_starts_where_the_rig_stopped_hearing(
+    tmp_path, monkeypatch, capsys
+):
+    code, lines, out, fake = sweep(tmp_path, Script(push_error_at=900), monkeypatch, capsys)
+    assert code == 3 and len(lines) == 1 and "command stream fake_command failed" in lines[0]
+    at = ramp_after_stop(fake)
+    ramp = [e[1] for e in fake.events[at + 1 :] if e[0] == "command"]
+    sent = [e[1] for e in fake.events[:at] if e[0] == "command"]
+    # the ramp follows on from the last sample the rig received, not from the lost chunk
+    assert ramp[0] == sent[-1] + 1 == fake.failed_push
+
+
+def test_a_stop_the_disk_cannot_record_is_still_reported_as_a_stop(tmp_path, monkeypatch, capsys):
+    from sysid_jms.archive import ArchiveWriter
+    from sysid_jms.exceptions import ArchiveError
+
+    def full(self, step, recording):
+        raise ArchiveError("cannot write archive 'x': No space left on device")
+
+    monkeypatch.setattr(ArchiveWriter, "write_abort", full)
+    code, lines, out, fake = sweep(tmp_path, Script(tension={500: 500.0}), monkeypatch, capsys)
+    assert code == 3 and len(lines) == 1
+    assert "above max_tension_n" in lines[0] and "could not record the cause" in lines[0]
+    ramp_after_stop(fake)
+
+
 def test_ctrl_c_during_a_step_still_ramps_the_command_down(tmp_path, monkeypatch):
     from sysid_jms.acquisition.lsl import LslRig
     from sysid_jms.archive import record_sweep

@@ -97,6 +97,15 @@ def test_streams_that_cannot_be_checked_are_faults(rows, stamps, why):
     assert stop is not None and stop.kind == "fault" and why in stop.reason
 
 
+def test_stamps_drifting_back_slowly_are_a_fault_too():
+    # each stamp only 0.4 samples before its neighbour, but 20 ms back over the chunk
+    g = guard(1000)
+    g.sent(1000)
+    stamps = 0.1 - np.arange(50) * 0.4 / FS
+    stop = g.receive(rows_for(range(50)), stamps, now_slot=np.arange(50.0), locate=ident)
+    assert stop is not None and stop.kind == "fault" and "ran backwards" in stop.reason
+
+
 def test_a_flood_of_repeated_or_stray_measurements_is_a_fault():
     g = guard(1000)
     g.sent(1000)

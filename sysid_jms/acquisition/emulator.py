@@ -58,7 +58,7 @@ def serve_emulator(
             # toolkit starts: else the first chunk waits for both (about half a second)
             inlet.open_stream(timeout=10.0)
             inlet.time_correction(timeout=10.0)
-        except (TimeoutError, lsl.util.LostError):
+        except (TimeoutError, lsl.util.TimeoutError, lsl.util.LostError):
             continue  # the toolkit's stream went away, or does not answer: look again
         fs = info.nominal_srate()
         desc = info.desc()
@@ -222,7 +222,8 @@ def _serve_stream(lsl, inlet, outlet, model, sensors, pretension, rng, fs) -> No
         try:
             data, stamps = inlet.pull_chunk(timeout=0.01, max_samples=4096)
             if stamps:
-                with contextlib.suppress(TimeoutError):  # slow to answer: keep the last
+                # slow to answer: keep the last (pylsl has its own TimeoutError)
+                with contextlib.suppress(TimeoutError, lsl.util.TimeoutError):
                     corr = inlet.time_correction(timeout=0.1)
         except lsl.util.LostError:
             return  # the toolkit closed its stream

@@ -182,7 +182,14 @@ class LslRig(Rig):
             )
         self._check_form(found[0], sequence.sample_rate_hz)
         self._inlet = lsl.StreamInlet(found[0], max_buflen=360, recover=False)
-        self._inlet.open_stream(timeout=self.resolve_timeout_s)
+        try:
+            self._inlet.open_stream(timeout=self.resolve_timeout_s)
+        except (RuntimeError, OSError) as exc:  # pylsl's errors (a timeout, a lost stream)
+            self.close()
+            raise RigError(
+                f"the rig stream {self.name}_measurements was found but did not open within "
+                f"{self.resolve_timeout_s:g} s ({type(exc).__name__}); nothing was commanded"
+            ) from None
         self._time_correction(force=True)
         self._sequence_id = id(sequence)
 
@@ -279,6 +286,9 @@ class LslRig(Rig):
             except lsl.util.LostError:
                 stop = guard.fault(f"the rig stream {self.name}_measurements was lost")
                 break
+            except (RuntimeError, OSError) as exc:  # pylsl's other errors are RuntimeErrors
+                stop = guard.fault(f"the rig stream {self.name}_measurements failed ({exc})")
+                break
             now = lsl.local_clock()
             now_slot = (now - t0) * fs
             stop = guard.receive(data, stamps, now_slot=now_slot, locate=locate)
@@ -291,9 +301,15 @@ class LslRig(Rig):
             upto = min(n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
             if upto > guard.pushed:
                 lo = guard.pushed
-                stop = guard.sent(upto)
-                if stop is None:
+                stop = guard.allow(upto)
+                if stop is not None:
+                    break
+                try:
                     self._push(sequence, u[lo:upto], start + lo, t0 + np.arange(lo, upto) / fs)
+                except (RuntimeError, OSError) as exc:
+                    stop = guard.fault(f"the command stream {self.name}_command failed ({exc})")
+                    break
+                stop = guard.sent(upto)  # counted once it is out: a ramp starts after it
         return stop
 
     def _push(self, sequence: StepSequence, u: np.ndarray, first: int, due: np.ndarray) -> None:
@@ -366,14 +382,16 @@ class LslRig(Rig):
         pos = np.concatenate([guard.position_m[:pushed], np.full(cmd_down.size, np.nan)])
         t_end = last_due + (cmd_down.size + 1) / fs + self.tolerance.late_s
         while alive and lsl.local_clock() < t_end:  # record the ramp down too, as far as it comes
+            # best effort: whatever the stream sends now, the stop is recorded
             try:
                 data, stamps = self._inlet.pull_chunk(timeout=0.05, max_samples=4096)
                 arr = np.asarray(data, dtype=float)
-                if not len(stamps) or arr.ndim != 2 or arr.shape[1] != 3:
-                    continue
-                k, _ = self._slots(stamps, arr[:, 2] - start, t0, fs)
-            except (lsl.util.LostError, RuntimeError, OSError, TypeError, ValueError):
+                stamps = np.asarray(stamps, dtype=float)
+            except (RuntimeError, OSError, TypeError, ValueError):  # LostError is a RuntimeError
                 break
+            if arr.ndim != 2 or arr.shape[1] != 3 or stamps.shape != (arr.shape[0],):
+                continue
+            k, _ = self._slots(stamps, arr[:, 2] - start, t0, fs)
             ok = (k >= pushed) & (k < n)
             ten[k[ok]] = arr[ok, 0]
             pos[k[ok]] = arr[ok, 1]

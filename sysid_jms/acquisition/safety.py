@@ -177,6 +177,17 @@ class SampleGuard:
     # -- what the rig tells the guard ----------------------------------------------------------
 
     def sent(self, upto: int) -> Stop | None:
+        """Check the command samples ``[pushed, upto)`` and count them as sent; a Stop forbids it.
+
+        A live rig checks with :meth:`allow` before it sends, and calls this
+        once the samples are out, so a failed send is not counted.
+        """
+        stop = self.allow(upto)
+        if stop is None:
+            self.pushed = min(max(int(upto), self.pushed), self.n)
+        return stop
+
+    def allow(self, upto: int) -> Stop | None:
         """Check the command samples ``[pushed, upto)`` before they are sent; a Stop forbids it."""
         if self.stop is not None:
             return self.stop
@@ -203,7 +214,6 @@ class SampleGuard:
                 if bad.size:
                     k = int(bad[0])
                     return self._halt("limit", lo + k, what.format(float(values[k]), limit))
-            self.pushed = upto
         return None
 
     def receive(
@@ -417,8 +427,10 @@ class SampleGuard:
             )
         if not np.all(np.isfinite(times)):
             return self._halt("fault", at, "a non-finite time stamp in the rig stream")
+        # against the latest stamp so far, not just the neighbour: a slow drift back counts too
+        latest = np.maximum.accumulate(np.concatenate(([self._last_stamp], times)))[:-1]
         with np.errstate(all="ignore"):  # absurd stamps differ by inf: still backwards or not
-            back = np.diff(np.concatenate(([self._last_stamp], times)))
+            back = times - latest
         if np.any(back < -self._half_sample_s):
             step = float(-back.min())
             return self._halt("fault", at, f"time stamps ran backwards by {step:.3g} s")

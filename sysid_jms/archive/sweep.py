@@ -6,7 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..acquisition import Recording, Rig
-from ..exceptions import RigFault, SafetyAbort
+from ..exceptions import ArchiveError, RigFault, SafetyAbort
 from ..excitation import Protocol, Step, build_sequence
 from .store import ArchiveWriter
 
@@ -79,14 +79,20 @@ def record_sweep(
         for step in sequence.steps[first:]:
             recording = rig.play(sequence, step.index)
             if recording.abort_reason is not None:
-                writer.write_abort(step, recording)
                 stopped = RigFault if recording.abort_kind == "fault" else SafetyAbort
-                raise stopped(
-                    recording.abort_reason,
-                    step.index,
+                done = (
                     f"the command was ramped down to zero; {path} keeps {step.index} "
-                    "completed steps and records the cause",
+                    "completed steps"
                 )
+                try:
+                    writer.write_abort(step, recording)
+                except ArchiveError as exc:  # a full disk must not hide why the rig stopped
+                    raise stopped(
+                        recording.abort_reason,
+                        step.index,
+                        f"{done}, but could not record the cause ({exc})",
+                    ) from None
+                raise stopped(recording.abort_reason, step.index, f"{done} and records the cause")
             writer.write_step(step, recording)
             if on_step is not None:
                 on_step(step, recording)
