@@ -5,8 +5,9 @@ FIFO, a socket or a device such as ``/dev/zero`` is refused before a byte is
 read, and refuses a file larger than a cap. :func:`loads_strict` parses strict
 JSON: no ``NaN`` or ``Infinity`` literals, no number that overflows a float
 (``1e999``), no integer of more than 400 digits, nesting at most
-:data:`MAX_DEPTH` deep. :func:`describe` shows a value in a message in a few
-dozen characters, whatever its size.
+:data:`MAX_DEPTH` deep. :func:`describe` shows a value (parsed JSON, or one read
+from an HDF5 file) in a message in a few dozen characters, whatever its size:
+the one value formatter of the package's messages.
 """
 
 from __future__ import annotations
@@ -46,7 +47,21 @@ def _int(text: str) -> int:
 
 
 def describe(value: Any) -> str:
-    """Return a short, one-line description of a (JSON) value for an error message."""
+    """Return a short, one-line description of a value read from a file, for an error message.
+
+    The one formatter of values in messages: JSON values (``null``, ``true``,
+    ``the string '...'``, a number, ``an object with 2 key(s)``, ``a list of
+    3 item(s)``) and what HDF5 attributes hold (numpy scalars as the number
+    or flag they are, ``an array of shape (3,)``, bytes as the text they
+    spell). Anything else is named by its type.
+    """
+    shape = getattr(value, "shape", None)  # numpy arrays and scalars (no numpy import here)
+    if isinstance(shape, tuple) and callable(getattr(value, "item", None)):
+        if shape != ():
+            return f"an array of shape {shape}"
+        value = value.item()
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
     if value is None:
         return "null"
     if isinstance(value, bool):

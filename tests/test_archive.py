@@ -388,12 +388,12 @@ def test_anything_else_is_never_replaced(smoke_archive, tmp_path):
 
 
 def test_a_stub_that_changes_while_being_replaced_is_put_back(tmp_path, monkeypatch):
-    from sysid_jms.archive import store
+    from sysid_jms.archive import _stub
 
     path = tmp_path / "run.h5"
     path.write_bytes(b"")
     answers = iter(["an empty file", None])  # a stub when checked; not any more once moved
-    monkeypatch.setattr(store, "_stub_reason", lambda p: next(answers))
+    monkeypatch.setattr(_stub, "stub_reason", lambda p: next(answers))
     with pytest.raises(ArchiveError, match="already exists; refusing to overwrite it"):
         new_writer(path)
     assert path.exists() and path.read_bytes() == b""
@@ -605,7 +605,7 @@ def test_a_full_disk_fails_imports_and_frf_files_with_one_line(
 
 def test_a_failed_write_breaks_the_writer_once_and_keeps_the_steps(tmp_path, monkeypatch):
     """Any write error (here EBADF from a read-only descriptor, as EROFS would be) is one line."""
-    from sysid_jms._hdf5 import HDF5Writer
+    from sysid_jms._hdf5_write import HDF5Writer
 
     monkeypatch.setattr(HDF5Writer, "reserve", lambda self, n: None)  # the write itself fails
     path = tmp_path / "run.h5"
@@ -637,3 +637,24 @@ def test_the_sweep_command_replaces_a_stub_and_refuses_the_rest(smoke_archive, t
     assert main(["sweep", str(SMOKE), "--out", str(stub)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "already exists; refusing to overwrite it" in err[0]
+
+
+def test_archives_are_created_and_resumed_on_a_file_system_without_locks(tmp_path, monkeypatch):
+    """NFS without a lock daemon answers flock with ENOLCK: creation goes on, as resume does."""
+    import errno
+    import fcntl
+
+    def no_locks(fd, operation):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    path = tmp_path / "run.h5"
+    protocol = load_protocol(SMOKE)
+    seq = build_sequence(protocol)
+    with new_writer(path) as w:
+        w.write_step(seq.steps[0], SimulatedRig(seed=1).play(seq, 0))
+    writer, first = ArchiveWriter.resume(path, protocol=protocol)
+    writer.close()
+    assert first == 1 and not being_written(path)
+    record_sweep(protocol, tmp_path / "whole.h5", rig=SimulatedRig(seed=1), seed=1)
+    assert read_info(tmp_path / "whole.h5").complete

@@ -622,3 +622,107 @@ def test_a_run_stopped_in_its_first_sweep_resumes_and_writes_what_is_missing(
     (out / "frf.csv").unlink()
     identify(protocols, out, resume=True)
     assert (out / "frf.csv").is_file() and quick_report == ["report.html"] * 2
+
+
+# -- old results, poison archives, symlink loops ---------------------------------------------
+
+
+class _Interrupted(BaseException):
+    """Stands for Ctrl-C (a KeyboardInterrupt) in a worker."""
+
+
+@pytest.mark.parametrize("failure", [ValueError("a bug"), MemoryError(), _Interrupted()])
+def test_an_old_result_is_put_back_whatever_stops_the_new_one(tmp_path, failure):
+    """Red team: only a SysidError put the old folder back; anything else deleted it."""
+    from sysid_jms.batch.refit import _publish
+
+    target = tmp_path / "good0-12345678"
+    target.mkdir()
+    (target / "FIT.json").write_text("the old result")
+
+    def build(folder):
+        folder.mkdir()
+        (folder / "FIT.json").write_text("half of a new one")
+        raise failure
+
+    with pytest.raises(type(failure)):
+        _publish(target, {"archive": "x"}, build)
+    assert (target / "FIT.json").read_text() == "the old result"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [target.name]  # nothing left aside
+
+
+def _poison(archive, out, settings, force):
+    """A task whose worker dies every time it meets a0.h5 (others take a moment)."""
+    import time
+
+    if Path(archive).name == "a0.h5":
+        os._exit(1)
+    time.sleep(1.0)  # the poison kills the shared pool long before this ends
+    return _quick_task(archive, out, settings, force)
+
+
+def test_an_archive_that_always_kills_its_worker_fails_alone(tmp_path, capsys):
+    from sysid_jms.batch.refit import WORKER_DIED
+
+    shelf_dir = _dummy_shelf(tmp_path / "in", 3)
+    seen = []
+    rows = refit([shelf_dir], tmp_path / "out", workers=2, task=_poison, on_done=seen.append)
+    assert [(Path(r.path).name, r.status) for r in rows] == [
+        ("a0.h5", "failed"),
+        ("a1.h5", "ok"),
+        ("a2.h5", "ok"),
+    ]
+    assert rows[0].error == WORKER_DIED and WORKER_DIED.startswith("its worker process died")
+    assert sorted(Path(r.path).name for r in seen) == ["a0.h5", "a1.h5", "a2.h5"]  # once each
+    with (tmp_path / "out" / "summary.csv").open() as fh:
+        assert [r["status"] for r in csv.DictReader(fh)] == ["failed", "ok", "ok"]
+
+
+def test_a_forged_fit_json_in_a_result_folder_is_refitted_not_copied(shelf, tmp_path):
+    """Red team: a FIT.json of any types, beside a matching job.json, went into summary.csv."""
+    _, good = shelf
+    out = tmp_path / "out"
+    (first,) = refit(good[:1], out, workers=1)
+    fit_json = Path(first.result_dir) / "FIT.json"
+    doc = json.loads(fit_json.read_text())
+    doc["parameters"]["k_ant"]["value"] = '=HYPERLINK("http://evil")'
+    doc["statistics"]["chi2"] = [1, 2, 3]
+    fit_json.unlink()
+    fit_json.write_text(json.dumps(doc))
+    (again,) = refit(good[:1], out, workers=1)
+    assert again.status == "ok" and again.values == first.values  # fitted again
+    with (out / "summary.csv").open() as fh:
+        (row,) = csv.DictReader(fh)
+    assert float(row["k_ant [N/m]"]) == first.values["k_ant [N/m]"]
+    assert FitResult.read_json(fit_json).statistics["chi2"] == first.values["chi2"]
+
+
+def test_a_symlink_loop_among_the_archives_is_a_failed_row(tmp_path, capsys):
+    """Red team: ``ln -s loop.h5 shelf/loop.h5`` made Path.resolve() raise (a traceback)."""
+    shelf_dir = tmp_path / "shelf"
+    shelf_dir.mkdir()
+    (shelf_dir / "loop.h5").symlink_to("loop.h5")
+    (shelf_dir / "notes.h5").write_text("not an archive")
+    out = tmp_path / "out"
+    for argv in (["refit", str(shelf_dir)], ["refit", str(shelf_dir / "loop.h5")]):
+        assert main([*argv, "--out", str(out), "--workers", "1"]) == 1
+        captured = capsys.readouterr()
+        assert "Traceback" not in captured.err and "error" not in captured.err
+        with (out / "summary.csv").open() as fh:
+            table = {Path(r["path"]).name: r for r in csv.DictReader(fh)}
+        assert table["loop.h5"]["status"] == "failed"
+        assert "Too many levels of symbolic links" in table["loop.h5"]["error"]
+
+
+def test_run_into_a_folder_that_cannot_be_listed_is_one_line(tmp_path, capsys, monkeypatch):
+    """Red team: ``any(out.iterdir())`` on an unreadable folder raised PermissionError."""
+    out = tmp_path / "locked"
+    out.mkdir()
+
+    def unreadable(self):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "iterdir", unreadable)  # as chmod 000 does (the tests run as root)
+    assert main(["run", str(PROTOCOLS / "smoke.toml"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: cannot read {str(out)!r}: Permission denied"]

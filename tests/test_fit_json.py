@@ -22,10 +22,11 @@ from matplotlib.figure import Figure
 
 import sysid_jms._files as files
 import sysid_jms.report.render as render
+from sysid_jms.archive import MAX_STEPS
 from sysid_jms.cli import main
 from sysid_jms.exceptions import FitError, InputFileError, ParameterError
 from sysid_jms.fit import FitResult
-from sysid_jms.fit._schema import READABLE_VERSIONS, SCHEMA_VERSION
+from sysid_jms.fit._schema import MAX_POINTS, READABLE_VERSIONS, SCHEMA_VERSION, check_fit_json
 from sysid_jms.model import load_parameters
 from sysid_jms.model.parameters import _FIT_FORMAT, _FIT_VERSIONS
 from sysid_jms.report import write_report
@@ -354,15 +355,27 @@ def test_large_but_allowed_file_reads(tmp_path):
     assert len(fit.datasets) == 4
 
 
-def test_too_many_points_or_datasets(capsys, tmp_path):
+def with_points(n: int) -> dict:
+    """The one-dataset example with its points repeated to ``n``."""
     doc = copy.deepcopy(ONE)
     points = doc["datasets"][0]["points"]
     for key, values in points.items():
-        points[key] = (values * 626)[:10_001]
-    fit_json = dump(tmp_path, doc)
+        points[key] = (values * (n // len(values) + 1))[:n]
+    return doc
+
+
+def test_as_many_points_as_an_archive_has_steps_read_back():
+    """A fit of any archive that reads (up to MAX_STEPS steps) writes a FIT.json that reads."""
+    assert MAX_POINTS == MAX_STEPS == 100_000
+    clean = check_fit_json(with_points(MAX_STEPS))  # what write_json and read_json both check
+    assert len(clean["datasets"][0]["points"]["frequency_hz"]) == MAX_STEPS
+
+
+def test_too_many_points_or_datasets(capsys, tmp_path):
+    fit_json = dump(tmp_path, with_points(MAX_POINTS + 1))
     assert main(["report", str(fit_json), "--out", str(tmp_path / "r.html")]) == 2
     line = one_error_line(capsys)
-    assert "datasets/0/points/frequency_hz: expected a list of at most 10000 items" in line
+    assert "datasets/0/points/frequency_hz: expected a list of at most 100000 items" in line
     doc = {**copy.deepcopy(ONE), "datasets": copy.deepcopy(ONE["datasets"]) * 1001}
     with pytest.raises(FitError, match="datasets: expected a list of at most 1000 items"):
         FitResult.from_dict(doc)
@@ -485,6 +498,34 @@ def test_write_json_file_appearing_meanwhile_is_kept(tmp_path, example_fit, monk
         example_fit.write_json(target)
     assert target.read_text() == "written by someone else meanwhile"
     assert os.listdir(tmp_path) == ["FIT.json"]
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (
+            lambda fit: replace(fit, datasets=fit.datasets * 251),
+            "datasets: expected a list of at most 1000 items, got a list of 1004 item(s)",
+        ),
+        (
+            lambda fit: replace(fit, statistics={**fit.statistics, "chi2": float("nan")}),
+            "statistics/chi2: expected a finite number >= 0, got null",
+        ),
+        (
+            lambda fit: replace(fit, provenance={**fit.provenance, "inputs": [{"path": 7}]}),
+            "provenance/inputs/0/path: expected a string of at most 4096 characters, got 7",
+        ),
+    ],
+)
+def test_write_json_refuses_what_would_not_read_back(tmp_path, example_fit, change, needle):
+    """Red team: such fits wrote a FIT.json that report, run --resume and model --params refused."""
+    path = tmp_path / "FIT.json"
+    with pytest.raises(FitError) as info:
+        change(example_fit).write_json(path)
+    assert str(info.value) == (
+        f"cannot write FIT.json {str(path)!r}: it would not read back ({needle})"
+    )
+    assert os.listdir(tmp_path) == []
 
 
 def _refuse_folder(*args, **kwargs):

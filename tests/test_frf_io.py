@@ -257,6 +257,24 @@ def h5_forge(tmp_path, forge):
             ),
             "'step' must be a 1-D numeric dataset",
         ),
+        (  # a null dataspace (h5py.Empty): no shape at all (was a TypeError traceback)
+            lambda f: (
+                f["frf/000"].__delitem__("frequency_hz"),
+                f["frf/000"].create_dataset("frequency_hz", data=__import__("h5py").Empty("f8")),
+            ),
+            "'frequency_hz' must be a 1-D dataset of at most 100000 values",
+        ),
+        (
+            lambda f: (
+                f["frf/001"].__delitem__("sigma"),
+                f["frf/001"].create_dataset("sigma", data=__import__("h5py").Empty("f8")),
+            ),
+            "'sigma' must be a 1-D numeric dataset of 3 values, got a null dataspace",
+        ),
+        (
+            lambda f: f["frf/000"].attrs.__setitem__("alpha", __import__("h5py").Empty("f8")),
+            "'alpha' holds no value (a null dataspace)",
+        ),
     ],
 )
 def test_forged_h5_frf_files_are_one_line(tmp_path, forge, needle):
@@ -274,3 +292,34 @@ def test_fifo_and_missing_frf_files(tmp_path):
         read_frf(tmp_path / "frf.csv")
     with pytest.raises(InputFileError, match="no FRF file at"):
         read_frf(tmp_path / "none.csv")
+
+
+def open_files():
+    """How many descriptors this process holds, and how many HDF5 files it has open."""
+    import os
+
+    import h5py
+
+    return len(os.listdir("/proc/self/fd")), len(h5py.h5f.get_obj_ids(types=h5py.h5f.OBJ_FILE))
+
+
+def test_a_write_failing_as_hdf5_opens_the_file_leaks_nothing(tmp_path, monkeypatch):
+    """A write that fails while HDF5 creates the file: one line; the file and descriptor closed."""
+    import errno
+
+    from sysid_jms.frf.io import HDF5Writer
+
+    def failed(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    frfs = [make()]
+    write_frf(frfs, tmp_path / "warm.h5")  # h5py's own first-use descriptors, if any
+    before = open_files()
+    monkeypatch.setattr(HDF5Writer, "check", failed)
+    for i in range(3):
+        with pytest.raises(InputFileError, match="No space left on device") as info:
+            write_frf(frfs, tmp_path / f"frf{i}.h5")
+        assert len(str(info.value).splitlines()) == 1
+    monkeypatch.undo()
+    assert open_files() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["warm.h5"]

@@ -2,13 +2,14 @@
 
 Hypothesis starts from a real small archive (the smoke protocol, recorded
 once), copies it and forges it: attributes replaced by arrays, text, NaN,
-huge integers or values of the wrong type, or deleted; channels replaced by
-2-D, compound, text, empty, wrong-length, unallocated or virtual ones of
-10^12 values; samples replaced (reversed time, zeros, NaN, 1e300, infinity);
-groups deleted; hard-link loops; external links, soft links, external
-storage. Whatever it makes, each command returns 0 or 2 with one ``error:``
-line, raises nothing, and nobody opens the files outside it (watched with
-inotify: a regular file and a FIFO that every outside reference points at).
+huge integers, null dataspaces (h5py.Empty) or values of the wrong type, or
+deleted; channels replaced by 2-D, compound, text, empty, null, wrong-length,
+unallocated or virtual ones of 10^12 values; samples replaced (reversed
+time, zeros, NaN, 1e300, infinity); groups deleted; hard-link loops;
+external links, soft links, external storage. Whatever it makes, each command
+returns 0 or 2 with one ``error:`` line, raises nothing, and nobody opens the
+files outside it (watched with inotify: a regular file and a FIFO that every
+outside reference points at).
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ VALUES = (
     np.uint64(2**64 - 1),
     True,
     np.zeros(1, dtype=[("a", "f8")])[0],
+    h5py.Empty("f8"),  # a null dataspace: no value, no shape
     None,  # delete the attribute
 )
 DATASETS = (
@@ -82,6 +84,7 @@ DATASETS = (
     "compound",
     "text",
     "empty",
+    "null",
     "short",
     "integers",
     "scalar",
@@ -187,6 +190,8 @@ def forge(f, mutation, outside_files, sizes):
         group.create_dataset(name, data=np.array(["x"] * 3, dtype=h5py.string_dtype()))
     elif how == "empty":
         group.create_dataset(name, shape=(0,), dtype="f8")
+    elif how == "null":  # h5py.Empty: a null dataspace (its shape is None)
+        group.create_dataset(name, data=h5py.Empty("f8"))
     elif how == "short":
         group.create_dataset(name, data=np.zeros(n - 1))
     elif how == "integers":
@@ -195,9 +200,9 @@ def forge(f, mutation, outside_files, sizes):
         group.create_dataset(name, data=1.0)
     elif how == "group":
         group.create_group(name)
-    elif how == "unallocated":  # claims 10^8 values, stores none
-        group.create_dataset(name, shape=(10**8,), dtype="f8", chunks=(2**20,))
-        group.attrs["n_samples"] = 10**8
+    elif how == "unallocated":  # claims 10^7 values (the most a step holds), stores none
+        group.create_dataset(name, shape=(10**7,), dtype="f8", chunks=(2**20,))
+        group.attrs["n_samples"] = 10**7
     elif how == "virtual":  # 10^12 values from outside
         layout = h5py.VirtualLayout(shape=(10**12,), dtype="f8")
         layout[:] = h5py.VirtualSource(str(fifo), "x", shape=(10**12,))
@@ -267,6 +272,11 @@ ALWAYS = [
             ("tension_n", "unallocated"),
         ]
     )
+]
+#: ... and null dataspaces (h5py.Empty, whose shape is None), where a channel and attributes belong.
+ALWAYS += [
+    [("dataset", (1, "time_s"), "null")],
+    [("root", "alpha", h5py.Empty("f8")), ("step", (2, "n_samples"), h5py.Empty("f8"))],
 ]
 
 

@@ -335,7 +335,7 @@ def replace_dataset(path, where, name, **create):
     [
         (
             lambda p: set_attr(p, "/", "alpha", "1.5"),
-            "attribute 'alpha' must be a number, got '1.5'",
+            "attribute 'alpha' must be a number, got the string '1.5'",
         ),
         (lambda p: set_attr(p, "/", "alpha", np.nan), "'alpha' must be a finite number"),
         (
@@ -358,7 +358,7 @@ def replace_dataset(path, where, name, **create):
         (lambda p: set_attr(p, "steps/0001", "flags", "[slack"), "'flags' is not valid JSON"),
         (
             lambda p: set_attr(p, "steps/0001", "n_samples", 2**40),
-            "'n_samples' must be an integer from 1 to 134217728",
+            "'n_samples' must be an integer from 1 to 10000000",
         ),
         (
             lambda p: set_attr(p, "steps/0001", "frequency_hz", 2500.0),
@@ -394,17 +394,17 @@ def replace_dataset(path, where, name, **create):
                 ),
                 set_attr(p, "steps/0001", "n_samples", 10**9),
             ),
-            "'n_samples' must be an integer from 1 to 134217728",
+            "'n_samples' must be an integer from 1 to 10000000",
         ),
         (
             lambda p: (
                 [
                     replace_dataset(
-                        p, "steps/0001", ch, shape=(10**8,), dtype="f8", chunks=(2**20,)
+                        p, "steps/0001", ch, shape=(10**7,), dtype="f8", chunks=(2**20,)
                     )
                     for ch in ("time_s",)
                 ],
-                set_attr(p, "steps/0001", "n_samples", 10**8),
+                set_attr(p, "steps/0001", "n_samples", 10**7),
             ),
             "stores too few bytes",
         ),
@@ -470,3 +470,61 @@ def test_missing_output_samples_are_still_estimated(smoke, tmp_path):
         ds[...] = data
     tension, _ = estimate_archive(path)
     assert "nan" in tension.flags[1] and np.isfinite(tension.value[1])
+
+
+# -- null dataspaces (h5py.Empty): no shape at all ---------------------------------------------
+
+
+def test_null_dataspaces_are_refused_or_skipped_in_one_line(smoke, tmp_path, capsys):
+    """Red team: ``len(node.shape)`` on an h5py.Empty variable was a TypeError traceback."""
+    columns = recording_columns(smoke)
+    src = tmp_path / "rec.mat"
+    mat73(src, columns)
+    with h5py.File(src, "r+") as f:  # an empty variable nobody asked for is skipped
+        f.create_dataset("notes", data=h5py.Empty("f8"))
+        f["notes"].attrs["MATLAB_class"] = np.bytes_("double")
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(tmp_path / "ok.h5")]) == 0
+    capsys.readouterr()
+    with h5py.File(src, "r+") as f:  # an empty required column is refused
+        del f["time_s"]
+        f.create_dataset("time_s", data=h5py.Empty("f8"))
+        f["time_s"].attrs["MATLAB_class"] = np.bytes_("double")
+    out = tmp_path / "imported.h5"
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 2
+    one_error_line(capsys, "variable time_s has no values (a null dataspace), not a vector")
+    assert not out.exists()
+    path = forged(smoke, tmp_path)
+    with h5py.File(path, "r+") as f:
+        del f["steps/0001/tension_n"]
+        f["steps/0001"].create_dataset("tension_n", data=h5py.Empty("f8"))
+    assert main(["info", str(path)]) == 2
+    one_error_line(capsys, "'tension_n' must be a 1-D float dataset of 14000 values, got a null")
+    path = forged(smoke, tmp_path, "alpha.h5")
+    set_attr(path, "/", "alpha", h5py.Empty("f8"))
+    assert main(["info", str(path)]) == 2
+    one_error_line(capsys, "attribute 'alpha' holds no value (a null dataspace)")
+
+
+def test_a_write_failing_as_hdf5_creates_an_archive_leaks_nothing(tmp_path, monkeypatch, capsys):
+    """A write that fails while HDF5 creates the file: one line; the file and descriptor closed."""
+    import errno
+
+    from sysid_jms.archive.store import HDF5Writer
+
+    def failed(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def open_files():
+        files = h5py.h5f.get_obj_ids(types=h5py.h5f.OBJ_FILE)
+        return len(os.listdir("/proc/self/fd")), len(files)
+
+    smoke = str(PROTOCOLS / "smoke.toml")
+    assert main(["sweep", smoke, "--out", str(tmp_path / "warm.h5")]) == 0
+    before = open_files()
+    monkeypatch.setattr(HDF5Writer, "check", failed)
+    for i in range(3):
+        assert main(["sweep", smoke, "--out", str(tmp_path / f"run{i}.h5")]) == 2
+        one_error_line(capsys, "No space left on device")
+    monkeypatch.undo()
+    assert open_files() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["warm.h5"]

@@ -301,3 +301,24 @@ def test_every_accepted_import_estimates_without_crashing(
         if code == 2:
             assert len(lines) == 1 and lines[0].startswith("error: "), lines
             break
+
+
+def test_an_import_refuses_steps_longer_than_an_archive_step_holds(tmp_path, monkeypatch, capsys):
+    """The reader refuses a step of more than MAX_SAMPLES (a protocol's most); so does an import."""
+    import sysid_jms.archive.importer as importer
+    from sysid_jms.archive import MAX_SAMPLES
+    from sysid_jms.excitation.sequence import MAX_STEP_SAMPLES
+
+    assert MAX_SAMPLES == MAX_STEP_SAMPLES == 10_000_000
+    frame = sine_recording()  # steps of 8000 and 2181 rows
+    src = write(tmp_path, frame)
+    monkeypatch.setattr(importer, "MAX_SAMPLES", 5000)  # stands for 10^7 (a 400 MB CSV)
+    out = tmp_path / "out.h5"
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert "step 0 (rows 1 to 8000): 8000 samples; an archive's step holds at most 5000" in err[0]
+    assert not out.exists()
+    monkeypatch.setattr(importer, "MAX_SAMPLES", 8000)  # the cap itself is allowed
+    assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 0
+    assert [s.n_samples for s in read_info(out).steps] == [8000, len(frame) - 8000]

@@ -6,6 +6,7 @@ Fourth stage of the data flow; it uses the model, the excitation and the acquisi
 from __future__ import annotations
 
 from .importer import REQUIRED_COLUMNS, import_recording, read_recording
+from .reader import MAX_STEPS
 from .store import (
     ABORT_KINDS,
     FORMAT_NAME,
@@ -29,6 +30,7 @@ __all__ = [
     "FORMAT_NAME",
     "MAX_ABS_SAMPLE",
     "MAX_SAMPLES",
+    "MAX_STEPS",
     "MIN_COMMAND_MPS",
     "REQUIRED_COLUMNS",
     "SCHEMA_VERSION",

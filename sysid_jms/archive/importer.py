@@ -14,7 +14,8 @@ could not use is refused: a sample rate outside what protocols accept (100 Hz
 to 1 MHz), a step frequency not positive, or whose 5th harmonic (the highest an
 estimate fits) is at or above Nyquist, a step whose
 command is constant (all zero, say) or of an amplitude below 1e-12 m/s, a step
-shorter than one period, a value beyond 1e9. The
+shorter than one period or longer than 10^7 samples (the most an archive's step
+holds, as a protocol's), more than 100 000 steps, a value beyond 1e9. The
 source is read through :func:`sysid_jms._files.open_regular` (a FIFO or a
 device is refused before a byte is read; a MAT v7.3 file through
 :mod:`sysid_jms._hdf5`, so nothing outside it is read), and the archive is
@@ -35,11 +36,13 @@ from typing import IO
 import numpy as np
 
 from .._files import open_regular, sha256_file, staged_path
-from .._hdf5 import Typed, looks_like_hdf5, open_hdf5_fd, plausible_size
+from .._hdf5 import looks_like_hdf5, open_hdf5_fd
+from .._hdf5_typed import Typed, plausible_size
 from ..acquisition import Recording
 from ..exceptions import ArchiveError, RecordingFormatError
 from ..excitation import Step
 from ..excitation.protocol import HARMONICS, MAX_ALPHA, MAX_SAMPLE_RATE_HZ, MIN_SAMPLE_RATE_HZ
+from .reader import MAX_STEPS
 from .store import MAX_ABS_SAMPLE, MAX_SAMPLES, MIN_COMMAND_MPS, ArchiveWriter
 
 __all__ = [
@@ -49,6 +52,8 @@ __all__ = [
 ]
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("time_s", "command_mps", "tension_n", "position_m")
+#: Most values a MAT v7.3 variable may hold (the whole recording, all its steps).
+_MAX_VARIABLE_VALUES = 1 << 27
 #: What a corrupt MAT file makes scipy raise.
 _MAT_ERRORS: tuple[type[BaseException], ...] = (
     ValueError,
@@ -242,13 +247,15 @@ def _read_mat73(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
             if kind not in _MATLAB_NUMERIC or dtype.kind not in "fiu" or dtype.fields:
                 continue  # text, logicals, complex, structs, cells
             wanted = name in (*REQUIRED_COLUMNS, "frequency_hz")
-            if len(node.shape) > 2 or sum(d > 1 for d in node.shape) > 1:
+            shape = node.shape  # None: a null dataspace (h5py.Empty), no values at all
+            if shape is None or len(shape) > 2 or sum(d > 1 for d in shape) > 1:
                 if wanted:
+                    what = "no values (a null dataspace)" if shape is None else f"shape {shape}"
                     raise RecordingFormatError(
-                        f"{path.name}: variable {name} has shape {node.shape}, not a vector"
+                        f"{path.name}: variable {name} has {what}, not a vector"
                     )
                 continue
-            if node.size > MAX_SAMPLES or not plausible_size(node):
+            if node.size > _MAX_VARIABLE_VALUES or not plausible_size(node):
                 raise RecordingFormatError(
                     f"{path.name}: variable {name} claims {node.size} values, more than it "
                     "stores (or than an import takes)"
@@ -390,6 +397,10 @@ def import_recording(source: str | Path, *, alpha: float, out: str | Path) -> Pa
             f"{source.name}: found {len(steps)} step(s); an FRF needs at least 2 "
             "(steps of different excitation frequency)"
         )
+    if len(steps) > MAX_STEPS:
+        raise RecordingFormatError(
+            f"{source.name}: found {len(steps)} steps; an archive holds at most {MAX_STEPS}"
+        )
     fs = 1.0 / float(np.median(np.diff(t)))
     planned = [_plan_step(source, i, a, b, f, t, c, fs) for i, (a, b, f) in enumerate(steps)]
     digest = sha256_file(source, error=RecordingFormatError)
@@ -415,6 +426,11 @@ def _plan_step(
 ) -> Step:
     """Check one found step, and return it as a Step (its planned window the steady part)."""
     where = f"{source.name}: step {i} (rows {a + 1} to {b})"
+    if b - a > MAX_SAMPLES:
+        raise RecordingFormatError(
+            f"{where}: {b - a} samples; an archive's step holds at most {MAX_SAMPLES} "
+            "(split the recording into shorter steps)"
+        )
     if not (math.isfinite(f) and 0.0 < f < fs / 2):
         raise RecordingFormatError(
             f"{where}: frequency {f:g} Hz; it must be above 0 and below Nyquist ({fs / 2:g} Hz)"

@@ -25,9 +25,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .._hdf5 import Typed, open_hdf5
+from .._hdf5 import open_hdf5
+from .._hdf5_typed import Typed
 from ..acquisition import CHANNELS
 from ..exceptions import ArchiveError
+from ..excitation.sequence import MAX_STEP_SAMPLES
 
 __all__ = [
     "ABORT_KINDS",
@@ -48,8 +50,9 @@ __all__ = [
 
 FORMAT_NAME = "sysid_jms.archive"
 SCHEMA_VERSION = 1
-#: Most samples a step may hold (an archive claiming more is refused before reading).
-MAX_SAMPLES = 1 << 27
+#: Most samples a step may hold: the most any protocol's step has (an archive
+#: claiming more is refused before a sample is read; an import refuses a longer step).
+MAX_SAMPLES = MAX_STEP_SAMPLES
 #: Most steps an archive may plan.
 MAX_STEPS = 100_000
 #: Why a sweep was stopped: a safety limit, or a rig fault.
@@ -211,19 +214,9 @@ def _label(path: str | Path) -> str:
 
 def _check_format(f: h5py.File, path: str | Path) -> None:
     """Refuse an HDF5 file that is not a sysid_jms archive, or one of a newer schema."""
-    root = Typed(f, _label(path), ArchiveError)
-    try:
-        kind = root.str("format", None)
-    except ArchiveError:
-        kind = None
-    if kind != FORMAT_NAME:
-        raise ArchiveError(f"{str(path)!r} is HDF5 but not a sysid_jms archive")
-    version = root.int("schema_version", minimum=1)
-    if version > SCHEMA_VERSION:
-        raise ArchiveError(
-            f"{str(path)!r} has schema version {version}; this sysid_jms reads up to "
-            f"{SCHEMA_VERSION}: upgrade sysid_jms"
-        )
+    Typed(f, _label(path), ArchiveError).check_format(
+        FORMAT_NAME, SCHEMA_VERSION, name=str(path), kind="archive"
+    )
 
 
 @contextlib.contextmanager

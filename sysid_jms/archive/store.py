@@ -19,22 +19,19 @@ a crash cut short. The file holds only datasets and attributes of numbers and
 strings: nothing pickled, nothing executable.
 
 Reading is in :mod:`sysid_jms.archive.reader` (its names are re-exported
-here). Writing goes through
-:class:`sysid_jms._hdf5.HDF5Writer` (a failed write is reported once and
-cannot crash the process); a new archive is created in a private folder,
-flushed, then published without overwriting anything.
+here). Writing goes through :class:`sysid_jms._hdf5_write.HDF5Writer` (a
+failed write is reported once and cannot crash the process); a new archive is
+created in a private folder, flushed, then published without overwriting
+anything, replacing at most a stub (see :mod:`sysid_jms.archive._stub`).
 """
 
 from __future__ import annotations
 
 import errno
-import fcntl
 import json
 import os
 import shutil
 import stat
-import struct
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -42,12 +39,14 @@ from typing import Any
 import h5py
 import numpy as np
 
-from .._files import describe_os_error, open_regular, publish, staged_path
-from .._hdf5 import HDF5_SIGNATURE, HDF5Writer, Typed, open_hdf5_fd
+from .._files import describe_os_error, staged_path
+from .._hdf5 import open_hdf5_fd
+from .._hdf5_write import HDF5Writer, lock_exclusive
 from ..acquisition import CHANNEL_UNITS, CHANNELS, Recording
 from ..exceptions import ArchiveError
 from ..excitation import Protocol, Step
 from ..model import PARAMETER_SPECS
+from ._stub import exists_error, put_back, set_aside_stub
 from .reader import (
     ABORT_KINDS,
     FORMAT_NAME,
@@ -90,11 +89,6 @@ _DATASET_OPTIONS: dict[str, Any] = {
     "shuffle": True,
     "fletcher32": True,
 }
-#: A file HDF5 created and never flushed (what a kill within the first
-#: milliseconds left, before archives were created in a private folder): a
-#: version 0 superblock whose end-of-file address is still HDF5's first one.
-_UNFLUSHED_EOF = 2048
-_STUB_MAX_BYTES = 64 * 1024
 _OPEN_FLAGS = os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
 
 
@@ -105,114 +99,6 @@ def _software_version() -> str:
 
 
 # -- writing -------------------------------------------------------------------------------
-
-
-def _stub_reason(path: Path) -> str | None:
-    """Say why the file at ``path`` is a stub that a new sweep may replace, or None.
-
-    A stub holds no completed step and no record of a stop: an empty file, a
-    file HDF5 created and never flushed (see ``_UNFLUSHED_EOF``), or an archive
-    that is neither complete nor aborted and holds no completed step. A file
-    another process is writing is never a stub.
-    """
-    try:
-        st = os.lstat(path)
-    except OSError:
-        return None
-    if not stat.S_ISREG(st.st_mode) or being_written(path):
-        return None
-    if st.st_size == 0:
-        return "an empty file"
-    try:
-        with open_regular(path, error=ArchiveError) as fh:
-            head = fh.read(48)
-    except ArchiveError:
-        return None
-    if not head.startswith(HDF5_SIGNATURE):
-        return None
-    if not _opens_as_hdf5(path):
-        unflushed = (
-            len(head) == 48
-            and head[8] == 0  # superblock version 0
-            and head[13] == 8  # 8-byte addresses
-            and struct.unpack_from("<Q", head, 40)[0] == _UNFLUSHED_EOF
-        )
-        return "an archive never flushed" if unflushed and st.st_size <= _STUB_MAX_BYTES else None
-    try:
-        info = read_info(path)
-    except ArchiveError:
-        return None
-    if info.complete or info.abort_kind is not None or info.steps or info.being_written:
-        return None
-    return "an archive without a completed step"
-
-
-def _opens_as_hdf5(path: Path) -> bool:
-    """Return whether HDF5 can open the file at all (its superblock and root group)."""
-    try:
-        with open_regular(path, error=ArchiveError) as fh, h5py.File(fh, "r", locking=False):
-            return True
-    except (OSError, RuntimeError, ValueError):  # ArchiveError is an OSError
-        return False
-
-
-def _exists_error(path: Path) -> ArchiveError:
-    return ArchiveError(f"{_label(path)} already exists; refusing to overwrite it")
-
-
-def _set_aside_stub(path: Path) -> Path | None:
-    """Move a stub at ``path`` into a private folder beside it, checked again there.
-
-    Returns the moved file (None if nothing is at ``path`` any more).
-
-    Raises
-    ------
-    ArchiveError
-        If what is at ``path`` is not a stub ("already exists; refusing to overwrite it").
-    """
-    if _stub_reason(path) is None:
-        raise _exists_error(path)
-    try:
-        folder = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".stub", dir=path.parent))
-    except OSError as exc:
-        raise ArchiveError(f"cannot write {_label(path)}: {describe_os_error(exc)}") from None
-    moved = folder / path.name
-    try:
-        os.rename(path, moved)  # into a fresh private folder: nothing there to replace
-    except FileNotFoundError:
-        shutil.rmtree(folder, ignore_errors=True)
-        return None
-    except OSError as exc:
-        shutil.rmtree(folder, ignore_errors=True)
-        raise ArchiveError(f"cannot replace {_label(path)}: {describe_os_error(exc)}") from None
-    if _stub_reason(moved) is None:  # it changed in between: put it back
-        _put_back(moved, path, keep=True)
-        raise _exists_error(path)
-    return moved
-
-
-def _put_back(moved: Path, path: Path, *, keep: bool) -> None:
-    """Return a set-aside file to ``path`` (never replacing); else drop it, or keep it if asked."""
-    try:
-        publish(moved, path)
-    except OSError:
-        if keep:
-            raise ArchiveError(
-                f"{_label(path)} changed while it was being replaced; what was there is "
-                f"kept at {str(moved)!r}"
-            ) from None
-    shutil.rmtree(moved.parent, ignore_errors=True)
-
-
-def _create_fd(tmp: Path) -> int:
-    """Create ``tmp`` exclusively and take its write lock."""
-    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | _OPEN_FLAGS, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BaseException:
-        os.close(fd)
-        raise
-    return fd
 
 
 def _open_fd_for_resume(path: Path) -> int:
@@ -232,11 +118,9 @@ def _open_fd_for_resume(path: Path) -> int:
             raise ArchiveError(f"{label} is not a regular file")
         os.set_blocking(fd, True)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            lock_exclusive(fd)  # a file system without locks is not an error
         except BlockingIOError:
             raise ArchiveError(f"{label} is being written by another process") from None
-        except OSError:
-            pass  # a file system without locks
     except BaseException:
         os.close(fd)
         raise
@@ -293,7 +177,7 @@ class ArchiveWriter:
         path = Path(path)
         if publish_as is not None:
             try:
-                handle = HDF5Writer(_create_fd(path), create=True)
+                handle = HDF5Writer.create_new(path)
             except OSError as exc:
                 label = _label(publish_as)
                 raise ArchiveError(f"cannot write {label}: {describe_os_error(exc)}") from None
@@ -310,19 +194,19 @@ class ArchiveWriter:
         aside = None
         if os.path.lexists(path):
             if not replace_stub:
-                raise _exists_error(path)
-            aside = _set_aside_stub(path)
+                raise exists_error(path)
+            aside = set_aside_stub(path)
         handle = None
         try:
             with staged_path(path, error=ArchiveError, what="archive") as tmp:
-                handle = HDF5Writer(_create_fd(tmp), create=True)
+                handle = HDF5Writer.create_new(tmp)
                 _write_header(handle.file, attrs, protocol_text, nominal, rig_description)
                 handle.sync()
         except BaseException:
             if handle is not None:
                 handle.close()
             if aside is not None:
-                _put_back(aside, path, keep=False)
+                put_back(aside, path, keep=False)
             raise
         if aside is not None:
             shutil.rmtree(aside.parent, ignore_errors=True)
@@ -469,21 +353,6 @@ class ArchiveWriter:
             writer.close()
             raise
         return writer, done
-
-    @property
-    def seed(self) -> int | None:
-        """Seed recorded at creation, or None."""
-        seed = Typed(self._f, _label(self.path), ArchiveError).int("seed", -1, minimum=-1)
-        return None if seed < 0 else seed
-
-    @property
-    def rig_description(self) -> dict[str, Any]:
-        """The rig description recorded at creation."""
-        rig = Typed(self._f, _label(self.path), ArchiveError).member("rig", h5py.Group, "a group")
-        value = Typed(rig, f"{_label(self.path)}: /rig", ArchiveError).json("description")
-        if not isinstance(value, dict):
-            raise ArchiveError(f"{_label(self.path)}: /rig description is not a JSON object")
-        return value
 
     def _usable(self) -> None:
         if self._failure is not None:

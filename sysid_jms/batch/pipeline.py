@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from .._files import describe_os_error
 from ..acquisition import open_rig
 from ..archive import read_info, record_sweep
 from ..exceptions import ArchiveError, InputFileError, ParameterError
@@ -48,6 +49,14 @@ class RunOutputs:
     fit: Path
     report: Path
     result: FitResult
+
+
+def _holds_anything(folder: Path) -> bool:
+    """Return whether a folder holds anything; one line if it cannot be listed."""
+    try:
+        return any(folder.iterdir())
+    except OSError as exc:
+        raise InputFileError(f"cannot read {str(folder)!r}: {describe_os_error(exc)}") from None
 
 
 def identify(
@@ -100,7 +109,7 @@ def identify(
     out = Path(out_dir)
     if os.path.lexists(out) and not out.is_dir():
         raise InputFileError(f"{str(out)!r} exists and is not a folder")
-    if not resume and out.is_dir() and any(out.iterdir()):
+    if not resume and out.is_dir() and _holds_anything(out):
         raise InputFileError(
             f"{str(out)!r} exists and is not empty; choose a new folder, or resume the run in it"
         )

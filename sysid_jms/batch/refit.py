@@ -8,16 +8,17 @@ and never fits twice. A folder is built in a staged folder and published
 without overwriting (an old one is first moved aside by a rename), so a kill
 never leaves a half-written result, and a task that runs twice (after a worker
 died) publishes the same folder once. Any per-file problem (a corrupt,
-truncated, incomplete or foreign file, a device or FIFO, an attribute of the
-wrong type) becomes a failed row with a one-line reason; an archive that a
-sweep is writing right now is skipped ("being written"). Nothing stops the
-batch, and on a Dask cluster that has no worker left the remaining archives
-fail after a set time instead of waiting forever.
+truncated, incomplete or foreign file, a device or FIFO, a symlink loop, an
+attribute of the wrong type) becomes a failed row with a one-line reason; an
+archive that a sweep is writing right now is skipped ("being written"). An
+archive whose worker process dies (out of memory, a crash in a library) fails
+alone: after a worker died, the archives not yet done run each in a worker of
+its own. On a Dask cluster that has no worker left the remaining archives fail
+after a set time instead of waiting forever.
 """
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
@@ -25,7 +26,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, as_completed, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
@@ -38,9 +39,10 @@ from .._files import (
     staged_path,
     write_text,
 )
+from .._json import read_json
 from ..archive import read_info
 from ..exceptions import InputFileError, SysidError
-from ..fit import FitSettings
+from ..fit import FitResult, FitSettings
 from ..frf import estimate_archive, write_frf
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS
 from .cluster import CONNECT_TIMEOUT_S, WORKER_TIMEOUT_S, connect, run_on_cluster
@@ -50,9 +52,10 @@ from .rows import SUMMARY_COLUMNS, RefitRow, reason_of
 __all__ = [
     "BEING_WRITTEN",
     "CONNECT_TIMEOUT_S",
-    "RefitRow",
     "SUMMARY_COLUMNS",
+    "WORKER_DIED",
     "WORKER_TIMEOUT_S",
+    "RefitRow",
     "find_archives",
     "refit",
     "refit_one",
@@ -60,11 +63,18 @@ __all__ = [
 
 #: The reason of a row skipped because a sweep is recording its archive.
 BEING_WRITTEN = "being written (a sweep is recording it; refit it once it is complete)"
-_MAX_JSON_BYTES = 64 << 20
+#: The reason of a row whose archive killed the worker process it ran in alone.
+WORKER_DIED = "its worker process died (out of memory, or a crash in a library); not fitted"
+_MAX_JOB_BYTES = 1 << 20
 
 
 def _hidden(name: str) -> bool:
     return name.startswith(".")
+
+
+def _real(path: str | Path) -> Path:
+    """Resolve every symlink of a path; a symlink loop is kept as it is (never raises)."""
+    return Path(os.path.realpath(path))
 
 
 def find_archives(paths: Sequence[str | Path], *, exclude: Path | None = None) -> list[Path]:
@@ -73,20 +83,21 @@ def find_archives(paths: Sequence[str | Path], *, exclude: Path | None = None) -
     Folder scans skip hidden files and folders (names starting with ``.``,
     such as the private temporary folders of a write in progress), the
     ``exclude`` folder, and do not follow symlinked folders. A file given
-    directly is always taken (a bad one becomes a failed row).
+    directly is always taken (a bad one, a symlink loop included, becomes a
+    failed row).
 
     Raises
     ------
     InputFileError
         If a path does not exist, or nothing is found.
     """
-    skip = exclude.resolve() if exclude is not None else None
+    skip = _real(exclude) if exclude is not None else None
     found: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
             for root, dirs, files in os.walk(p):
                 here = Path(root)
-                dirs[:] = sorted(d for d in dirs if not _hidden(d) and (here / d).resolve() != skip)
+                dirs[:] = sorted(d for d in dirs if not _hidden(d) and _real(here / d) != skip)
                 found += [
                     here / f
                     for f in sorted(files)
@@ -98,7 +109,7 @@ def find_archives(paths: Sequence[str | Path], *, exclude: Path | None = None) -
             raise InputFileError(f"no such file or folder {str(p)!r}")
     unique: dict[Path, Path] = {}
     for q in found:
-        unique.setdefault(q.resolve(), Path(os.path.abspath(q)))
+        unique.setdefault(_real(q), Path(os.path.abspath(q)))
     if not unique:
         raise InputFileError("no archives found (folders are searched for .h5 and .hdf5 files)")
     return list(unique.values())
@@ -107,16 +118,17 @@ def find_archives(paths: Sequence[str | Path], *, exclude: Path | None = None) -
 def _result_name(archive: Path) -> str:
     import hashlib
 
-    digest = hashlib.sha256(str(archive.resolve()).encode()).hexdigest()[:8]
+    digest = hashlib.sha256(str(_real(archive)).encode()).hexdigest()[:8]
     return f"{archive.stem}-{digest}"
 
 
-def _values(fit_json: dict[str, Any]) -> dict[str, Any]:
-    st = fit_json["statistics"]
+def _values(result: FitResult) -> dict[str, Any]:
+    """Return the summary.csv values of a checked fit (as :meth:`FitResult.read_json` gives)."""
+    st = result.statistics
     out: dict[str, Any] = {"chi2": st["chi2"], "redchi": st["redchi"], "n_points": st["n_points"]}
     for name in PARAMETER_NAMES:
         unit = PARAMETER_SPECS[name].unit
-        p = fit_json["parameters"][name]
+        p = result.parameters[name]
         out[f"{name} [{unit}]"] = p["value"]
         # a parameter the data do not determine has an infinite standard error
         stderr = p["stderr"] if p["stderr"] is not None else float("inf")
@@ -124,20 +136,17 @@ def _values(fit_json: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _read_json(path: Path) -> Any:
-    with open_regular(path, what="result file") as fh:
-        data = fh.read(_MAX_JSON_BYTES + 1)
-    if len(data) > _MAX_JSON_BYTES:
-        raise InputFileError(f"{str(path)!r} is too large")
-    return json.loads(data)
-
-
 def _existing(target: Path, job: dict[str, Any]) -> dict[str, Any] | None:
-    """Return the values of a published result made by the same job, or None."""
+    """Return the values of a published result made by the same job, or None.
+
+    Its ``job.json`` and ``FIT.json`` are read as every input is (strict JSON,
+    a regular file, FIT.json checked key by key), so a damaged or forged
+    result is fitted again, never copied into summary.csv.
+    """
     try:
-        if _read_json(target / "job.json") != job:
+        if read_json(target / "job.json", max_bytes=_MAX_JOB_BYTES, what="job file") != job:
             return None
-        return _values(_read_json(target / "FIT.json"))
+        return _values(FitResult.read_json(target / "FIT.json"))
     except Exception:  # noqa: BLE001 - an unreadable old result is just refitted
         return None
 
@@ -196,7 +205,7 @@ def _refit_one(path: Path, target: Path, settings: dict[str, Any], force: bool) 
     frfs = estimate_archive(path)
     result = fit_inputs([path], fs, frfs=frfs)
     _publish(target, job, lambda folder: _write_result(folder, frfs, result, job))
-    return RefitRow(str(path), "ok", "", str(target), _values(result.to_dict()))
+    return RefitRow(str(path), "ok", "", str(target), _values(result))
 
 
 def _write_result(folder: Path, frfs: Any, result: Any, job: dict[str, Any]) -> None:
@@ -209,10 +218,11 @@ def _write_result(folder: Path, frfs: Any, result: Any, job: dict[str, Any]) -> 
 def _publish(target: Path, job: dict[str, Any], build: Callable[[Path], None]) -> None:
     """Build a result folder in a staged folder, and publish it without overwriting.
 
-    A folder already at ``target`` (an old result, or ``force``) is first moved
-    aside by a rename, and removed once the new one is in place (or put back
-    if the new one cannot be written). If another task of the same job
-    published first, its folder is kept.
+    A folder already at ``target`` (an old result, or ``force``) is first
+    moved aside by a rename. It is removed only once a new result is at
+    ``target``; if the new one cannot be made, whatever the reason (an error,
+    a bug, Ctrl-C), it is put back. If another task of the same job published
+    first, its folder is kept.
     """
     aside = None
     if os.path.lexists(target):
@@ -221,16 +231,25 @@ def _publish(target: Path, job: dict[str, Any], build: Callable[[Path], None]) -
     try:
         with staged_path(target, what="result folder") as folder:
             build(folder)
-    except SysidError:
-        if aside is not None:  # put the old result back, unless a twin task published
-            with contextlib.suppress(OSError):
-                publish(aside, target)
-                aside = None
-        if _existing(target, job) is None:  # not the same job, published by a twin task
+    except BaseException as exc:
+        if aside is not None:
+            _restore(aside, target)
+        twin = isinstance(exc, SysidError) and _existing(target, job) is not None
+        if not twin:  # else: the same job, published by a twin task (or the old result back)
             raise
-    finally:
+    else:
         if aside is not None:
             shutil.rmtree(aside, ignore_errors=True)
+
+
+def _restore(aside: Path, target: Path) -> None:
+    """Put an old result back at ``target``; drop it only if a newer one is there already."""
+    try:
+        publish(aside, target)
+    except OSError:
+        if os.path.lexists(target):  # a twin task published meanwhile
+            shutil.rmtree(aside, ignore_errors=True)
+        # else it stays aside (hidden), never deleted while it is the only result
 
 
 def _write_summary(rows: Iterable[RefitRow], out_dir: Path) -> Path:
@@ -319,6 +338,13 @@ def _failed(archive: str, exc: BaseException) -> RefitRow:
 
 
 def _run_local(archives, out, plain, force, workers, on_done, task) -> list[RefitRow]:
+    """Run the tasks in a pool of ``workers`` processes; after a worker died, one per process.
+
+    A dying worker breaks the whole pool, failing every task not yet done in
+    it. Those run again each in a fresh single-worker pool (``workers`` of them
+    at once), so an archive that always kills its worker (a "poison" file:
+    out of memory, a crash in a library) fails alone, with :data:`WORKER_DIED`.
+    """
     results: dict[str, RefitRow] = {}
 
     def record(a: str, row: RefitRow) -> None:
@@ -326,27 +352,36 @@ def _run_local(archives, out, plain, force, workers, on_done, task) -> list[Refi
         if on_done:
             on_done(row)
 
-    for _attempt in range(3):  # a worker that dies breaks the pool: start a new one
-        pending = [a for a in archives if a not in results]
-        if not pending:
-            break
+    def outcome(a: str, fut: Future) -> RefitRow | None:
+        """Return the row of a finished task; None if its pool broke."""
         try:
-            with ProcessPoolExecutor(max_workers=min(workers, len(pending))) as pool:
-                futures = {pool.submit(task, a, out, plain, force): a for a in pending}
-                while futures:
-                    done, _ = wait(futures, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        a = futures.pop(fut)
-                        try:
-                            row = fut.result()
-                        except BrokenProcessPool:
-                            raise
-                        except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot travel
-                            row = _failed(a, exc)
-                        record(a, row)
+            return fut.result()
         except BrokenProcessPool:
-            continue
-    for a in archives:
-        if a not in results:
-            record(a, RefitRow(a, "failed", "its worker process died three times", "", {}))
+            return None
+        except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot travel back
+            return _failed(a, exc)
+
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(archives)))) as pool:
+        futures = {pool.submit(task, a, out, plain, force): a for a in archives}
+        for fut in as_completed(futures):  # all of them, also after the pool broke
+            row = outcome(futures[fut], fut)
+            if row is not None:
+                record(futures[fut], row)
+    pending = [a for a in archives if a not in results]
+    running: dict[Future, tuple[str, ProcessPoolExecutor]] = {}
+    try:
+        while pending or running:
+            while pending and len(running) < max(1, workers):
+                a = pending.pop(0)
+                alone = ProcessPoolExecutor(max_workers=1)
+                running[alone.submit(task, a, out, plain, force)] = (a, alone)
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                a, alone = running.pop(fut)
+                alone.shutdown(wait=True)
+                row = outcome(a, fut)
+                record(a, row if row is not None else RefitRow(a, "failed", WORKER_DIED, "", {}))
+    finally:
+        for _, alone in running.values():
+            alone.shutdown(wait=False, cancel_futures=True)
     return [results[a] for a in archives]

@@ -17,6 +17,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from .._json import describe
+from ..archive import MAX_STEPS
 from ..exceptions import ParameterError
 from ..frf import OUTPUT_UNITS
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS
@@ -44,9 +45,10 @@ _MAX_INT = 2**53  # counts and step indices: exact in a float, and in an int64
 MAX_TEXT = 4096
 #: Longest protocol text kept in the provenance (as a protocol file, 1 MiB).
 MAX_PROTOCOL_TEXT = 1 << 20
-#: Most datasets in one fit, and most points in one dataset (a protocol's most steps).
+#: Most datasets in one fit, and most points in one dataset (an archive's most steps:
+#: a fit of any archive that reads can be written, and read back).
 MAX_DATASETS = 1000
-MAX_POINTS = 10_000
+MAX_POINTS = MAX_STEPS
 _MAX_ITEMS = 1000  # any other list (names, advice, inputs)
 _MAX_FLAGS = 16
 _REQUIRED_PARAMETERS = ("k_ag", "k_ant", "k_lc", "k_theta", "m_el", "m_lc")  # no default

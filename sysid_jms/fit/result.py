@@ -158,13 +158,28 @@ class FitResult:
     def write_json(self, path: str | Path) -> Path:
         """Write FIT.json atomically; never overwrite anything (a symlink included).
 
+        What is written is first checked as it will be read back
+        (:func:`~sysid_jms.fit._schema.check_fit_json`, as :meth:`read_json`
+        does), so a FIT.json that ``report`` or ``model --params`` would refuse
+        is never written.
+
         Raises
         ------
+        FitError
+            One line naming the key path, if the content would not read back
+            (nothing is written).
         InputFileError
             One line, if something exists at ``path`` or it cannot be written
             (a read-only folder, a full disk).
         """
-        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
+        data = self.to_dict()
+        try:
+            check_fit_json(data)
+        except InvalidFitJson as exc:
+            raise FitError(
+                f"cannot write FIT.json {str(path)!r}: it would not read back ({exc})"
+            ) from None
+        text = json.dumps(data, indent=1, allow_nan=False)
         return write_text(path, text, error=InputFileError)
 
 

@@ -156,7 +156,8 @@ def estimate_archive(
 
 def _hdf5_format(path: Path) -> str | None:
     """Return the ``format`` attribute of an HDF5 input (opened safely), or None."""
-    from .._hdf5 import Typed, open_hdf5
+    from .._hdf5 import open_hdf5
+    from .._hdf5_typed import Typed
     from ..exceptions import InputFileError
 
     with open_hdf5(path, what="file") as f:

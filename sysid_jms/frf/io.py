@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
@@ -22,7 +21,10 @@ import h5py
 import numpy as np
 
 from .._files import open_regular, staged_path, write_with
-from .._hdf5 import HDF5Writer, Typed, open_hdf5
+from .._hdf5 import open_hdf5
+from .._hdf5_typed import Typed
+from .._hdf5_write import HDF5Writer
+from ..archive.reader import MAX_STEPS
 from ..exceptions import InputFileError
 from .response import CSV_COLUMNS, FrequencyResponse
 
@@ -41,8 +43,10 @@ _ARRAYS = (
     "window_stop_s",
 )
 _INTEGER_ARRAYS = ("n_used", "step")
-#: Most points one FRF may hold.
-_MAX_POINTS = 1_000_000
+#: Most points one FRF may hold: one per step of an archive, at most (as a FIT.json's).
+_MAX_POINTS = MAX_STEPS
+#: Most rows an FRF CSV file may hold (every dataset and output).
+_MAX_ROWS = 1_000_000
 
 
 def _kind(path: Path) -> str:
@@ -76,8 +80,7 @@ def write_frf(frfs: Sequence[FrequencyResponse], path: str | Path) -> Path:
             what="FRF file",
         )
     with staged_path(path, what="FRF file") as tmp:
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
-        writer = HDF5Writer(fd, create=True)
+        writer = HDF5Writer.create_new(tmp)
         try:
             _write_h5(writer.file, frfs)
             writer.sync()
@@ -159,11 +162,13 @@ def _read_csv(fh: IO[bytes]) -> list[FrequencyResponse]:
     missing = [c for c in CSV_COLUMNS if c not in frame.columns]
     if missing:
         raise ValueError(f"missing column(s) {', '.join(missing)}")
-    if len(frame) > _MAX_POINTS:
-        raise ValueError(f"more than {_MAX_POINTS} rows")
+    if len(frame) > _MAX_ROWS:
+        raise ValueError(f"more than {_MAX_ROWS} rows")
     out = []
     for (dataset, output), part in frame.groupby(["dataset", "output"], sort=False, dropna=False):
         n = len(part)
+        if n > _MAX_POINTS:
+            raise ValueError(f"more than {_MAX_POINTS} points for dataset {str(dataset)[:40]!r}")
 
         def col(name, default, integer=False, part=part, n=n):
             if name not in part:
@@ -218,18 +223,13 @@ def _checked(**fields: Any) -> FrequencyResponse:
 def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
     label = f"FRF file {str(path)!r}"
     root = Typed(h5, label, InputFileError)
-    try:
-        kind = root.str("format", None)
-    except InputFileError:
-        kind = None
-    if kind != FRF_FORMAT:
-        raise InputFileError(f"{str(path)!r} is HDF5 but not a sysid_jms FRF file")
-    version = root.int("schema_version", minimum=1)
-    if version > FRF_SCHEMA_VERSION:
-        raise InputFileError(
-            f"{str(path)!r} has FRF schema version {version}; this sysid_jms reads up to "
-            f"{FRF_SCHEMA_VERSION}: upgrade sysid_jms"
-        )
+    root.check_format(
+        FRF_FORMAT,
+        FRF_SCHEMA_VERSION,
+        name=str(path),
+        kind="FRF file",
+        version="FRF schema version",
+    )
     groups = Typed(root.member("frf", h5py.Group, "a group"), f"{label}: /frf", InputFileError)
     out = []
     for name in sorted(groups.obj):
@@ -267,6 +267,6 @@ def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
 def _length(g: Typed) -> int:
     """Return the number of points of one FRF group (its 1-D ``frequency_hz``'s length)."""
     ds = g.member("frequency_hz", h5py.Dataset, "a dataset")
-    if len(ds.shape) != 1 or ds.shape[0] > _MAX_POINTS:
+    if ds.shape is None or len(ds.shape) != 1 or ds.shape[0] > _MAX_POINTS:  # None: h5py.Empty
         raise g.fail(f"'frequency_hz' must be a 1-D dataset of at most {_MAX_POINTS} values")
     return int(ds.shape[0])
