@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -64,3 +66,23 @@ def phasor(t, y, freq_hz):
     basis = np.column_stack([np.cos(w * t), np.sin(w * t), np.ones_like(t), t - t.mean()])
     coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
     return coef[0] - 1j * coef[1]
+
+
+class Hang(BaseException):  # noqa: N818 - not an Exception: no handler in the code under test eats it
+    """Raised by :func:`bounded` when a block runs longer than it may."""
+
+
+@contextlib.contextmanager
+def bounded(seconds=30):
+    """Fail instead of hanging: raise Hang if the block takes longer than ``seconds``."""
+
+    def expire(*_):
+        raise Hang(f"no answer within {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)

@@ -191,6 +191,7 @@ def test_kill_9_mid_sweep_then_info_and_resume(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+        proc.wait(timeout=30)
     assert seen and all(busy for _, busy in seen), "a sweep holds its archive's write lock"
     assert [n for n, _ in seen] == sorted(n for n, _ in seen)
     info = read_info(out)  # the killed file opens
@@ -658,3 +659,26 @@ def test_archives_are_created_and_resumed_on_a_file_system_without_locks(tmp_pat
     assert first == 1 and not being_written(path)
     record_sweep(protocol, tmp_path / "whole.h5", rig=SimulatedRig(seed=1), seed=1)
     assert read_info(tmp_path / "whole.h5").complete
+
+
+def test_a_torn_read_of_an_archive_being_written_is_retried(smoke_archive, monkeypatch):
+    # A reader that catches a live archive mid-flush sees a torn structure: retried while
+    # the file is being written, and only then (a file at rest fails at once, as it is).
+    import sysid_jms.archive.reader as reader
+
+    real, calls = reader._read, []
+
+    def torn_once(f, path):
+        calls.append(path)
+        if len(calls) == 1:
+            raise ArchiveError(f"archive {str(path)!r} is damaged: Link visitation failed")
+        return real(f, path)
+
+    monkeypatch.setattr(reader, "_read", torn_once)
+    monkeypatch.setattr(reader, "being_written", lambda path: True)
+    assert read_info(smoke_archive).complete and len(calls) == 2
+    calls.clear()
+    monkeypatch.setattr(reader, "being_written", lambda path: False)
+    with pytest.raises(ArchiveError, match="Link visitation failed"):
+        read_info(smoke_archive)
+    assert len(calls) == 1

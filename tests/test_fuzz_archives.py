@@ -21,10 +21,10 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-from helpers import PROTOCOLS
+from helpers import PROTOCOLS, bounded
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
-from test_hdf5_safety import bounded, outside
+from test_hdf5_safety import outside
 
 from sysid_jms.acquisition import CHANNELS, SimulatedRig
 from sysid_jms.archive import read_info, record_sweep

@@ -16,10 +16,10 @@ import json
 import math
 import os
 import re
-import signal
 import tempfile
 from pathlib import Path
 
+from helpers import bounded
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -160,22 +160,6 @@ def protocol_texts(draw, changes=(0, 1, 1, 1, 2, 3)) -> str:
     return to_toml(data)
 
 
-@contextlib.contextmanager
-def alarm(seconds: int):
-    """Fail (rather than hang) if the block takes longer than ``seconds``."""
-
-    def expire(signum, frame):
-        raise TimeoutError(f"one example took more than {seconds} s")
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
-
-
 def _tree(root: Path) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
@@ -193,7 +177,7 @@ def _planned_samples(text: str) -> int | None:
 
 def _run(argv: list[str]) -> tuple[int, str, str]:
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), alarm(_ALARM_S):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), bounded(_ALARM_S):
         code = main(argv)
     return code, out.getvalue(), err.getvalue()
 

@@ -13,12 +13,11 @@ import contextlib
 import ctypes
 import os
 import shutil
-import signal
 
 import h5py
 import numpy as np
 import pytest
-from helpers import PROTOCOLS
+from helpers import PROTOCOLS, bounded
 
 from sysid_jms._hdf5 import MAX_LINKS, check_contained, open_hdf5
 from sysid_jms.acquisition import SimulatedRig
@@ -72,22 +71,6 @@ def outside(path, *, fifo=False):
         watch.close()
         if keep is not None:
             os.close(keep)
-
-
-@contextlib.contextmanager
-def bounded(seconds=30):
-    """Fail instead of hanging."""
-
-    def expire(*_):
-        raise TimeoutError(f"no answer within {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def one_error_line(capsys, needle=""):

@@ -16,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 from fake_lsl import FakeLsl, Script
+from helpers import bounded
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -69,7 +70,8 @@ def sweep(tmp_path, script, monkeypatch, capsys, name="run", text=PROTOCOL):
     protocol = tmp_path / "p.toml"
     protocol.write_text(text)
     out = tmp_path / f"{name}.h5"
-    code = main(["sweep", str(protocol), "--out", str(out)])
+    with bounded(60):  # virtual time: a loop that never ends would hang here
+        code = main(["sweep", str(protocol), "--out", str(out)])
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.startswith("error:")]
     return code, lines, out, fake

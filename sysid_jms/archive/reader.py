@@ -17,6 +17,7 @@ import fcntl
 import os
 import re
 import stat
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -226,6 +227,37 @@ def _opened(path: str | Path) -> Iterator[h5py.File]:
         yield f
 
 
+#: How long a reader retries an archive a sweep is writing, if it caught the file mid-write [s].
+LIVE_RETRY_S = 5.0
+
+
+@contextlib.contextmanager
+def _consistent(path: str | Path) -> Iterator[tuple[h5py.File, _Contents]]:
+    """Open an archive and read its summary; retry while a sweep writes it and it reads torn.
+
+    Without SWMR (which would forbid a new group per step) a file open for
+    writing is consistent on disk only between the writer's flushes; a reader
+    that catches it in the middle of one sees a torn structure. While the file
+    is being written such a read is retried, every 50 ms for up to
+    ``LIVE_RETRY_S``; the writer flushes after every step.
+    """
+    deadline = time.monotonic() + LIVE_RETRY_S
+    while True:
+        stack = contextlib.ExitStack()
+        try:
+            f = stack.enter_context(_opened(path))
+            contents = _read(f, path)
+        except ArchiveError:
+            stack.close()
+            if time.monotonic() > deadline or not being_written(path):
+                raise
+            time.sleep(0.05)
+            continue
+        with stack:
+            yield f, contents
+        return
+
+
 @dataclass(frozen=True)
 class _Contents:
     """An archive's checked summary, its completed step groups, and the names of cut ones."""
@@ -326,8 +358,8 @@ def read_info(path: str | Path) -> ArchiveInfo:
         attribute or channel of the wrong type, shape or range.
     """
     busy = being_written(path)
-    with _opened(path) as f:
-        info = _read(f, path).info
+    with _consistent(path) as (_, contents):
+        info = contents.info
     return replace(info, being_written=True) if busy else info
 
 
@@ -339,8 +371,7 @@ def iter_steps(path: str | Path) -> Iterator[tuple[StepInfo, dict[str, np.ndarra
     ArchiveError
         As :func:`read_info`, or if a step's data fail their checksums.
     """
-    with _opened(path) as f:
-        contents = _read(f, path)
+    with _consistent(path) as (_, contents):
         for step in contents.info.steps:
             group = Typed(
                 contents.groups[step.index],
@@ -363,8 +394,7 @@ def read_step(path: str | Path, index: int) -> dict[str, np.ndarray]:
     ArchiveError
         As :func:`read_info`, or if the archive holds no completed step ``index``.
     """
-    with _opened(path) as f:
-        contents = _read(f, path)
+    with _consistent(path) as (_, contents):
         if index not in contents.groups:
             raise ArchiveError(f"{str(path)!r} holds no completed step {index}")
         step = next(s for s in contents.info.steps if s.index == index)
@@ -380,5 +410,5 @@ def read_protocol_text(path: str | Path) -> str:
     ArchiveError
         As :func:`read_info`, or if ``/protocol`` is not a text dataset.
     """
-    with _opened(path) as f:
+    with _consistent(path) as (f, _):
         return Typed(f, _label(path), ArchiveError).text("protocol")
