@@ -53,6 +53,7 @@ class Script:
     error_from: int | None = None  # pull_chunk raises a RuntimeError (not LostError) from here
     push_error_at: int | None = None  # push_chunk raises once for the chunk holding this sample
     extra_stamp: set[int] = field(default_factory=set)  # chunks with these get one stamp too many
+    markers_fail: bool = False  # the marker stream cannot send
     channels: int = 3
     channel_format: str = "double64"
     rate_factor: float = 1.0  # the stream's nominal rate against the sweep's
@@ -224,6 +225,8 @@ class _Outlet:
             self.fake._command(row, due)
 
     def push_sample(self, sample, timestamp=None):
+        if self.fake.script.markers_fail and str(sample[0]).startswith("step_start"):
+            raise RuntimeError("the marker outlet could not send")
         self.fake.markers.append((self.fake.now, str(sample[0])))
         self.fake.events.append(("marker", str(sample[0])))
 

@@ -198,6 +198,13 @@ def test_other_stream_errors_are_faults_that_are_recorded(tmp_path, monkeypatch,
     ramp_after_stop(fake)
 
 
+def test_a_marker_stream_that_fails_is_a_fault_before_the_step_moves(tmp_path, monkeypatch, capsys):
+    code, lines, out, fake = sweep(tmp_path, Script(markers_fail=True), monkeypatch, capsys)
+    assert code == 3 and len(lines) == 1 and "marker stream fake_markers failed" in lines[0]
+    assert read_info(out).abort_kind == "fault"
+    assert all(u == 0.0 for _, _, u in fake.commands)  # only the (zero) ramp was ever sent
+
+
 def test_a_failed_push_is_a_fault_and_the_ramp_starts_where_the_rig_stopped_hearing(
     tmp_path, monkeypatch, capsys
 ):

@@ -250,7 +250,6 @@ class LslRig(Rig):
             tolerance=self.tolerance,
         )
         t0 = lsl.local_clock() + self.lead_s
-        self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
         shifted = 0
 
         def locate(stamps: np.ndarray, said: np.ndarray) -> np.ndarray:
@@ -260,6 +259,11 @@ class LslRig(Rig):
             return slots
 
         try:
+            self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
+        except (RuntimeError, OSError) as exc:  # nothing of this step was sent yet
+            stop = guard.fault(f"the marker stream {self.name}_markers failed ({exc})")
+            return self._stopped(sequence, index, guard, stop, t0, shifted)
+        try:
             stop = self._run_step(sequence, guard, u, start, t0, locate)
         except BaseException as exc:  # Ctrl-C, or a bug: the rig still stops, then it goes on
             self._send_stop(
@@ -268,7 +272,8 @@ class LslRig(Rig):
             raise
         if stop is not None:
             return self._stopped(sequence, index, guard, stop, t0, shifted)
-        self._markers.push_sample([f"step_end {index}"])
+        with contextlib.suppress(RuntimeError, OSError):  # the step is recorded; the next start
+            self._markers.push_sample([f"step_end {index}"])  # finds a failed marker stream
         return self._recording(sequence, index, guard, u, t0, shifted)
 
     def _run_step(
