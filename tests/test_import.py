@@ -322,3 +322,167 @@ def test_an_import_refuses_steps_longer_than_an_archive_step_holds(tmp_path, mon
     monkeypatch.setattr(importer, "MAX_SAMPLES", 8000)  # the cap itself is allowed
     assert main(["import", str(src), "--alpha", "1.5", "--out", str(out)]) == 0
     assert [s.n_samples for s in read_info(out).steps] == [8000, len(frame) - 8000]
+
+
+# -- the planned window: the steady part of each step, to the sample (#14, item 5) -------------
+
+STEP_RATE = 2000.0
+#: (frequency [Hz], rest before [s], ramp in [periods], steady [s], ramp out [periods])
+SWEEP = (
+    (2.0, 0.0, 0, 3.0, 0),
+    (3.0, 0.0, 0, 1.2, 0),  # 3.6 periods, abrupt: the old import planned one of them ("short")
+    (5.0, 0.25, 0, 1.0, 0),  # rest (frequency_hz 0), then an abrupt start
+    (7.0, 0.0, 1, 0.8, 0),  # a one-period ramp in
+    (11.0, 0.0, 2, 0.8, 1),  # ramps of two periods in and one out
+)
+
+
+def known_gain(f):
+    return {
+        "tension": 120.0 * np.exp(-0.03j * f) / (1 + 1j * f / 20.0),
+        "position": 1.0 / (2j * np.pi * f),
+    }
+
+
+def stepped_sine(seed=0, amplitude=0.01):
+    """A sweep through known gains, white noise on every channel (the command too).
+
+    Returns the frame and, for each step, its rows and envelope (0 at rest, 1 steady).
+    """
+    rng = np.random.default_rng(seed)
+    parts, envelopes = [], []
+    for f, rest, ramp_in, hold, ramp_out in SWEEP:
+        period = STEP_RATE / f
+        n_rest, n_hold = round(rest * STEP_RATE), round(hold * STEP_RATE)
+        n_in, n_out = round(ramp_in * period), round(ramp_out * period)
+        env = np.concatenate(
+            [
+                np.zeros(n_rest),
+                np.arange(1, n_in + 1) / (n_in + 1),
+                np.ones(n_hold),
+                np.arange(n_out, 0, -1) / (n_out + 1),
+            ]
+        )
+        k = np.arange(env.size)
+        phase = 2 * np.pi * f * (k - n_rest) / STEP_RATE + 0.7
+        u = amplitude * env
+        h = known_gain(f)
+        start = sum(p.shape[0] for p in parts)
+        parts.append(
+            pd.DataFrame(
+                {
+                    "time_s": (start + k) / STEP_RATE,
+                    "frequency_hz": np.where(k < n_rest, 0.0, f),
+                    "command_mps": u * np.sin(phase) + 1e-5 * rng.standard_normal(k.size),
+                    "tension_n": 40.0
+                    + u * abs(h["tension"]) * np.sin(phase + np.angle(h["tension"]))
+                    + 0.05 * rng.standard_normal(k.size),
+                    "position_m": u * abs(h["position"]) * np.sin(phase + np.angle(h["position"]))
+                    + 1e-7 * rng.standard_normal(k.size),
+                }
+            )
+        )
+        envelopes.append(env)
+    return pd.concat(parts, ignore_index=True), envelopes
+
+
+def step_flags(frf, i):
+    """The flags of step i of an FRF: a tuple per step, or per output (either level a dict)."""
+    flags = frf.flags[frf.output] if isinstance(frf.flags, dict) else frf.flags
+    flags = flags[i]
+    return set(flags[frf.output] if isinstance(flags, dict) else flags)
+
+
+def test_a_step_of_a_few_periods_is_estimated_and_only_ramps_are_left_out(tmp_path):
+    frame, envelopes = stepped_sine()
+    src = write(tmp_path, frame, "sweep.csv")
+    out = tmp_path / "sweep.h5"
+    assert main(["import", str(src), "--alpha", "0", "--out", str(out)]) == 0
+    steps = read_info(out).steps
+    assert [s.frequency_hz for s in steps] == [f for f, *_ in SWEEP]
+    assert [s.n_samples for s in steps] == [e.size for e in envelopes]  # rest joins its step
+    for step, env, (f, *_) in zip(steps, envelopes, SWEEP, strict=True):
+        a, b = step.planned_window
+        period = STEP_RATE / f
+        steady = np.flatnonzero(env == 1.0)
+        # nothing of a ramp (or rest) below 99 % of the steady amplitude is planned...
+        assert env[a] >= 0.99 and env[b - 1] >= 0.99, (f, a, b)
+        # ...and all the steady rows are, but for a tenth of a period where a ramp ends
+        margin = 0.1 * period if steady[0] > 0 else 0
+        assert a <= steady[0] + margin and b >= steady[-1] + 1 - 0.1 * period, (f, a, b)
+        if env[0] == 1.0 and env[-1] == 1.0:  # abrupt start and end: every row
+            assert (a, b) == (0, step.n_samples)
+    assert steps[2].planned_window[0] == round(0.25 * STEP_RATE)  # the rest, and only it
+
+    estimates = estimate_archive(out)
+    assert [e.output for e in estimates] == ["tension", "position"]
+    for frf in estimates:
+        for i, (f, *_) in enumerate(SWEEP):
+            assert "short" not in step_flags(frf, i), (frf.output, f)
+            assert np.isfinite(frf.value[i]) and np.isfinite(frf.sigma[i]) and frf.sigma[i] > 0
+            error = abs(frf.value[i] - known_gain(f)[frf.output])
+            assert error < 4 * frf.sigma[i], (frf.output, f, error / frf.sigma[i])
+        three = list(frf.frequency_hz).index(3.0)
+        assert frf.n_used[three] >= 2 * STEP_RATE / 3.0  # most of its 3.6 periods
+
+
+def ramped_command(f, n_rest, n_ramp, n_hold, rng, noise, shape):
+    """A command as the protocols make it (the velocity of a displacement ramped linearly),
+    or a sine under a linear or raised-cosine envelope; with white noise and an offset.
+
+    Returns the command, its envelope, and how far the command is from its steady
+    state at each sample, relative to the amplitude (noise aside).
+    """
+    k = np.arange(n_rest + n_ramp + n_hold)
+    env = np.clip((k - n_rest + 1) / (n_ramp + 1), 0.0, 1.0) if n_ramp else 1.0 * (k >= n_rest)
+    if shape == "cos":
+        env = 0.5 - 0.5 * np.cos(np.pi * env)
+    phase = 2 * np.pi * f * (k - n_rest) / STEP_RATE + rng.uniform(0, 2 * np.pi)
+    if shape == "native":
+        c = env * np.cos(phase) + np.gradient(env) * STEP_RATE / (2 * np.pi * f) * np.sin(phase)
+        off = np.abs(c - np.cos(phase))
+    else:
+        c = env * np.sin(phase)
+        off = np.abs(c - np.sin(phase))
+    return 0.01 * c + 0.002 + 0.01 * noise * rng.standard_normal(k.size), env, off
+
+
+@pytest.mark.parametrize("shape", ["linear", "cos", "native"])
+@pytest.mark.parametrize("noise", [0.0, 1e-3, 1e-2])
+@pytest.mark.parametrize(("f", "ramp_periods"), [(3.0, 0), (3.0, 1), (20.0, 0.5), (20.0, 3)])
+def test_the_steady_part_of_a_command_is_found_to_the_sample(f, ramp_periods, noise, shape):
+    """What is planned is steady to within the tolerance (0.5 %) and the noise, and about
+    all that is steady is planned: through a command's noise (1 % of its amplitude, as a
+    measured command may have), its offset, and ramps of any shape or length."""
+    from sysid_jms.archive.steady_window import steady_part as _steady_part
+
+    rng = np.random.default_rng(round(f * 1000 + ramp_periods * 10 + noise * 1e4))
+    period = STEP_RATE / f
+    n_ramp = round(ramp_periods * period)
+    n_rest = 0 if n_ramp else round(0.4 * period)  # else an abrupt start after rest
+    c, env, off = ramped_command(f, n_rest, n_ramp, round(3.3 * period), rng, noise, shape)
+    lo, hi = _steady_part(c, np.arange(c.size) / STEP_RATE, f)
+    assert hi == c.size  # an abrupt end keeps the partial period too
+    assert off[lo:hi].max() <= 0.006 + 5 * noise, (lo, off[lo:hi].argmax())
+    steady = int(np.flatnonzero(env >= 0.995)[0])
+    assert lo <= steady + (0.15 if noise < 1e-2 else 0.3) * period, (lo, steady)
+    if not ramp_periods:  # the rest is left out, to a sample or two (or near a zero crossing)
+        assert abs(lo - n_rest) <= (2 if noise < 1e-2 else 0.15 * period), (lo, n_rest)
+
+
+def test_a_step_without_ramps_is_planned_whole_and_a_ramp_out_is_left_out():
+    """Every row of a step that starts and ends abruptly; a ramp out as a ramp in."""
+    from sysid_jms.archive.steady_window import steady_part as _steady_part
+
+    rng = np.random.default_rng(4)
+    for f in (0.8, 3.0, 45.0, 190.0):
+        period = STEP_RATE / f
+        n = round(3.2 * period)
+        c = 0.01 * np.sin(2 * np.pi * f * np.arange(n) / STEP_RATE + 2.0)
+        c += 1e-5 * rng.standard_normal(n)
+        assert _steady_part(c, np.arange(n) / STEP_RATE, f) == (0, n)
+        n_ramp = round(period)
+        c, env, off = ramped_command(f, 0, n_ramp, n, rng, 1e-3, "native")
+        lo, hi = _steady_part(c[::-1], np.arange(c.size) / STEP_RATE, f)
+        assert lo == 0 and off[::-1][:hi].max() <= 0.011, f
+        assert hi >= c.size - n_ramp - 0.15 * period, (f, hi, c.size - n_ramp)

@@ -6,8 +6,9 @@ and, optionally, ``frequency_hz`` (each row carrying its step's excitation
 frequency; rows with 0 are rest between steps). Without ``frequency_hz`` the
 steps and their frequencies are found from the command's zero crossings. Every
 row is kept: a step runs from the end of the previous one to its own end, and
-its planned window is the part where the command's amplitude is steady. The
-archive is marked ``imported`` and keeps the source's SHA-256.
+its planned window is the part where the command is steady, found to the
+sample (a ramp or rest is left out, nothing else; see :func:`.steady_window.steady_part`).
+The archive is marked ``imported`` and keeps the source's SHA-256.
 
 Everything is validated before anything is written, and what ``estimate``
 could not use is refused: a sample rate outside what protocols accept (100 Hz
@@ -43,6 +44,7 @@ from ..exceptions import ArchiveError, RecordingFormatError
 from ..excitation import Step
 from ..excitation.protocol import HARMONICS, MAX_ALPHA, MAX_SAMPLE_RATE_HZ, MIN_SAMPLE_RATE_HZ
 from .reader import MAX_STEPS
+from .steady_window import steady_part
 from .store import MAX_ABS_SAMPLE, MAX_SAMPLES, MIN_COMMAND_MPS, ArchiveWriter
 
 __all__ = [
@@ -270,24 +272,6 @@ def _read_mat73(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _steady_part(command: np.ndarray, t: np.ndarray, f: float) -> tuple[int, int]:
-    """Find the stretch of a step where the command's amplitude is steady.
-
-    Periods whose peak is within 0.5 % of the step's largest are kept, less one
-    period at each end, so no part of a ramp is mistaken for the steady state.
-    """
-    period = max(1, int(round(1.0 / (f * (t[1] - t[0])))))
-    n = command.size // period
-    if n < 3:
-        return 0, command.size
-    amp = np.abs(command[: n * period]).reshape(n, period).max(axis=1)
-    keep = np.flatnonzero(amp >= 0.995 * amp.max())
-    first, last = int(keep[0]) + 1, int(keep[-1])  # one period of margin each side
-    if last <= first:
-        first, last = int(keep[0]), int(keep[-1]) + 1
-    return first * period, min(last * period, command.size)
-
-
 def _refine_frequency(t: np.ndarray, c: np.ndarray, f: float) -> float:
     """Refine a step's frequency by least squares of a sine on its command."""
     import scipy.optimize
@@ -351,7 +335,7 @@ def _steps_from_command(t: np.ndarray, c: np.ndarray) -> list[tuple[int, int, fl
             continue
         first, last = up[g[0]], up[g[-1] + 1]
         guess = float(np.median(f[g]))
-        lo, hi = _steady_part(c[first:last], t[first:last], guess)
+        lo, hi = steady_part(c[first:last], t[first:last], guess)
         sl = slice(first + lo, first + hi)
         ends.append((int(last) + 1, _refine_frequency(t[sl], c[sl], guess)))
     return _contiguous(ends, c.size)
@@ -448,7 +432,7 @@ def _plan_step(
         )
     if not np.ptp(c[a:b]) > 0:
         raise RecordingFormatError(f"{where}: the command is constant ({c[a]:g} m/s)")
-    lo, hi = _steady_part(c[a:b], t[a:b], f)
+    lo, hi = steady_part(c[a:b], t[a:b], f)
     amp = float(np.abs(c[a + lo : a + hi]).max())
     if not amp >= MIN_COMMAND_MPS:
         raise RecordingFormatError(

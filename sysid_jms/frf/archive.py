@@ -145,7 +145,7 @@ def estimate_archive(
                 snr_db=np.array([e.snr_db[output] for _, e in rows]),
                 thd_pct=np.array([e.thd_pct[output] for _, e in rows]),
                 n_used=np.array([e.n_used for _, e in rows]),
-                flags=tuple(e.flags for _, e in rows),
+                flags=tuple(e.flags[output] for _, e in rows),
                 step=np.array([i for i, _ in rows]),
                 window_start_s=np.array([e.window_start_s for _, e in rows]),
                 window_stop_s=np.array([e.window_stop_s for _, e in rows]),

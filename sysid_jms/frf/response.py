@@ -31,6 +31,7 @@ FLAGS: dict[str, str] = {
     "slack": "tension near or below zero: a tendon went slack",
     "nan": "the window had missing (NaN) samples; the estimate uses the others",
     "short": "too few samples or periods for an estimate",
+    "distorted": "harmonics above the noise imply a bias on the fundamental beyond its sigma",
 }
 #: CSV columns, in order (more may follow).
 CSV_COLUMNS: tuple[str, ...] = (

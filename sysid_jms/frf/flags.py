@@ -1,0 +1,117 @@
+"""Quality flags of a step's outputs: clipping, slack, distortion; and THD.
+
+A flag belongs to the output it concerns: a clipped or distorted tension does
+not drop the position point. Flags that concern the whole step (the command
+clipped or missing samples, a slack tendon, which changes the whole joint's
+mechanics, a step too short to estimate) go on every output.
+
+``distorted``: the harmonics 2..5 of an output are tested against the noise
+(their chi-square, from the noise model at each harmonic, at false-alarm
+probability ``distortion_false_alarm``, 0.1 % by default), and an output is
+flagged when that content is significant *and* large enough to matter: a
+compressive (odd, cubic) nonlinearity ``y - c y^3`` that puts a third
+harmonic of ``r`` (relative to the fundamental) lowers the fundamental by
+``3 r`` (``c A^3 / 4`` against ``3 c A^3 / 4``), so the flag is set when
+three times the harmonics' amplitude above the noise exceeds the
+fundamental's sigma: the bias it may imply is larger than the stated
+uncertainty. A THD of 0.9 % thus implies up to 2.7 % on the fundamental.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.stats
+from numpy.typing import NDArray
+
+__all__ = ["clipped_rows", "distortion"]
+
+
+def _longest_run(at: NDArray[np.intp]) -> int:
+    """Longest run of consecutive integers in the sorted ``at``."""
+    if at.size == 0:
+        return 0
+    edges = np.flatnonzero(np.diff(at) != 1)
+    return int(np.max(np.diff(edges, prepend=-1, append=at.size - 1)))
+
+
+def clipped_rows(rows: Sequence[NDArray[np.float64]], omega: float, fs: float) -> list[bool]:
+    """Whether each row has flat tops longer than quantisation of a smooth peak explains.
+
+    A smooth peak of swing A, quantised with step ``lsb``, stays within one
+    step for about ``2 sqrt(2 lsb / (A / 2)) fs / omega`` samples; a run at the
+    row's top or bottom more than three times that (plus 3 samples) is a
+    flat top. A constant row is clipped.
+    """
+    out = []
+    for row in rows:
+        if row.size < 8:
+            out.append(False)
+            continue
+        top, bottom = float(row.max()), float(row.min())
+        if top <= bottom:
+            out.append(True)
+            continue
+        run = 0
+        for level in (bottom, top):
+            at = np.flatnonzero(row == level)
+            if at.size > 3:
+                run = max(run, _longest_run(at))
+        if run <= 3:
+            out.append(False)
+            continue
+        steps = np.abs(np.diff(row))
+        lsb = float(steps[steps > 0].min())
+        expected = 2.0 * math.sqrt(2.0 * lsb / (0.5 * (top - bottom))) * fs / omega
+        out.append(run > 3 * expected + 3)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_isf(level: float, dof: int) -> float:
+    return float(scipy.stats.chi2.isf(level, dof))
+
+
+def distortion(
+    harmonic_phasors: NDArray[np.complex128],
+    harmonic_var: NDArray[np.float64],
+    fundamental_sigma: NDArray[np.float64],
+    fundamental: NDArray[np.complex128],
+    false_alarm: float,
+) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """Test each output for harmonic content above the noise; give its THD.
+
+    Parameters
+    ----------
+    harmonic_phasors : ndarray
+        (harmonics 2.., outputs): the phasors of the harmonics.
+    harmonic_var : ndarray
+        (harmonics 2.., outputs): the noise's variance in each, ``E|dY_h|^2``.
+    fundamental_sigma : ndarray
+        (outputs,): the fundamental phasor's standard deviation.
+    fundamental : ndarray
+        (outputs,): the fundamental phasors.
+    false_alarm : float
+
+    Returns
+    -------
+    distorted : ndarray of bool
+        (outputs,)
+    thd_pct : ndarray
+        (outputs,): RMS of the harmonics relative to the fundamental [%], each
+        harmonic's power less the power noise puts into it.
+    """
+    if harmonic_phasors.shape[0] == 0:
+        n = fundamental.shape[0]
+        return np.zeros(n, dtype=bool), np.zeros(n)
+    power = np.abs(harmonic_phasors) ** 2
+    var = np.maximum(harmonic_var, 1e-300)
+    stat = np.sum(power / var, axis=0)
+    excess = np.sqrt(np.sum(np.maximum(power - var, 0.0), axis=0))
+    significant = stat > _chi2_isf(false_alarm, 2 * harmonic_phasors.shape[0])
+    distorted = significant & (3.0 * excess > fundamental_sigma)
+    thd = 100.0 * excess / np.maximum(np.abs(fundamental), 1e-300)
+    return distorted, thd

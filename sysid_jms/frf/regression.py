@@ -1,0 +1,127 @@
+"""The regression of one step: drift and harmonics by linear least squares, and its phasors.
+
+A step's channels (the command, then the outputs) are fitted together on the
+basis: the powers 0..``drift_order`` of ``d = tau / span - 1/2`` (tau the time
+from the step's start, span its length), then ``cos(h w tau)``, ``sin(h w
+tau)`` for each harmonic h = 1..H. ``y = a cos + b sin`` has the phasor
+``a - j b`` (``y = Re[Y e^{j w t}]``). The fit is exact for any number of
+periods, whole or not.
+
+A fit over the samples from ``start`` on is ``coef = G^-1 X y'`` with ``G =
+X X'`` over those samples; the rows of ``G^-1 X`` are the weights that carry
+the samples (and their noise) into each coefficient, which the noise model
+needs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Basis", "fit", "make_basis", "phasors", "spd_inverse"]
+
+
+@dataclass(frozen=True)
+class Basis:
+    """The regression basis over a step's samples.
+
+    Attributes
+    ----------
+    x : ndarray
+        (columns, samples): the drift powers, then cos, sin of each harmonic.
+    drift_order, harmonics : int
+    """
+
+    x: NDArray[np.float64]
+    drift_order: int
+    harmonics: int
+
+    @property
+    def p(self) -> int:
+        """Number of drift columns (the first harmonic's cos is column ``p``)."""
+        return self.drift_order + 1
+
+    def cos(self, h: int) -> int:
+        """Column of harmonic ``h``'s cosine (its sine is the next)."""
+        return self.p + 2 * (h - 1)
+
+
+def make_basis(
+    tau: NDArray[np.float64],
+    omega: float,
+    harmonics: int,
+    drift_order: int,
+    *,
+    step_s: float | None = None,
+) -> Basis:
+    """Build the basis at sample times ``tau`` [s] from the step's start.
+
+    Parameters
+    ----------
+    tau : ndarray
+        Sample times from the step's first sample [s] (on a uniform grid,
+        ``k / fs``).
+    omega : float
+        Angular frequency of the fundamental [rad/s].
+    harmonics, drift_order : int
+    step_s : float, optional
+        The drift's span [s]; default ``tau[-1]``.
+
+    Returns
+    -------
+    Basis
+    """
+    span = max(float(tau[-1]) if step_s is None else step_s, 1e-12)
+    p = drift_order + 1
+    x = np.empty((p + 2 * harmonics, tau.size))
+    x[0] = 1.0
+    if p > 1:
+        x[1] = tau / span - 0.5
+        for j in range(2, p):
+            np.multiply(x[j - 1], x[1], out=x[j])
+    z1 = np.exp(1j * omega * tau)
+    z = z1
+    for h in range(harmonics):
+        if h:
+            z = z * z1
+        x[p + 2 * h] = z.real
+        x[p + 2 * h + 1] = z.imag
+    x.setflags(write=False)
+    return Basis(x, drift_order, harmonics)
+
+
+def fit(
+    basis: Basis, y: NDArray[np.float64], start: int = 0
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Fit the channels ``y`` (channels, samples) over the samples from ``start`` on.
+
+    Returns
+    -------
+    coef : ndarray
+        (columns, channels).
+    inverse : ndarray
+        ``G^-1``, the inverse normal equations (columns, columns).
+    residual : ndarray
+        (channels, samples from ``start``).
+    """
+    x = basis.x[:, start:]
+    inverse = spd_inverse(x @ x.T)
+    coef = inverse @ (x @ y[:, start:].T)
+    return coef, inverse, y[:, start:] - coef.T @ x
+
+
+def phasors(basis: Basis, coef: NDArray[np.float64]) -> NDArray[np.complex128]:
+    """(harmonics, channels): each harmonic's phasor ``a - j b`` in each channel."""
+    p = basis.p
+    return coef[p::2] - 1j * coef[p + 1 :: 2]
+
+
+def spd_inverse(g: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of a symmetric positive definite matrix (or a stack), scaled for conditioning."""
+    d = 1.0 / np.sqrt(np.diagonal(g, axis1=-2, axis2=-1))
+    scaled = g * d[..., :, None] * d[..., None, :]
+    inv = np.linalg.inv(scaled)
+    inv = 0.5 * (inv + np.swapaxes(inv, -1, -2))
+    return inv * d[..., :, None] * d[..., None, :]

@@ -1,0 +1,231 @@
+"""The steady-state test: where in a step the response has settled.
+
+The planned window is cut into segments of whole periods (at least
+``segment_min_s`` each, at most ``max_segments``), aligned to the end of the
+step. The FRF is estimated from each segment boundary to the end. Two nested
+estimates differ only by noise when the earlier part is steady, and the
+variance of that difference is the difference of their variances (the longer
+window's estimate is the efficient one). A start is accepted when its
+estimate agrees, by a chi-square test for each output, with the estimate from
+every later start up to the last third. The earliest accepted start, plus
+one segment of margin, opens the window. An output whose last third
+disagrees with its last sixth (at ten times stronger evidence), or that
+still changes from the segment just before the last third (so the margin
+finds no room), is ``unsettled``.
+
+A transient near the excitation frequency (a lightly damped mode driven
+near resonance) is a slow change of the fundamental's envelope over the
+window rather than a bias of its early part; :func:`envelope_trend` tests
+the window for a linear trend of the envelope (the regressors ``d cos w t``
+and ``d sin w t`` added), and an output with one is ``unsettled``.
+
+The variances come from the noise model of the last third's residual, read at
+the excitation frequency (command noise and the outputs' correlation with it
+included), so coloured noise is judged where it matters.
+
+A step's plan (its basis, segments and the inverse normal equations of each
+tested window) depends only on its length, rate, frequency and settings; it is
+the estimator's one cache.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.stats
+from numpy.typing import NDArray
+
+from .regression import Basis, make_basis, phasors, spd_inverse
+from .settings import EstimatorSettings
+
+__all__ = ["Plan", "clear", "envelope_trend", "nested_fits", "plan", "segments", "steady_start"]
+
+
+def segments(n: int, fs: float, f: float, s: EstimatorSettings) -> list[int]:
+    """Boundaries of test segments of whole periods, aligned to the end; [0, n] if too few.
+
+    All segments but the first have one length; the first is at least as long.
+    """
+    period = fs / f
+    per_segment = max(1, math.ceil(s.segment_min_s * fs / period - 1e-9))
+    length = int(round(per_segment * period))
+    k = min(s.max_segments, n // max(length, 1))
+    if k < s.min_segments:
+        return [0, n]
+    return [0] + [n - (k - i) * length for i in range(1, k + 1)]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The data-independent part of a step's analysis on a uniform grid.
+
+    Attributes
+    ----------
+    basis : Basis
+        Over the whole step.
+    bounds : tuple of int
+        Segment boundaries (see :func:`segments`).
+    tested : ndarray of int
+        The segments whose starts are tested: 0..``last``, then ``late``.
+    last, late : int
+        First segment of the last third, and of the last sixth.
+    inverse : ndarray
+        (tested, columns, columns): inverse normal equations of each tested window.
+    """
+
+    basis: Basis
+    bounds: tuple[int, ...]
+    tested: NDArray[np.intp]
+    last: int
+    late: int
+    inverse: NDArray[np.float64]
+
+    @property
+    def testable(self) -> bool:
+        """Whether the step has enough segments to test."""
+        return len(self.bounds) > 2
+
+
+@functools.lru_cache(maxsize=48)
+def plan(n: int, fs: float, f: float, s: EstimatorSettings) -> Plan:
+    """Plan a step of ``n`` samples at ``fs`` [Hz] and excitation ``f`` [Hz] (cached)."""
+    basis = make_basis(np.arange(n) / fs, 2.0 * math.pi * f, s.harmonics, s.drift_order)
+    bounds = segments(n, fs, f, s)
+    k = len(bounds) - 1
+    if k < 2:
+        g = basis.x @ basis.x.T
+        inverse = spd_inverse(g)[None]
+        return Plan(basis, tuple(bounds), np.array([0]), 0, 0, inverse)
+    n_ref = math.ceil(k / 3)
+    last, late = k - n_ref, k - max(1, n_ref // 2)
+    grams = _segment_sums(basis.x, bounds, basis.x)
+    suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # window from segment i to the end
+    tested = np.array([*range(last + 1), late])
+    inverse = spd_inverse(suffix[tested])
+    for a in (tested, inverse):
+        a.setflags(write=False)
+    return Plan(basis, tuple(bounds), tested, last, late, inverse)
+
+
+def clear() -> None:
+    """Forget the cached plans."""
+    plan.cache_clear()
+
+
+def _segment_sums(x: NDArray[np.float64], bounds, y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x_j @ y_j'`` over each segment j: (segments, rows of x, rows of y)."""
+    first, length = bounds[1], bounds[2] - bounds[1]
+    k = len(bounds) - 1
+    out = np.empty((k, x.shape[0], y.shape[0]))
+    out[0] = x[:, :first] @ y[:, :first].T
+    xs = x[:, first:].reshape(x.shape[0], k - 1, length).transpose(1, 0, 2)
+    ys = y[:, first:].reshape(y.shape[0], k - 1, length).transpose(1, 2, 0)
+    np.matmul(xs, ys, out=out[1:])
+    return out
+
+
+def nested_fits(p: Plan, y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Coefficients of every tested window (tested, columns, channels)."""
+    sums = _segment_sums(p.basis.x, p.bounds, y)
+    suffix = np.cumsum(sums[::-1], axis=0)[::-1]
+    return p.inverse @ suffix[p.tested]
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_isf(level: float, dof: int) -> float:
+    return float(scipy.stats.chi2.isf(level, dof))
+
+
+def steady_start(
+    p: Plan, coefs: NDArray[np.float64], spectrum: NDArray[np.complex128], s: EstimatorSettings
+) -> tuple[int, NDArray[np.bool_]]:
+    """Find the steady state from the tested windows' fits.
+
+    Parameters
+    ----------
+    p : Plan
+    coefs : ndarray
+        (tested, columns, channels), from :func:`nested_fits`.
+    spectrum : ndarray
+        (channels, channels): the noise's cross-spectral matrix at f
+        (white-equivalent variances per sample).
+    s : EstimatorSettings
+
+    Returns
+    -------
+    first : int
+        The window's first segment.
+    settled : ndarray of bool
+        Per output: whether its last third agrees with its last sixth.
+    """
+    ph = np.stack([phasors(p.basis, c)[0] for c in coefs])  # (tested, channels)
+    u = ph[:, :1]
+    h = ph[:, 1:] / u  # (tested, outputs)
+    c = p.basis.cos(1)
+    vf = p.inverse[:, c, c] + p.inverse[:, c + 1, c + 1]  # (tested,)
+    href = h[p.last]
+    # the FRF error's level per output: |dY - H dU|^2, cross terms included
+    q = _frf_level(spectrum, href)
+    var = vf[:, None] * q[None, :] / np.abs(u) ** 2  # (tested, outputs)
+    n_out = h.shape[1]
+    # stat[a, b]: chi-square of nested estimates from starts a < b (a the longer window)
+    dv = np.maximum(var[None, :, :] - var[:, None, :], 1e-3 * var[None, :, :])
+    diff = np.abs(h[:, None, :] - h[None, :, :]) ** 2
+    stat = diff / np.maximum(dv, 1e-300)  # (a, b, outputs)
+    late_stat = stat[p.last, p.tested.size - 1]
+    settled = late_stat < _chi2_isf(s.false_alarm / 10 / n_out, 2)
+    critical = _chi2_isf(s.false_alarm / n_out, 2)
+    last = p.last
+    # rejected[a, i]: output i's estimate from start a disagrees with a later one
+    rejected = np.zeros((last, n_out), dtype=bool)
+    for a in range(last):
+        rejected[a] = np.any(stat[a, a + 1 : last + 1] > critical, axis=0)
+    bad = np.flatnonzero(rejected.any(axis=1))
+    first = min(int(bad[-1]) + 2, last) if bad.size else 0  # one segment of margin
+    # An output still changing at the last third's door (no room for the
+    # margin) may carry its transient into the window: it is not settled.
+    if last >= 1:
+        settled &= ~rejected[last - 1]
+    return first, settled
+
+
+def _frf_level(spectrum: NDArray[np.complex128], h: NDArray[np.complex128]):
+    """White-equivalent level of each output's FRF error ``dY - H dU`` at f."""
+    return np.maximum(
+        np.diagonal(spectrum)[1:].real
+        + np.abs(h) ** 2 * spectrum[0, 0].real
+        - 2.0 * np.real(np.conj(h) * spectrum[1:, 0]),
+        1e-300,
+    )
+
+
+def envelope_trend(
+    basis: Basis,
+    y: NDArray[np.float64],
+    start: int,
+    spectrum: NDArray[np.complex128],
+    s: EstimatorSettings,
+) -> NDArray[np.bool_]:
+    """Whether each output's fundamental keeps changing across the window from ``start``.
+
+    The window is fitted again with ``d cos w t`` and ``d sin w t`` (``d``
+    the drift's linear term) added; the FRF's trend ``(T_i - H_i T_u) / U``
+    is tested by chi-square against its noise (``spectrum``, the noise at f),
+    at the ``unsettled`` flag's level.
+    """
+    x = basis.x[:, start:]
+    c = basis.cos(1)
+    xa = np.vstack([x, x[1] * x[c], x[1] * x[c + 1]])
+    inverse = spd_inverse(xa @ xa.T)
+    coef = inverse @ (xa @ y[:, start:].T)
+    fundamental = coef[c] - 1j * coef[c + 1]
+    trend = coef[-2] - 1j * coef[-1]
+    u = fundamental[0]
+    h = fundamental[1:] / u
+    t = (trend[1:] - h * trend[0]) / u
+    var = (inverse[-2, -2] + inverse[-1, -1]) * _frf_level(spectrum, h) / abs(u) ** 2
+    n_out = h.size
+    return np.abs(t) ** 2 / var > _chi2_isf(s.false_alarm / 10 / n_out, 2)
