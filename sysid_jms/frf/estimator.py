@@ -171,7 +171,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     On a uniform grid with every sample finite, the steady-state test picks
     the window; else the whole window is fitted at the stamps, missing
     samples left out (zeros in the residual's grid). Returns ``(basis, coef,
-    inverse, start, x, residual, finite fraction, tested)``, ``x`` the basis
+    inverse, start, x, residual, finite fraction)``, ``x`` the basis
     over the residual's grid; or the number of finite samples when too few
     are.
     """
@@ -202,7 +202,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
         residual = y[:, start:] - coef.T @ x
-        return p.basis, coef, inverse, start, x, residual, 1.0, p.testable
+        return p.basis, coef, inverse, start, x, residual, 1.0
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -226,7 +226,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     x = np.zeros((basis.x.shape[0], n_grid))
     x[:, at] = basis.x
     step.t, step.rows = tf, list(yf)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, False
+    return basis, coef, inverse, 0, x, residual, grid.size / n_grid
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
@@ -239,7 +239,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
     fitted = _fit_window(step, s, out_flags)
     if isinstance(fitted, int):
         return _short(step, fitted, step_flags | set().union(*out_flags.values()))
-    basis, coef, inverse, start, x, residual, fraction, tested = fitted
+    basis, coef, inverse, start, x, residual, fraction = fitted
     ph = phasors(basis, coef)  # (harmonics, channels)
     quiet = _quiet(residual, 0.5 * abs(complex(ph[0, 0])) ** 2)
     top = min(5, s.harmonics)
@@ -254,12 +254,6 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
         fraction,
     )
     spectrum = noises[0].spectrum
-    if tested:  # a change of the envelope across the window: a transient near f
-        y = np.stack(step.rows)
-        trending = steady.envelope_trend(basis, y, start, spectrum, s)
-        for name, bad in zip(names, trending, strict=True):
-            if bad:
-                out_flags[name].add("unsettled")
     c = basis.cos(1)
     w = inverse[c : c + 2] @ x  # the fundamental's weights, on the grid
     cov = phasor_covariance(spectrum, w)

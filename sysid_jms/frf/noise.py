@@ -98,6 +98,8 @@ def local_noise(
     Returns
     -------
     list of LocalNoise
+        At the first frequency the full cross-spectral matrix; at the others
+        (the harmonics, for the distortion test) only its diagonal.
     """
     channels, n = residual.shape
     live = np.flatnonzero(~quiet)
@@ -108,7 +110,11 @@ def local_noise(
     m = scipy.fft.prev_fast_len(n, real=True)
     spec = scipy.fft.rfft(residual[live, n - m :], axis=1)
     xf = scipy.fft.rfft(x[:, n - m :], axis=1)
-    kept = 1.0 - np.sum((np.conj(xf) * (inverse @ xf)).real, axis=0) / m
+    re, im = np.ascontiguousarray(xf.real), np.ascontiguousarray(xf.imag)
+    kept = (
+        1.0
+        - (np.einsum("ak,ak->k", re, inverse @ re) + np.einsum("ak,ak->k", im, inverse @ im)) / m
+    )
     k = np.arange(spec.shape[1])
     ok = (kept > 0.5) & (k >= 1) & (k < m // 2)
     if np.count_nonzero(ok) < 4:  # too few bins: the residual's variance (white)
@@ -122,8 +128,10 @@ def local_noise(
     # the shape, then the lines above it (relative to the shape, so that a
     # steep spectrum is not taken for lines), then the shape without them
     shape = _ar_shape(power, ok, order_max)
-    ok &= _not_lines(power / shape, ok)
-    shape = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
+    clean = ok & _not_lines(power / shape, ok)
+    if np.count_nonzero(clean) < np.count_nonzero(ok):
+        ok = clean
+        shape = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
     white = spec / np.sqrt(shape * np.maximum(kept, 1e-12))  # whitened, depletion undone
     valid = np.flatnonzero(ok)
     freqs = valid * (fs / m)
@@ -135,7 +143,11 @@ def local_noise(
             nearest = np.arange(distance.size)
         at = valid[np.sort(nearest)]
         z = white[:, at]
-        level = (z @ np.conj(z).T) / (m * at.size)
+        if f == frequencies_hz[0]:
+            level = (z @ np.conj(z).T) / (m * at.size)
+        else:  # the harmonics' levels: the variances suffice
+            power_at = np.einsum("ij,ij->i", z.real, z.real) + np.einsum("ij,ij->i", z.imag, z.imag)
+            level = np.diag(power_at) / (m * at.size)
         # back to the residual's colour at f (the shape is smooth: read at the nearest bin)
         gain = np.sqrt(_shape_at(shape, f, fs / m))
         cross = level * np.outer(gain, gain) / max(finite_fraction, 1e-12)
@@ -166,26 +178,25 @@ def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int)
     """Find the spectrum's broad shape ``1 / |A|^2`` per channel, from the corrected periodogram.
 
     The bins left out (the fit's notches, lines) are filled by interpolation
-    in log between their neighbours; the autocovariance of that spectrum is
+    between their neighbours; the autocovariance of that spectrum is
     solved by Levinson-Durbin, each channel taking AIC's order (at most
     ``order_max``). Returns the shape on the bins, normalised to mean 1 over
     the valid bins, so it only carries colour.
     """
     bins = power.shape[1]
     valid = np.flatnonzero(ok)
-    filled = np.exp(
-        np.stack(
-            [
-                np.interp(np.arange(bins), valid, np.log(np.maximum(row[valid], 1e-300)))
-                for row in power
-            ]
-        )
-    )
+    filled = power.copy()
+    gaps = np.flatnonzero(~ok)
+    for row in filled:
+        row[gaps] = np.interp(gaps, valid, row[valid])
     n = 2 * (bins - 1)
     acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
     a = _levinson_aic(acov, n)
-    response = scipy.fft.rfft(a, n, axis=1)
-    shape = 1.0 / np.maximum(response.real**2 + response.imag**2, 1e-300)
+    # |A|^2 on a grid of 1024 intervals (an AR(20) shape is smooth on it), onto the bins
+    response = scipy.fft.rfft(a, 2048, axis=1)
+    coarse = 1.0 / np.maximum(response.real**2 + response.imag**2, 1e-300)
+    at = np.arange(bins) * (1024.0 / (bins - 1))
+    shape = np.stack([np.interp(at, np.arange(1025), row) for row in coarse])
     return shape / shape[:, valid].mean(axis=1, keepdims=True)
 
 

@@ -13,12 +13,6 @@ disagrees with its last sixth (at ten times stronger evidence), or that
 still changes from the segment just before the last third (so the margin
 finds no room), is ``unsettled``.
 
-A transient near the excitation frequency (a lightly damped mode driven
-near resonance) is a slow change of the fundamental's envelope over the
-window rather than a bias of its early part; :func:`envelope_trend` tests
-the window for a linear trend of the envelope (the regressors ``d cos w t``
-and ``d sin w t`` added), and an output with one is ``unsettled``.
-
 The variances come from the noise model of the last third's residual, read at
 the excitation frequency (command noise and the outputs' correlation with it
 included), so coloured noise is judged where it matters.
@@ -41,7 +35,7 @@ from numpy.typing import NDArray
 from .regression import Basis, make_basis, phasors, spd_inverse
 from .settings import EstimatorSettings
 
-__all__ = ["Plan", "clear", "envelope_trend", "nested_fits", "plan", "segments", "steady_start"]
+__all__ = ["Plan", "clear", "nested_fits", "plan", "segments", "steady_start"]
 
 
 def segments(n: int, fs: float, f: float, s: EstimatorSettings) -> list[int]:
@@ -200,32 +194,3 @@ def _frf_level(spectrum: NDArray[np.complex128], h: NDArray[np.complex128]):
         - 2.0 * np.real(np.conj(h) * spectrum[1:, 0]),
         1e-300,
     )
-
-
-def envelope_trend(
-    basis: Basis,
-    y: NDArray[np.float64],
-    start: int,
-    spectrum: NDArray[np.complex128],
-    s: EstimatorSettings,
-) -> NDArray[np.bool_]:
-    """Whether each output's fundamental keeps changing across the window from ``start``.
-
-    The window is fitted again with ``d cos w t`` and ``d sin w t`` (``d``
-    the drift's linear term) added; the FRF's trend ``(T_i - H_i T_u) / U``
-    is tested by chi-square against its noise (``spectrum``, the noise at f),
-    at the ``unsettled`` flag's level.
-    """
-    x = basis.x[:, start:]
-    c = basis.cos(1)
-    xa = np.vstack([x, x[1] * x[c], x[1] * x[c + 1]])
-    inverse = spd_inverse(xa @ xa.T)
-    coef = inverse @ (xa @ y[:, start:].T)
-    fundamental = coef[c] - 1j * coef[c + 1]
-    trend = coef[-2] - 1j * coef[-1]
-    u = fundamental[0]
-    h = fundamental[1:] / u
-    t = (trend[1:] - h * trend[0]) / u
-    var = (inverse[-2, -2] + inverse[-1, -1]) * _frf_level(spectrum, h) / abs(u) ** 2
-    n_out = h.size
-    return np.abs(t) ** 2 / var > _chi2_isf(s.false_alarm / 10 / n_out, 2)
