@@ -165,7 +165,8 @@ def test_soft_saturation_is_flagged_distorted_and_linear_data_are_not():
     assert sum("distorted" in e.flags[k] for e in linear for k in OUTPUTS) <= 5
 
 
-def test_the_joint_covariance_carries_the_noisy_command():
+@pytest.mark.parametrize("lag", [0, 3])
+def test_the_joint_covariance_carries_the_noisy_command(lag):
     """Noise on the command correlates the outputs' errors; the covariance says by how much.
 
     Over 300 steps, the sample correlation of the errors of outputs a and c
@@ -180,10 +181,14 @@ def test_the_joint_covariance_carries_the_noisy_command():
         z = np.exp(1j * (2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)))
         u = np.real(z)
         times.append(t)
-        commands.append(u + 0.02 * rng.standard_normal(n))  # a measured command
+        noise = 0.02 * rng.standard_normal(n + lag)
+        commands.append(u + noise[lag:])  # a measured command; the outputs see its noise
+        # ``lag`` samples late (1.5 ms at 3), through the plant's gain
         outputs.append(
             {
-                k: np.real(GAINS[k] * z) + 1e-3 * abs(GAINS[k]) * rng.standard_normal(n)
+                k: np.real(GAINS[k] * z)
+                + 1e-3 * abs(GAINS[k]) * rng.standard_normal(n)
+                + (abs(GAINS[k]) * noise[:n] if lag else 0.0)
                 for k in ("a", "c")
             }
         )
@@ -202,3 +207,54 @@ def test_the_joint_covariance_carries_the_noisy_command():
 def test_settings_validate_the_distortion_level():
     with pytest.raises(ValueError, match="distortion_false_alarm"):
         EstimatorSettings(distortion_false_alarm=0.0)
+
+
+def test_the_phasors_equal_an_independent_least_squares_fit():
+    """The estimate against numpy's lstsq on a design matrix written here, over the window used."""
+    rng = np.random.default_rng(11)
+    n, f = 3000, 7.3
+    t = 12.0 + np.arange(n) / FS
+    u = np.cos(2 * np.pi * f * t + 0.4) + 0.01 * rng.standard_normal(n)
+    y = 3.0 + 0.2 * t + np.real(GAINS["c"] * np.exp(1j * (2 * np.pi * f * t + 0.4)))
+    y = y + 0.05 * np.cos(2 * np.pi * 2 * f * t) + 0.01 * rng.standard_normal(n)
+    (e,) = estimate_steps([t], [u], [{"c": y}], [f], tension_key=None)
+    keep = (t >= e.window_start_s - 1e-9) & (t <= e.window_stop_s + 1e-9)
+    tw = t[keep] - t[keep][0]
+    d = tw / tw[-1] - 0.5
+    cols = [d**j for j in range(4)]
+    for h in range(1, 6):
+        cols += [np.cos(2 * np.pi * h * f * tw), np.sin(2 * np.pi * h * f * tw)]
+    design = np.column_stack(cols)
+    coef_u = np.linalg.lstsq(design, u[keep], rcond=None)[0]
+    coef_y = np.linalg.lstsq(design, y[keep], rcond=None)[0]
+    phasor_u = coef_u[4] - 1j * coef_u[5]
+    phasor_y = coef_y[4] - 1j * coef_y[5]
+    assert e.n_used == int(keep.sum())
+    assert abs(e.values["c"] - phasor_y / phasor_u) < 1e-9 * abs(GAINS["c"])
+
+
+def test_sigma_is_calibrated_on_steps_of_a_few_samples_per_period():
+    """Short steps (24-60 samples at 100 Hz, 9 Hz): 500 points.
+
+    Here the noise is read from a dozen bins, and their degrees of freedom
+    decide the inflation: counted as two per bin, ignoring what the fit took,
+    the mean was 1.3-2.2. With so few dof sigma may err to the safe side, so
+    the lower bound is the goal's (0.8); the upper one (1.12) fails a sigma
+    whose variance is 20 % too small with probability about 0.9 (the
+    ratio's spread is larger here, about 1.5, so the mean's is 0.067).
+    """
+    rng = np.random.default_rng(12)
+    fs, f = 100.0, 9.0
+    r = []
+    for n in (24, 30, 60, 24, 30):
+        t = np.arange(n) / fs
+        for _ in range(100):
+            phase = rng.uniform(0, 2 * np.pi)
+            u = np.cos(2 * np.pi * f * t + phase)
+            y = np.real(2.0 * np.exp(1j * (2 * np.pi * f * t + phase)))
+            y = y + 0.1 * rng.standard_normal(n)
+            (e,) = estimate_steps([t], [u], [{"y": y}], [f], tension_key=None)
+            if not e.flags["y"]:
+                r.append(abs(e.values["y"] - 2.0) ** 2 / e.sigma["y"] ** 2)
+    assert len(r) >= 480
+    assert 0.8 <= np.mean(r) <= 1.12

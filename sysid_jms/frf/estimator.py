@@ -100,7 +100,10 @@ class _Step:
         n = t.size
         if any(row.shape != t.shape for row in self.rows):
             raise ValueError("estimate_step: the command and outputs need a sample per time stamp")
-        self.fs = fs = (n - 1) / (t[-1] - t[0]) if n > 1 else 1.0
+        # the rate from the first and last finite stamps (a stamp may be missing)
+        stamped = np.flatnonzero(np.isfinite(t))
+        span = float(t[stamped[-1]] - t[stamped[0]]) if stamped.size > 1 else 0.0
+        self.fs = fs = (stamped[-1] - stamped[0]) / span if span > 0 else 1.0
         self.fs_key = _rate_key(fs)
         self.f = f = float(frequency_hz)
         self.rig_flags = {fl for fl in rig_flags if fl in ("slack", "clipped")}

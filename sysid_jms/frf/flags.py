@@ -12,9 +12,10 @@ flagged when that content is significant *and* large enough to matter: a
 compressive (odd, cubic) nonlinearity ``y - c y^3`` that puts a third
 harmonic of ``r`` (relative to the fundamental) lowers the fundamental by
 ``3 r`` (``c A^3 / 4`` against ``3 c A^3 / 4``), so the flag is set when
-three times the harmonics' amplitude above the noise exceeds the
-fundamental's sigma: the bias it may imply is larger than the stated
-uncertainty. A THD of 0.9 % thus implies up to 2.7 % on the fundamental.
+three times the harmonics' amplitude above the noise exceeds the sigma of
+the output's fundamental phasor (its FRF's sigma, but for the command's
+noise): the bias it may imply is larger than its uncertainty. A THD of
+0.9 % thus implies up to 2.7 % on the fundamental.
 """
 
 from __future__ import annotations
@@ -104,14 +105,16 @@ def distortion(
         (outputs,): RMS of the harmonics relative to the fundamental [%], each
         harmonic's power less the power noise puts into it.
     """
-    if harmonic_phasors.shape[0] == 0:
+    if harmonic_phasors.shape[0] == 0:  # no harmonic fitted: nothing measured
         n = fundamental.shape[0]
-        return np.zeros(n, dtype=bool), np.zeros(n)
+        return np.zeros(n, dtype=bool), np.full(n, np.nan)
     power = np.abs(harmonic_phasors) ** 2
     var = np.maximum(harmonic_var, 1e-300)
-    stat = np.sum(power / var, axis=0)
+    stat = np.sum(2.0 * power / var, axis=0)  # chi-square, 2 dof per harmonic
     excess = np.sqrt(np.sum(np.maximum(power - var, 0.0), axis=0))
     significant = stat > _chi2_isf(false_alarm, 2 * harmonic_phasors.shape[0])
-    distorted = significant & (3.0 * excess > fundamental_sigma)
+    # (harmonics at rounding level, as on noise-free data, are not distortion)
+    audible = excess > 1e-9 * np.abs(fundamental)
+    distorted = significant & audible & (3.0 * excess > fundamental_sigma)
     thd = 100.0 * excess / np.maximum(np.abs(fundamental), 1e-300)
     return distorted, thd

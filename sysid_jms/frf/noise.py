@@ -5,8 +5,9 @@ A stepped sine's estimate at f takes its noise from a narrow band around f
 1/f noise the exact sandwich over the whole spectrum and the local level
 differ by 1-2 % at 3 Hz on a 1.2 s step). So the noise is judged locally,
 from the residual's periodogram in the bins nearest f, as the local
-polynomial method does (Pintelon, Schoukens et al., 2010) and as the local
-Whittle estimator of a power-law spectrum does (Robinson, 1995):
+polynomial method does (Pintelon, Schoukens et al., 2010), after its colour
+is taken out (prewhitening: Andrews and Monahan, 1992; Percival and
+Walden, 1993, ch. 9):
 
 1. The residual lacks the part of the noise the regression took (its drift,
    the harmonics it fitted): bin k keeps the fraction ``1 - d_k`` of it,
@@ -14,21 +15,26 @@ Whittle estimator of a power-law spectrum does (Robinson, 1995):
    regression's span, computed exactly. Each bin's power is divided by it
    (bins that keep less than half are left out), so a step of few periods,
    where the fit takes much of the band near f, is not judged too quiet.
-2. Lines are not noise: a bin far above its channel's median (a transient's
-   ringing, hum, another tone) is dropped.
-3. The level is the mean of the ``bins`` nearest bins (256 by default), the
-   most precise on a flat spectrum. When the 32 nearest disagree with it, or
-   show a slope (1/f noise, the knee of an AR spectrum), the level is the
-   power law through those 32 nearest, fitted to their log-periodogram and
-   read at f (the log's bias, Euler's gamma, put back).
-4. The level's own uncertainty is carried: with ``nu`` degrees of freedom a
+2. The spectrum's broad shape is an AR model (Levinson-Durbin on the
+   corrected periodogram, gaps filled, order up to 20 by AIC per channel;
+   flat below 64 valid bins). Lines are not noise: a bin far above the
+   shape (a transient's ringing, hum, another tone) is dropped, and the
+   shape fitted again without it.
+3. The whitened periodogram (divided by the shape) is nearly flat, so the
+   mean over the ``bins`` nearest bins (256 by default) is precise; the
+   shape at f colours it back. The cross terms take their coherence from
+   the 32 nearest bins only (their phase turns across a wide band when the
+   channels' noise is lagged), their levels from all.
+4. The level's own uncertainty is carried: with ``nu`` degrees of freedom
+   (two per bin, less what the fit took; at most the residual's) a
    variance estimate makes ``|e|^2 / sigma^2`` an F(2, nu) variate of mean
    ``nu / (nu - 2)``, so the variance is multiplied by that.
 
 Channels are judged together (their cross-periodogram), so the correlation
 of the outputs' errors, and with a noisy command, is kept. Channels whose
 residual is at rounding level (a command as sent, not measured) have no
-noise.
+noise. A residual too short for a spectrum (under 16 samples, or under 4
+usable bins) is taken as white.
 """
 
 from __future__ import annotations
@@ -44,6 +50,10 @@ __all__ = ["LocalNoise", "local_noise", "phasor_covariance"]
 
 #: Highest order of the AR shape.
 MAX_ORDER = 20
+#: Fewest valid bins an AR shape is fitted to (fewer: the spectrum is taken as flat).
+MIN_SHAPE_BINS = 64
+#: Bins nearest f whose coherence gives the cross terms.
+CROSS_BINS = 32
 
 
 @dataclass(frozen=True)
@@ -104,9 +114,11 @@ def local_noise(
     channels, n = residual.shape
     live = np.flatnonzero(~quiet)
     out = []
-    if live.size == 0 or n < 16:
+    if live.size == 0:
         zero = np.zeros((channels, channels), complex)
         return [LocalNoise(f, zero, math.inf) for f in frequencies_hz]
+    if n < 16:
+        return _white(residual, live, x.shape[0], finite_fraction, frequencies_hz)
     m = scipy.fft.prev_fast_len(n, real=True)
     spec = scipy.fft.rfft(residual[live, n - m :], axis=1)
     xf = scipy.fft.rfft(x[:, n - m :], axis=1)
@@ -118,20 +130,18 @@ def local_noise(
     k = np.arange(spec.shape[1])
     ok = (kept > 0.5) & (k >= 1) & (k < m // 2)
     if np.count_nonzero(ok) < 4:  # too few bins: the residual's variance (white)
-        r = residual[live]
-        dof = float(max(n - x.shape[0], 1))
-        matrix = np.zeros((channels, channels), dtype=complex)
-        matrix[np.ix_(live, live)] = (r @ r.T) / dof * _inflation(dof)
-        return [LocalNoise(f, matrix, dof) for f in frequencies_hz]
+        return _white(residual, live, x.shape[0], finite_fraction, frequencies_hz)
     power = (spec.real**2 + spec.imag**2) / (m * np.maximum(kept, 1e-12))  # (live, bins)
-    order_max = min(MAX_ORDER, n // 10)
     # the shape, then the lines above it (relative to the shape, so that a
-    # steep spectrum is not taken for lines), then the shape without them
-    shape = _ar_shape(power, ok, order_max)
+    # steep spectrum is not taken for lines), then the shape without them; too
+    # few bins to fit a shape to (a short step): flat
+    order_max = min(MAX_ORDER, n // 10) if np.count_nonzero(ok) >= MIN_SHAPE_BINS else 0
+    shape = _ar_shape(power, ok, order_max) if order_max else np.ones_like(power)
     clean = ok & _not_lines(power / shape, ok)
     if np.count_nonzero(clean) < np.count_nonzero(ok):
         ok = clean
-        shape = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
+        if order_max:
+            shape = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
     white = spec / np.sqrt(shape * np.maximum(kept, 1e-12))  # whitened, depletion undone
     valid = np.flatnonzero(ok)
     freqs = valid * (fs / m)
@@ -143,19 +153,40 @@ def local_noise(
             nearest = np.arange(distance.size)
         at = valid[np.sort(nearest)]
         z = white[:, at]
-        if f == frequencies_hz[0]:
-            level = (z @ np.conj(z).T) / (m * at.size)
-        else:  # the harmonics' levels: the variances suffice
-            power_at = np.einsum("ij,ij->i", z.real, z.real) + np.einsum("ij,ij->i", z.imag, z.imag)
-            level = np.diag(power_at) / (m * at.size)
+        power_at = np.einsum("ij,ij->i", z.real, z.real) + np.einsum("ij,ij->i", z.imag, z.imag)
+        level = np.diag(power_at) / (m * at.size)
+        if f == frequencies_hz[0] and live.size > 1:
+            # The cross terms' phase turns across a wide band (a lag between
+            # channels, the plant's phase on the command's noise): the
+            # coherence comes from the CROSS_BINS nearest, the levels from all.
+            near = z[:, np.argsort(np.abs(at * (fs / m) - f), kind="stable")[:CROSS_BINS]]
+            gram = near @ np.conj(near).T
+            d = np.sqrt(np.maximum(gram.diagonal().real, 1e-300))
+            coherence = gram / np.outer(d, d)
+            np.fill_diagonal(coherence, 1.0)
+            scale = np.sqrt(level.diagonal().real)
+            level = coherence * np.outer(scale, scale)
         # back to the residual's colour at f (the shape is smooth: read at the nearest bin)
         gain = np.sqrt(_shape_at(shape, f, fs / m))
         cross = level * np.outer(gain, gain) / max(finite_fraction, 1e-12)
-        dof = 2.0 * at.size
+        # each bin holds 2 dof, less what the fit took; at most the residual's
+        dof = min(2.0 * float(kept[at].sum()), float(n - x.shape[0]))
         matrix = np.zeros((channels, channels), dtype=complex)
         matrix[np.ix_(live, live)] = cross * _inflation(dof)
         out.append(LocalNoise(f, matrix, dof))
     return out
+
+
+def _white(
+    residual, live, columns: int, finite_fraction: float, frequencies_hz
+) -> list[LocalNoise]:
+    """Take the residual's (co)variance as white: for residuals too short for a spectrum."""
+    channels, n = residual.shape
+    dof = float(max(round(n * finite_fraction) - columns, 1))
+    r = residual[live]
+    matrix = np.zeros((channels, channels), dtype=complex)
+    matrix[np.ix_(live, live)] = (r @ r.T) / dof * _inflation(dof)
+    return [LocalNoise(f, matrix, dof) for f in frequencies_hz]
 
 
 def _not_lines(ratio: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.bool_]:

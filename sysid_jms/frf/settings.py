@@ -29,7 +29,10 @@ class EstimatorSettings:
         Spectral bins of the residual, nearest the excitation frequency, that
         estimate the noise level.
     false_alarm : float
-        False-alarm probability of each steady-state test.
+        False-alarm probability of each steady-state comparison, per output
+        (1e-4: a nested difference of about 3 sigma); the ``unsettled`` flag
+        takes a hundred times stronger evidence (flagging a steady step costs
+        the whole point).
     distortion_false_alarm : float
         False-alarm probability of the test for harmonic content above the
         noise (the ``distorted`` flag).
@@ -43,7 +46,7 @@ class EstimatorSettings:
     max_segments: int = 16
     min_segments: int = 4
     noise_bins: int = 256
-    false_alarm: float = 0.01
+    false_alarm: float = 1e-4
     distortion_false_alarm: float = 1e-3
     slack_threshold_n: float = 0.5
 

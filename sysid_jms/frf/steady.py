@@ -9,7 +9,7 @@ window's estimate is the efficient one). A start is accepted when its
 estimate agrees, by a chi-square test for each output, with the estimate from
 every later start up to the last third. The earliest accepted start, plus
 one segment of margin, opens the window. An output whose last third
-disagrees with its last sixth (at ten times stronger evidence), or that
+disagrees with its last sixth (at a hundred times stronger evidence), or that
 still changes from the segment just before the last third (so the margin
 finds no room), is ``unsettled``.
 
@@ -165,12 +165,14 @@ def steady_start(
     q = _frf_level(spectrum, href)
     var = vf[:, None] * q[None, :] / np.abs(u) ** 2  # (tested, outputs)
     n_out = h.shape[1]
-    # stat[a, b]: chi-square of nested estimates from starts a < b (a the longer window)
+    # stat[a, b]: chi-square (2 dof: the real and imaginary parts, each of
+    # variance dv / 2) of nested estimates from starts a < b (a the longer window)
     dv = np.maximum(var[None, :, :] - var[:, None, :], 1e-3 * var[None, :, :])
     diff = np.abs(h[:, None, :] - h[None, :, :]) ** 2
-    stat = diff / np.maximum(dv, 1e-300)  # (a, b, outputs)
+    stat = 2.0 * diff / np.maximum(dv, 1e-300)  # (a, b, outputs)
     late_stat = stat[p.last, p.tested.size - 1]
-    settled = late_stat < _chi2_isf(s.false_alarm / 10 / n_out, 2)
+    strong = _chi2_isf(s.false_alarm / 100 / n_out, 2)
+    settled = late_stat < strong
     critical = _chi2_isf(s.false_alarm / n_out, 2)
     last = p.last
     # rejected[a, i]: output i's estimate from start a disagrees with a later one
@@ -182,7 +184,7 @@ def steady_start(
     # An output still changing at the last third's door (no room for the
     # margin) may carry its transient into the window: it is not settled.
     if last >= 1:
-        settled &= ~rejected[last - 1]
+        settled &= ~np.any(stat[last - 1, last : last + 1] > strong, axis=0)
     return first, settled
 
 
