@@ -39,14 +39,14 @@ class ControlProblem(FitProblem):
         q = Parameters(**{k: float(p[k]) for k in PARAMETER_NAMES})
         parts = []
         systems = {}
-        for d, s, data, w in zip(self.datasets, self._s, self._data, self._w, strict=True):
+        for d, s, data in zip(self.datasets, self._s, self._data, strict=True):
             a = d.frf.alpha
             if a not in systems:
                 systems[a] = state_space(q, alpha=a, pade_order=4)
             row = ("tension", "applied", "position").index(d.frf.output)
-            e = (systems[a](s)[row, 0] - data) * w
+            e = systems[a](s)[row, 0] - data
             parts += [e.real, e.imag]
-        return np.concatenate(parts)
+        return self.whitening.apply(np.concatenate(parts))
 
 
 def run(problem_class, frfs):

@@ -323,3 +323,67 @@ def test_a_write_failing_as_hdf5_opens_the_file_leaks_nothing(tmp_path, monkeypa
     monkeypatch.undo()
     assert open_files() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["warm.h5"]
+
+
+def correlated(n=3):
+    """A tension/position pair of one dataset with correlated parts and cross terms."""
+    cov_t = np.array([[[0.006, 0.002], [0.002, 0.004]]] * n)
+    cov_p = cov_t * 1e-6
+    cross = np.array([[[1e-5, -2e-6], [3e-6, 8e-6]]] * n)
+    sig_t = np.sqrt(cov_t[:, 0, 0] + cov_t[:, 1, 1])
+    sig_p = np.sqrt(cov_p[:, 0, 0] + cov_p[:, 1, 1])
+    return [
+        make(n, sigma=sig_t, covariance=cov_t, cross_covariance={"position": cross}),
+        make(
+            n,
+            output="position",
+            sigma=sig_p,
+            covariance=cov_p,
+            cross_covariance={"tension": cross.transpose(0, 2, 1)},
+        ),
+    ]
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".h5"])
+def test_schema_1_files_read_as_uncorrelated(tmp_path, suffix):
+    import h5py
+
+    path = write_frf(correlated(), tmp_path / f"new{suffix}")
+    if suffix == ".csv":
+        frame = pd.read_csv(path)
+        assert (frame["schema_version"] == 2).all()
+        drop = [c for c in frame if c.startswith(("cov_", "xcov_")) or c == "schema_version"]
+        frame.drop(columns=drop).to_csv(tmp_path / "old.csv", index=False)
+        old = tmp_path / "old.csv"
+    else:
+        old = path
+        with h5py.File(path, "r+") as f:
+            f.attrs["schema_version"] = 1
+            for g in f["frf"].values():
+                for name in [k for k in g if k.startswith(("cov_", "xcov_"))]:
+                    del g[name]
+    for frf in read_frf(old):
+        assert not frf.cross_covariance
+        np.testing.assert_allclose(frf.covariance[:, 0, 0], frf.sigma**2 / 2)
+        np.testing.assert_allclose(frf.covariance[:, 1, 1], frf.sigma**2 / 2)
+        np.testing.assert_array_equal(frf.covariance[:, 0, 1], 0.0)
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda f: f.__setitem__("cov_re_re", 5.0), "trace sigma**2"),
+        (lambda f: f.__setitem__("cov_re_im", 1.0), "positive semi-definite"),
+        (lambda f: f.pop("cov_im_im"), "needs all of cov_re_re"),
+        (lambda f: f.pop("xcov_position_im_re"), "needs all four xcov columns"),
+        (lambda f: f.__setitem__("schema_version", 3), "FRF schema version 3 is not one"),
+    ],
+)
+def test_forged_covariance_columns_are_one_line(tmp_path, edit, needle):
+    path = write_frf(correlated(), tmp_path / "frf.csv")
+    frame = pd.read_csv(path)
+    edit(frame)
+    frame.to_csv(tmp_path / "bad.csv", index=False)
+    with pytest.raises(InputFileError, match="is not a readable FRF file") as info:
+        read_frf(tmp_path / "bad.csv")
+    assert needle in str(info.value) and len(str(info.value).splitlines()) == 1

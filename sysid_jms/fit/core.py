@@ -2,11 +2,13 @@
 
 Every dataset is a measured FrequencyResponse (one output of one sweep, with
 its own alpha). They share the physical parameters. The residual vector is
-real: for each point, ``Re(H_model - H_data) / s`` and ``Im(...) / s`` with
-``s = sigma / sqrt(2)``, the standard deviation of each part (sigma is that of
-the complex estimate). With calibrated sigma, this is maximum likelihood and
-the reduced chi-square should be near 1. The real vector goes to
-``lmfit.Minimizer`` (never complex weights, which lmfit mis-handles).
+real: the parts ``Re(H_model - H_data)`` and ``Im(...)`` of every point,
+whitened by each step's joint covariance (:mod:`.weights`: one block per
+step, joining the step's tension and position points; for uncorrelated parts
+of equal variance this is division by ``sigma / sqrt(2)``). With calibrated
+covariances this is maximum likelihood and the reduced chi-square should be
+near 1. The real vector goes to ``lmfit.Minimizer`` (never complex weights,
+which lmfit mis-handles).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from numpy.typing import NDArray
 from ..exceptions import FitError
 from ..frf import FrequencyResponse
 from ..model import PARAMETER_NAMES, Parameters, approximations, transfer_parts
+from .weights import whitening
 
 __all__ = [
     "DEFAULT_FIXED",
@@ -113,7 +116,7 @@ class FitProblem:
         self.datasets = list(datasets)
         self._s = [2j * np.pi * d.frf.frequency_hz for d in self.datasets]
         self._data = [d.frf.value for d in self.datasets]
-        self._w = [math.sqrt(2.0) / d.frf.sigma for d in self.datasets]  # 1 / (sigma / sqrt 2)
+        self.whitening = whitening([d.frf for d in self.datasets])
         self.n_points = sum(len(d.frf) for d in self.datasets)
 
     def model(self, p: Mapping[str, float], index: int) -> NDArray[np.complex128]:
@@ -122,14 +125,14 @@ class FitProblem:
         return _evaluate(q, self._s[index], self.datasets[index].frf)
 
     def residual(self, p: Mapping[str, float]) -> NDArray[np.float64]:
-        """Return the real residual vector [Re, Im] / (sigma / sqrt 2) of all datasets."""
+        """Return the whitened residual vector (parts [Re, Im] of every dataset's misfit)."""
         q = _P(**{k: float(p[k]) for k in PARAMETER_NAMES})
         parts = []
-        for s, data, w, d in zip(self._s, self._data, self._w, self.datasets, strict=True):
-            e = (_evaluate(q, s, d.frf) - data) * w
+        for s, data, d in zip(self._s, self._data, self.datasets, strict=True):
+            e = _evaluate(q, s, d.frf) - data
             parts.append(e.real)
             parts.append(e.imag)
-        return np.concatenate(parts)
+        return self.whitening.apply(np.concatenate(parts))
 
     def chi2_by_dataset(self, p: Mapping[str, float]) -> list[float]:
         """Chi-square of each dataset at ``p``."""

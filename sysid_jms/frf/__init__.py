@@ -5,7 +5,13 @@ Fifth stage of the data flow; it reads archives. The estimator is model-free.
 
 from __future__ import annotations
 
-from .archive import MEASURED_OUTPUTS, describe_input, estimate_archive, load_frfs
+from .archive import (
+    MEASURED_OUTPUTS,
+    describe_input,
+    estimate_archive,
+    frfs_from_estimates,
+    load_frfs,
+)
 from .estimator import (
     EstimatorSettings,
     StepEstimate,
@@ -34,6 +40,7 @@ __all__ = [
     "estimate_archive",
     "estimate_step",
     "estimate_steps",
+    "frfs_from_estimates",
     "load_frfs",
     "prepare_plans",
     "read_frf",

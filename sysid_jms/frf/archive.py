@@ -13,12 +13,13 @@ estimator leaves them out. Anything else is one ArchiveError line.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from ..archive import MAX_ABS_SAMPLE, MIN_COMMAND_MPS, StepInfo, iter_steps, read_info
-from .estimator import EstimatorSettings, estimate_steps
+from .estimator import EstimatorSettings, StepEstimate, estimate_steps
 from .response import FrequencyResponse
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "MIN_COMMAND_MPS",
     "describe_input",
     "estimate_archive",
+    "frfs_from_estimates",
     "load_frfs",
 ]
 
@@ -130,25 +132,65 @@ def estimate_archive(
             f"{', '.join(map(str, singular)) or '?'} (too few samples for the drift and "
             "harmonics it fits)"
         ) from None
-    rows = [(step.index, est) for (step, _), est in zip(steps, estimates, strict=True)]
-    name = dataset or Path(path).stem
+    return frfs_from_estimates(
+        dataset or Path(path).stem, info.alpha, [step.index for step, _ in steps], estimates
+    )
+
+
+def frfs_from_estimates(
+    dataset: str,
+    alpha: float,
+    steps: Sequence[int],
+    estimates: Sequence[StepEstimate],
+    outputs: Sequence[str] = tuple(MEASURED_OUTPUTS),
+) -> list[FrequencyResponse]:
+    """Gather a sweep's step estimates into one FrequencyResponse per output.
+
+    Each record carries its points' covariance and their cross covariance
+    with the other outputs of the same step (from the estimates' joint
+    covariance).
+
+    Parameters
+    ----------
+    dataset : str
+    alpha : float
+    steps : sequence of int
+        The step index of each estimate.
+    estimates : sequence of StepEstimate
+        One per step, each with every one of ``outputs``, in that order.
+    outputs : sequence of str, optional
+
+    Returns
+    -------
+    list of FrequencyResponse
+        One per output, in the order of ``outputs``.
+    """
+    names = list(outputs)
+    joint = np.stack([e.covariance for e in estimates])  # (steps, 2 m, 2 m), outputs in order
     out = []
-    for output in MEASURED_OUTPUTS:
+    for i, output in enumerate(names):
+        own = slice(2 * i, 2 * i + 2)
         out.append(
             FrequencyResponse(
-                dataset=name,
-                alpha=info.alpha,
+                dataset=dataset,
+                alpha=alpha,
                 output=output,
-                frequency_hz=np.array([e.frequency_hz for _, e in rows]),
-                value=np.array([e.values[output] for _, e in rows]),
-                sigma=np.array([e.sigma[output] for _, e in rows]),
-                snr_db=np.array([e.snr_db[output] for _, e in rows]),
-                thd_pct=np.array([e.thd_pct[output] for _, e in rows]),
-                n_used=np.array([e.n_used for _, e in rows]),
-                flags=tuple(e.flags[output] for _, e in rows),
-                step=np.array([i for i, _ in rows]),
-                window_start_s=np.array([e.window_start_s for _, e in rows]),
-                window_stop_s=np.array([e.window_stop_s for _, e in rows]),
+                frequency_hz=np.array([e.frequency_hz for e in estimates]),
+                value=np.array([e.values[output] for e in estimates]),
+                sigma=np.array([e.sigma[output] for e in estimates]),
+                snr_db=np.array([e.snr_db[output] for e in estimates]),
+                thd_pct=np.array([e.thd_pct[output] for e in estimates]),
+                n_used=np.array([e.n_used for e in estimates]),
+                flags=tuple(e.flags[output] for e in estimates),
+                step=np.asarray(steps, dtype=np.int64),
+                window_start_s=np.array([e.window_start_s for e in estimates]),
+                window_stop_s=np.array([e.window_stop_s for e in estimates]),
+                covariance=joint[:, own, own],
+                cross_covariance={
+                    other: joint[:, own, 2 * j : 2 * j + 2]
+                    for j, other in enumerate(names)
+                    if j != i
+                },
             )
         )
     return out

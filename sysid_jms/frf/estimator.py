@@ -156,6 +156,8 @@ def _frf_covariance(ph: NDArray[np.complex128], cov: NDArray[np.float64]):
     covariance of their (a, b) coefficients, channel by channel. To first
     order ``dH_i = (dY_i - H_i dU) / U``, and ``g (da - j db)`` has the real
     part ``Re g da + Im g db`` and the imaginary part ``Im g da - Re g db``.
+    The result is made exactly symmetric and positive semi-definite (it is so
+    but for rounding, which at denormal scales is not small).
     """
     u, y = ph[0], ph[1:]
     h = y / u
@@ -165,7 +167,14 @@ def _frf_covariance(ph: NDArray[np.complex128], cov: NDArray[np.float64]):
         for col, g in ((2 * (i + 1), 1.0 / u), (0, -h[i] / u)):
             jac[2 * i, col : col + 2] = g.real, g.imag
             jac[2 * i + 1, col : col + 2] = g.imag, -g.real
-    return h, jac @ cov @ jac.T
+    joint = jac @ cov @ jac.T
+    joint = (joint + joint.T) / 2.0
+    if np.isfinite(joint).all():
+        values, vectors = np.linalg.eigh(joint)
+        if values.min() < 0.0:
+            joint = (vectors * np.maximum(values, 0.0)) @ vectors.T
+            joint = (joint + joint.T) / 2.0
+    return h, joint
 
 
 def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]]):

@@ -1,5 +1,14 @@
 """FRF files: CSV (one row per point and output) and HDF5 (one group per dataset and output).
 
+Both hold, per point, the columns of :data:`CSV_COLUMNS` and more: the
+covariance of the estimate's real and imaginary parts (``cov_re_re``,
+``cov_re_im``, ``cov_im_im``, in the output's unit squared) and its covariance
+with the other output of the same step (``xcov_<other>_<a>_<b>``: part ``a``
+of this point with part ``b`` of the other's, in the product of their units).
+Schema 2 added them and a ``schema_version`` column to the CSV; schema-1
+files (and CSVs without the columns) still read, as uncorrelated parts
+without cross terms.
+
 Both are written through :mod:`sysid_jms._files` (a temporary file in a
 private folder, published without overwriting anything; CSV via
 ``write_with``, HDF5 via ``staged_path`` and a guarded HDF5 writer, so a full
@@ -13,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
@@ -31,7 +41,9 @@ from .response import CSV_COLUMNS, FrequencyResponse
 __all__ = ["FRF_FORMAT", "FRF_SCHEMA_VERSION", "read_frf", "write_frf"]
 
 FRF_FORMAT = "sysid_jms.frf"
-FRF_SCHEMA_VERSION = 1
+FRF_SCHEMA_VERSION = 2
+_COVARIANCE = ("cov_re_re", "cov_re_im", "cov_im_im")
+_PARTS = ("re", "im")
 _ARRAYS = (
     "frequency_hz",
     "sigma",
@@ -43,6 +55,8 @@ _ARRAYS = (
     "window_stop_s",
 )
 _INTEGER_ARRAYS = ("n_used", "step")
+_IJ = ((0, 0), (0, 1), (1, 1))
+_XCOV = re.compile(r"xcov_([a-z]+)_(re|im)_(re|im)")
 #: Most points one FRF may hold: one per step of an archive, at most (as a FIT.json's).
 _MAX_POINTS = MAX_STEPS
 #: Most rows an FRF CSV file may hold (every dataset and output).
@@ -73,6 +87,7 @@ def write_frf(frfs: Sequence[FrequencyResponse], path: str | Path) -> Path:
         import pandas as pd
 
         frame = pd.concat([f.to_pandas() for f in frfs], ignore_index=True)
+        frame["schema_version"] = FRF_SCHEMA_VERSION
         return write_with(
             path,
             lambda fh: frame.to_csv(fh, index=False, float_format="%.17g"),
@@ -104,7 +119,36 @@ def _write_h5(h5: h5py.File, frfs: Sequence[FrequencyResponse]) -> None:
         g.create_dataset("im", data=f.value.imag)
         for name in _ARRAYS:
             g.create_dataset(name, data=getattr(f, name))
+        for name, matrix in f.covariance_columns().items():
+            g.create_dataset(name, data=matrix)
         g.attrs["flags"] = json.dumps([list(fl) for fl in f.flags])
+
+
+def _covariance_fields(columns: dict[str, np.ndarray], n: int) -> dict[str, Any]:
+    """``covariance`` and ``cross_covariance`` from named columns (absent: none)."""
+    out: dict[str, Any] = {}
+    if all(name in columns for name in _COVARIANCE):
+        cov = np.empty((n, 2, 2))
+        for name, (a, b) in zip(_COVARIANCE, _IJ, strict=True):
+            cov[:, a, b] = columns[name]
+        cov[:, 1, 0] = cov[:, 0, 1]
+        out["covariance"] = cov
+    elif any(name in columns for name in _COVARIANCE):
+        raise ValueError(f"the covariance needs all of {', '.join(_COVARIANCE)}")
+    cross: dict[str, np.ndarray] = {}
+    for name, values in columns.items():
+        match = _XCOV.fullmatch(name)
+        if match is None:
+            continue
+        other, a, b = match.group(1), _PARTS.index(match.group(2)), _PARTS.index(match.group(3))
+        cross.setdefault(other, np.full((n, 2, 2), np.nan))[:, a, b] = values
+    for other, matrix in cross.items():
+        if not all(f"xcov_{other}_{a}_{b}" in columns for a in _PARTS for b in _PARTS):
+            raise ValueError(f"the cross covariance with {other!r} needs all four xcov columns")
+        if np.isnan(matrix).all():
+            continue  # another output's rows (a CSV's empty cells)
+        out.setdefault("cross_covariance", {})[other] = matrix
+    return out
 
 
 def read_frf(path: str | Path) -> list[FrequencyResponse]:
@@ -162,6 +206,14 @@ def _read_csv(fh: IO[bytes]) -> list[FrequencyResponse]:
     missing = [c for c in CSV_COLUMNS if c not in frame.columns]
     if missing:
         raise ValueError(f"missing column(s) {', '.join(missing)}")
+    if "schema_version" in frame.columns:
+        versions = _numbers(frame["schema_version"], "schema_version", integer=True)
+        if versions.size and (versions.min() < 1 or versions.max() > FRF_SCHEMA_VERSION):
+            raise ValueError(
+                f"FRF schema version {int(versions.max())} is not one this sysid_jms reads "
+                f"(1-{FRF_SCHEMA_VERSION}); update sysid_jms"
+            )
+    extra = [c for c in frame.columns if c in _COVARIANCE or _XCOV.fullmatch(str(c))]
     if len(frame) > _MAX_ROWS:
         raise ValueError(f"more than {_MAX_ROWS} rows")
     out = []
@@ -196,6 +248,7 @@ def _read_csv(fh: IO[bytes]) -> list[FrequencyResponse]:
                 step=col("step", -1, integer=True),
                 window_start_s=col("window_start_s", np.nan),
                 window_stop_s=col("window_stop_s", np.nan),
+                **_covariance_fields({c: _numbers(part[c], c) for c in extra}, n),
             )
         )
     return out
@@ -248,6 +301,7 @@ def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
         for k in _INTEGER_ARRAYS:
             values = g.read(k, n, kinds="iu")
             arrays[k] = values.astype(np.int64)
+        named = [k for k in g.obj if k in _COVARIANCE or _XCOV.fullmatch(k)]
         try:
             out.append(
                 _checked(
@@ -257,6 +311,7 @@ def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
                     value=g.read("re", n, kinds="fiu") + 1j * g.read("im", n, kinds="fiu"),
                     flags=tuple(tuple(fl) for fl in flags),
                     **arrays,
+                    **_covariance_fields({k: g.read(k, n, kinds="f") for k in named}, n),
                 )
             )
         except ValueError as exc:

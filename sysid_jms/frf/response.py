@@ -2,14 +2,19 @@
 
 One record holds one output of one dataset: frequencies in Hz, the complex
 values, the standard deviation ``sigma`` of each complex estimate
-(``sqrt(E|H_hat - H|^2)``), quality measures and flags. Magnitude, phase and
-their 95 % intervals are derived properties. It converts at the edges:
-:meth:`FrequencyResponse.to_pandas` and :meth:`FrequencyResponse.to_frd`.
+(``sqrt(E|H_hat - H|^2)``), the joint covariance of each estimate's real and
+imaginary parts, and their covariance with the other outputs of the same step
+(``cross_covariance``: one step's tension and position errors correlate, up to
+nearly 1 when the command is measured with noise), quality measures and flags.
+Magnitude, phase and their 95 % intervals are derived properties. It converts
+at the edges: :meth:`FrequencyResponse.to_pandas` and
+:meth:`FrequencyResponse.to_frd`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -58,6 +63,9 @@ _EXTRA_COLUMNS: tuple[str, ...] = (
     "phase_ci95_hi_deg",
     "window_start_s",
     "window_stop_s",
+    "cov_re_re",
+    "cov_re_im",
+    "cov_im_im",
 )
 
 _Z95 = 1.959963984540054
@@ -93,6 +101,15 @@ class FrequencyResponse:
         Step index of each point, (n,).
     window_start_s, window_stop_s : ndarray
         Time window used for each point [s], (n,).
+    covariance : ndarray, optional
+        (n, 2, 2): the covariance of (Re, Im) of each estimate [unit^2]; its
+        trace is ``sigma**2``. Default: no correlation between the parts,
+        ``diag(sigma**2 / 2, sigma**2 / 2)`` (what schema-1 files imply).
+    cross_covariance : mapping, optional
+        Other output of the same dataset -> (n, 2, 2): element ``[k, a, b]``
+        is the covariance of part ``a`` (Re, Im) of this point ``k`` with part
+        ``b`` of that output's point of the same step [unit x its unit].
+        NaN where that output has no point of this step. Default: none.
     """
 
     dataset: str
@@ -108,6 +125,8 @@ class FrequencyResponse:
     step: NDArray[np.int64]
     window_start_s: NDArray[np.float64]
     window_stop_s: NDArray[np.float64]
+    covariance: NDArray[np.float64] | None = None
+    cross_covariance: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         conv = {
@@ -142,6 +161,53 @@ class FrequencyResponse:
             raise ValueError(f"unknown output {self.output!r}; known: {', '.join(OUTPUT_UNITS)}")
         if np.any(~(self.sigma >= 0)):
             raise ValueError("FrequencyResponse.sigma must be >= 0 (NaN is not allowed)")
+        object.__setattr__(self, "covariance", self._own_covariance())
+        cross = {}
+        for other, matrix in dict(self.cross_covariance).items():
+            if other not in OUTPUT_UNITS or other == self.output:
+                raise ValueError(f"FrequencyResponse.cross_covariance: no output {other!r} to pair")
+            arr = np.array(matrix, dtype=np.float64)
+            if arr.shape != (f.shape[0], 2, 2):
+                raise ValueError(
+                    f"FrequencyResponse.cross_covariance[{other!r}] has shape {arr.shape}, "
+                    f"expected {(f.shape[0], 2, 2)}"
+                )
+            arr.setflags(write=False)
+            cross[other] = arr
+        object.__setattr__(self, "cross_covariance", cross)
+
+    def _own_covariance(self) -> NDArray[np.float64]:
+        """Check the (n, 2, 2) covariance against sigma, or make it from sigma."""
+        n = self.frequency_hz.shape[0]
+        if self.covariance is None:
+            cov = np.zeros((n, 2, 2))
+            cov[:, 0, 0] = cov[:, 1, 1] = self.sigma**2 / 2.0
+        else:
+            cov = np.array(self.covariance, dtype=np.float64)
+            if cov.shape != (n, 2, 2):
+                raise ValueError(
+                    f"FrequencyResponse.covariance has shape {cov.shape}, expected {(n, 2, 2)}"
+                )
+            finite = np.isfinite(self.sigma)
+            c = cov[finite]
+            var = self.sigma[finite] ** 2
+            trace = c[:, 0, 0] + c[:, 1, 1]
+            # rounding: relative to the block's scale
+            tol = 1e-6 * (var + np.abs(c[:, 0, 0]) + np.abs(c[:, 1, 1])) + 1e-300
+            if not (
+                np.isfinite(c).all()
+                and np.all(c[:, 0, 0] >= -tol)
+                and np.all(c[:, 1, 1] >= -tol)
+                and np.all(np.abs(c[:, 0, 1] - c[:, 1, 0]) <= tol)
+                and np.all(c[:, 0, 1] ** 2 <= c[:, 0, 0] * c[:, 1, 1] + tol**2)
+                and np.all(np.abs(trace - var) <= tol)
+            ):
+                raise ValueError(
+                    "FrequencyResponse.covariance must be symmetric, positive semi-definite "
+                    "and of trace sigma**2 at every point of finite sigma"
+                )
+        cov.setflags(write=False)
+        return cov
 
     def __len__(self) -> int:
         return int(self.frequency_hz.shape[0])
@@ -203,6 +269,8 @@ class FrequencyResponse:
             step=self.step[mask],
             window_start_s=self.window_start_s[mask],
             window_stop_s=self.window_stop_s[mask],
+            covariance=self.covariance[mask],
+            cross_covariance={k: v[mask] for k, v in self.cross_covariance.items()},
         )
 
     def to_pandas(self) -> pd.DataFrame:
@@ -234,8 +302,25 @@ class FrequencyResponse:
             "phase_ci95_hi_deg": phi,
             "window_start_s": self.window_start_s,
             "window_stop_s": self.window_stop_s,
+            **self.covariance_columns(),
         }
-        return pd.DataFrame(data, columns=[*CSV_COLUMNS, *_EXTRA_COLUMNS])
+        cross = [k for k in data if k.startswith("xcov_")]
+        return pd.DataFrame(data, columns=[*CSV_COLUMNS, *_EXTRA_COLUMNS, *cross])
+
+    def covariance_columns(self) -> dict[str, NDArray[np.float64]]:
+        """Return the covariances as the files' columns.
+
+        ``cov_re_re``, ``cov_re_im``, ``cov_im_im``, then for each other
+        output ``xcov_<other>_<a>_<b>`` (part ``a`` of this point with part
+        ``b`` of the other's; parts ``re``, ``im``).
+        """
+        c = self.covariance
+        out = {"cov_re_re": c[:, 0, 0], "cov_re_im": c[:, 0, 1], "cov_im_im": c[:, 1, 1]}
+        for other, matrix in self.cross_covariance.items():
+            for a, pa in enumerate(("re", "im")):
+                for b, pb in enumerate(("re", "im")):
+                    out[f"xcov_{other}_{pa}_{pb}"] = matrix[:, a, b]
+        return out
 
     def to_frd(self, *, only_ok: bool = False) -> control.FrequencyResponseData:
         """Return a python-control FrequencyResponseData (omega in rad/s, as control expects).
