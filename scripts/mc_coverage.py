@@ -139,7 +139,10 @@ def main() -> None:
             f"{n} replicates, noisy command; median |correlation| of a step's tension and "
             f"position errors {np.median(corr):.2f}"
         )
-        for kind, title in (("block", "joint covariance per step"), ("plain", "cross terms dropped")):
+        for kind, title in (
+            ("block", "joint covariance per step"),
+            ("plain", "cross terms dropped"),
+        ):
             report(f"fit weighted by the {title}:", z[kind])
             print(f"  mean reduced chi2 {np.mean(redchi[kind]):.3f}")
     print(f"{time.perf_counter() - t0:.0f} s")
