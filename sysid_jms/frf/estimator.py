@@ -5,7 +5,9 @@ The orchestration of the estimate, each part in its own module:
 1. the regression (:mod:`.regression`): the command and outputs are fitted by
    least squares on a polynomial drift and the harmonics 1..H of the step's
    known frequency; FRF = output phasor / command phasor;
-2. the steady-state test (:mod:`.steady`): where the response has settled;
+2. the steady-state test (:mod:`.steady`): where the response has settled,
+   and the transient test (:mod:`.transient`): a lightly damped mode's
+   ringing near f, which the nested windows miss;
 3. the noise model (:mod:`.noise`): a prewhitened spectral estimate from the
    window's residual, and the covariance it implies for the phasors, by the
    sandwich; propagated here to the FRF's joint covariance (real and
@@ -31,6 +33,7 @@ from .flags import clipped_rows, distortion
 from .noise import local_noise, phasor_covariance
 from .regression import fit, make_basis, phasors
 from .settings import EstimatorSettings
+from .transient import ringing_start
 
 __all__ = [
     "EstimatorSettings",
@@ -195,6 +198,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
                 residual, x, p.inverse[p.last], [step.f], step.fs, s.noise_bins, quiet
             )
             first, settled = steady.steady_start(p, coefs, noise.spectrum, s)
+            first, ringing = ringing_start(p, y, coefs, first, noise.spectrum, step.fs, s)
+            settled &= ~ringing
             for name, ok in zip(step.names, settled, strict=True):
                 if not ok:
                     out_flags[name].add("unsettled")

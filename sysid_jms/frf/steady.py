@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.stats
@@ -35,7 +35,19 @@ from numpy.typing import NDArray
 from .regression import Basis, make_basis, phasors, spd_inverse
 from .settings import EstimatorSettings
 
-__all__ = ["Plan", "clear", "nested_fits", "plan", "segments", "steady_start"]
+__all__ = [
+    "Plan",
+    "accepted_start",
+    "clear",
+    "nested_fits",
+    "nested_frf",
+    "plan",
+    "segments",
+    "steady_start",
+]
+
+#: Baseband blocks per step (see :mod:`.transient`).
+BLOCKS = 128
 
 
 def segments(n: int, fs: float, f: float, s: EstimatorSettings) -> list[int]:
@@ -68,6 +80,13 @@ class Plan:
         First segment of the last third, and of the last sixth.
     inverse : ndarray
         (tested, columns, columns): inverse normal equations of each tested window.
+    edges : ndarray of int
+        Edges of the baseband blocks (:mod:`.transient`): ``per_segment``
+        equal blocks in each segment.
+    per_segment : int
+    basis_blocks : ndarray
+        (columns, blocks), complex: each block's sum of the basis times
+        ``2 e^{-j w t}``.
     """
 
     basis: Basis
@@ -76,6 +95,9 @@ class Plan:
     last: int
     late: int
     inverse: NDArray[np.float64]
+    edges: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, np.intp))
+    per_segment: int = 0
+    basis_blocks: NDArray[np.complex128] = field(default_factory=lambda: np.zeros((0, 0), complex))
 
     @property
     def testable(self) -> bool:
@@ -99,9 +121,18 @@ def plan(n: int, fs: float, f: float, s: EstimatorSettings) -> Plan:
     suffix = np.cumsum(grams[::-1], axis=0)[::-1]  # window from segment i to the end
     tested = np.array([*range(last + 1), late])
     inverse = spd_inverse(suffix[tested])
-    for a in (tested, inverse):
+    per = max(1, min(round(BLOCKS / k), bounds[2] - bounds[1]))  # no empty block
+    edges = np.append(
+        np.concatenate(
+            [np.linspace(bounds[i], bounds[i + 1], per + 1).round()[:-1] for i in range(k)]
+        ).astype(np.intp),
+        bounds[-1],
+    )
+    demod = basis.x[basis.cos(1)] - 1j * basis.x[basis.cos(1) + 1]
+    blocks = 2.0 * np.add.reduceat(basis.x * demod, edges[:-1], axis=1)
+    for a in (tested, inverse, edges, blocks):
         a.setflags(write=False)
-    return Plan(basis, tuple(bounds), tested, last, late, inverse)
+    return Plan(basis, tuple(bounds), tested, last, late, inverse, edges, per, blocks)
 
 
 def clear() -> None:
@@ -133,6 +164,32 @@ def _chi2_isf(level: float, dof: int) -> float:
     return float(scipy.stats.chi2.isf(level, dof))
 
 
+def nested_frf(
+    p: Plan, coefs: NDArray[np.float64], spectrum: NDArray[np.complex128]
+) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64], NDArray]:
+    """FRF of every tested window, and its variance.
+
+    Returns
+    -------
+    h : ndarray
+        (tested, outputs).
+    u : ndarray
+        (tested,): the command's phasor.
+    var : ndarray
+        (tested, outputs): E|dH|^2 of each window's FRF.
+    level : ndarray
+        (outputs,): white-equivalent level (per sample) of each output's FRF
+        error ``dY - H dU`` at f, cross terms included (at the last third's FRF).
+    """
+    ph = np.stack([phasors(p.basis, c)[0] for c in coefs])  # (tested, channels)
+    u = ph[:, 0]
+    h = ph[:, 1:] / u[:, None]  # (tested, outputs)
+    c = p.basis.cos(1)
+    vf = p.inverse[:, c, c] + p.inverse[:, c + 1, c + 1]  # (tested,)
+    q = _frf_level(spectrum, h[p.last])
+    return h, u, vf[:, None] * q[None, :] / np.abs(u[:, None]) ** 2, q
+
+
 def steady_start(
     p: Plan, coefs: NDArray[np.float64], spectrum: NDArray[np.complex128], s: EstimatorSettings
 ) -> tuple[int, NDArray[np.bool_]]:
@@ -155,15 +212,17 @@ def steady_start(
     settled : ndarray of bool
         Per output: whether its last third agrees with its last sixth.
     """
-    ph = np.stack([phasors(p.basis, c)[0] for c in coefs])  # (tested, channels)
-    u = ph[:, :1]
-    h = ph[:, 1:] / u  # (tested, outputs)
-    c = p.basis.cos(1)
-    vf = p.inverse[:, c, c] + p.inverse[:, c + 1, c + 1]  # (tested,)
-    href = h[p.last]
-    # the FRF error's level per output: |dY - H dU|^2, cross terms included
-    q = _frf_level(spectrum, href)
-    var = vf[:, None] * q[None, :] / np.abs(u) ** 2  # (tested, outputs)
+    h, _, var, _ = nested_frf(p, coefs, spectrum)
+    return accepted_start(p, h, var, s)
+
+
+def accepted_start(
+    p: Plan, h: NDArray[np.complex128], var: NDArray[np.float64], s: EstimatorSettings
+) -> tuple[int, NDArray[np.bool_]]:
+    """Run the nested-window test on the tested windows' FRFs ``h`` and variances ``var``.
+
+    Returns ``(first, settled)`` as :func:`steady_start` does.
+    """
     n_out = h.shape[1]
     # stat[a, b]: chi-square (2 dof: the real and imaginary parts, each of
     # variance dv / 2) of nested estimates from starts a < b (a the longer window)
