@@ -78,7 +78,7 @@ def test_on_resonance_ringing_of_a_lightly_damped_mode_is_flagged():
     """zeta = 0.01 at 12 Hz driven at 12 Hz from rest (a decay time of 1.3 s in a 4 s step).
 
     Unflagged, the window's bias is 3-5 sigma (mean |e|^2 / sigma^2 about 20,
-    as before this test). Over 40 trials (80 points), 80 of 80 are flagged
+    as before this test). Over 40 trials (80 points), 78 of 80 are flagged
     ``unsettled`` (``scripts/mc_noise.py``: 200 of 200 in every such cell);
     the test asks for at least 95 %.
     """
@@ -95,7 +95,8 @@ def test_unflagged_points_near_resonance_are_calibrated(f, zeta):
     variance) then has a standard error of 0.065 when every point is
     unflagged, and the bound 1.12 has a power of 0.9 to catch a 20 %
     miscalibration (mean 1.2) with 214 points or more; the test asks for 150 or
-    more. Before this test these cells read 1.6-1.9.
+    more. Here: 234 points at 1.108 (12 Hz) and 240 at 0.967 (11 Hz); before
+    this test these cells read 1.6-1.9 in ``scripts/mc_noise.py``.
     """
     rows = run(f, zeta, 120, seed=2)
     z = np.array([r[2] for r in rows if not r[1]])
@@ -107,8 +108,9 @@ def test_steady_ar095_noise_is_rarely_flagged():
     """Steady data under AR(0.95) noise (11 Hz, 1.2 s): no more than 1 % of 400 points flagged.
 
     The mode was switched on 30 s before the step (its ringing decayed by
-    e^-45), so the data are steady; the flag rate was 0 before this test
-    and is 0 of 400 here.
+    e^-45), so the data are steady; 3 of the 400 points are flagged here
+    (0.75 %: the test's significance takes the noise level at f for pairs up
+    to 12 bins away, and AR(0.95) noise is steep there).
     """
     rows = run(11.0, 0.02, 200, seed=3, t0=30.0, length_s=1.2, noise="ar0.95")
     assert np.mean([r[0] for r in rows]) <= 0.01
