@@ -19,6 +19,7 @@ samples are missing, the whole window is fitted at the stamps as they are.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import steady
+from .depletion import kept_exact, kept_uniform
 from .flags import clipped_rows, distortion
 from .noise import local_noise, phasor_covariance
 from .regression import fit, make_basis, phasors
@@ -168,15 +170,31 @@ def _frf_covariance(ph: NDArray[np.complex128], cov: NDArray[np.float64]):
     return h, jac @ cov @ jac.T
 
 
+def _uniform_kept(p: steady.Plan, step: _Step, s: EstimatorSettings, index: int):
+    """Give the depletion of tested window ``index``'s spectrum, uniform grid (kept in the plan)."""
+
+    def kept(m: int) -> NDArray[np.float64]:
+        out = p.depletions.get((index, m))
+        if out is None:
+            n, cycles = p.basis.x.shape[1], step.f / step.fs_key
+            out = kept_uniform(n, cycles, s.harmonics, s.drift_order, p.inverse[index], m)
+            out.setflags(write=False)
+            p.depletions[(index, m)] = out
+        return out
+
+    return kept
+
+
 def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]]):
     """Fit the step's window.
 
     On a uniform grid with every sample finite, the steady-state test picks
     the window; else the whole window is fitted at the stamps, missing
     samples left out (zeros in the residual's grid). Returns ``(basis, coef,
-    inverse, start, x, residual, finite fraction)``, ``x`` the basis
-    over the residual's grid; or the number of finite samples when too few
-    are.
+    inverse, start, x, residual, finite fraction, kept)``, ``x`` the basis
+    over the residual's grid, ``kept`` the depletion of its spectrum (a
+    function of the spectrum's length, :mod:`.depletion`); or the number of
+    finite samples when too few are.
     """
     y = np.stack(step.rows)
     omega = 2.0 * math.pi * step.f
@@ -191,8 +209,9 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             residual = y[:, last:] - coefs[p.last].T @ x
             power = 0.5 * abs(complex(phasors(p.basis, coefs[p.last])[0, 0])) ** 2
             quiet = _quiet(residual, power)
+            kept = _uniform_kept(p, step, s, p.last)
             (noise,) = local_noise(
-                residual, x, p.inverse[p.last], [step.f], step.fs, s.noise_bins, quiet
+                residual, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet
             )
             first, settled = steady.steady_start(p, coefs, noise.spectrum, s)
             for name, ok in zip(step.names, settled, strict=True):
@@ -201,11 +220,12 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             start = p.bounds[first]
             coef, inverse = coefs[first], p.inverse[first]
         else:
-            start, inverse = 0, p.inverse[0]
+            first = start = 0
+            inverse = p.inverse[0]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
         residual = y[:, start:] - coef.T @ x
-        return p.basis, coef, inverse, start, x, residual, 1.0
+        return p.basis, coef, inverse, start, x, residual, 1.0, _uniform_kept(p, step, s, first)
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -229,7 +249,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     x = np.zeros((basis.x.shape[0], n_grid))
     x[:, at] = basis.x
     step.t, step.rows = tf, list(yf)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid
+    kept = functools.partial(kept_exact, x, inverse)
+    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
@@ -242,14 +263,14 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
     fitted = _fit_window(step, s, out_flags)
     if isinstance(fitted, int):
         return _short(step, fitted, step_flags | set().union(*out_flags.values()))
-    basis, coef, inverse, start, x, residual, fraction = fitted
+    basis, coef, inverse, start, x, residual, fraction, kept = fitted
     ph = phasors(basis, coef)  # (harmonics, channels)
     quiet = _quiet(residual, 0.5 * abs(complex(ph[0, 0])) ** 2)
     top = min(5, s.harmonics)
     noises = local_noise(
         residual,
-        x,
-        inverse,
+        kept,
+        x.shape[0],
         [h * step.f for h in range(1, top + 1)],
         step.fs,
         s.noise_bins,

@@ -12,7 +12,8 @@ Walden, 1993, ch. 9):
 1. The residual lacks the part of the noise the regression took (its drift,
    the harmonics it fitted): bin k keeps the fraction ``1 - d_k`` of it,
    ``d_k`` the share of the k-th Fourier vector that lies in the
-   regression's span, computed exactly. Each bin's power is divided by it
+   regression's span (:mod:`.depletion`: in closed form on a uniform grid,
+   by the basis's FFT otherwise). Each bin's power is divided by it
    (bins that keep less than half are left out), so a step of few periods,
    where the fit takes much of the band near f, is not judged too quiet.
 2. The spectrum's broad shape is an AR model (Levinson-Durbin on the
@@ -21,7 +22,8 @@ Walden, 1993, ch. 9):
    shape (a transient's ringing, hum, another tone) is dropped, and the
    shape fitted again without it.
 3. The whitened periodogram (divided by the shape) is nearly flat, so the
-   mean over the ``bins`` nearest bins (256 by default) is precise; the
+   mean over the ``bins`` nearest bins (256 by default; ties to the lower
+   bin) is precise; the
    shape at f colours it back. The cross terms take their coherence from
    the 32 nearest bins only (their phase turns across a wide band when the
    channels' noise is lagged), their levels from all.
@@ -40,6 +42,8 @@ usable bins) is taken as white.
 from __future__ import annotations
 
 import math
+import operator
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,8 +81,8 @@ class LocalNoise:
 
 def local_noise(
     residual: NDArray[np.float64],
-    x: NDArray[np.float64],
-    inverse: NDArray[np.float64],
+    kept: Callable[[int], NDArray[np.float64]],
+    columns: int,
     frequencies_hz: list[float],
     fs: float,
     bins: int,
@@ -91,9 +95,11 @@ def local_noise(
     ----------
     residual : ndarray
         (channels, samples), on a uniform grid (zeros in gaps).
-    x, inverse : ndarray
-        The regression's basis over the same samples (columns, samples),
-        zeros in gaps, and its inverse normal equations.
+    kept : callable
+        ``kept(m)``: the fraction of each bin (``m // 2 + 1``) of the residual's
+        last ``m`` samples that the regression left (see :mod:`.depletion`).
+    columns : int
+        The regression's columns.
     frequencies_hz : list of float
         Where to judge it [Hz].
     fs : float
@@ -118,48 +124,44 @@ def local_noise(
         zero = np.zeros((channels, channels), complex)
         return [LocalNoise(f, zero, math.inf) for f in frequencies_hz]
     if n < 16:
-        return _white(residual, live, x.shape[0], finite_fraction, frequencies_hz)
+        return _white(residual, live, columns, finite_fraction, frequencies_hz)
     m = scipy.fft.prev_fast_len(n, real=True)
     spec = scipy.fft.rfft(residual[live, n - m :], axis=1)
-    xf = scipy.fft.rfft(x[:, n - m :], axis=1)
-    re, im = np.ascontiguousarray(xf.real), np.ascontiguousarray(xf.imag)
-    kept = (
-        1.0
-        - (np.einsum("ak,ak->k", re, inverse @ re) + np.einsum("ak,ak->k", im, inverse @ im)) / m
-    )
-    k = np.arange(spec.shape[1])
-    ok = (kept > 0.5) & (k >= 1) & (k < m // 2)
-    if np.count_nonzero(ok) < 4:  # too few bins: the residual's variance (white)
-        return _white(residual, live, x.shape[0], finite_fraction, frequencies_hz)
-    power = (spec.real**2 + spec.imag**2) / (m * np.maximum(kept, 1e-12))  # (live, bins)
+    keep = np.maximum(kept(m), 1e-12)
+    ok = keep > 0.5
+    ok[0] = False
+    ok[m // 2 :] = False
+    count = np.count_nonzero(ok)
+    if count < 4:  # too few bins: the residual's variance (white)
+        return _white(residual, live, columns, finite_fraction, frequencies_hz)
+    power = (spec.real**2 + spec.imag**2) / (m * keep)  # (live, bins)
     # the shape, then the lines above it (relative to the shape, so that a
     # steep spectrum is not taken for lines), then the shape without them; too
     # few bins to fit a shape to (a short step): flat
-    order_max = min(MAX_ORDER, n // 10) if np.count_nonzero(ok) >= MIN_SHAPE_BINS else 0
+    order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
     shape = _ar_shape(power, ok, order_max) if order_max else np.ones_like(power)
     clean = ok & _not_lines(power / shape, ok)
-    if np.count_nonzero(clean) < np.count_nonzero(ok):
+    if np.count_nonzero(clean) < count:
         ok = clean
         if order_max:
             shape = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
-    white = spec / np.sqrt(shape * np.maximum(kept, 1e-12))  # whitened, depletion undone
     valid = np.flatnonzero(ok)
-    freqs = valid * (fs / m)
+    df = fs / m
+    if valid.size > bins:  # windows of `bins` valid bins: their outer pairs' sums
+        outer = valid[: valid.size - bins] + valid[bins:]
     for f in frequencies_hz:
-        distance = np.abs(freqs - f)
-        if distance.size > bins:  # the nearest, ties to the lower bin
-            nearest = np.argpartition(distance, bins - 1)[:bins]
-        else:
-            nearest = np.arange(distance.size)
-        at = valid[np.sort(nearest)]
-        z = white[:, at]
+        # the nearest, ties to the lower bin: a window of consecutive valid bins
+        # moves up while its top neighbour is nearer f than its bottom bin
+        first = int(np.searchsorted(outer, 2.0 * f / df)) if valid.size > bins else 0
+        at = valid[first : first + bins]
+        z = spec[:, at] / np.sqrt(shape[:, at] * keep[at])  # whitened, depletion undone
         power_at = np.einsum("ij,ij->i", z.real, z.real) + np.einsum("ij,ij->i", z.imag, z.imag)
         level = np.diag(power_at) / (m * at.size)
         if f == frequencies_hz[0] and live.size > 1:
             # The cross terms' phase turns across a wide band (a lag between
             # channels, the plant's phase on the command's noise): the
             # coherence comes from the CROSS_BINS nearest, the levels from all.
-            near = z[:, np.argsort(np.abs(at * (fs / m) - f), kind="stable")[:CROSS_BINS]]
+            near = z[:, np.argsort(np.abs(at * df - f), kind="stable")[:CROSS_BINS]]
             gram = near @ np.conj(near).T
             d = np.sqrt(np.maximum(gram.diagonal().real, 1e-300))
             coherence = gram / np.outer(d, d)
@@ -167,10 +169,10 @@ def local_noise(
             scale = np.sqrt(level.diagonal().real)
             level = coherence * np.outer(scale, scale)
         # back to the residual's colour at f (the shape is smooth: read at the nearest bin)
-        gain = np.sqrt(_shape_at(shape, f, fs / m))
+        gain = np.sqrt(_shape_at(shape, f, df))
         cross = level * np.outer(gain, gain) / max(finite_fraction, 1e-12)
         # each bin holds 2 dof, less what the fit took; at most the residual's
-        dof = min(2.0 * float(kept[at].sum()), float(n - x.shape[0]))
+        dof = min(2.0 * float(keep[at].sum()), float(n - columns))
         matrix = np.zeros((channels, channels), dtype=complex)
         matrix[np.ix_(live, live)] = cross * _inflation(dof)
         out.append(LocalNoise(f, matrix, dof))
@@ -197,12 +199,12 @@ def _not_lines(ratio: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.
     about one bin in ten steps. Lines (a transient's ringing, hum, another
     tone) are not noise.
     """
-    out = np.ones(ratio.shape[1], dtype=bool)
-    valid = np.flatnonzero(ok)
-    p = ratio[:, valid]
-    median = np.median(p, axis=1, keepdims=True) / math.log(2.0)
-    out[valid] = np.all(p <= median * math.log(10.0 * max(valid.size, 1)), axis=0)
-    return out
+    count = int(np.count_nonzero(ok))
+    # the median over the valid bins: the others moved past every valid one
+    middle = [(count - 1) // 2, count // 2]
+    parted = np.partition(np.where(ok, ratio, np.inf), middle, axis=1)[:, middle]
+    median = parted.mean(axis=1, keepdims=True) / math.log(2.0)
+    return ~ok | np.all(ratio <= median * math.log(10.0 * max(count, 1)), axis=0)
 
 
 def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int):
@@ -218,8 +220,11 @@ def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int)
     valid = np.flatnonzero(ok)
     filled = power.copy()
     gaps = np.flatnonzero(~ok)
-    for row in filled:
-        row[gaps] = np.interp(gaps, valid, row[valid])
+    # each gap from the valid bins either side (held beyond the ends)
+    above = np.searchsorted(valid, gaps)
+    lo, hi = valid[np.maximum(above - 1, 0)], valid[np.minimum(above, valid.size - 1)]
+    w = (gaps - lo) / np.maximum(hi - lo, 1)
+    filled[:, gaps] = power[:, lo] + (power[:, hi] - power[:, lo]) * np.clip(w, 0.0, 1.0)
     n = 2 * (bins - 1)
     acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
     a = _levinson_aic(acov, n)
@@ -228,7 +233,7 @@ def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int)
     coarse = 1.0 / np.maximum(response.real**2 + response.imag**2, 1e-300)
     at = np.arange(bins) * (1024.0 / (bins - 1))
     shape = np.stack([np.interp(at, np.arange(1025), row) for row in coarse])
-    return shape / shape[:, valid].mean(axis=1, keepdims=True)
+    return shape * (valid.size / np.einsum("ij,j->i", shape, ok.astype(float)))[:, None]
 
 
 def _shape_at(shape: NDArray[np.float64], f: float, df: float) -> NDArray[np.float64]:
@@ -248,17 +253,17 @@ def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
     """
     channels, orders = r.shape
     best = np.zeros((channels, orders))
+    log, mul = math.log, operator.mul
     for i, row in enumerate(r.tolist()):
         err = max(row[0], 1e-300)
         floor = 1e-300 * err
         a = [1.0]
-        best_aic, best_a = n * math.log(err), a
+        best_aic, best_a = n * log(err), a
         for k in range(1, orders):
-            acc = sum(a[j] * row[k - j] for j in range(k))
-            refl = min(max(-acc / err, -0.999999), 0.999999)
-            a = [*(a[j] + refl * a[k - j] if j else a[0] for j in range(k)), refl]
+            refl = min(max(-sum(map(mul, a, row[k:0:-1])) / err, -0.999999), 0.999999)
+            a = [1.0, *[x + refl * y for x, y in zip(a[1:], a[:0:-1], strict=True)], refl]
             err = max(err * (1.0 - refl * refl), floor)
-            aic = n * math.log(err) + 2.0 * k
+            aic = n * log(err) + 2.0 * k
             if aic < best_aic:
                 best_aic, best_a = aic, a
         best[i, : len(best_a)] = best_a

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.stats
@@ -68,6 +68,9 @@ class Plan:
         First segment of the last third, and of the last sixth.
     inverse : ndarray
         (tested, columns, columns): inverse normal equations of each tested window.
+    depletions : dict
+        The noise spectra's depletion (:mod:`.depletion`), by tested window
+        and spectrum length, kept as the windows are judged (data-independent).
     """
 
     basis: Basis
@@ -76,6 +79,9 @@ class Plan:
     last: int
     late: int
     inverse: NDArray[np.float64]
+    depletions: dict[tuple[int, int], NDArray[np.float64]] = field(
+        default_factory=dict, compare=False, repr=False
+    )
 
     @property
     def testable(self) -> bool:
