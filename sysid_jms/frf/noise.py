@@ -23,8 +23,7 @@ Walden, 1993, ch. 9):
    shape fitted again without it.
 3. The whitened periodogram (divided by the shape) is nearly flat, so the
    mean over the ``bins`` nearest bins (256 by default; ties to the lower
-   bin) is precise; the
-   shape at f colours it back. The cross terms take their coherence from
+   bin) is precise; the shape at f colours it back. The cross terms take their coherence from
    the 32 nearest bins only (their phase turns across a wide band when the
    channels' noise is lagged), their levels from all.
 4. The level's own uncertainty is carried: with ``nu`` degrees of freedom
