@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from . import steady
 from .depletion import kept_exact, kept_uniform
 from .flags import clipped_rows, distortion
-from .noise import local_noise, phasor_covariance
+from .noise import local_noise, phasor_covariance, weights_gram
 from .regression import fit, make_basis, phasors
 from .settings import EstimatorSettings
 
@@ -170,19 +170,34 @@ def _frf_covariance(ph: NDArray[np.complex128], cov: NDArray[np.float64]):
     return h, jac @ cov @ jac.T
 
 
+def _memo(p: steady.Plan, key: tuple[str, int, int], make) -> NDArray:
+    """``make()``, kept in the plan under ``key`` (data-independent arrays only)."""
+    out = p.memo.get(key)
+    if out is None:
+        out = make()
+        out.setflags(write=False)
+        p.memo[key] = out
+    return out
+
+
 def _uniform_kept(p: steady.Plan, step: _Step, s: EstimatorSettings, index: int):
     """Give the depletion of tested window ``index``'s spectrum, uniform grid (kept in the plan)."""
+    n, cycles = p.basis.x.shape[1], step.f / step.fs_key
 
     def kept(m: int) -> NDArray[np.float64]:
-        out = p.depletions.get((index, m))
-        if out is None:
-            n, cycles = p.basis.x.shape[1], step.f / step.fs_key
-            out = kept_uniform(n, cycles, s.harmonics, s.drift_order, p.inverse[index], m)
-            out.setflags(write=False)
-            p.depletions[(index, m)] = out
-        return out
+        return _memo(
+            p,
+            ("kept", index, m),
+            lambda: kept_uniform(n, cycles, s.harmonics, s.drift_order, p.inverse[index], m),
+        )
 
     return kept
+
+
+def _fundamental_gram(basis, inverse, x) -> NDArray[np.complex128]:
+    """:func:`.noise.weights_gram` of the fundamental's weights (``inverse @ x``'s rows)."""
+    c = basis.cos(1)
+    return weights_gram(inverse[c : c + 2] @ x)
 
 
 def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]]):
@@ -191,10 +206,11 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     On a uniform grid with every sample finite, the steady-state test picks
     the window; else the whole window is fitted at the stamps, missing
     samples left out (zeros in the residual's grid). Returns ``(basis, coef,
-    inverse, start, x, residual, finite fraction, kept)``, ``x`` the basis
-    over the residual's grid, ``kept`` the depletion of its spectrum (a
-    function of the spectrum's length, :mod:`.depletion`); or the number of
-    finite samples when too few are.
+    inverse, start, x, residual, finite fraction, kept, gram)``, ``x`` the
+    basis over the residual's grid, ``kept`` the depletion of its spectrum (a
+    function of the spectrum's length, :mod:`.depletion`), ``gram`` the
+    fundamental's weights' spectral Gram (:func:`.noise.weights_gram`); or
+    the number of finite samples when too few are.
     """
     y = np.stack(step.rows)
     omega = 2.0 * math.pi * step.f
@@ -225,7 +241,9 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
         residual = y[:, start:] - coef.T @ x
-        return p.basis, coef, inverse, start, x, residual, 1.0, _uniform_kept(p, step, s, first)
+        gram = _memo(p, ("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
+        kept = _uniform_kept(p, step, s, first)
+        return p.basis, coef, inverse, start, x, residual, 1.0, kept, gram
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -250,7 +268,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     x[:, at] = basis.x
     step.t, step.rows = tf, list(yf)
     kept = functools.partial(kept_exact, x, inverse)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept
+    gram = _fundamental_gram(basis, inverse, x)
+    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
@@ -263,7 +282,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
     fitted = _fit_window(step, s, out_flags)
     if isinstance(fitted, int):
         return _short(step, fitted, step_flags | set().union(*out_flags.values()))
-    basis, coef, inverse, start, x, residual, fraction, kept = fitted
+    basis, coef, inverse, start, x, residual, fraction, kept, gram = fitted
     ph = phasors(basis, coef)  # (harmonics, channels)
     quiet = _quiet(residual, 0.5 * abs(complex(ph[0, 0])) ** 2)
     top = min(5, s.harmonics)
@@ -278,9 +297,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
         fraction,
     )
     spectrum = noises[0].spectrum
-    c = basis.cos(1)
-    w = inverse[c : c + 2] @ x  # the fundamental's weights, on the grid
-    cov = phasor_covariance(spectrum, w)
+    cov = phasor_covariance(spectrum, gram)
     h, cov_h = _frf_covariance(ph[0], cov)
     var = cov_h.diagonal()
     sigma = np.sqrt(np.maximum(var[0::2] + var[1::2], 0.0))

@@ -49,7 +49,7 @@ import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
 
-__all__ = ["LocalNoise", "local_noise", "phasor_covariance"]
+__all__ = ["LocalNoise", "local_noise", "phasor_covariance", "weights_gram"]
 
 #: Highest order of the AR shape.
 MAX_ORDER = 20
@@ -274,32 +274,41 @@ def _inflation(dof: float) -> float:
     return dof / (dof - 2.0) if dof > 4.0 else 2.0
 
 
+def weights_gram(w: NDArray[np.float64]) -> NDArray[np.complex128]:
+    """Give ``G_ab = 2 sum_{nu > 0} conj(W_a) W_b / M`` of weights ``w`` (k, samples).
+
+    ``W`` the weights' Fourier transforms (on ``M`` points, zero-padded);
+    see :func:`phasor_covariance`. Depends on the fit only, not on the data.
+    """
+    size = scipy.fft.next_fast_len(w.shape[1], real=True)
+    wf = scipy.fft.rfft(w, size, axis=1)[:, 1 : (size + 1) // 2]
+    return 2.0 * (np.conj(wf) @ wf.T) / size  # (k, k)
+
+
 def phasor_covariance(
-    spectrum: NDArray[np.complex128], w: NDArray[np.float64]
+    spectrum: NDArray[np.complex128], gram: NDArray[np.complex128]
 ) -> NDArray[np.float64]:
     """Covariance of the coefficients ``w @ v_i`` of every channel, under a locally flat spectrum.
 
     ``cov[(i, a), (j, b)] = Re(S_ij G_ab)``, ``G_ab = 2 sum_{nu > 0}
-    conj(W_a) W_b / M`` over the weights' Fourier transforms: for a real
-    cross-spectrum this is ``S_ij w_a @ w_b``; an imaginary part (a lag
-    between channels) pairs a cosine weight with a sine weight.
+    conj(W_a) W_b / M`` over the weights' Fourier transforms
+    (:func:`weights_gram`): for a real cross-spectrum this is ``S_ij w_a @
+    w_b``; an imaginary part (a lag between channels) pairs a cosine weight
+    with a sine weight.
 
     Parameters
     ----------
     spectrum : ndarray
         (channels, channels): the cross-spectral matrix at f.
-    w : ndarray
-        (k, samples): the weights of k coefficients, the same in every channel.
+    gram : ndarray
+        (k, k): :func:`weights_gram` of the k coefficients' weights, the same
+        in every channel.
 
     Returns
     -------
     ndarray
         (channels * k, channels * k), ordered channel by channel.
     """
-    k, n = w.shape
-    size = scipy.fft.next_fast_len(n, real=True)
-    wf = scipy.fft.rfft(w, size, axis=1)[:, 1 : (size + 1) // 2]
-    g = 2.0 * (np.conj(wf) @ wf.T) / size  # (k, k)
-    c = spectrum.shape[0]
-    cov = (spectrum[:, None, :, None] * g[None, :, None, :]).real
+    c, k = spectrum.shape[0], gram.shape[0]
+    cov = (spectrum[:, None, :, None] * gram[None, :, None, :]).real
     return cov.reshape(c * k, c * k)

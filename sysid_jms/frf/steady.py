@@ -68,9 +68,10 @@ class Plan:
         First segment of the last third, and of the last sixth.
     inverse : ndarray
         (tested, columns, columns): inverse normal equations of each tested window.
-    depletions : dict
-        The noise spectra's depletion (:mod:`.depletion`), by tested window
-        and spectrum length, kept as the windows are judged (data-independent).
+    memo : dict
+        Data-independent arrays of the tested windows, kept as they are first
+        needed: the noise spectra's depletion (:mod:`.depletion`), by window
+        and spectrum length; the fundamental's weights' spectral Gram.
     """
 
     basis: Basis
@@ -79,7 +80,7 @@ class Plan:
     last: int
     late: int
     inverse: NDArray[np.float64]
-    depletions: dict[tuple[int, int], NDArray[np.float64]] = field(
+    memo: dict[tuple[str, int, int], NDArray[np.float64]] = field(
         default_factory=dict, compare=False, repr=False
     )
 
