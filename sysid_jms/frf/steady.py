@@ -87,6 +87,10 @@ class Plan:
     basis_blocks : ndarray
         (columns, blocks), complex: each block's sum of the basis times
         ``2 e^{-j w t}``.
+    memo : dict
+        Data-independent arrays of the tested windows, kept as they are first
+        needed: the noise spectra's depletion (:mod:`.depletion`), by window
+        and spectrum length; the fundamental's weights' spectral Gram.
     """
 
     basis: Basis
@@ -98,6 +102,9 @@ class Plan:
     edges: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, np.intp))
     per_segment: int = 0
     basis_blocks: NDArray[np.complex128] = field(default_factory=lambda: np.zeros((0, 0), complex))
+    memo: dict[tuple[str, int, int], NDArray[np.float64]] = field(
+        default_factory=dict, compare=False, repr=False
+    )
 
     @property
     def testable(self) -> bool:
