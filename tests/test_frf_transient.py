@@ -122,3 +122,21 @@ def test_a_settled_mode_passes_with_its_whole_window():
     assert not any(r[1] for r in rows)
     assert np.mean([r[3] for r in rows]) <= 0.05
     assert 0.7 < np.mean([r[2] for r in rows]) < 1.3
+
+
+def test_ringing_away_from_f_does_not_inflate_sigma():
+    """A 12 Hz mode (zeta 0.02) rings through a step at 20 Hz: sigma stays honest.
+
+    The ringing's skirts (many bins each below the lines' bound) lift the
+    noise level read at 20 Hz unless they are left out: mean |e|^2 / sigma^2
+    is 0.727 here without that (sigma 1.17 times too large), 0.938 with it.
+    250 trials give 500 points; the mean's standard error is about 0.045, so
+    the bounds [0.84, 1.142] catch the old 0.727 with probability 0.99, a
+    20 % miscalibration upwards (mean 1.2) with probability 0.9, and fail a
+    calibrated sigma with probability below 0.01. (Skirts that come within 8
+    bins of f are kept: there they are part of the error at f.)
+    """
+    rows = run(20.0, 0.02, 250, seed=5)
+    z = np.array([r[2] for r in rows if not r[1]])
+    assert z.size >= 480, z.size
+    assert 0.84 < z.mean() < 1.142, z.mean()

@@ -241,8 +241,18 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             (noise,) = local_noise(
                 residual, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet
             )
-            first, settled = steady.steady_start(p, coefs, noise.spectrum, s)
-            first, ringing = ringing_start(p, y, coefs, first, noise.spectrum, step.fs, s)
+            first, settled = steady.steady_start(p, coefs, noise.spectrum, s, noise.dof)
+            first, ringing = ringing_start(
+                p,
+                y,
+                coefs,
+                first,
+                noise.spectrum,
+                step.fs,
+                s,
+                lambda d_hz, noise=noise, f=step.f: noise.colour_at(f + d_hz),
+                noise.dof,
+            )
             settled &= ~ringing
             for name, ok in zip(step.names, settled, strict=True):
                 if not ok:

@@ -19,8 +19,9 @@ Walden, 1993, ch. 9):
 2. The spectrum's broad shape is an AR model (Levinson-Durbin on the
    corrected periodogram, gaps filled, order up to 20 by AIC per channel;
    flat below 64 valid bins). Lines are not noise: a bin far above the
-   shape (a transient's ringing, hum, another tone) is dropped, and the
-   shape fitted again without it.
+   shape (a transient's ringing, hum, another tone) is dropped, and so are
+   the skirts of a decaying tone (runs of bins that stay well above it);
+   the shape is fitted again without them.
 3. The whitened periodogram (divided by the shape) is nearly flat, so the
    mean over the ``bins`` nearest bins (256 by default; ties to the lower
    bin) is precise; the shape at f colours it back. The cross terms take their coherence from
@@ -43,7 +44,7 @@ from __future__ import annotations
 import math
 import operator
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
@@ -57,6 +58,10 @@ MAX_ORDER = 20
 MIN_SHAPE_BINS = 64
 #: Bins nearest f whose coherence gives the cross terms.
 CROSS_BINS = 32
+#: Half-run and bound of the skirts' test (:func:`_not_skirts`).
+SKIRT_RUN, SKIRT_BOUND, SKIRT_GUARD = 4, 2.5, 8
+#: Bins either side of f whose shape :attr:`LocalNoise.colour` keeps.
+COLOUR_BINS = 16
 
 
 @dataclass(frozen=True)
@@ -71,11 +76,30 @@ class LocalNoise:
         (co)variances per sample, the level's uncertainty included.
     dof : float
         Degrees of freedom of the level.
+    colour_hz, colour : ndarray
+        The spectrum's shape near f, relative to its value at f: at the
+        frequencies ``colour_hz`` [Hz], (channels, len) (see
+        :meth:`colour_at`); empty where the spectrum is taken as flat.
     """
 
     frequency_hz: float
     spectrum: NDArray[np.complex128]
     dof: float
+    colour_hz: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    colour: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
+
+    def colour_at(self, f_hz: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the spectrum at ``f_hz`` relative to its value at f, (channels, len).
+
+        Interpolated in log between the bins, held beyond them; 1 where the
+        spectrum is taken as flat.
+        """
+        f_hz = np.asarray(f_hz, dtype=float)
+        channels = self.spectrum.shape[0]
+        if self.colour_hz.size < 2:
+            return np.ones((channels, f_hz.size))
+        logs = np.log(np.maximum(self.colour, 1e-300))
+        return np.exp(np.stack([np.interp(f_hz, self.colour_hz, row) for row in logs]))
 
 
 def local_noise(
@@ -140,6 +164,7 @@ def local_noise(
     order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
     shape = _ar_shape(power, ok, order_max) if order_max else np.ones_like(power)
     clean = ok & _not_lines(power / shape, ok)
+    clean &= _not_skirts(power / shape, clean, frequencies_hz[0] * m / fs)
     if np.count_nonzero(clean) < count:
         ok = clean
         if order_max:
@@ -174,7 +199,15 @@ def local_noise(
         dof = min(2.0 * float(keep[at].sum()), float(n - columns))
         matrix = np.zeros((channels, channels), dtype=complex)
         matrix[np.ix_(live, live)] = cross * _inflation(dof)
-        out.append(LocalNoise(f, matrix, dof))
+        if f != frequencies_hz[0] or not order_max:
+            out.append(LocalNoise(f, matrix, dof))
+            continue
+        # the shape near f, relative to f (for tests of tones near f: transient.py)
+        k = int(round(f / df))
+        near = np.arange(max(k - COLOUR_BINS, 1), min(k + COLOUR_BINS, shape.shape[1] - 1) + 1)
+        colour = np.ones((channels, near.size))
+        colour[live] = shape[:, near] / (gain**2)[:, None]
+        out.append(LocalNoise(f, matrix, dof, near * df, colour))
     return out
 
 
@@ -204,6 +237,48 @@ def _not_lines(ratio: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.
     parted = np.partition(np.where(ok, ratio, np.inf), middle, axis=1)[:, middle]
     median = parted.mean(axis=1, keepdims=True) / math.log(2.0)
     return ~ok | np.all(ratio <= median * math.log(10.0 * max(count, 1)), axis=0)
+
+
+def _not_skirts(ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float) -> NDArray[np.bool_]:
+    """Bins outside the skirts of a strong tone: where the whitened power stays high over a run.
+
+    A decaying tone (a mode's ringing away from f) spreads its power over
+    many bins around its peak, each below the lines' bound, yet together
+    they lift the level at f (a 12 Hz ringing made the sigma at 8 Hz 1.4-1.9
+    times too large). A bin is left out when the mean of the ``2 SKIRT_RUN +
+    1`` valid bins centred on it exceeds ``SKIRT_BOUND`` times the median
+    level in some channel, with those bins. Under noise alone that mean is a
+    Gamma(9) variate over 9, above 2.5 with probability about 1e-4 per bin.
+    A skirt that reaches within ``SKIRT_GUARD`` bins of f (bin ``k_f``) is
+    kept: there it is part of the error at f (a 12 Hz mode with damping 0.05
+    leaks into the estimate at 14 Hz), and leaving it out made sigma too
+    small.
+    """
+    out = np.ones(ratio.shape[1], dtype=bool)
+    valid = np.flatnonzero(ok)
+    width = 2 * SKIRT_RUN + 1
+    if valid.size < 4 * width:
+        return out
+    p = ratio[:, valid]
+    count = valid.size
+    middle = [(count - 1) // 2, count // 2]
+    median = np.partition(p, middle, axis=1)[:, middle].mean(axis=1, keepdims=True)
+    level = median / math.log(2.0)
+    if not (np.isfinite(level).all() and (level > 0).all()):
+        return out  # a residual at rounding level (or below): nothing to judge
+    sums = np.cumsum(np.pad(p / level, ((0, 0), (SKIRT_RUN + 1, SKIRT_RUN))), axis=1)
+    run = (sums[:, width:] - sums[:, :-width]) / width  # centred means (ends padded with 0)
+    hot = np.any(run > SKIRT_BOUND, axis=0)
+    if not hot.any():
+        return out
+    skirt = np.convolve(hot.astype(float), np.ones(width), mode="same") > 0.5
+    # each run of skirt bins, kept whole if it comes near f
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], skirt.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        if valid[a] - SKIRT_GUARD <= k_f <= valid[b - 1] + SKIRT_GUARD:
+            continue
+        out[valid[a:b]] = False
+    return out
 
 
 def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int):

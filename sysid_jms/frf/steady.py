@@ -29,7 +29,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.stats
 from numpy.typing import NDArray
 
 from .regression import Basis, make_basis, phasors, spd_inverse
@@ -38,6 +37,7 @@ from .settings import EstimatorSettings
 __all__ = [
     "Plan",
     "accepted_start",
+    "critical_value",
     "clear",
     "nested_fits",
     "nested_frf",
@@ -166,9 +166,20 @@ def nested_fits(p: Plan, y: NDArray[np.float64]) -> NDArray[np.float64]:
     return p.inverse @ suffix[p.tested]
 
 
-@functools.lru_cache(maxsize=64)
-def _chi2_isf(level: float, dof: int) -> float:
-    return float(scipy.stats.chi2.isf(level, dof))
+def critical_value(level: float, dof: float = math.inf) -> float:
+    """Bound of a 2-dof chi-square whose variance is estimated with ``dof`` degrees of freedom.
+
+    The statistic ``2 |d|^2 / v`` with ``v`` estimated (and, as the noise
+    model does, multiplied by ``dof / (dof - 2)``) is ``2 F(2, dof) (dof -
+    2) / dof`` under noise alone; its upper ``level`` quantile is
+    ``(dof - 2) (level^(-2 / dof) - 1)``. For ``dof`` without bound, the
+    chi-square's ``-2 ln(level)``. A short step's level, of few dof, then
+    does not make noise look like a transient.
+    """
+    if not math.isfinite(dof) or dof > 1e6:
+        return -2.0 * math.log(level)
+    dof = max(dof, 4.0)
+    return (dof - 2.0) * math.expm1(-2.0 / dof * math.log(level))
 
 
 def nested_frf(
@@ -198,7 +209,11 @@ def nested_frf(
 
 
 def steady_start(
-    p: Plan, coefs: NDArray[np.float64], spectrum: NDArray[np.complex128], s: EstimatorSettings
+    p: Plan,
+    coefs: NDArray[np.float64],
+    spectrum: NDArray[np.complex128],
+    s: EstimatorSettings,
+    dof: float = math.inf,
 ) -> tuple[int, NDArray[np.bool_]]:
     """Find the steady state from the tested windows' fits.
 
@@ -211,6 +226,9 @@ def steady_start(
         (channels, channels): the noise's cross-spectral matrix at f
         (white-equivalent variances per sample).
     s : EstimatorSettings
+    dof : float, optional
+        The spectrum's degrees of freedom: the tests' bounds take its
+        uncertainty (:func:`critical_value`).
 
     Returns
     -------
@@ -220,14 +238,19 @@ def steady_start(
         Per output: whether its last third agrees with its last sixth.
     """
     h, _, var, _ = nested_frf(p, coefs, spectrum)
-    return accepted_start(p, h, var, s)
+    return accepted_start(p, h, var, s, dof)
 
 
 def accepted_start(
-    p: Plan, h: NDArray[np.complex128], var: NDArray[np.float64], s: EstimatorSettings
+    p: Plan,
+    h: NDArray[np.complex128],
+    var: NDArray[np.float64],
+    s: EstimatorSettings,
+    dof: float = math.inf,
 ) -> tuple[int, NDArray[np.bool_]]:
     """Run the nested-window test on the tested windows' FRFs ``h`` and variances ``var``.
 
+    ``dof``: the variances' degrees of freedom (see :func:`critical_value`).
     Returns ``(first, settled)`` as :func:`steady_start` does.
     """
     n_out = h.shape[1]
@@ -237,9 +260,9 @@ def accepted_start(
     diff = np.abs(h[:, None, :] - h[None, :, :]) ** 2
     stat = 2.0 * diff / np.maximum(dv, 1e-300)  # (a, b, outputs)
     late_stat = stat[p.last, p.tested.size - 1]
-    strong = _chi2_isf(s.false_alarm / 100 / n_out, 2)
+    strong = critical_value(s.false_alarm / 100 / n_out, dof)
     settled = late_stat < strong
-    critical = _chi2_isf(s.false_alarm / n_out, 2)
+    critical = critical_value(s.false_alarm / n_out, dof)
     last = p.last
     # rejected[a, i]: output i's estimate from start a disagrees with a later one
     rejected = np.zeros((last, n_out), dtype=bool)

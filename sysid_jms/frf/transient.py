@@ -48,15 +48,14 @@ the step's plan, so the data cost is one pass over the samples.
 
 from __future__ import annotations
 
-import functools
 import math
+from collections.abc import Callable
 
 import numpy as np
-import scipy.stats
 from numpy.typing import NDArray
 
 from .settings import EstimatorSettings
-from .steady import Plan, accepted_start, nested_frf
+from .steady import Plan, accepted_start, critical_value, nested_frf
 
 __all__ = ["GRID_DECAYS", "GRID_OFFSETS", "MATERIAL", "MOVE", "ringing_start"]
 
@@ -76,18 +75,14 @@ MOVE = 0.25
 LEVEL = 1e-3
 
 
-@functools.lru_cache(maxsize=16)
-def _critical(points: int) -> float:
-    return float(scipy.stats.chi2.isf(LEVEL / points, 2))
-
-
 def _surface(e, w, tb, rates, offsets, sample_var):
     """Chi-square (2 dof) and correlation of each output's baseband with each decaying pair.
 
     ``e`` (outputs, blocks), ``rates`` (R,) [1/s] and ``offsets`` (D,)
     [rad/s], evenly spaced, give ``chi`` and ``corr`` (outputs, R, D) and the
     pairs' norms (R, D), each less its mean over the span (which the
-    fundamental takes).
+    fundamental takes). ``sample_var`` (outputs, D): the noise level of one
+    sample at each offset (a coloured spectrum is not flat across them).
     """
     decay = np.exp(-rates[:, None] * tb[None, :])  # (R, blocks)
     # the turns, conjugated, as powers of one step (a complex exp is slow)
@@ -104,7 +99,7 @@ def _surface(e, w, tb, rates, offsets, sample_var):
     energy = (decay**2 @ w)[:, None]
     norm = energy - np.abs(sums[-1]) ** 2 / w.sum()
     norm = np.maximum(norm, 1e-9 * energy)
-    chi = 2.0 * (corr.real**2 + corr.imag**2) / (norm[None] * sample_var[:, None, None])
+    chi = 2.0 * (corr.real**2 + corr.imag**2) / (norm[None] * sample_var[:, None, :])
     return chi, corr, norm
 
 
@@ -122,8 +117,9 @@ def _best_pair(e, w, tb, span_s, sample_var, critical):
     w, tb : ndarray
         Block lengths (samples) and centres [s] from the span's start.
     span_s : float
-    sample_var : ndarray
-        (outputs,): E|e|^2 of one sample.
+    sample_var : callable
+        ``sample_var(offsets)``: (outputs, len), E|e|^2 of one sample at each
+        angular offset [rad/s] from f.
     critical : float
         The significance's bound.
 
@@ -136,7 +132,7 @@ def _best_pair(e, w, tb, span_s, sample_var, critical):
     """
     decays, bins = np.array(GRID_DECAYS), np.array(GRID_OFFSETS)
     rates, offsets = decays / span_s, 2.0 * math.pi * bins / span_s
-    chi, corr, norm = _surface(e, w, tb, rates, offsets, sample_var)
+    chi, corr, norm = _surface(e, w, tb, rates, offsets, sample_var(offsets))
     at = chi.reshape(chi.shape[0], -1).argmax(axis=1)
     ri, di = np.unravel_index(at, chi.shape[1:])
     inner = (decays[ri] <= INNER_DECAY) & (np.abs(bins[di]) <= INNER_OFFSET)
@@ -150,7 +146,7 @@ def _best_pair(e, w, tb, span_s, sample_var, critical):
             continue
         r = rates[ri[i]] * np.exp(step_r * fine)
         d = offsets[di[i]] + step_d * fine
-        c, fc, fn = _surface(e[i : i + 1], w, tb, r, d, sample_var[i : i + 1])
+        c, fc, fn = _surface(e[i : i + 1], w, tb, r, d, sample_var(d)[i : i + 1])
         j, k = np.unravel_index(int(c[0].argmax()), fn.shape)
         out[:, i] = c[0, j, k], fc[0, j, k] / fn[j, k], r[j], d[k], inner[i]
     return out[0].real, out[1], out[2].real, out[3].real, out[4].real > 0
@@ -172,6 +168,8 @@ def ringing_start(
     spectrum: NDArray[np.complex128],
     fs: float,
     s: EstimatorSettings,
+    colour: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
+    dof: float = math.inf,
 ) -> tuple[int, NDArray[np.bool_]]:
     """Judge the window from segment ``first`` for a lightly damped mode's ringing.
 
@@ -190,6 +188,14 @@ def ringing_start(
     fs : float
         Sample rate [Hz].
     s : EstimatorSettings
+    colour : callable, optional
+        ``colour(d_hz)``: (channels, len), the noise spectrum at ``f + d_hz``
+        relative to its value at f (:meth:`.noise.LocalNoise.colour_at`);
+        default flat. The pairs' significance takes the level at their own
+        frequency: on a steep spectrum (AR(0.95), 1/f, short steps) the level
+        at f is too low for a pair 10 bins below it.
+    dof : float, optional
+        The spectrum's degrees of freedom (:func:`.steady.critical_value`).
 
     Returns
     -------
@@ -206,7 +212,7 @@ def ringing_start(
     n_out = h.shape[1]
     w = np.diff(p.edges).astype(float)
     centres = (p.edges[:-1] + p.edges[1:] - 1) / (2.0 * fs)
-    critical = _critical(len(GRID_DECAYS) * len(GRID_OFFSETS) * n_out)
+    critical = critical_value(LEVEL / (len(GRID_DECAYS) * len(GRID_OFFSETS) * n_out), dof)
     per = p.per_segment
     starts = np.arange(first, p.last + 1)
     worst = np.zeros((starts.size, n_out))  # |shift| / sigma of each start and output
@@ -216,7 +222,13 @@ def ringing_start(
         e = (resid[1:] - h[k0][:, None] * resid[:1]) / u[k0]
         tb = centres[b0:] - p.edges[b0] / fs
         span_s = float(w[b0:].sum()) / fs
-        sample_var = 4.0 * level / abs(u[k0]) ** 2
+        at_f = 4.0 * level / abs(u[k0]) ** 2
+
+        def sample_var(offsets, at_f=at_f):
+            if colour is None:
+                return np.repeat(at_f[:, None], offsets.size, axis=1)
+            return at_f[:, None] * colour(offsets / (2.0 * math.pi))[1:]
+
         chi, amp, rate, offset, inner = _best_pair(e, w[b0:], tb, span_s, sample_var, critical)
         hit = inner & (chi > critical)
         if not hit.any():
@@ -226,7 +238,7 @@ def ringing_start(
             # The whole window's fit extrapolates the mode into the window: only
             # if it explains the nested estimates, from the planned start on.
             corrected = h - _shifts(amp, rate, offset, w[b0:], tb, p.tested * per - b0)
-            if accepted_start(p, corrected, var, s)[0] != 0:
+            if accepted_start(p, corrected, var, s, dof)[0] != 0:
                 continue
         shift = _shifts(amp, rate, offset, w[b0:], tb, (starts - k0) * per)
         worst = np.maximum(worst, np.abs(shift) / np.sqrt(var[starts]))
