@@ -194,3 +194,84 @@ def test_noisy_correlated_data_give_intervals_that_cover():
             hits += lo <= getattr(TRUTH, name) <= hi
             total += 1
     assert hits / total >= 0.85, hits / total
+
+
+def dense_chi2(frfs, e):
+    """``e^T C^-1 e`` with C built here: each point's 2 x 2, and its step partner's cross."""
+    offsets = np.cumsum([0] + [2 * len(f) for f in frfs])
+    n = int(offsets[-1])
+    c = np.zeros((n, n))
+
+    def parts(i, k):
+        return [offsets[i] + k, offsets[i] + len(frfs[i]) + k]
+
+    for i, f in enumerate(frfs):
+        for k in range(len(f)):
+            c[np.ix_(parts(i, k), parts(i, k))] = f.covariance[k]
+            for j, g in enumerate(frfs):
+                if j == i or g.dataset != f.dataset or g.output not in f.cross_covariance:
+                    continue
+                for q in np.flatnonzero(g.step == f.step[k]):
+                    c[np.ix_(parts(i, k), parts(j, q))] = f.cross_covariance[g.output][k]
+    return float(e @ np.linalg.solve(c, e))
+
+
+def test_the_whitening_is_the_dense_generalised_least_squares():
+    """Against a dense covariance built here, with points missing and shuffled per output."""
+    from sysid_jms.fit.weights import whitening
+
+    frfs = noise_free()
+    keep_t = np.ones(F_HZ.size, bool)
+    keep_t[[3, 10]] = False  # two tension points flagged: their position partners stand alone
+    order = np.random.default_rng(3).permutation(F_HZ.size)
+    frfs[0] = frfs[0].select(keep_t)
+    frfs[1] = frfs[1].select(np.ones(F_HZ.size, bool))
+    shuffled = [frfs[3], frfs[0], frfs[2], frfs[1]]
+    shuffled[0] = FrequencyResponse(
+        **{
+            **shuffled[0].__dict__,
+            **{
+                k: getattr(shuffled[0], k)[order]
+                for k in (
+                    "frequency_hz",
+                    "value",
+                    "sigma",
+                    "snr_db",
+                    "thd_pct",
+                    "n_used",
+                    "step",
+                    "window_start_s",
+                    "window_stop_s",
+                    "covariance",
+                )
+            },
+            "flags": tuple(shuffled[0].flags[i] for i in order),
+            "cross_covariance": {k: v[order] for k, v in shuffled[0].cross_covariance.items()},
+        }
+    )
+    w = whitening(shuffled)
+    e = np.random.default_rng(4).standard_normal(sum(2 * len(f) for f in shuffled))
+    e *= np.concatenate([np.tile(f.sigma, 2) for f in shuffled])
+    assert np.sum(w.apply(e) ** 2) == pytest.approx(dense_chi2(shuffled, e), rel=1e-9)
+    assert w.n_cross == 2 * F_HZ.size - 2
+
+
+def test_pairs_that_cannot_be_told_apart_or_trusted_are_not_joined(tmp_path, capsys):
+    """Two sweeps of one name pair nothing; forged cross terms or a zero part do not crash."""
+    from sysid_jms.cli import main
+    from sysid_jms.fit.weights import whitening
+
+    frfs = noise_free()
+    assert whitening(frfs[:2] + frfs[:2]).n_cross == 0  # which tension goes with which position?
+    forged = list(frfs)
+    cross = np.array(forged[0].cross_covariance["position"])
+    cross[5, 0, 0] = 1e300  # beyond what the variances allow
+    forged[0] = FrequencyResponse(**{**forged[0].__dict__, "cross_covariance": {"position": cross}})
+    cov = np.array(forged[2].covariance)
+    cov[4] = [[cov[4, 0, 0] + cov[4, 1, 1], 0.0], [0.0, 0.0]]  # one part of zero variance
+    forged[2] = FrequencyResponse(**{**forged[2].__dict__, "covariance": cov})
+    # both steps lose their cross terms (the zero part leaves its partner's none to share)
+    assert whitening(forged).n_cross == 2 * F_HZ.size - 2
+    path = write_frf(forged, tmp_path / "forged.csv")
+    assert main(["fit", str(path), "--out", str(tmp_path / "FIT.json")]) == 0
+    assert "Traceback" not in capsys.readouterr().err

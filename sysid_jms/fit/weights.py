@@ -11,8 +11,12 @@ generalised least-squares chi-square. Without cross terms (one output, or
 schema-1 files) a block is one point's 2 x 2, and with uncorrelated parts of
 equal variance the weight is ``sqrt(2) / sigma``, as before.
 
-Points pair by dataset name and step index; a step index below 0 (an FRF file
-without steps) pairs nothing. ``L`` is lower-triangular and blocks are
+Points pair by dataset (name and alpha), step index and frequency; a step
+index below 0 (an FRF file without steps) pairs nothing, and neither does a
+dataset name that holds an output twice (two archives of one file stem:
+which points belong together is not known). Cross terms that the points'
+own variances do not allow (a correlation matrix not positive
+semi-definite, as a forged file may hold) are not used. ``L`` is lower-triangular and blocks are
 ordered as the datasets are, so the first dataset's rows of a block carry its
 own marginal chi-square and the later ones what is left given it: chi-square
 split by dataset still sums to the total.
@@ -75,16 +79,23 @@ def whitening(frfs: Sequence[FrequencyResponse]) -> Whitening:
             index.extend([offsets[i] + k, offsets[i] + n + k])
             cov[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] = frfs[i].covariance[k]
             for b, (j, q) in enumerate(members[:a]):
-                cross = frfs[j].cross_covariance.get(frfs[i].output)
-                block = cross[q] if cross is not None else np.full((2, 2), np.nan)
-                if not np.isfinite(block).all():
-                    block = np.zeros((2, 2))  # not known: taken as uncorrelated
+                block = _cross(frfs[j], q, frfs[i], k)
                 cov[2 * b : 2 * b + 2, 2 * a : 2 * a + 2] = block
                 cov[2 * a : 2 * a + 2, 2 * b : 2 * b + 2] = block.T
-        n_cross += len(members) > 1
+        inverse = _inverse_cholesky(cov)
+        if inverse is None:  # cross terms beyond what the variances allow: not used
+            for a in range(len(members)):
+                own = cov[2 * a : 2 * a + 2, 2 * a : 2 * a + 2].copy()
+                cov[2 * a : 2 * a + 2, :] = 0.0
+                cov[2 * a : 2 * a + 2, 2 * a : 2 * a + 2] = own
+            inverse = _inverse_cholesky(cov)
+            if inverse is None:  # not even the points' own: each part by its variance
+                inverse = np.diag(1.0 / np.sqrt(np.maximum(np.diag(cov), 1e-300)))
+        else:
+            n_cross += len(members) > 1
         lists = by_size.setdefault(len(index), ([], []))
         lists[0].append(index)
-        lists[1].append(_inverse_cholesky(cov))
+        lists[1].append(inverse)
     blocks = tuple(
         (np.asarray(index, dtype=np.int64), np.stack(matrices))
         for index, matrices in by_size.values()
@@ -92,21 +103,39 @@ def whitening(frfs: Sequence[FrequencyResponse]) -> Whitening:
     return Whitening(blocks, int(n_cross))
 
 
+def _cross(first: FrequencyResponse, q: int, second: FrequencyResponse, k: int):
+    """Cov(parts of ``first[q]``, parts of ``second[k]``): from either record; unknown is 0."""
+    cross = first.cross_covariance.get(second.output)
+    if cross is not None and np.isfinite(cross[q]).all():
+        return cross[q]
+    cross = second.cross_covariance.get(first.output)
+    if cross is not None and np.isfinite(cross[k]).all():
+        return cross[k].T
+    return np.zeros((2, 2))  # not known: taken as uncorrelated
+
+
 def _blocks(frfs: Sequence[FrequencyResponse]) -> list[list[tuple[int, int]]]:
     """Group points ``(dataset index, point index)`` into blocks, one per step and dataset.
 
-    A block joins points of distinct outputs of one dataset name and step; a
-    point without a step (index below 0), or of an output already in its
-    step's block (a repeated FRF), is a block of its own.
+    A block joins points of distinct outputs of one dataset (name and alpha)
+    at one step and frequency. A point without a step (index below 0) is a
+    block of its own, and so is every point of a dataset name that holds an
+    output twice (two archives of one file stem, say): which of them pair is
+    not known, so none do.
     """
-    steps: dict[tuple[str, int], list[tuple[int, int]]] = {}
+    counts: dict[tuple[str, str], int] = {}
+    for f in frfs:
+        counts[(f.dataset, f.output)] = counts.get((f.dataset, f.output), 0) + 1
+    repeated = {name for (name, _), count in counts.items() if count > 1}
+    steps: dict[tuple[str, float, int, float], list[tuple[int, int]]] = {}
     out: list[list[tuple[int, int]]] = []
     for i, f in enumerate(frfs):
         for k, step in enumerate(f.step.tolist()):
-            if step < 0:
+            if step < 0 or f.dataset in repeated:
                 out.append([(i, k)])
             else:
-                steps.setdefault((f.dataset, step), []).append((i, k))
+                key = (f.dataset, f.alpha, step, float(f.frequency_hz[k]))
+                steps.setdefault(key, []).append((i, k))
     for members in steps.values():
         seen: set[str] = set()
         joint = []
@@ -120,15 +149,32 @@ def _blocks(frfs: Sequence[FrequencyResponse]) -> list[list[tuple[int, int]]]:
     return out
 
 
-def _inverse_cholesky(cov: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``L^-1`` of ``cov = L L^T``, the correlation's eigenvalues raised to a floor."""
-    d = np.sqrt(np.diag(cov))
-    if not (np.isfinite(cov).all() and (d > 0).all()):
-        return np.full(cov.shape, np.nan)  # no weight: a point the fit cannot use
+def _inverse_cholesky(cov: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``L^-1`` of ``cov = L L^T``.
+
+    Each part's variance is held to at least ``_MIN_EIGEN`` times its
+    point's largest (a part of zero variance would weigh without bound), and
+    the correlation's eigenvalues are raised to ``_MIN_EIGEN`` (an estimated
+    coherence of 1). Returns None when the correlation is not positive
+    semi-definite beyond rounding (cross terms the variances do not allow),
+    and NaN weights for a point of no finite variance, which the fit cannot
+    use.
+    """
+    var = np.diag(cov).copy()
+    if not (np.isfinite(cov).all() and np.all(var.reshape(-1, 2).max(axis=1) > 0)):
+        return np.full(cov.shape, np.nan)
+    floor = _MIN_EIGEN * np.repeat(var.reshape(-1, 2).max(axis=1), 2)
+    d = np.sqrt(np.maximum(var, floor))
     corr = cov / np.outer(d, d)
+    np.fill_diagonal(corr, 1.0)
     values, vectors = np.linalg.eigh((corr + corr.T) / 2)
+    if values.min() < -_MIN_EIGEN:
+        return None
     if values.min() < _MIN_EIGEN:
         corr = (vectors * np.maximum(values, _MIN_EIGEN)) @ vectors.T
         corr = corr / np.sqrt(np.outer(np.diag(corr), np.diag(corr)))
-    lower = np.linalg.cholesky(corr) * d[:, None]
+    try:
+        lower = np.linalg.cholesky(corr) * d[:, None]
+    except np.linalg.LinAlgError:
+        return None
     return np.linalg.inv(lower)

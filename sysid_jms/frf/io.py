@@ -311,7 +311,7 @@ def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
                     value=g.read("re", n, kinds="fiu") + 1j * g.read("im", n, kinds="fiu"),
                     flags=tuple(tuple(fl) for fl in flags),
                     **arrays,
-                    **_covariance_fields({k: g.read(k, n, kinds="f") for k in named}, n),
+                    **_covariance_fields({k: g.read(k, n, kinds="fiu") for k in named}, n),
                 )
             )
         except ValueError as exc:
