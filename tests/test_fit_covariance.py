@@ -227,26 +227,16 @@ def test_the_whitening_is_the_dense_generalised_least_squares():
     frfs[0] = frfs[0].select(keep_t)
     frfs[1] = frfs[1].select(np.ones(F_HZ.size, bool))
     shuffled = [frfs[3], frfs[0], frfs[2], frfs[1]]
+    first = shuffled[0]
+    arrays = {
+        k: v[order] for k, v in first.__dict__.items() if isinstance(v, np.ndarray)
+    }  # every per-point array, in a new order
     shuffled[0] = FrequencyResponse(
         **{
-            **shuffled[0].__dict__,
-            **{
-                k: getattr(shuffled[0], k)[order]
-                for k in (
-                    "frequency_hz",
-                    "value",
-                    "sigma",
-                    "snr_db",
-                    "thd_pct",
-                    "n_used",
-                    "step",
-                    "window_start_s",
-                    "window_stop_s",
-                    "covariance",
-                )
-            },
-            "flags": tuple(shuffled[0].flags[i] for i in order),
-            "cross_covariance": {k: v[order] for k, v in shuffled[0].cross_covariance.items()},
+            **first.__dict__,
+            **arrays,
+            "flags": tuple(first.flags[i] for i in order),
+            "cross_covariance": {k: v[order] for k, v in first.cross_covariance.items()},
         }
     )
     w = whitening(shuffled)

@@ -232,11 +232,18 @@ def _not_lines(ratio: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.
     tone) are not noise.
     """
     count = int(np.count_nonzero(ok))
-    # the median over the valid bins: the others moved past every valid one
+    median = _median_level(ratio, ok, count)
+    return ~ok | np.all(ratio <= median * math.log(10.0 * max(count, 1)), axis=0)
+
+
+def _median_level(ratio: NDArray[np.float64], ok: NDArray[np.bool_], count: int):
+    """Give the exponential level ``median / ln 2`` of each channel over the valid bins.
+
+    (channels, 1); the bins left out are moved past every valid one.
+    """
     middle = [(count - 1) // 2, count // 2]
     parted = np.partition(np.where(ok, ratio, np.inf), middle, axis=1)[:, middle]
-    median = parted.mean(axis=1, keepdims=True) / math.log(2.0)
-    return ~ok | np.all(ratio <= median * math.log(10.0 * max(count, 1)), axis=0)
+    return parted.mean(axis=1, keepdims=True) / math.log(2.0)
 
 
 def _not_skirts(ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float) -> NDArray[np.bool_]:
@@ -260,10 +267,7 @@ def _not_skirts(ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float) -
     if valid.size < 4 * width:
         return out
     p = ratio[:, valid]
-    count = valid.size
-    middle = [(count - 1) // 2, count // 2]
-    median = np.partition(p, middle, axis=1)[:, middle].mean(axis=1, keepdims=True)
-    level = median / math.log(2.0)
+    level = _median_level(ratio, ok, valid.size)
     if not (np.isfinite(level).all() and (level > 0).all()):
         return out  # a residual at rounding level (or below): nothing to judge
     sums = np.cumsum(np.pad(p / level, ((0, 0), (SKIRT_RUN + 1, SKIRT_RUN))), axis=1)
