@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-import sysid_jms.fit.result as fit_result
+import sysid_jms.fit.solve as fit_result
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.fit import FitProblem, fit
 from sysid_jms.frf import synthetic_frf

@@ -59,6 +59,39 @@ class _Finite(click.FloatRange):
         return number
 
 
+class _Tolerance(click.ParamType):
+    """``NAME=30%`` or ``NAME=0.3``: a fixed parameter's relative standard uncertainty."""
+
+    name = "NAME=PCT%"
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        """Return (name, relative uncertainty), or fail (exit 2) naming what is wrong."""
+        if isinstance(value, tuple):
+            return value
+        name, sep, text = str(value).partition("=")
+        text = text.strip()
+        try:
+            number = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)
+        except ValueError:
+            number = math.nan
+        if not sep or not name.strip() or not (math.isfinite(number) and 0 <= number <= 10):
+            self.fail(
+                f"{value!r}: expected NAME=PCT% (e.g. k_lc=30%) or NAME=FRACTION, 0-1000 %",
+                param,
+                ctx,
+            )
+        return name.strip(), number
+
+
+_tolerance_option = click.option(
+    "--tolerance",
+    "tolerances",
+    multiple=True,
+    type=_Tolerance(),
+    help="How well a fixed parameter is known, as a relative standard uncertainty "
+    "(k_lc=30%); carried into every interval. Default k_lc 20 %, c_lc 100 %; repeatable.",
+)
+
 #: Decoupling gains the commands accept: those a protocol accepts (docs/protocols.md).
 _ALPHA = _Finite(min=0.0, max=MAX_ALPHA)
 
@@ -407,13 +440,20 @@ def import_command(recording: str, alpha: float, out: str) -> None:
     show_default=True,
     help="Start values: a preset name, or a TOML/JSON params file.",
 )
-@click.option("--profile", is_flag=True, help="Also compute profile-likelihood 95 % intervals.")
+@_tolerance_option
+@click.option(
+    "--profile",
+    is_flag=True,
+    help="Profile-likelihood intervals for every free parameter (they are computed anyway "
+    "where a Wald interval is not to be trusted).",
+)
 @click.option("--include-flagged", is_flag=True, help="Fit flagged FRF points too.")
 @_out_option("FIT.json to write (plain JSON; refuses to overwrite).")
 def fit_command(
     inputs: tuple[str, ...],
     fixes: tuple[str, ...],
     frees: tuple[str, ...],
+    tolerances: tuple[tuple[str, float], ...],
     start_name: str,
     profile: bool,
     include_flagged: bool,
@@ -427,6 +467,7 @@ def fit_command(
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
     settings = FitSettings.from_cli(
         fixed=dict(parse_assignment(a) for a in fixes),
+        tolerance=dict(tolerances),
         extra_free=frees,
         start=start_name,
         include_flagged=include_flagged,
@@ -456,6 +497,7 @@ def fit_command(
 )
 @click.option("--fix", "fixes", multiple=True, metavar="NAME=VALUE", help="As for fit.")
 @click.option("--free", "frees", multiple=True, metavar="NAME", help="As for fit.")
+@_tolerance_option
 def run_command(
     protocols: tuple[str, ...],
     out: str,
@@ -464,13 +506,16 @@ def run_command(
     resume: bool,
     fixes: tuple[str, ...],
     frees: tuple[str, ...],
+    tolerances: tuple[tuple[str, float], ...],
 ) -> None:
     """Sweep each protocol, estimate, fit jointly and report: the main job."""
     from .batch import identify
     from .fit import FitSettings
 
     settings = FitSettings.from_cli(
-        fixed=dict(parse_assignment(a) for a in fixes), extra_free=frees
+        fixed=dict(parse_assignment(a) for a in fixes),
+        tolerance=dict(tolerances),
+        extra_free=frees,
     )
     with _StepProgress("sweep") as progress:
 
@@ -493,8 +538,8 @@ def run_command(
             if resume:
                 raise
             raise _with_hint(exc, "use --resume to continue a killed run in it") from None
-    _print_fit(outputs.result, str(outputs.fit))
     click.echo(f"report: {outputs.report}")
+    _print_fit(outputs.result, str(outputs.fit))
 
 
 @cli.command("report")
@@ -550,6 +595,7 @@ def report_command(sources: tuple[str, ...], out: str, fmt: str | None) -> None:
 )
 @click.option("--fix", "fixes", multiple=True, metavar="NAME=VALUE", help="As for fit.")
 @click.option("--free", "frees", multiple=True, metavar="NAME", help="As for fit.")
+@_tolerance_option
 @click.option("--start", "start_name", default="damped", show_default=True, help="As for fit.")
 @click.option("--force", is_flag=True, help="Re-fit archives whose result already matches.")
 def refit_command(
@@ -561,6 +607,7 @@ def refit_command(
     worker_timeout: float,
     fixes: tuple[str, ...],
     frees: tuple[str, ...],
+    tolerances: tuple[tuple[str, float], ...],
     start_name: str,
     force: bool,
 ) -> int:
@@ -573,7 +620,10 @@ def refit_command(
     if workers is not None and scheduler is not None:
         raise ParameterError("give either --workers or --scheduler, not both")
     settings = FitSettings.from_cli(
-        fixed=dict(parse_assignment(a) for a in fixes), extra_free=frees, start=start_name
+        fixed=dict(parse_assignment(a) for a in fixes),
+        tolerance=dict(tolerances),
+        extra_free=frees,
+        start=start_name,
     )
     settings.start_parameters()
     total = len(find_archives(paths, exclude=Path(out)))
@@ -617,18 +667,21 @@ def _print_fit(result: Any, out: str) -> None:
     for name, p in result.parameters.items():
         if p["vary"]:
             lo, hi = p["ci95"]
-            det = "yes" if p["determined"] else "NO"
+            det = "yes" if p["determined"] else ("NO, at bound" if p.get("at_bound") else "NO")
+            kind = " (profile)" if p.get("interval") == "profile" else ""
             table.add_row(
                 name,
                 p["unit"],
                 f"{p['start']:.5g}",
                 f"{p['value']:.6g}",
-                f"{p['stderr']:.3g}",
-                f"[{lo:.5g}, {hi:.5g}]",
+                _g(p["stderr"], ".3g"),
+                f"[{_g(lo, '.5g')}, {_g(hi, '.5g')}]{kind}",
                 det,
             )
         else:
-            table.add_row(name, p["unit"], "", f"{p['value']:.6g}", "fixed", "", "")
+            tol = p.get("tolerance_rel") or 0.0
+            note = f"fixed +-{100 * tol:.0f} %" if tol else "fixed"
+            table.add_row(name, p["unit"], "", f"{p['value']:.6g}", note, "", "")
     console.print(table)
     ds = Table(title="Datasets", title_justify="left")
     for col in ("dataset", "output", "alpha", "points", "excluded", "reduced chi2", "fit %"):
@@ -644,17 +697,21 @@ def _print_fit(result: Any, out: str) -> None:
             f"{d['nrmse_fit_pct']:.3f}",
         )
     console.print(ds)
-    ia = result.derived.get("ideal_alpha", {})
-    if ia:
-        ex, ap = ia["exact"], ia["approx"]
-        console.print(
-            f"Ideal decoupling gain: {ex['value']:.4f} +- {ex['stderr']:.2g} "
-            f"(eq. 23: {ap['value']:.4f} +- {ap['stderr']:.2g})"
-        )
     for line in result.identifiability["advice"]:
-        console.print(f"[bold]note:[/bold] {line}")
+        console.print(f"[bold]note:[/bold] {line}", highlight=False)
     for combo in result.identifiability["combinations"]:
-        console.print(f"[bold]note:[/bold] {combo['note']}")
+        console.print(f"[bold]note:[/bold] {combo['note']}", highlight=False)
+    verdict = result.verdict
+    console.print(f"[bold]verdict: {verdict['status']}[/bold]", highlight=False)
+    for line in verdict["lines"]:
+        console.print(f"  {line}", highlight=False, soft_wrap=True)
+    for line in result.warnings:
+        console.print(f"[bold]warning:[/bold] {line}", highlight=False, soft_wrap=True)
+
+
+def _g(x: float | None, spec: str) -> str:
+    """Return a number, or a dash where there is none (not determined)."""
+    return "-" if x is None else format(x, spec)
 
 
 def _print_analysis(analysis: PoleZeroAnalysis) -> None:

@@ -86,3 +86,29 @@ def bounded(seconds=30):
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
+
+
+def measured_frf(dataset, alpha, output, frequency_hz, value, sigma, **extra):
+    """An FRF record as an estimate gives it (no flags, one step per point), from arrays."""
+    from sysid_jms.frf import FrequencyResponse
+
+    n = len(frequency_hz)
+    fields = dict(
+        snr_db=20 * np.log10(np.abs(value) / sigma),
+        thd_pct=np.zeros(n),
+        n_used=np.full(n, 4000),
+        flags=((),) * n,
+        step=np.arange(n),
+        window_start_s=np.zeros(n),
+        window_stop_s=np.full(n, 2.0),
+    )
+    fields.update(extra)
+    return FrequencyResponse(
+        dataset=dataset,
+        alpha=alpha,
+        output=output,
+        frequency_hz=frequency_hz,
+        value=value,
+        sigma=sigma,
+        **fields,
+    )

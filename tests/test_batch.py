@@ -194,6 +194,10 @@ def test_refit_mixed_folder_fails_bad_files_with_reasons(shelf, tmp_path):
     # the dedicated sweep cannot separate k_ag from k_theta: an infinite stderr, said so
     dedicated = next(r for r in table if r["path"].endswith("good0.h5"))
     assert dedicated["k_ag stderr [N/m]"] == "inf"
+    # ... and its verdict says so: no gain, what is not determined
+    assert dedicated["verdict"] == "undetermined" and dedicated["ideal_alpha"] == ""
+    assert int(dedicated["n_undetermined"]) >= 2 and "k_ag" in dedicated["undetermined"].split()
+    assert all(0 <= float(r["p_value"]) <= 1 and r["n_warnings"].isdigit() for r in ok)
     for r in ok:
         folder = Path(r["result_dir"])
         assert sorted(p.name for p in folder.iterdir()) == ["FIT.json", "frf.csv", "job.json"]

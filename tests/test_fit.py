@@ -76,7 +76,10 @@ def test_dedicated_data_cannot_separate_k_ag_and_k_theta():
     assert abs(p["k_ag"]["value"] + p["k_theta"]["value"] - (TRUTH.k_ag + TRUTH.k_theta)) < 50
     lfz = res.derived["alpha=0"]["approx_hz"]["lfz"]
     assert np.isfinite(lfz["stderr"]) and lfz["stderr"] < 0.01
-    assert not np.isfinite(res.derived["ideal_alpha"]["exact"]["stderr"])  # needs k_ag alone
+    exact = res.derived["ideal_alpha"]["exact"]  # needs k_ag alone
+    assert exact["determined"] is False and exact["stderr"] is None
+    assert "decoupled sweep" in exact["advice"]
+    assert res.verdict["status"] == "undetermined" and res.verdict["ideal_alpha"] is None
     # fixing one of them makes the rest determined
     fixed = fit(
         [synthetic(0.0, o, rng) for o in ("tension", "position")],

@@ -244,11 +244,11 @@ def test_missing_key(capsys, tmp_path, path, needle):
 @pytest.mark.parametrize(
     ("version", "needle"),
     [
-        (2, "schema_version 2 is newer than this sysid_jms reads (1); update sysid_jms"),
-        (0, "schema_version: expected one of 1, got 0"),
-        ("1", "schema_version: expected one of 1, got the string '1'"),
-        (True, "schema_version: expected one of 1, got true"),
-        (1.5, "schema_version: expected one of 1, got 1.5"),
+        (3, "schema_version 3 is newer than this sysid_jms reads (1, 2); update sysid_jms"),
+        (0, "schema_version: expected one of 1, 2, got 0"),
+        ("1", "schema_version: expected one of 1, 2, got the string '1'"),
+        (True, "schema_version: expected one of 1, 2, got true"),
+        (1.5, "schema_version: expected one of 1, 2, got 1.5"),
     ],
 )
 def test_wrong_schema_version(capsys, tmp_path, version, needle):
@@ -673,3 +673,44 @@ def test_odd_but_valid_fit_json_is_reported_as_pdf(capsys, tmp_path, monkeypatch
     assert capsys.readouterr().err == ""
     assert out.read_bytes().startswith(b"%PDF")
     assert sorted(os.listdir(tmp_path)) == ["FIT.json", "r.pdf"]
+
+
+def test_a_schema_1_fit_json_still_reads_as_schema_2():
+    """The v1 fixture (the example FIT.json as sysid_jms 0.x wrote it) reads, upgraded."""
+    v1 = json.loads((ROOT / "tests" / "data" / "fit_v1.json").read_text(encoding="utf-8"))
+    assert v1["schema_version"] == 1 and "verdict" not in v1
+    fit = FitResult.from_dict(v1)
+    exact = fit.derived["ideal_alpha"]["exact"]
+    assert exact["determined"] is True and exact["stderr"] > 0
+    assert fit.warnings == []
+    assert fit.verdict["status"] == "ok"
+    assert fit.verdict["ideal_alpha"] == exact["value"]
+    assert "schema-1" in fit.verdict["lines"][-1]
+    out = fit.to_dict()
+    assert out["schema_version"] == SCHEMA_VERSION == 2
+    assert FitResult.from_dict(out).to_dict() == out
+    # a v1 derived quantity without a stderr is read as not determined
+    v1["derived"]["ideal_alpha"]["exact"]["stderr"] = None
+    fit = FitResult.from_dict(v1)
+    assert fit.derived["ideal_alpha"]["exact"]["determined"] is False
+    assert fit.verdict["status"] == "undetermined" and fit.verdict["ideal_alpha"] is None
+
+
+@pytest.mark.parametrize(
+    ("where", "value", "needle"),
+    [
+        ("verdict", None, "verdict: expected an object"),
+        ("warnings", [3], "warnings/0: expected"),
+        ("verdict/status", "fine", "verdict/status: expected one of ok, warnings, undetermined"),
+        ("parameters/k_ag/interval", "guess", "parameters/k_ag/interval: expected one of wald"),
+    ],
+)
+def test_schema_2_parts_are_checked(where, value, needle):
+    doc = copy.deepcopy(EXAMPLE)
+    node = doc
+    *path, last = where.split("/")
+    for key in path:
+        node = node[key]
+    node[last] = value
+    with pytest.raises(FitError, match=needle.replace("(", r"\(")):
+        FitResult.from_dict(doc)

@@ -44,6 +44,7 @@ def fit_inputs(
         start=settings.start_parameters(),
         free=settings.free,
         fixed=dict(settings.fixed),
+        tolerance=dict(settings.tolerance),
         include_flagged=settings.include_flagged,
         profile=settings.profile,
     )

@@ -125,7 +125,21 @@ def _result_name(archive: Path) -> str:
 def _values(result: FitResult) -> dict[str, Any]:
     """Return the summary.csv values of a checked fit (as :meth:`FitResult.read_json` gives)."""
     st = result.statistics
-    out: dict[str, Any] = {"chi2": st["chi2"], "redchi": st["redchi"], "n_points": st["n_points"]}
+    undetermined = [n for n, p in result.parameters.items() if p["vary"] and not p["determined"]]
+    exact = result.derived.get("ideal_alpha", {}).get("exact") or {}
+    determined = bool(exact.get("determined")) and exact.get("stderr") is not None
+    out: dict[str, Any] = {
+        "verdict": result.verdict["status"],
+        "ideal_alpha": exact["value"] if determined else "",
+        "ideal_alpha stderr": exact["stderr"] if determined else "",
+        "n_undetermined": len(undetermined),
+        "undetermined": " ".join(undetermined),
+        "n_warnings": len(result.warnings),
+        "p_value": "" if st.get("p_value") is None else st["p_value"],
+        "chi2": st["chi2"],
+        "redchi": st["redchi"],
+        "n_points": st["n_points"],
+    }
     for name in PARAMETER_NAMES:
         unit = PARAMETER_SPECS[name].unit
         p = result.parameters[name]
@@ -183,6 +197,7 @@ def _refit_one(path: Path, target: Path, settings: dict[str, Any], force: bool) 
     fs = FitSettings(
         free=tuple(settings["free"]),
         fixed=tuple(settings["fixed"].items()),
+        tolerance=tuple(settings.get("tolerance", {}).items()),
         start=settings["start"],
         include_flagged=settings["include_flagged"],
         profile=settings["profile"],

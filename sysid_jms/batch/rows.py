@@ -12,8 +12,25 @@ from ..model import PARAMETER_NAMES, PARAMETER_SPECS
 __all__ = ["SUMMARY_COLUMNS", "RefitRow", "reason_of"]
 
 _MAX_REASON = 300
-_BASE_COLUMNS = ("path", "status", "error", "result_dir", "chi2", "redchi", "n_points")
-#: summary.csv columns: one row per archive; parameter columns carry their units.
+_BASE_COLUMNS = (
+    "path",
+    "status",
+    "error",
+    "result_dir",
+    "verdict",
+    "ideal_alpha",
+    "ideal_alpha stderr",
+    "n_undetermined",
+    "undetermined",
+    "n_warnings",
+    "p_value",
+    "chi2",
+    "redchi",
+    "n_points",
+)
+#: summary.csv columns: one row per archive; parameter columns carry their units. The
+#: ideal gain is blank where the fit does not determine it; ``undetermined`` names the
+#: parameters the data do not determine (space-separated).
 SUMMARY_COLUMNS: tuple[str, ...] = _BASE_COLUMNS + tuple(
     col
     for name in PARAMETER_NAMES

@@ -1,26 +1,25 @@
-"""Fit: the grey-box lmfit fit of the AA model to measured FRFs, its result and identifiability.
+"""Fit: the grey-box lmfit fit of the AA model to measured FRFs, its result and its honesty.
 
-Sixth stage of the data flow; it uses the model and the FRF records.
+Sixth stage of the data flow; it uses the model and the FRF records. By role:
+:mod:`.residuals` (the whitened residual, with :mod:`.weights`), :mod:`.start`
+(start values from the FRF), :mod:`.solve` (the fit), :mod:`.identifiability`
+(what the data determine), :mod:`.profile` (profile-likelihood intervals),
+:mod:`.derived` (poles, zeros, ideal gain), :mod:`.validation` (goodness of
+fit, warnings, verdict) and :mod:`.result` (the record and FIT.json).
 """
 
 from __future__ import annotations
 
-from .core import (
-    DEFAULT_FIXED,
-    DEFAULT_FREE,
-    Dataset,
-    FitProblem,
-    initial_guess,
-    lmfit_parameters,
-    measured_dynamics,
-    prepare,
-)
-from .result import FitResult, fit
+from .residuals import DEFAULT_FIXED, DEFAULT_FREE, Dataset, FitProblem, prepare
+from .result import FitResult
 from .settings import FitSettings
+from .solve import DEFAULT_TOLERANCE, fit
+from .start import initial_guess, lmfit_parameters, measured_dynamics
 
 __all__ = [
     "DEFAULT_FIXED",
     "DEFAULT_FREE",
+    "DEFAULT_TOLERANCE",
     "Dataset",
     "FitProblem",
     "FitResult",

@@ -5,7 +5,9 @@ where numbers belong, as floats or ints) of everything
 :class:`~sysid_jms.fit.FitResult`, the report and the CLI use, or raises
 :class:`InvalidFitJson` naming the key path (``parameters/k_ag/ci95/1``) and
 what was expected there. Keys it does not know are kept as they are and never
-used. Schema version 1 is the only one so far.
+used. Schema version 2 is written; version 1 still reads: its derived
+quantities are determined where their stderr is finite, and its verdict is
+rebuilt from them (:func:`upgrade_v1`), saying no goodness-of-fit tests ran.
 """
 
 from __future__ import annotations
@@ -24,22 +26,28 @@ from ..model import PARAMETER_NAMES, PARAMETER_SPECS
 
 __all__ = [
     "FORMAT",
+    "INTERVAL_KINDS",
     "MAX_DATASETS",
     "MAX_POINTS",
     "MAX_PROTOCOL_TEXT",
     "MAX_TEXT",
     "READABLE_VERSIONS",
     "SCHEMA_VERSION",
+    "VERDICT_STATUS",
     "InvalidFitJson",
     "check_fit_json",
     "check_version",
+    "upgrade_v1",
 ]
 
 FORMAT = "sysid_jms.fit"
 #: The version :meth:`FitResult.to_dict` writes.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: The versions this sysid_jms reads.
-READABLE_VERSIONS = (1,)
+READABLE_VERSIONS = (1, 2)
+#: Kinds of interval a parameter carries.
+INTERVAL_KINDS = ("wald", "profile", "tolerance", "none")
+VERDICT_STATUS = ("ok", "warnings", "undetermined")
 _MAX_INT = 2**53  # counts and step indices: exact in a float, and in an int64
 #: Longest text shown in a report (a name, a note, a path); a protocol's text may be longer.
 MAX_TEXT = 4096
@@ -169,6 +177,14 @@ def _req(d: dict[str, Any], key: str, where: str, check: Callable[[Any, str], An
     d[key] = check(_get(d, key, where), _at(where, key))
 
 
+def _choice(v: Any, w: str, allowed: tuple[str, ...], *, null: bool = False) -> str | None:
+    if v is None and null:
+        return None
+    if v not in allowed or not isinstance(v, str):
+        raise _bad(w, f"one of {', '.join(allowed)}", v)
+    return v
+
+
 def _number_or_null(v: Any, w: str) -> float | None:
     return _num(v, w, null=True)
 
@@ -200,6 +216,9 @@ def _parameter(name: str, v: Any, where: str) -> dict[str, Any]:
     _req(out, "ci95", where, _pair)
     _req(out, "determined", where, lambda x, w: _bool(x, w, null=True))
     _opt(out, "ci95_profile", where, _pair)
+    _opt(out, "at_bound", where, _bool)
+    _opt(out, "interval", where, lambda x, w: _choice(x, w, INTERVAL_KINDS, null=True))
+    _opt(out, "tolerance_rel", where, lambda x, w: _num(x, w, minimum=0.0))
     _opt(out, "start", where, physical)
     _opt(out, "unit", where, _str)
     return out
@@ -275,6 +294,25 @@ def _statistics(v: Any, where: str) -> dict[str, Any]:
     _opt(out, "success", where, _bool)
     _opt(out, "covariance_scaled_by_redchi", where, _bool)
     _opt(out, "message", where, _str)
+    _opt(out, "p_value", where, lambda x, w: _num(x, w, minimum=0.0, null=True))
+    _opt(out, "whiteness", where, lambda x, w: _list(x, w, _test, max_items=MAX_DATASETS))
+    _opt(out, "cross_validation", where, lambda x, w: _list(x, w, _test))
+    return out
+
+
+def _test(v: Any, where: str) -> dict[str, Any]:
+    out = dict(_obj(v, where))
+    _opt(out, "statistic", where, _number_or_null)
+    _opt(out, "dof", where, _int)
+    _opt(out, "p_value", where, lambda x, w: _num(x, w, minimum=0.0, null=True))
+    return out
+
+
+def _verdict(v: Any, where: str) -> dict[str, Any]:
+    out = dict(_obj(v, where))
+    _req(out, "status", where, lambda x, w: _choice(x, w, VERDICT_STATUS))
+    _req(out, "ideal_alpha", where, _number_or_null)
+    _req(out, "lines", where, lambda x, w: _list(x, w, _str))
     return out
 
 
@@ -376,6 +414,8 @@ def _quantity(v: Any, where: str, *, null: bool = True) -> dict[str, Any]:
     out = dict(_obj(v, where))
     _req(out, "value", where, lambda x, w: _num(x, w, null=null))
     _req(out, "stderr", where, _stderr)
+    _opt(out, "determined", where, _bool)
+    _opt(out, "advice", where, lambda x, w: _str(x, w, null=True))
     return out
 
 
@@ -490,4 +530,37 @@ def check_fit_json(data: Any) -> dict[str, Any]:
     _req(out, "datasets", "", _datasets)
     out["derived"] = _derived(out.get("derived", {}), "derived")
     out["provenance"] = _provenance(out.get("provenance", {}), "provenance")
+    if out["schema_version"] == 1:
+        return upgrade_v1(out)
+    _req(out, "warnings", "", lambda x, w: _list(x, w, _str))
+    _req(out, "verdict", "", _verdict)
     return out
+
+
+def _leaves(node: Any) -> Any:
+    """Every {"value", "stderr"} leaf of a derived tree."""
+    if isinstance(node, dict):
+        if "value" in node and "stderr" in node:
+            yield node
+        else:
+            for v in node.values():
+                yield from _leaves(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _leaves(v)
+
+
+def upgrade_v1(data: dict[str, Any]) -> dict[str, Any]:
+    """Read checked schema-1 content as schema 2 (no warnings: those tests were never run)."""
+    from .validation import verdict
+
+    for leaf in _leaves(data["derived"]):
+        leaf.setdefault("determined", leaf["stderr"] is not None)
+        if not leaf["determined"]:
+            leaf["stderr"] = None
+            leaf.setdefault("advice", "not determined from these data")
+    data["warnings"] = []
+    v = verdict(data["parameters"], data["derived"], data["identifiability"], [])
+    v["lines"].append("read from a schema-1 FIT.json: no goodness-of-fit tests were run")
+    data["verdict"] = v
+    return data

@@ -14,7 +14,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from numpy.polynomial import Polynomial
+import numpy as np
+from numpy.polynomial import polynomial as npoly
 
 from .parameters import Parameters
 from .response import OUTPUTS, Output, _check_alpha, transfer_parts
@@ -70,19 +71,67 @@ def _reference_omega(p: Parameters) -> float:
     return math.sqrt((p.k_ant + p.k_ag + p.k_theta) / p.m_el)
 
 
+class _Series:
+    """A polynomial as ascending coefficients, with only the arithmetic transfer_parts uses.
+
+    numpy's ``Polynomial`` checks domains and windows on every operation; the
+    fit's derived quantities expand the model some thousand times, so this
+    plain version makes them about ten times faster.
+    """
+
+    __slots__ = ("c",)
+    __array_ufunc__ = None  # a float on the left defers to the methods below
+
+    def __init__(self, c: Any) -> None:
+        self.c = np.asarray(c, dtype=float)
+
+    @staticmethod
+    def _of(other: Any) -> np.ndarray:
+        return other.c if isinstance(other, _Series) else np.array([float(other)])
+
+    def __add__(self, other: Any) -> _Series:
+        return _Series(npoly.polyadd(self.c, self._of(other)))
+
+    __radd__ = __add__
+
+    def __sub__(self, other: Any) -> _Series:
+        return _Series(npoly.polysub(self.c, self._of(other)))
+
+    def __rsub__(self, other: Any) -> _Series:
+        return _Series(npoly.polysub(self._of(other), self.c))
+
+    def __mul__(self, other: Any) -> _Series:
+        if isinstance(other, _Series):
+            return _Series(np.convolve(self.c, other.c))
+        return _Series(self.c * float(other))
+
+    __rmul__ = __mul__
+
+    def __pow__(self, n: int) -> _Series:
+        out = _Series([1.0])
+        for _ in range(int(n)):
+            out = out * self
+        return out
+
+
 def _polished_roots(expression: Callable[[Any], Any], omega_ref: float) -> tuple[Root, ...]:
     """Roots of ``expression(s)``: seeded from its scaled expansion, polished on it unexpanded."""
-    poly = expression(Polynomial([0.0, omega_ref])).trim()
-    if poly.degree() < 1:
+    coef = np.asarray(expression(_Series([0.0, omega_ref])).c, dtype=float)
+    # a leading coefficient below 1e-20 of the largest stands for roots beyond
+    # 1e20 times the elbow's frequency (a damping of 1e-306): none
+    big = float(np.max(np.abs(coef))) if coef.size else 0.0
+    while coef.size and abs(coef[-1]) <= 1e-20 * big:
+        coef = coef[:-1]
+    if coef.size < 2:
         return ()
-    deriv = poly.deriv()
+    deriv = npoly.polyder(coef)
     out: list[Root] = []
-    for seed in poly.roots():
+    for seed in npoly.polyroots(coef):
         if seed.imag < 0.0:
             continue  # the upper member stands for the pair
         s = complex(seed) * omega_ref
         for _ in range(8):
-            slope = complex(deriv(s / omega_ref)) / omega_ref
+            slope = complex(npoly.polyval(s / omega_ref, deriv)) / omega_ref
             if slope == 0.0:
                 break
             step = complex(expression(s)) / slope

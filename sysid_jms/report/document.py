@@ -92,10 +92,15 @@ def parameter_rows(fit: FitResult) -> list[list[str]]:
         if p["vary"]:
             lo, hi = p.get("ci95_profile") or p["ci95"]
             interval = f"[{_fmt(lo)}, {_fmt(hi)}]"
+            if p.get("interval") == "profile":
+                interval += " (profile)"
             state = "yes" if p["determined"] else "NOT DETERMINED"
+            if p.get("at_bound"):
+                state += ", at bound"
             stderr = _fmt(p["stderr"], 3)
         else:
-            interval, state, stderr = "", "fixed", ""
+            tol = p.get("tolerance_rel") or 0.0
+            interval, state, stderr = "", f"fixed, +-{100 * tol:.0f} %" if tol else "fixed", ""
         rows.append(
             [
                 name,
@@ -216,6 +221,38 @@ def _for_plots(ds: dict[str, Any]) -> dict[str, Any]:
     return {**ds, "dataset": ds["dataset"].replace("$", r"\$"), "points": {**p, "sigma": sigma}}
 
 
+def _verdict_blocks(fit: FitResult) -> list[Block]:
+    """Return the verdict, the gain only where the data determine it, and the warnings."""
+    verdict = fit.verdict
+    out = [Block("text", f"Verdict: {verdict['status']}.")]
+    ia = fit.derived.get("ideal_alpha", {})
+    ex, ap = ia.get("exact"), ia.get("approx")
+    if ex and ex.get("determined") and ex.get("stderr") is not None:
+        approx = (
+            f"; eq. 23 gives k_ant/k_ag = {_fmt(ap['value'], 4)}"
+            if ap and ap.get("determined")
+            else ""
+        )
+        out.append(
+            Block(
+                "text",
+                f"Recommended decoupling gain: alpha = {_fmt(ex['value'], 4)}, 95 % interval "
+                f"[{_fmt(ex['value'] - _Z95 * ex['stderr'])}, "
+                f"{_fmt(ex['value'] + _Z95 * ex['stderr'])}] (exact: the numerator of eq. 11 "
+                f"vanishes at DC){approx}.",
+            )
+        )
+    elif ex:
+        advice = (ex.get("advice") or "not determined from these data").rstrip(".")
+        out.append(Block("text", f"Recommended decoupling gain: {advice}."))
+    for line in verdict.get("lines", []):
+        if not line.startswith("ideal decoupling gain"):
+            out.append(Block("text", f"Verdict: {line}."))
+    for line in fit.warnings:
+        out.append(Block("text", f"Warning: {line}."))
+    return out
+
+
 def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
     fitted, nominal = fit.values, _nominal(fit)
     st = fit.statistics
@@ -229,24 +266,7 @@ def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
             f"within the measured uncertainty).",
         ),
     ]
-    ia = fit.derived.get("ideal_alpha", {})
-    if ia:
-        ex, ap = ia["exact"], ia["approx"]
-        lo_hi = (
-            f"[{_fmt(ex['value'] - _Z95 * ex['stderr'])}, "
-            f"{_fmt(ex['value'] + _Z95 * ex['stderr'])}]"
-            if ex["stderr"] is not None and math.isfinite(ex["stderr"])
-            else "not determined"
-        )
-        out.append(
-            Block(
-                "text",
-                f"Recommended decoupling gain: alpha = {_fmt(ex['value'], 4)}, "
-                f"95 % interval {lo_hi} (exact: the numerator of eq. 11 "
-                f"vanishes at DC); eq. 23 gives k_ant/k_ag = "
-                f"{_fmt(ap['value'], 4)}.",
-            )
-        )
+    out += _verdict_blocks(fit)
     out.append(
         Block(
             "table",

@@ -1,0 +1,527 @@
+"""Running the fit: two starts, then what the data determine, how well, and whether the model holds.
+
+:func:`fit` runs lmfit's Levenberg-Marquardt from two starts (the FRF-feature
+start and the given one) and keeps the better. At the optimum:
+
+1. the Jacobian of the whitened residual gives the Fisher information in a
+   unit-free scale (:mod:`.identifiability`); fixed parameters with a stated
+   tolerance enter as consider parameters;
+2. a parameter at its bound, or within one standard error of it, is
+   ``at_bound`` and not determined; where a Wald interval is not to be
+   trusted (relative standard error above 10 %, or within three standard
+   errors of the bound) the profile likelihood gives the interval
+   (:mod:`.profile`) and FIT.json says which kind each is;
+3. the derived dynamics carry ``determined`` (:mod:`.derived`);
+4. the chi-square test, whiteness across frequency and, with more than one
+   alpha, leave-one-alpha-out cross-validation give warnings
+   (:mod:`.validation`), and all of it a verdict.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import lmfit
+import numpy as np
+from numpy.typing import NDArray
+
+from ..exceptions import FitError, ParameterError
+from ..frf import FrequencyResponse
+from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters
+from .derived import derived, what_to_measure
+from .identifiability import (
+    NEAR_BOUND_SE,
+    UNDETERMINED_REL,
+    WALD_REL,
+    Information,
+    analyse,
+    at_bound,
+    blind_probes,
+    reference_scales,
+    report,
+)
+from .profile import profile_interval
+from .residuals import DEFAULT_FREE, Dataset, FitProblem, prepare
+from .result import FitResult
+from .start import initial_guess, lmfit_parameters
+from .validation import fitted_noise, ljung_box, p_value, prediction_test, verdict, warnings_for
+
+__all__ = ["DEFAULT_TOLERANCE", "fit"]
+
+_Z95 = 1.959963984540054
+#: Relative standard uncertainty of the fixed load-cell parameters when none is stated:
+#: a load cell's stiffness from its data sheet is known to about 20 %, its damping hardly at all.
+DEFAULT_TOLERANCE: dict[str, float] = {"k_lc": 0.2, "c_lc": 1.0}
+_PROFILE_MAX_REL = 2.0  # beyond this relative stderr a profile is not attempted
+
+
+def _lower(name: str) -> float:
+    spec = PARAMETER_SPECS[name]
+    return spec.minimum if spec.strictly_positive else 0.0
+
+
+def _optimise(
+    problem: FitProblem, starts: Sequence[Parameters], free: Sequence[str], max_nfev: int
+) -> tuple[lmfit.Minimizer, Any, Parameters] | None:
+    best = None
+    for guess in starts:
+        minimizer = lmfit.Minimizer(
+            problem.lmfit_residual,
+            lmfit_parameters(guess, free),
+            scale_covar=False,
+            nan_policy="raise",
+        )
+        try:
+            result = minimizer.leastsq(max_nfev=max_nfev)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            continue
+        if best is None or result.chisqr < best[1].chisqr:
+            best = (minimizer, result, guess)
+    return best
+
+
+def _jacobian(
+    problem: FitProblem,
+    values: dict[str, float],
+    names: Sequence[str],
+    reference: Mapping[str, float] | None = None,
+) -> NDArray:
+    """D residual / d parameter by central differences, stepped by each one's reference scale.
+
+    Steps relative to the value alone would vanish for a parameter at its
+    bound of 0 (or at a strictly positive minimum of 1e-3 N/m), where the
+    difference is then round-off: a column of noise that hides the data's
+    blind directions.
+    """
+    scale = reference_scales(values, names, reference)
+    cols = []
+    for name, sc in zip(names, scale, strict=True):
+        x = values[name]
+        h = 1e-6 * sc
+        up = dict(values, **{name: x + h})
+        down = dict(values, **{name: max(x - h, _lower(name))})
+        cols.append((problem.residual(up) - problem.residual(down)) / (up[name] - down[name]))
+    return np.column_stack(cols) if cols else np.zeros((2 * problem.n_points, 0))
+
+
+def _information(
+    problem: FitProblem,
+    values: dict[str, float],
+    free: list[str],
+    tolerance: Mapping[str, float],
+    redchi: float,
+    reference: Mapping[str, float],
+) -> Information:
+    considered = [
+        n for n in PARAMETER_NAMES if n in tolerance and n not in free and tolerance[n] * values[n]
+    ]
+    jac = _jacobian(problem, values, free + considered, reference)
+    j_free, j_fixed = jac[:, : len(free)], jac[:, len(free) :]
+    info = analyse(j_free, free, values, redchi, reference=reference)
+    if not considered:
+        return info
+    sensitivity = -np.linalg.lstsq(j_free * info.scale, j_fixed, rcond=1e-8)[0]
+    var = [(tolerance[n] * values[n]) ** 2 for n in considered]
+    return analyse(
+        j_free,
+        free,
+        values,
+        redchi,
+        reference=reference,
+        consider=sensitivity * info.scale[:, None],
+        consider_var=var,
+        consider_names=considered,
+    )
+
+
+def fit(
+    frfs: Sequence[FrequencyResponse],
+    *,
+    start: Parameters,
+    free: Sequence[str] = DEFAULT_FREE,
+    fixed: Mapping[str, float] | None = None,
+    tolerance: Mapping[str, float] | None = None,
+    include_flagged: bool = False,
+    profile: bool = False,
+    cross_validate: bool = True,
+    max_nfev: int = 4000,
+) -> FitResult:
+    """Fit the AA model jointly to measured FRFs.
+
+    Parameters
+    ----------
+    frfs : sequence of FrequencyResponse
+        Any number of datasets (outputs, alphas, sessions); each keeps its alpha.
+    start : Parameters
+        Start values (e.g. the nominal preset); fixed parameters keep these
+        unless ``fixed`` gives them.
+    free : sequence of str, optional
+        Parameters that vary; the default is :data:`~sysid_jms.fit.DEFAULT_FREE`.
+    fixed : mapping, optional
+        Parameters fixed at the given values (removed from ``free``).
+    tolerance : mapping, optional
+        Relative standard uncertainty of fixed parameters (0.3 for 30 %),
+        carried into every interval as a consider covariance. Fixed
+        parameters not named keep :data:`DEFAULT_TOLERANCE` (k_lc 20 %, c_lc
+        100 %) or, for the others, none; 0 says a value is exact.
+    include_flagged : bool, optional
+        Fit flagged points too.
+    profile : bool, optional
+        Profile-likelihood intervals for every free parameter (they are computed
+        anyway wherever a Wald interval is not to be trusted).
+    cross_validate : bool, optional
+        With more than one alpha, refit without each alpha and test the prediction.
+    max_nfev : int, optional
+        Evaluation budget per start.
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    FitError
+        If no points remain or the parameter choices are invalid.
+    """
+    fixed = dict(fixed or {})
+    unknown = sorted((set(free) | set(fixed) | set(tolerance or {})) - set(PARAMETER_NAMES))
+    if unknown:
+        raise FitError(f"unknown parameter {unknown[0]!r}; known: {', '.join(PARAMETER_NAMES)}")
+    try:
+        base = start.replace(**fixed)
+    except ParameterError as exc:
+        raise FitError(str(exc)) from None
+    free_names = [n for n in PARAMETER_NAMES if n in set(free) and n not in fixed]
+    if not free_names:
+        raise FitError("nothing to fit: every parameter is fixed")
+    tol = _tolerances(tolerance or {}, free_names)
+    datasets = prepare(frfs, include_flagged=include_flagged)
+    problem = FitProblem(datasets)
+    n_res = 2 * problem.n_points
+    if n_res <= len(free_names):
+        raise FitError(f"{problem.n_points} points cannot determine {len(free_names)} parameters")
+
+    starts = (initial_guess(datasets, base, free_names), initial_guess([], base, free_names))
+    best = _optimise(problem, starts, free_names, max_nfev)
+    if best is None:
+        raise FitError("the fit failed from every start (the model gave no finite residual)")
+    _, result, guess = best
+    values = {k: float(result.params[k].value) for k in PARAMETER_NAMES}
+    dof = n_res - len(free_names)
+    chi2 = float(result.chisqr)
+    redchi = chi2 / dof
+
+    reference = start.to_dict()
+    info = _information(problem, values, free_names, tol, redchi, reference)
+    lower = np.array([_lower(n) for n in free_names])
+    bound = at_bound(info, lower)
+    stderr = info.stderr
+    rel = stderr / info.scale
+    intervals = _intervals(problem, values, free_names, info, bound, chi2, profile, max_nfev)
+    bound = bound | np.array([intervals[n][2] for n in free_names])
+    ident = report(info, bound)
+    for n, (lo, hi, _, _) in intervals.items():
+        if (lo is None or hi is None) and n not in ident["undetermined"]:
+            ident["undetermined"].append(n)
+            ident["advice"].append(
+                f"{n} is not determined by these data (its profile likelihood does not close): "
+                f"fix it with --fix {n}=VALUE, or add data that show it"
+            )
+    ident["at_bound"] = [n for n, b in zip(free_names, bound, strict=True) if b]
+
+    params_out: dict[str, dict[str, Any]] = {}
+    for name in PARAMETER_NAMES:
+        entry: dict[str, Any] = {
+            "value": values[name],
+            "vary": name in free_names,
+            "unit": PARAMETER_SPECS[name].unit,
+            "start": float(getattr(guess, name)),
+            "nominal": float(getattr(start, name)),
+        }
+        if name in free_names:
+            i = free_names.index(name)
+            lo, hi, _, kind = intervals[name]
+            entry["stderr"] = float(stderr[i])
+            entry["ci95"] = [lo, hi]
+            entry["interval"] = kind
+            entry["at_bound"] = bool(bound[i])
+            entry["determined"] = name not in ident["undetermined"]
+        else:
+            t = tol.get(name, 0.0)
+            entry["stderr"] = t * values[name]
+            entry["ci95"] = [
+                max(values[name] * (1.0 - _Z95 * t), _lower(name)),
+                values[name] * (1.0 + _Z95 * t),
+            ]
+            entry["interval"] = "tolerance" if t > 0 else None
+            entry["tolerance_rel"] = t
+            entry["at_bound"] = False
+            entry["determined"] = None
+        params_out[name] = entry
+
+    cov = info.cov
+    sd = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
+    corr = np.where(np.isfinite(np.outer(stderr, stderr)), cov / np.outer(sd, sd), np.nan)
+    residual = problem.residual(values)
+    null = fitted_noise(_fitted_basis(info, problem, values, free_names, reference))
+    ds_out, whiteness = _datasets(problem, values, datasets, residual, null)
+    stats: dict[str, Any] = {
+        "chi2": chi2,
+        "redchi": redchi,
+        "dof": dof,
+        "p_value": p_value(chi2, dof),
+        "n_points": problem.n_points,
+        "n_residuals": n_res,
+        "n_free": len(free_names),
+        "nfev": int(result.nfev),
+        "success": bool(result.success),
+        "message": str(result.message),
+        "covariance_scaled_by_redchi": redchi > 1.0,
+        "whiteness": whiteness,
+        "cross_validation": (
+            _cross_validation(datasets, values, free_names, tol, max_nfev, reference)
+            if cross_validate
+            else []
+        ),
+    }
+    alphas = sorted({d.frf.alpha for d in datasets})
+    outputs = sorted({d.frf.output for d in datasets})
+    fitted = Parameters(**values)
+    probes = blind_probes(
+        lambda name, x, home: _constrained(
+            problem, reference if home else values, free_names, name, x, max_nfev
+        ),
+        chi2,
+        info,
+        lower,
+        reference,
+    )
+    derived_out = derived(fitted, info, alphas, what_to_measure(alphas, outputs), probes)
+    warnings = warnings_for(
+        stats,
+        whiteness,
+        stats["cross_validation"],
+        params_out,
+        dict(zip(free_names, rel, strict=True)),
+    )
+    return FitResult(
+        parameters=params_out,
+        correlation={"names": free_names, "matrix": corr},
+        identifiability=ident,
+        statistics=stats,
+        datasets=ds_out,
+        derived=derived_out,
+        warnings=warnings,
+        verdict=verdict(params_out, derived_out, ident, warnings),
+    )
+
+
+def _constrained(
+    problem: FitProblem,
+    values: dict[str, float],
+    free: Sequence[str],
+    name: str,
+    x: float,
+    max_nfev: int,
+) -> tuple[float, dict[str, float]] | None:
+    """Refit with ``name`` held at ``x`` (from ``values``); (chi-square, values) or None."""
+    trial = dict(values, **{name: x})
+    others = [n for n in free if n != name]
+    if not others:
+        return float(np.sum(problem.residual(trial) ** 2)), trial
+    best = _optimise(problem, [Parameters(**trial)], others, max(200, max_nfev // 10))
+    if best is None:
+        return None
+    return float(best[1].chisqr), {k: float(best[1].params[k].value) for k in PARAMETER_NAMES}
+
+
+def _tolerances(tolerance: Mapping[str, float], free: Sequence[str]) -> dict[str, float]:
+    out = dict(DEFAULT_TOLERANCE)
+    for name, t in tolerance.items():
+        if name in free:
+            raise FitError(
+                f"--tolerance {name}: {name} is free; a tolerance is for a fixed parameter"
+            )
+        t = float(t)
+        if not (math.isfinite(t) and 0.0 <= t <= 10.0):
+            raise FitError(
+                f"--tolerance {name}: expected a relative uncertainty in 0-1000 %, got {t:g}"
+            )
+        out[name] = t
+    return {k: v for k, v in out.items() if v > 0 and k not in free}
+
+
+def _intervals(
+    problem: FitProblem,
+    values: dict[str, float],
+    free: list[str],
+    info: Information,
+    bound: NDArray[np.bool_],
+    chi2: float,
+    everywhere: bool,
+    max_nfev: int,
+) -> dict[str, tuple[float | None, float | None, bool, str]]:
+    """Each free parameter's 95 % interval: (low, high, hit its bound, "wald" or "profile")."""
+    stderr = info.stderr
+    out = {}
+    for i, name in enumerate(free):
+        v, se = values[name], float(stderr[i])
+        lo_b = _lower(name)
+        if not math.isfinite(se) or se <= 0:
+            out[name] = (
+                (None, None, bool(bound[i]), "none")
+                if not math.isfinite(se)
+                else (v, v, False, "wald")
+            )
+            continue
+        rel = se / info.scale[i]
+        untrusted = rel > WALD_REL or bound[i] or v - lo_b < NEAR_BOUND_SE * se
+        if (everywhere or untrusted) and rel < _PROFILE_MAX_REL:
+
+            def rise(x: float, name: str = name) -> float:
+                got = _constrained(problem, values, free, name, x, max_nfev)
+                return (got[0] if got else math.inf) - chi2
+
+            prof = profile_interval(rise, v, se, lower=lo_b, inflate=info.inflate)
+            out[name] = (prof.low, prof.high, prof.hit_bound, "profile")
+        elif rel < UNDETERMINED_REL or not untrusted:
+            out[name] = (max(v - _Z95 * se, lo_b), v + _Z95 * se, False, "wald")
+        else:
+            out[name] = (None, None, bool(bound[i]), "none")
+    return out
+
+
+def _fitted_basis(
+    info: Information,
+    problem: FitProblem,
+    values: dict[str, float],
+    free: list[str],
+    reference: Mapping[str, float],
+) -> NDArray:
+    """Orthonormal basis (residuals x rank) of what the fit's parameters can explain."""
+    jac = _jacobian(problem, values, free, reference) * info.scale
+    u, s, _ = np.linalg.svd(jac, full_matrices=False)
+    return u[:, s > (s[0] if s.size else 0.0) * 1e-8]
+
+
+def _datasets(
+    problem: FitProblem,
+    values: dict[str, float],
+    datasets: Sequence[Dataset],
+    residual: NDArray,
+    null: NDArray,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Per dataset: its fit record, and the whiteness of its residuals across frequency."""
+    out, whiteness, offset = [], [], 0
+    for i, d in enumerate(datasets):
+        n = len(d.frf)
+        r = residual[offset : offset + 2 * n]
+        drawn = null[:, offset : offset + 2 * n]
+        offset += 2 * n
+        c2 = float(np.sum(r**2))
+        model = problem.model(values, i)
+        data = d.frf.value
+        fit_pct = 100.0 * (1.0 - np.linalg.norm(data - model) / np.linalg.norm(data - data.mean()))
+        order = np.argsort(d.frf.frequency_hz, kind="stable")
+        rows = np.concatenate([order, n + order])
+        q, q_dof, q_p = ljung_box(r[:n][order], r[n:][order], drawn[:, rows])
+        whiteness.append(
+            {
+                "dataset": d.frf.dataset,
+                "output": d.frf.output,
+                "alpha": d.frf.alpha,
+                "statistic": q,
+                "dof": q_dof,
+                "p_value": q_p if math.isfinite(q_p) else None,
+            }
+        )
+        out.append(
+            {
+                "dataset": d.frf.dataset,
+                "output": d.frf.output,
+                "alpha": d.frf.alpha,
+                "unit": d.frf.unit,
+                "n_points": n,
+                "n_excluded": d.n_excluded,
+                "chi2": c2,
+                "redchi": c2 / (2 * n),
+                "nrmse_fit_pct": float(fit_pct),
+                "points": _points(values, d),
+            }
+        )
+    return out, whiteness
+
+
+def _cross_validation(
+    datasets: Sequence[Dataset],
+    values: dict[str, float],
+    free: list[str],
+    tolerance: Mapping[str, float],
+    max_nfev: int,
+    reference: Mapping[str, float],
+) -> list[dict[str, Any]]:
+    """Leave each alpha out: refit on the rest, test the prediction of the left-out data."""
+    alphas = sorted({d.frf.alpha for d in datasets})
+    if len(alphas) < 2:
+        return []
+    out = []
+    for a in alphas:
+        train = [d for d in datasets if d.frf.alpha != a]
+        test = [d for d in datasets if d.frf.alpha == a]
+        problem = FitProblem(train)
+        n_res = 2 * problem.n_points
+        best = (
+            _optimise(problem, [Parameters(**values)], free, max_nfev)
+            if n_res > len(free)
+            else None
+        )
+        if best is None:
+            continue
+        trained = {k: float(best[1].params[k].value) for k in PARAMETER_NAMES}
+        info = _information(
+            problem,
+            trained,
+            free,
+            tolerance,
+            float(best[1].chisqr) / (n_res - len(free)),
+            reference,
+        )
+        held = FitProblem(test)
+        jac = _jacobian(held, trained, free + list(info.consider_names), reference)
+        stat, dof = prediction_test(
+            held.residual(trained), jac[:, : len(free)], info, jac[:, len(free) :]
+        )
+        p = p_value(stat, dof)
+        out.append(
+            {
+                "left_out_alpha": a,
+                "statistic": stat,
+                "dof": dof,
+                "normalised": stat / dof if dof > 0 else None,
+                "p_value": p if math.isfinite(p) else None,
+            }
+        )
+    return out
+
+
+def _points(values: dict[str, float], d: Dataset) -> dict[str, Any]:
+    """Every point of a dataset, used or not, with its quality and the fitted model there."""
+    src = d.source if d.source is not None else d.frf
+    used = d.used if d.used is not None else np.ones(len(src), dtype=bool)
+    model = FitProblem([type(d)(src, 0)]).model(values, 0)
+    return {
+        "frequency_hz": src.frequency_hz,
+        "re": src.value.real,
+        "im": src.value.imag,
+        "sigma": src.sigma,
+        "snr_db": src.snr_db,
+        "thd_pct": src.thd_pct,
+        "n_used": src.n_used,
+        "step": src.step,
+        "flags": [list(f) for f in src.flags],
+        "used": used,
+        "model_re": model.real,
+        "model_im": model.imag,
+    }
