@@ -52,7 +52,7 @@ def test_95_percent_intervals_cover_the_truth():
     rng = np.random.default_rng(12)
     hits = total = 0
     for _ in range(25):
-        res = fit(joint(rng, rel=5e-3), start=preset("damped"))
+        res = fit(joint(rng, rel=5e-3), start=preset("damped"), cross_validate=False)
         for name in DEFAULT_FREE:
             lo, hi = res.parameters[name]["ci95"]
             hits += lo <= getattr(TRUTH, name) <= hi

@@ -28,9 +28,10 @@ __all__ = ["derived", "derived_values", "what_to_measure"]
 def derived_values(p: Parameters, alphas: Sequence[float]) -> dict[str, float]:
     """Every derived quantity at ``p``, keyed by its path (``alpha=1.5/poles/0/frequency_hz``)."""
     out: dict[str, float] = {}
+    roots = poles(p)  # they do not depend on alpha
     for a in alphas:
         key = f"alpha={a:g}"
-        for i, r in enumerate(poles(p)):
+        for i, r in enumerate(roots):
             out[f"{key}/poles/{i}/frequency_hz"] = r.frequency_hz
             out[f"{key}/poles/{i}/damping_ratio"] = r.damping_ratio
         for name in OUTPUTS:

@@ -127,28 +127,23 @@ def prediction_test(
         Its Jacobian in the training fit's considered fixed values.
     """
     a_s = a * train.scale
-    k = train.keep
-    rel = np.full(train.sv.shape, math.inf)
-    rel[k] = math.sqrt(train.inflate) / train.sv[k]
-    good = rel < UNDETERMINED_REL
-    v_good, v_bad = train.vt[good], train.vt[~good]
-    cov = np.eye(len(r))
-    if v_good.size:
-        g = a_s @ v_good.T * (math.sqrt(train.inflate) / train.sv[good])
-        cov += g @ g.T
+    spread = train.spread
+    good = spread < UNDETERMINED_REL
+    cols = [a_s @ train.vt[good].T * spread[good]]  # the training fit's parameter spread
     if train.consider_var.size and a_fixed is not None:
-        g = (a @ train.consider + a_fixed) * np.sqrt(train.consider_var)
-        cov += g @ g.T
-    if v_bad.size:
-        u, s, _ = np.linalg.svd(a_s @ v_bad.T, full_matrices=False)
+        cols.append((a @ train.consider + a_fixed) * np.sqrt(train.consider_var))
+    g = np.concatenate(cols, axis=1)
+    rp, rank = r, 0
+    bad = train.vt[~good]
+    if bad.size:  # directions the training data leave free: their span is projected out
+        u, s, _ = np.linalg.svd(a_s @ bad.T, full_matrices=False)
         q = u[:, s > 1e-9 * max(float(s.max()), 1e-300)] if s.size else u[:, :0]
-        proj = np.eye(len(r)) - q @ q.T
-        rank = q.shape[1]
-    else:
-        proj, rank = np.eye(len(r)), 0
-    rp = proj @ r
-    stat = float(rp @ np.linalg.pinv(proj @ cov @ proj, hermitian=True) @ rp)
-    return stat, len(r) - rank
+        rp, g, rank = r - q @ (q.T @ r), g - q @ (q.T @ g), q.shape[1]
+    # r' (I + G G')^-1 r on the projected space, by Woodbury: a small solve, not a large one
+    gr = g.T @ rp
+    inner = np.eye(g.shape[1]) + g.T @ g
+    stat = float(rp @ rp - gr @ np.linalg.solve(inner, gr))
+    return max(stat, 0.0), len(r) - rank
 
 
 def warnings_for(

@@ -100,7 +100,7 @@ def parameter_rows(fit: FitResult) -> list[list[str]]:
             stderr = _fmt(p["stderr"], 3)
         else:
             tol = p.get("tolerance_rel") or 0.0
-            interval, state, stderr = "", f"fixed, +-{100 * tol:.0f} %" if tol else "fixed", ""
+            interval, state, stderr = "", f"fixed, ± {100 * tol:.0f} %" if tol else "fixed", ""
         rows.append(
             [
                 name,
@@ -224,7 +224,9 @@ def _for_plots(ds: dict[str, Any]) -> dict[str, Any]:
 def _verdict_blocks(fit: FitResult) -> list[Block]:
     """Return the verdict, the gain only where the data determine it, and the warnings."""
     verdict = fit.verdict
-    out = [Block("text", f"Verdict: {verdict['status']}.")]
+    undetermined = [n for n, p in fit.parameters.items() if p["vary"] and not p["determined"]]
+    why = f" (not determined: {', '.join(undetermined)}; see the notes)" if undetermined else ""
+    out = [Block("text", f"Verdict: {verdict['status']}{why}.")]
     ia = fit.derived.get("ideal_alpha", {})
     ex, ap = ia.get("exact"), ia.get("approx")
     if ex and ex.get("determined") and ex.get("stderr") is not None:
@@ -245,9 +247,6 @@ def _verdict_blocks(fit: FitResult) -> list[Block]:
     elif ex:
         advice = (ex.get("advice") or "not determined from these data").rstrip(".")
         out.append(Block("text", f"Recommended decoupling gain: {advice}."))
-    for line in verdict.get("lines", []):
-        if not line.startswith("ideal decoupling gain"):
-            out.append(Block("text", f"Verdict: {line}."))
     for line in fit.warnings:
         out.append(Block("text", f"Warning: {line}."))
     return out
