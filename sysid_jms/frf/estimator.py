@@ -222,7 +222,9 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     basis over the residual's grid, ``kept`` the depletion of its spectrum (a
     function of the spectrum's length, :mod:`.depletion`), ``gram`` the
     fundamental's weights' spectral Gram (:func:`.noise.weights_gram`); or
-    the number of finite samples when too few are.
+    the number of finite samples when too few are; and the AR filters of
+    the noise's shape, fitted to the last third (:attr:`.noise.LocalNoise.ar`;
+    None where none is fitted).
     """
     y = np.stack(step.rows)
     omega = 2.0 * math.pi * step.f
@@ -254,6 +256,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
                 noise.dof,
             )
             settled &= ~ringing
+            ar = noise.ar
             for name, ok in zip(step.names, settled, strict=True):
                 if not ok:
                     out_flags[name].add("unsettled")
@@ -261,13 +264,14 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             coef, inverse = coefs[first], p.inverse[first]
         else:
             first = start = 0
+            ar = None
             inverse = p.inverse[0]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
         residual = y[:, start:] - coef.T @ x
         gram = _memo(p, ("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
         kept = _uniform_kept(p, step, s, first)
-        return p.basis, coef, inverse, start, x, residual, 1.0, kept, gram
+        return p.basis, coef, inverse, start, x, residual, 1.0, kept, gram, ar
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -293,7 +297,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     step.t, step.rows = tf, list(yf)
     kept = functools.partial(kept_exact, x, inverse)
     gram = _fundamental_gram(basis, inverse, x)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram
+    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram, None
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
@@ -306,7 +310,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
     fitted = _fit_window(step, s, out_flags)
     if isinstance(fitted, int):
         return _short(step, fitted, step_flags | set().union(*out_flags.values()))
-    basis, coef, inverse, start, x, residual, fraction, kept, gram = fitted
+    basis, coef, inverse, start, x, residual, fraction, kept, gram, ar = fitted
     ph = phasors(basis, coef)  # (harmonics, channels)
     quiet = _quiet(residual, 0.5 * abs(complex(ph[0, 0])) ** 2)
     top = min(5, s.harmonics)
@@ -319,6 +323,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
         s.noise_bins,
         quiet,
         fraction,
+        ar,
     )
     spectrum = noises[0].spectrum
     cov = phasor_covariance(spectrum, gram)

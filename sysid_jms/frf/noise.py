@@ -16,12 +16,14 @@ Walden, 1993, ch. 9):
    by the basis's FFT otherwise). Each bin's power is divided by it
    (bins that keep less than half are left out), so a step of few periods,
    where the fit takes much of the band near f, is not judged too quiet.
-2. The spectrum's broad shape is an AR model (Levinson-Durbin on the
-   corrected periodogram, gaps filled, order up to 20 by AIC per channel;
-   flat below 64 valid bins). Lines are not noise: a bin far above the
-   shape (a transient's ringing, hum, another tone) is dropped, and so are
-   the skirts of a decaying tone (runs of bins that stay well above it);
-   the shape is fitted again without them.
+2. The spectrum's broad shape is an AR model (the Yule-Walker equations of
+   the corrected periodogram, gaps filled, order up to 20 by AIC per
+   channel; flat below 64 valid bins). Lines are not noise: a bin far above
+   the shape (a transient's ringing, hum, another tone) is dropped, and so
+   are the skirts of a decaying tone (runs of bins that stay well above it);
+   the shape is fitted again without them. A step's final window takes the
+   shape fitted to its last third (``ar``: the same noise, and the window
+   holds the last third) and judges its own lines, skirts and level.
 3. The whitened periodogram (divided by the shape) is nearly flat, so the
    mean over the ``bins`` nearest bins (256 by default; ties to the lower
    bin) is precise; the shape at f colours it back. The cross terms take their coherence from
@@ -48,6 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
+import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 __all__ = ["LocalNoise", "local_noise", "phasor_covariance", "weights_gram"]
@@ -62,6 +65,15 @@ CROSS_BINS = 32
 SKIRT_RUN, SKIRT_BOUND, SKIRT_GUARD = 4, 2.5, 8
 #: Bins either side of f whose shape :attr:`LocalNoise.colour` keeps.
 COLOUR_BINS = 16
+#: Intervals of the grid on which an AR shape is evaluated before it is interpolated onto the bins.
+SHAPE_GRID = 1024
+# the AR filter's transform on that grid: cos and sin of k theta, k = 0..MAX_ORDER (a
+# product with a 21-tap filter is quicker than its FFT)
+_GRID_KT = np.outer(np.arange(MAX_ORDER + 1), np.pi * np.arange(SHAPE_GRID + 1) / SHAPE_GRID)
+_GRID_COS, _GRID_SIN = np.cos(_GRID_KT), np.sin(_GRID_KT)
+del _GRID_KT
+_NO_AR = np.zeros((0, 0))
+_NO_AR.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -80,6 +92,9 @@ class LocalNoise:
         The spectrum's shape near f, relative to its value at f: at the
         frequencies ``colour_hz`` [Hz], (channels, len) (see
         :meth:`colour_at`); empty where the spectrum is taken as flat.
+    ar : ndarray
+        (live channels, taps): the AR filters ``A`` of the shape ``1 / |A|^2``
+        (see :func:`local_noise`'s ``ar``); no taps where it is taken as flat.
     """
 
     frequency_hz: float
@@ -87,6 +102,7 @@ class LocalNoise:
     dof: float
     colour_hz: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     colour: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
+    ar: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
 
     def colour_at(self, f_hz: NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the spectrum at ``f_hz`` relative to its value at f, (channels, len).
@@ -111,6 +127,7 @@ def local_noise(
     bins: int,
     quiet: NDArray[np.bool_],
     finite_fraction: float = 1.0,
+    ar: NDArray[np.float64] | None = None,
 ) -> list[LocalNoise]:
     """Judge the noise of a residual at each of ``frequencies_hz``.
 
@@ -133,6 +150,11 @@ def local_noise(
         Channels with no noise.
     finite_fraction : float
         Fraction of the grid that holds samples (the zeros in gaps hold no noise).
+    ar : ndarray, optional
+        The AR filters of the spectrum's shape (:attr:`LocalNoise.ar`), fitted
+        to another window of the same noise (a step's last third, for its
+        final window): the shape is taken from them, not fitted again; the
+        lines, skirts and level are judged on this residual.
 
     Returns
     -------
@@ -142,7 +164,6 @@ def local_noise(
     """
     channels, n = residual.shape
     live = np.flatnonzero(~quiet)
-    out = []
     if live.size == 0:
         zero = np.zeros((channels, channels), complex)
         return [LocalNoise(f, zero, math.inf) for f in frequencies_hz]
@@ -162,52 +183,111 @@ def local_noise(
     # steep spectrum is not taken for lines), then the shape without them; too
     # few bins to fit a shape to (a short step): flat
     order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
-    shape = _ar_shape(power, ok, order_max) if order_max else np.ones_like(power)
-    clean = ok & _not_lines(power / shape, ok)
-    clean &= _not_skirts(power / shape, clean, frequencies_hz[0] * m / fs)
+    filters = _NO_AR
+    if order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1]:
+        filters = ar  # another window's shape: only the lines are judged here
+        shape = _ar_eval(filters, ok)
+    elif order_max:
+        shape, filters = _ar_shape(power, ok, order_max)
+    else:
+        shape = np.ones_like(power)
+    ratio = power / shape
+    level = _median_level(ratio, ok, count)
+    clean = ok & _not_lines(ratio, ok, level, count)
+    clean &= _not_skirts(ratio, clean, frequencies_hz[0] * m / fs, level)
     if np.count_nonzero(clean) < count:
         ok = clean
-        if order_max:
-            shape = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
+        if order_max and filters is not ar:
+            shape, filters = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
+    return _levels(
+        spec,
+        shape,
+        keep,
+        ok,
+        m,
+        frequencies_hz,
+        fs,
+        bins,
+        channels,
+        live,
+        float(n - columns),
+        finite_fraction,
+        filters if order_max else None,
+    )
+
+
+def _levels(
+    spec,
+    shape,
+    keep,
+    ok,
+    m,
+    frequencies_hz,
+    fs,
+    bins,
+    channels,
+    live,
+    residual_dof,
+    finite_fraction,
+    filters,
+) -> list[LocalNoise]:
+    """Give the level at each frequency from the nearest ``bins`` valid whitened bins.
+
+    At the first frequency the full cross-spectral matrix and the colour near
+    it; at the others only the diagonal. ``filters`` None: the spectrum is
+    taken as flat (no colour kept).
+    """
     valid = np.flatnonzero(ok)
     df = fs / m
-    if valid.size > bins:  # windows of `bins` valid bins: their outer pairs' sums
-        outer = valid[: valid.size - bins] + valid[bins:]
-    for f in frequencies_hz:
+    freqs = np.asarray(frequencies_hz, dtype=float)
+    width = min(bins, valid.size)
+    if valid.size > bins:
         # the nearest, ties to the lower bin: a window of consecutive valid bins
         # moves up while its top neighbour is nearer f than its bottom bin
-        first = int(np.searchsorted(outer, 2.0 * f / df)) if valid.size > bins else 0
-        at = valid[first : first + bins]
-        z = spec[:, at] / np.sqrt(shape[:, at] * keep[at])  # whitened, depletion undone
-        power_at = np.einsum("ij,ij->i", z.real, z.real) + np.einsum("ij,ij->i", z.imag, z.imag)
-        level = np.diag(power_at) / (m * at.size)
-        if f == frequencies_hz[0] and live.size > 1:
+        outer = valid[: valid.size - bins] + valid[bins:]  # the windows' outer pairs' sums
+        firsts = np.searchsorted(outer, 2.0 * freqs / df)
+    else:
+        firsts = np.zeros(freqs.size, dtype=np.intp)
+    at = valid[firsts[:, None] + np.arange(width)]  # (frequencies, width)
+    weight = 1.0 / (shape[:, at] * keep[at])  # whitened, depletion undone
+    near_f = spec[:, at[0]]
+    power_at = spec.real[:, at] ** 2 + spec.imag[:, at] ** 2
+    levels = np.einsum("cfb,cfb->cf", power_at, weight) / (m * width)  # (live, frequencies)
+    # back to the residual's colour at f (the shape is smooth: read between the bins, in log)
+    k = freqs / df
+    lo = np.clip(np.floor(k), 0, shape.shape[1] - 2).astype(np.intp)
+    frac = np.clip(k - lo, 0.0, 1.0)
+    logs = np.log(np.maximum(shape[:, np.concatenate([lo, lo + 1])], 1e-300))
+    gain2 = np.exp(logs[:, : freqs.size] * (1.0 - frac) + logs[:, freqs.size :] * frac)
+    # each bin holds 2 dof, less what the fit took; at most the residual's
+    dofs = np.minimum(2.0 * keep[at].sum(axis=1), residual_dof)
+    scale = gain2 * levels / max(finite_fraction, 1e-12)  # (live, frequencies)
+    out = []
+    for j, (f, dof) in enumerate(zip(frequencies_hz, dofs.tolist(), strict=True)):
+        matrix = np.zeros((channels, channels), dtype=complex)
+        if j == 0 and live.size > 1:
             # The cross terms' phase turns across a wide band (a lag between
             # channels, the plant's phase on the command's noise): the
             # coherence comes from the CROSS_BINS nearest, the levels from all.
-            near = z[:, np.argsort(np.abs(at * df - f), kind="stable")[:CROSS_BINS]]
-            gram = near @ np.conj(near).T
+            pick = np.argsort(np.abs(at[0] * df - f), kind="stable")[:CROSS_BINS]
+            z = near_f[:, pick] * np.sqrt(weight[:, 0, pick])
+            gram = z @ np.conj(z).T
             d = np.sqrt(np.maximum(gram.diagonal().real, 1e-300))
             coherence = gram / np.outer(d, d)
             np.fill_diagonal(coherence, 1.0)
-            scale = np.sqrt(level.diagonal().real)
-            level = coherence * np.outer(scale, scale)
-        # back to the residual's colour at f (the shape is smooth: read at the nearest bin)
-        gain = np.sqrt(_shape_at(shape, f, df))
-        cross = level * np.outer(gain, gain) / max(finite_fraction, 1e-12)
-        # each bin holds 2 dof, less what the fit took; at most the residual's
-        dof = min(2.0 * float(keep[at].sum()), float(n - columns))
-        matrix = np.zeros((channels, channels), dtype=complex)
-        matrix[np.ix_(live, live)] = cross * _inflation(dof)
-        if f != frequencies_hz[0] or not order_max:
-            out.append(LocalNoise(f, matrix, dof))
+            root = np.sqrt(scale[:, 0])
+            matrix[live[:, None], live] = coherence * np.outer(root, root) * _inflation(dof)
+        else:
+            matrix[live, live] = scale[:, j] * _inflation(dof)
+        if j or filters is None:
+            out.append(LocalNoise(f, matrix, dof, ar=filters if filters is not None else _NO_AR))
             continue
         # the shape near f, relative to f (for tests of tones near f: transient.py)
-        k = int(round(f / df))
-        near = np.arange(max(k - COLOUR_BINS, 1), min(k + COLOUR_BINS, shape.shape[1] - 1) + 1)
+        kk = int(round(f / df))
+        near = np.arange(max(kk - COLOUR_BINS, 1), min(kk + COLOUR_BINS, shape.shape[1] - 1) + 1)
         colour = np.ones((channels, near.size))
-        colour[live] = shape[:, near] / (gain**2)[:, None]
-        out.append(LocalNoise(f, matrix, dof, near * df, colour))
+        colour[live] = shape[:, near] / gain2[:, :1]
+        out.append(LocalNoise(f, matrix, dof, near * df, colour, filters))
     return out
 
 
@@ -223,17 +303,19 @@ def _white(
     return [LocalNoise(f, matrix, dof) for f in frequencies_hz]
 
 
-def _not_lines(ratio: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.bool_]:
+def _not_lines(
+    ratio: NDArray[np.float64], ok: NDArray[np.bool_], level: NDArray[np.float64], count: int
+) -> NDArray[np.bool_]:
     """Bins that hold no line: ``ratio`` (power over its shape) within its 1 - 0.1 / K bound.
 
     Under noise the ratio is an exponential variate; the bound is its
     1 - 0.1 / K quantile at the ratio's median level, so noise alone loses
     about one bin in ten steps. Lines (a transient's ringing, hum, another
-    tone) are not noise.
+    tone) are not noise. ``level``: :func:`_median_level` over the ``count``
+    valid bins ``ok``.
     """
-    count = int(np.count_nonzero(ok))
-    median = _median_level(ratio, ok, count)
-    return ~ok | np.all(ratio <= median * math.log(10.0 * max(count, 1)), axis=0)
+    bound = level * math.log(10.0 * max(count, 1))
+    return ~ok | np.all(ratio <= bound, axis=0)
 
 
 def _median_level(ratio: NDArray[np.float64], ok: NDArray[np.bool_], count: int):
@@ -246,7 +328,9 @@ def _median_level(ratio: NDArray[np.float64], ok: NDArray[np.bool_], count: int)
     return parted.mean(axis=1, keepdims=True) / math.log(2.0)
 
 
-def _not_skirts(ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float) -> NDArray[np.bool_]:
+def _not_skirts(
+    ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float, level: NDArray[np.float64]
+) -> NDArray[np.bool_]:
     """Bins outside the skirts of a strong tone: where the whitened power stays high over a run.
 
     A decaying tone (a mode's ringing away from f) spreads its power over
@@ -254,8 +338,10 @@ def _not_skirts(ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float) -
     they lift the level at f (a 12 Hz ringing made the sigma at 8 Hz 1.4-1.9
     times too large). A bin is left out when the mean of the ``2 SKIRT_RUN +
     1`` valid bins centred on it exceeds ``SKIRT_BOUND`` times the median
-    level in some channel, with those bins. Under noise alone that mean is a
-    Gamma(9) variate over 9, above 2.5 with probability about 1e-4 per bin.
+    level ``level`` in some channel, with those bins (the lines' test's
+    level: its few lines, above the median, move it by a fraction of a
+    percent). Under noise alone that mean is a Gamma(9) variate over 9, above
+    2.5 with probability about 1e-4 per bin.
     A skirt that reaches within ``SKIRT_GUARD`` bins of f (bin ``k_f``) is
     kept: there it is part of the error at f (a 12 Hz mode with damping 0.05
     leaks into the estimate at 14 Hz), and leaving it out made sigma too
@@ -267,21 +353,24 @@ def _not_skirts(ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float) -
     if valid.size < 4 * width:
         return out
     p = ratio[:, valid]
-    level = _median_level(ratio, ok, valid.size)
     if not (np.isfinite(level).all() and (level > 0).all()):
         return out  # a residual at rounding level (or below): nothing to judge
-    sums = np.cumsum(np.pad(p / level, ((0, 0), (SKIRT_RUN + 1, SKIRT_RUN))), axis=1)
-    run = (sums[:, width:] - sums[:, :-width]) / width  # centred means (ends padded with 0)
+    # centred means of `width` bins (the ends padded with 0), from cumulative sums
+    channels, size = p.shape
+    sums = np.zeros((channels, size + width))
+    np.cumsum(p / level, axis=1, out=sums[:, SKIRT_RUN + 1 : SKIRT_RUN + 1 + size])
+    sums[:, SKIRT_RUN + 1 + size :] = sums[:, SKIRT_RUN + size : SKIRT_RUN + 1 + size]
+    run = (sums[:, width:] - sums[:, :-width]) / width
     hot = np.any(run > SKIRT_BOUND, axis=0)
     if not hot.any():
         return out
     skirt = np.convolve(hot.astype(float), np.ones(width), mode="same") > 0.5
     # each run of skirt bins, kept whole if it comes near f
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], skirt.astype(np.int8), [0]])))
-    for a, b in zip(edges[::2], edges[1::2], strict=True):
-        if valid[a] - SKIRT_GUARD <= k_f <= valid[b - 1] + SKIRT_GUARD:
-            continue
-        out[valid[a:b]] = False
+    step = np.diff(np.concatenate([[0], skirt.astype(np.int8), [0]]))
+    a, b = np.flatnonzero(step == 1), np.flatnonzero(step == -1)
+    near = (valid[a] - SKIRT_GUARD <= k_f) & (k_f <= valid[b - 1] + SKIRT_GUARD)
+    run_of = np.cumsum(step[:-1] == 1) - 1  # the run each skirt bin is in
+    out[valid[skirt & ~near[np.maximum(run_of, 0)]]] = False
     return out
 
 
@@ -291,8 +380,8 @@ def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int)
     The bins left out (the fit's notches, lines) are filled by interpolation
     between their neighbours; the autocovariance of that spectrum is
     solved by Levinson-Durbin, each channel taking AIC's order (at most
-    ``order_max``). Returns the shape on the bins, normalised to mean 1 over
-    the valid bins, so it only carries colour.
+    ``order_max``). Returns the shape on the bins (:func:`_ar_eval`) and the
+    filters ``A`` (channels, ``order_max + 1``).
     """
     bins = power.shape[1]
     valid = np.flatnonzero(ok)
@@ -306,12 +395,23 @@ def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int)
     n = 2 * (bins - 1)
     acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
     a = _levinson_aic(acov, n)
-    # |A|^2 on a grid of 1024 intervals (an AR(20) shape is smooth on it), onto the bins
-    response = scipy.fft.rfft(a, 2048, axis=1)
-    coarse = 1.0 / np.maximum(response.real**2 + response.imag**2, 1e-300)
-    at = np.arange(bins) * (1024.0 / (bins - 1))
-    shape = np.stack([np.interp(at, np.arange(1025), row) for row in coarse])
-    return shape * (valid.size / np.einsum("ij,j->i", shape, ok.astype(float)))[:, None]
+    return _ar_eval(a, ok), a
+
+
+def _ar_eval(a: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Give the shape ``1 / |A|^2`` of AR filters ``a`` on the bins, mean 1 over the valid ``ok``.
+
+    Evaluated on a grid of :data:`SHAPE_GRID` intervals (an AR(20) shape is
+    smooth on it) and interpolated onto the bins, so it only carries colour.
+    """
+    bins = ok.size
+    taps = a.shape[1]
+    re, im = a @ _GRID_COS[:taps], a @ _GRID_SIN[:taps]
+    coarse = 1.0 / np.maximum(re * re + im * im, 1e-300)
+    at = np.arange(bins) * (SHAPE_GRID / (bins - 1))
+    grid = np.arange(SHAPE_GRID + 1)
+    shape = np.stack([np.interp(at, grid, row) for row in coarse])
+    return shape * (np.count_nonzero(ok) / np.einsum("ij,j->i", shape, ok.astype(float)))[:, None]
 
 
 def _shape_at(shape: NDArray[np.float64], f: float, df: float) -> NDArray[np.float64]:
@@ -326,9 +426,35 @@ def _shape_at(shape: NDArray[np.float64], f: float, df: float) -> NDArray[np.flo
 def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
     """AR filters (channels, order + 1) from autocovariances ``r``, each of AIC's order.
 
-    Levinson-Durbin in plain floats: for these few, short recursions it is
-    quicker than numpy's calls.
+    The Cholesky factor ``L`` of the Toeplitz autocovariance matrix holds
+    every order's recursion at once: ``L_kk^2`` is the prediction error of
+    order k, and row k of ``L^-1`` times ``L_kk`` is that order's filter,
+    reversed (what Levinson-Durbin finds order by order; one batched call is
+    quicker than its loop). A matrix that is not positive definite at
+    rounding level is left to :func:`_levinson`.
     """
+    channels, orders = r.shape
+    lags = np.abs(np.arange(orders)[:, None] - np.arange(orders)[None, :])
+    try:
+        factor = np.linalg.cholesky(r[:, lags])
+    except np.linalg.LinAlgError:
+        return _levinson(r, n)
+    pivot = np.diagonal(factor, axis1=1, axis2=2)
+    aic = n * np.log(np.maximum(pivot * pivot, 1e-300)) + 2.0 * np.arange(orders)
+    best = np.argmin(aic, axis=1)
+    if not np.isfinite(aic).all():
+        return _levinson(r, n)
+    out = np.zeros((channels, orders))
+    for i, k in enumerate(best.tolist()):
+        inverse, info = scipy.linalg.lapack.dtrtri(factor[i, : k + 1, : k + 1], lower=1)
+        if info:
+            return _levinson(r, n)
+        out[i, : k + 1] = inverse[k, ::-1] * pivot[i, k]
+    return out
+
+
+def _levinson(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    """:func:`_levinson_aic` by Levinson-Durbin in plain floats (reflections kept inside 1)."""
     channels, orders = r.shape
     best = np.zeros((channels, orders))
     log, mul = math.log, operator.mul
