@@ -47,28 +47,36 @@ def clipped_rows(rows: Sequence[NDArray[np.float64]], omega: float, fs: float) -
     row's top or bottom more than three times that (plus 3 samples) is a
     flat top. A constant row is clipped.
     """
-    out = []
-    for row in rows:
-        if row.size < 8:
-            out.append(False)
-            continue
-        top, bottom = float(row.max()), float(row.min())
-        if top <= bottom:
-            out.append(True)
-            continue
-        run = 0
-        for level in (bottom, top):
-            at = np.flatnonzero(row == level)
-            if at.size > 3:
-                run = max(run, _longest_run(at))
-        if run <= 3:
-            out.append(False)
-            continue
-        steps = np.abs(np.diff(row))
-        lsb = float(steps[steps > 0].min())
-        expected = 2.0 * math.sqrt(2.0 * lsb / (0.5 * (top - bottom))) * fs / omega
-        out.append(run > 3 * expected + 3)
-    return out
+    rows = list(rows)
+    if len({row.shape for row in rows}) == 1 and rows and rows[0].ndim == 1 and rows[0].size >= 8:
+        # one pass over the rows together: most have a single sample at each extreme
+        y = np.stack(rows)
+        top, bottom = y.max(axis=1), y.min(axis=1)
+        at_top = np.count_nonzero(y == top[:, None], axis=1)
+        at_bottom = np.count_nonzero(y == bottom[:, None], axis=1)
+        flat = (top <= bottom) | (at_top > 3) | (at_bottom > 3)
+        return [bool(f) and _clipped(row, omega, fs) for f, row in zip(flat, rows, strict=True)]
+    return [_clipped(row, omega, fs) for row in rows]
+
+
+def _clipped(row: NDArray[np.float64], omega: float, fs: float) -> bool:
+    """:func:`clipped_rows` of one row."""
+    if row.size < 8:
+        return False
+    top, bottom = float(row.max()), float(row.min())
+    if top <= bottom:
+        return True
+    run = 0
+    for level in (bottom, top):
+        at = np.flatnonzero(row == level)
+        if at.size > 3:
+            run = max(run, _longest_run(at))
+    if run <= 3:
+        return False
+    steps = np.abs(np.diff(row))
+    lsb = float(steps[steps > 0].min())
+    expected = 2.0 * math.sqrt(2.0 * lsb / (0.5 * (top - bottom))) * fs / omega
+    return run > 3 * expected + 3
 
 
 @functools.lru_cache(maxsize=64)

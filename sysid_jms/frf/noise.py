@@ -21,9 +21,11 @@ Walden, 1993, ch. 9):
    channel; flat below 64 valid bins). Lines are not noise: a bin far above
    the shape (a transient's ringing, hum, another tone) is dropped, and so
    are the skirts of a decaying tone (runs of bins that stay well above it);
-   the shape is fitted again without them. A step's final window takes the
-   shape fitted to its last third (``ar``: the same noise, and the window
-   holds the last third) and judges its own lines, skirts and level.
+   the shape is fitted again without them. A step's final window judges its
+   lines against the shape fitted to its last third (``ar``: the same noise),
+   then fits its own (the last third's is too coarse at low frequencies for
+   a long window: under 1/f noise at 3 Hz on 4 s steps it made sigma 1.25
+   times too small).
 3. The whitened periodogram (divided by the shape) is nearly flat, so the
    mean over the ``bins`` nearest bins (256 by default; ties to the lower
    bin) is precise; the shape at f colours it back. The cross terms take their coherence from
@@ -43,6 +45,7 @@ usable bins) is taken as white.
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from collections.abc import Callable
@@ -153,8 +156,8 @@ def local_noise(
     ar : ndarray, optional
         The AR filters of the spectrum's shape (:attr:`LocalNoise.ar`), fitted
         to another window of the same noise (a step's last third, for its
-        final window): the shape is taken from them, not fitted again; the
-        lines, skirts and level are judged on this residual.
+        final window): the lines and skirts are judged against it, so the
+        shape is fitted to this residual once, without them (not twice).
 
     Returns
     -------
@@ -183,25 +186,31 @@ def local_noise(
     # steep spectrum is not taken for lines), then the shape without them; too
     # few bins to fit a shape to (a short step): flat
     order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
-    filters = _NO_AR
-    if order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1]:
-        filters = ar  # another window's shape: only the lines are judged here
-        shape = _ar_eval(filters, ok)
+    filters, fitted = _NO_AR, None
+    reuse = order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1]
+    if reuse:
+        shape = _ar_eval(ar, ok)  # another window's shape, to find this one's lines
     elif order_max:
-        shape, filters = _ar_shape(power, ok, order_max)
+        fitted = _ar_fit(power, ok, order_max)
+        filters = fitted[0]
+        shape = _ar_eval(filters, ok)
     else:
         shape = np.ones_like(power)
     ratio = power / shape
     level = _median_level(ratio, ok, count)
     clean = ok & _not_lines(ratio, ok, level, count)
     clean &= _not_skirts(ratio, clean, frequencies_hz[0] * m / fs, level)
-    if np.count_nonzero(clean) < count:
-        ok = clean
-        if order_max and filters is not ar:
-            shape, filters = _ar_shape(power, ok, order_max)  # (live, bins): 1 / |A|^2, mean 1
+    shape_of = functools.partial(_take, shape)
+    fewer = np.count_nonzero(clean) < count
+    ok = clean
+    if reuse or (fewer and fitted is not None):
+        # the shape without the lines, fitted to this residual; the levels read it
+        # at a few hundred bins only (they take its colour, not its scale)
+        filters = _ar_fit(power, ok, order_max, fitted)[0]
+        shape_of = functools.partial(_on_bins, _ar_coarse(filters), power.shape[1])
     return _levels(
         spec,
-        shape,
+        shape_of,
         keep,
         ok,
         m,
@@ -216,9 +225,14 @@ def local_noise(
     )
 
 
+def _take(shape: NDArray[np.float64], at: NDArray[np.intp]) -> NDArray[np.float64]:
+    """Read the shape at bins ``at`` (any shape of index array): (channels, *at.shape)."""
+    return shape[:, at]
+
+
 def _levels(
     spec,
-    shape,
+    shape_of,
     keep,
     ok,
     m,
@@ -235,7 +249,8 @@ def _levels(
 
     At the first frequency the full cross-spectral matrix and the colour near
     it; at the others only the diagonal. ``filters`` None: the spectrum is
-    taken as flat (no colour kept).
+    taken as flat (no colour kept). ``shape_of(at)``: the spectrum's shape
+    at the bins ``at`` (up to a scale).
     """
     valid = np.flatnonzero(ok)
     df = fs / m
@@ -249,15 +264,16 @@ def _levels(
     else:
         firsts = np.zeros(freqs.size, dtype=np.intp)
     at = valid[firsts[:, None] + np.arange(width)]  # (frequencies, width)
-    weight = 1.0 / (shape[:, at] * keep[at])  # whitened, depletion undone
+    bins_total = keep.size
+    weight = 1.0 / (shape_of(at) * keep[at])  # whitened, depletion undone
     near_f = spec[:, at[0]]
     power_at = spec.real[:, at] ** 2 + spec.imag[:, at] ** 2
     levels = np.einsum("cfb,cfb->cf", power_at, weight) / (m * width)  # (live, frequencies)
     # back to the residual's colour at f (the shape is smooth: read between the bins, in log)
     k = freqs / df
-    lo = np.clip(np.floor(k), 0, shape.shape[1] - 2).astype(np.intp)
+    lo = np.clip(np.floor(k), 0, bins_total - 2).astype(np.intp)
     frac = np.clip(k - lo, 0.0, 1.0)
-    logs = np.log(np.maximum(shape[:, np.concatenate([lo, lo + 1])], 1e-300))
+    logs = np.log(np.maximum(shape_of(np.concatenate([lo, lo + 1])), 1e-300))
     gain2 = np.exp(logs[:, : freqs.size] * (1.0 - frac) + logs[:, freqs.size :] * frac)
     # each bin holds 2 dof, less what the fit took; at most the residual's
     dofs = np.minimum(2.0 * keep[at].sum(axis=1), residual_dof)
@@ -284,9 +300,9 @@ def _levels(
             continue
         # the shape near f, relative to f (for tests of tones near f: transient.py)
         kk = int(round(f / df))
-        near = np.arange(max(kk - COLOUR_BINS, 1), min(kk + COLOUR_BINS, shape.shape[1] - 1) + 1)
+        near = np.arange(max(kk - COLOUR_BINS, 1), min(kk + COLOUR_BINS, bins_total - 1) + 1)
         colour = np.ones((channels, near.size))
-        colour[live] = shape[:, near] / gain2[:, :1]
+        colour[live] = shape_of(near) / gain2[:, :1]
         out.append(LocalNoise(f, matrix, dof, near * df, colour, filters))
     return out
 
@@ -323,9 +339,14 @@ def _median_level(ratio: NDArray[np.float64], ok: NDArray[np.bool_], count: int)
 
     (channels, 1); the bins left out are moved past every valid one.
     """
-    middle = [(count - 1) // 2, count // 2]
-    parted = np.partition(np.where(ok, ratio, np.inf), middle, axis=1)[:, middle]
-    return parted.mean(axis=1, keepdims=True) / math.log(2.0)
+    # one selection (two ranks at once take three times as long); the upper
+    # middle of an even count is the least of what lies above the lower
+    lower = (count - 1) // 2
+    parted = np.partition(np.where(ok, ratio, np.inf), lower, axis=1)
+    median = parted[:, lower : lower + 1]
+    if count % 2 == 0:
+        median = (median + parted[:, lower + 1 :].min(axis=1, keepdims=True)) / 2.0
+    return median / math.log(2.0)
 
 
 def _not_skirts(
@@ -374,14 +395,27 @@ def _not_skirts(
     return out
 
 
-def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int):
-    """Find the spectrum's broad shape ``1 / |A|^2`` per channel, from the corrected periodogram.
+def _ar_fit(
+    power: NDArray[np.float64],
+    ok: NDArray[np.bool_],
+    order_max: int,
+    prior: tuple | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Fit the spectrum's broad shape ``1 / |A|^2`` per channel to the corrected periodogram.
 
     The bins left out (the fit's notches, lines) are filled by interpolation
     between their neighbours; the autocovariance of that spectrum is
-    solved by Levinson-Durbin, each channel taking AIC's order (at most
-    ``order_max``). Returns the shape on the bins (:func:`_ar_eval`) and the
-    filters ``A`` (channels, ``order_max + 1``).
+    solved for the AR filters, each channel taking AIC's order (at most
+    ``order_max``). ``prior``: this function's result on the same power with
+    more bins valid (before the lines were left out): only the bins whose
+    fill changed are summed again, not the whole spectrum.
+
+    Returns
+    -------
+    filters : ndarray
+        (channels, ``order_max + 1``): ``A``.
+    filled, acov : ndarray
+        The filled spectrum and its autocovariance (lags 0..``order_max``).
     """
     bins = power.shape[1]
     valid = np.flatnonzero(ok)
@@ -393,9 +427,34 @@ def _ar_shape(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int)
     w = (gaps - lo) / np.maximum(hi - lo, 1)
     filled[:, gaps] = power[:, lo] + (power[:, hi] - power[:, lo]) * np.clip(w, 0.0, 1.0)
     n = 2 * (bins - 1)
-    acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
-    a = _levinson_aic(acov, n)
-    return _ar_eval(a, ok), a
+    changed = None
+    if prior is not None:
+        changed = np.flatnonzero(np.any(filled != prior[1], axis=0))
+    if changed is not None and changed.size * 8 < bins:
+        # the inverse real FFT's sum, over the changed bins only (the ends count once)
+        lags = np.arange(order_max + 1)
+        cosines = np.cos(np.outer(changed * (math.pi / (bins - 1)), lags))
+        weights = np.where((changed == 0) | (changed == bins - 1), 1.0, 2.0) / n
+        delta = (filled[:, changed] - prior[1][:, changed]) * weights
+        acov = prior[2] + delta @ cosines
+    else:
+        acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
+    return _levinson_aic(acov, n), filled, acov
+
+
+def _ar_coarse(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``1 / |A|^2`` of AR filters ``a`` on a grid of :data:`SHAPE_GRID` intervals over the band."""
+    taps = a.shape[1]
+    re, im = a @ _GRID_COS[:taps], a @ _GRID_SIN[:taps]
+    return 1.0 / np.maximum(re * re + im * im, 1e-300)
+
+
+def _on_bins(coarse: NDArray[np.float64], bins: int, at: NDArray[np.intp]) -> NDArray[np.float64]:
+    """Read a coarse shape at bins ``at`` of ``bins`` (linear between the grid's points)."""
+    x = np.asarray(at).reshape(-1) * (SHAPE_GRID / (bins - 1))
+    grid = np.arange(SHAPE_GRID + 1)
+    out = np.stack([np.interp(x, grid, row) for row in coarse])
+    return out.reshape(coarse.shape[0], *np.shape(at))
 
 
 def _ar_eval(a: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -405,22 +464,8 @@ def _ar_eval(a: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float6
     smooth on it) and interpolated onto the bins, so it only carries colour.
     """
     bins = ok.size
-    taps = a.shape[1]
-    re, im = a @ _GRID_COS[:taps], a @ _GRID_SIN[:taps]
-    coarse = 1.0 / np.maximum(re * re + im * im, 1e-300)
-    at = np.arange(bins) * (SHAPE_GRID / (bins - 1))
-    grid = np.arange(SHAPE_GRID + 1)
-    shape = np.stack([np.interp(at, grid, row) for row in coarse])
+    shape = _on_bins(_ar_coarse(a), bins, np.arange(bins))
     return shape * (np.count_nonzero(ok) / np.einsum("ij,j->i", shape, ok.astype(float)))[:, None]
-
-
-def _shape_at(shape: NDArray[np.float64], f: float, df: float) -> NDArray[np.float64]:
-    """Read the shape at f, interpolated between the bins either side (in log)."""
-    k = f / df
-    lo = int(min(max(math.floor(k), 0), shape.shape[1] - 2))
-    frac = min(max(k - lo, 0.0), 1.0)
-    logs = np.log(np.maximum(shape[:, lo : lo + 2], 1e-300))
-    return np.exp(logs[:, 0] * (1 - frac) + logs[:, 1] * frac)
 
 
 def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:

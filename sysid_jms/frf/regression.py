@@ -15,6 +15,7 @@ needs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,7 @@ def make_basis(
     drift_order: int,
     *,
     step_s: float | None = None,
+    fs: float | None = None,
 ) -> Basis:
     """Build the basis at sample times ``tau`` [s] from the step's start.
 
@@ -68,6 +70,12 @@ def make_basis(
     harmonics, drift_order : int
     step_s : float, optional
         The drift's span [s]; default ``tau[-1]``.
+    fs : float, optional
+        The rate [Hz] of a uniform grid, ``tau = arange(n) / fs``: the
+        fundamental's phase is then taken in blocks (one complex exponential
+        per block and per offset within it; their products agree with the
+        exponential per sample to the rounding of its phase, 1e-14 over 8 s
+        at 5 kHz), which is quicker than one exponential per sample.
 
     Returns
     -------
@@ -81,7 +89,7 @@ def make_basis(
         x[1] = tau / span - 0.5
         for j in range(2, p):
             np.multiply(x[j - 1], x[1], out=x[j])
-    z1 = np.exp(1j * omega * tau)
+    z1 = _turns(omega, tau, fs)
     z = z1
     for h in range(harmonics):
         if h:
@@ -90,6 +98,18 @@ def make_basis(
         x[p + 2 * h + 1] = z.imag
     x.setflags(write=False)
     return Basis(x, drift_order, harmonics)
+
+
+def _turns(omega: float, tau: NDArray[np.float64], fs: float | None) -> NDArray[np.complex128]:
+    """``exp(1j omega tau)``; on a uniform grid (rate ``fs``) by blocks of samples."""
+    n = tau.size
+    if fs is None or n < 1024:
+        return np.exp(1j * omega * tau)
+    block = int(math.isqrt(n)) + 1
+    count = -(-n // block)
+    within = np.exp(1j * (omega / fs) * np.arange(block))
+    starts = np.exp(1j * (omega * block / fs) * np.arange(count))
+    return (starts[:, None] * within[None, :]).reshape(-1)[:n]
 
 
 def fit(

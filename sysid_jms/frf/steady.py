@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .regression import Basis, make_basis, phasors, spd_inverse
+from .regression import Basis, make_basis, spd_inverse
 from .settings import EstimatorSettings
 
 __all__ = [
@@ -87,6 +87,9 @@ class Plan:
     basis_blocks : ndarray
         (columns, blocks), complex: each block's sum of the basis times
         ``2 e^{-j w t}``.
+    demod : ndarray
+        (samples,), complex: ``e^{-j w t}`` over the step (the fundamental's
+        cosine less j its sine).
     memo : dict
         Data-independent arrays of the tested windows, kept as they are first
         needed: the noise spectra's depletion (:mod:`.depletion`), by window
@@ -102,6 +105,7 @@ class Plan:
     edges: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, np.intp))
     per_segment: int = 0
     basis_blocks: NDArray[np.complex128] = field(default_factory=lambda: np.zeros((0, 0), complex))
+    demod: NDArray[np.complex128] = field(default_factory=lambda: np.zeros(0, complex))
     memo: dict[tuple[str, int, int], NDArray[np.float64]] = field(
         default_factory=dict, compare=False, repr=False
     )
@@ -115,7 +119,7 @@ class Plan:
 @functools.lru_cache(maxsize=48)
 def plan(n: int, fs: float, f: float, s: EstimatorSettings) -> Plan:
     """Plan a step of ``n`` samples at ``fs`` [Hz] and excitation ``f`` [Hz] (cached)."""
-    basis = make_basis(np.arange(n) / fs, 2.0 * math.pi * f, s.harmonics, s.drift_order)
+    basis = make_basis(np.arange(n) / fs, 2.0 * math.pi * f, s.harmonics, s.drift_order, fs=fs)
     bounds = segments(n, fs, f, s)
     k = len(bounds) - 1
     if k < 2:
@@ -137,9 +141,9 @@ def plan(n: int, fs: float, f: float, s: EstimatorSettings) -> Plan:
     )
     demod = basis.x[basis.cos(1)] - 1j * basis.x[basis.cos(1) + 1]
     blocks = 2.0 * np.add.reduceat(basis.x * demod, edges[:-1], axis=1)
-    for a in (tested, inverse, edges, blocks):
+    for a in (tested, inverse, edges, blocks, demod):
         a.setflags(write=False)
-    return Plan(basis, tuple(bounds), tested, last, late, inverse, edges, per, blocks)
+    return Plan(basis, tuple(bounds), tested, last, late, inverse, edges, per, blocks, demod)
 
 
 def clear() -> None:
@@ -199,10 +203,10 @@ def nested_frf(
         (outputs,): white-equivalent level (per sample) of each output's FRF
         error ``dY - H dU`` at f, cross terms included (at the last third's FRF).
     """
-    ph = np.stack([phasors(p.basis, c)[0] for c in coefs])  # (tested, channels)
+    c = p.basis.cos(1)
+    ph = coefs[:, c, :] - 1j * coefs[:, c + 1, :]  # (tested, channels): the fundamental's phasors
     u = ph[:, 0]
     h = ph[:, 1:] / u[:, None]  # (tested, outputs)
-    c = p.basis.cos(1)
     vf = p.inverse[:, c, c] + p.inverse[:, c + 1, c + 1]  # (tested,)
     q = _frf_level(spectrum, h[p.last])
     return h, u, vf[:, None] * q[None, :] / np.abs(u[:, None]) ** 2, q

@@ -85,16 +85,23 @@ def _surface(e, w, tb, rates, offsets, sample_var):
     sample at each offset (a coloured spectrum is not flat across them).
     """
     decay = np.exp(-rates[:, None] * tb[None, :])  # (R, blocks)
-    # the turns, conjugated, as powers of one step (a complex exp is slow)
-    step = np.exp(-1j * (offsets[1] - offsets[0]) * tb) if offsets.size > 1 else np.ones_like(tb)
-    turn = np.empty((offsets.size, tb.size), dtype=complex)
-    turn[0] = np.exp(-1j * offsets[0] * tb)
-    for k in range(1, offsets.size):
-        np.multiply(turn[k - 1], step, out=turn[k])
-    # per rate, one small product (the data's rows and the weights' row): a
-    # threaded BLAS call on a busy machine costs more than these sums
+    # the turns, conjugated: offset a G + b (G of them a group) as the group's
+    # turn times the offset's within it (a complex exp is slow)
+    count = offsets.size
+    group = max(1, math.isqrt(count))
+    step = offsets[1] - offsets[0] if count > 1 else 0.0
+    within = np.exp(-1j * (step * np.arange(group))[:, None] * tb[None, :])
+    starts = np.exp(-1j * (offsets[0] + step * group * np.arange(-(-count // group)))[:, None] * tb)
+    turn = (starts[:, None, :] * within[None, :, :]).reshape(-1, tb.size)[:count]
+    # the data's rows and the weights' row against every pair, in products small
+    # enough that BLAS keeps them on one thread (a threaded call on a busy
+    # machine costs more than these sums)
     rows = np.concatenate([e, w[None, :].astype(complex)])
-    sums = np.stack([(rows * d) @ turn.T for d in decay], axis=1)  # (outputs + 1, R, D)
+    weighted = (rows[:, None, :] * decay[None, :, :]).reshape(-1, tb.size)  # (rows * R, blocks)
+    chunk = max(1, 120_000 // (count * tb.size))
+    sums = np.concatenate(
+        [weighted[i : i + chunk] @ turn.T for i in range(0, weighted.shape[0], chunk)]
+    ).reshape(rows.shape[0], rates.size, count)  # (outputs + 1, R, D)
     corr = sums[:-1]
     energy = (decay**2 @ w)[:, None]
     norm = energy - np.abs(sums[-1]) ** 2 / w.sum()
@@ -205,9 +212,7 @@ def ringing_start(
     ringing : ndarray of bool
         Per output: a material ringing in the window.
     """
-    c = p.basis.cos(1)
-    demod = p.basis.x[c] - 1j * p.basis.x[c + 1]
-    baseband = 2.0 * np.add.reduceat(y * demod, p.edges[:-1], axis=1)
+    baseband = 2.0 * np.add.reduceat(y * p.demod, p.edges[:-1], axis=1)
     h, u, var, level = nested_frf(p, coefs, spectrum)
     n_out = h.shape[1]
     w = np.diff(p.edges).astype(float)
