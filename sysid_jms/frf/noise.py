@@ -189,11 +189,11 @@ def local_noise(
     filters, fitted = _NO_AR, None
     reuse = order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1]
     if reuse:
-        shape = _ar_eval(ar, ok)  # another window's shape, to find this one's lines
+        shape = _ar_eval(ar, ok.size)  # another window's shape, to find this one's lines
     elif order_max:
         fitted = _ar_fit(power, ok, order_max)
         filters = fitted[0]
-        shape = _ar_eval(filters, ok)
+        shape = _ar_eval(filters, ok.size)
     else:
         shape = np.ones_like(power)
     ratio = power / shape
@@ -457,15 +457,14 @@ def _on_bins(coarse: NDArray[np.float64], bins: int, at: NDArray[np.intp]) -> ND
     return out.reshape(coarse.shape[0], *np.shape(at))
 
 
-def _ar_eval(a: NDArray[np.float64], ok: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Give the shape ``1 / |A|^2`` of AR filters ``a`` on the bins, mean 1 over the valid ``ok``.
+def _ar_eval(a: NDArray[np.float64], bins: int) -> NDArray[np.float64]:
+    """Give the shape ``1 / |A|^2`` of AR filters ``a`` on all ``bins`` bins.
 
     Evaluated on a grid of :data:`SHAPE_GRID` intervals (an AR(20) shape is
-    smooth on it) and interpolated onto the bins, so it only carries colour.
+    smooth on it) and interpolated onto the bins. Its scale is arbitrary:
+    the tests and levels that use it take only its colour.
     """
-    bins = ok.size
-    shape = _on_bins(_ar_coarse(a), bins, np.arange(bins))
-    return shape * (np.count_nonzero(ok) / np.einsum("ij,j->i", shape, ok.astype(float)))[:, None]
+    return _on_bins(_ar_coarse(a), bins, np.arange(bins))
 
 
 def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:

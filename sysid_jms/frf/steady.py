@@ -133,14 +133,18 @@ def plan(n: int, fs: float, f: float, s: EstimatorSettings) -> Plan:
     tested = np.array([*range(last + 1), late])
     inverse = spd_inverse(suffix[tested])
     per = max(1, min(round(BLOCKS / k), bounds[2] - bounds[1]))  # no empty block
-    edges = np.append(
-        np.concatenate(
-            [np.linspace(bounds[i], bounds[i + 1], per + 1).round()[:-1] for i in range(k)]
-        ).astype(np.intp),
-        bounds[-1],
+    # per equal blocks in each segment (as linspace spaces them, without its end)
+    a = np.asarray(bounds[:-1], dtype=float)
+    spacing = (np.asarray(bounds[1:], dtype=float) - a) / per
+    inner = np.arange(per)[None, :] * spacing[:, None] + a[:, None]
+    edges = np.append(inner.round().reshape(-1).astype(np.intp), bounds[-1])
+    c = basis.cos(1)
+    demod = basis.x[c] - 1j * basis.x[c + 1]
+    # the block sums of the basis times 2 e^{-j w t}, in real arithmetic (quicker)
+    starts = edges[:-1]
+    blocks = 2.0 * np.add.reduceat(basis.x * basis.x[c], starts, axis=1) - 2.0j * np.add.reduceat(
+        basis.x * basis.x[c + 1], starts, axis=1
     )
-    demod = basis.x[basis.cos(1)] - 1j * basis.x[basis.cos(1) + 1]
-    blocks = 2.0 * np.add.reduceat(basis.x * demod, edges[:-1], axis=1)
     for a in (tested, inverse, edges, blocks, demod):
         a.setflags(write=False)
     return Plan(basis, tuple(bounds), tested, last, late, inverse, edges, per, blocks, demod)

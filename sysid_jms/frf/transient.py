@@ -73,6 +73,9 @@ MATERIAL = 0.5
 MOVE = 0.25
 #: Family-wise false-alarm probability of the pair's significance, per output and span.
 LEVEL = 1e-3
+#: Largest product (rows x columns x inner) handed to BLAS at once: OpenBLAS threads larger
+#: ones (from about 65 536), which on a loaded machine is slower by orders of magnitude.
+SINGLE_THREAD = 40_000
 
 
 def _surface(e, w, tb, rates, offsets, sample_var):
@@ -95,10 +98,10 @@ def _surface(e, w, tb, rates, offsets, sample_var):
     turn = (starts[:, None, :] * within[None, :, :]).reshape(-1, tb.size)[:count]
     # the data's rows and the weights' row against every pair, in products small
     # enough that BLAS keeps them on one thread (a threaded call on a busy
-    # machine costs more than these sums)
+    # machine costs a thousand times these sums: 15 ms against 20 us)
     rows = np.concatenate([e, w[None, :].astype(complex)])
     weighted = (rows[:, None, :] * decay[None, :, :]).reshape(-1, tb.size)  # (rows * R, blocks)
-    chunk = max(1, 120_000 // (count * tb.size))
+    chunk = max(1, SINGLE_THREAD // (count * tb.size))
     sums = np.concatenate(
         [weighted[i : i + chunk] @ turn.T for i in range(0, weighted.shape[0], chunk)]
     ).reshape(rows.shape[0], rates.size, count)  # (outputs + 1, R, D)
