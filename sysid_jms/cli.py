@@ -70,6 +70,8 @@ class _Tolerance(click.ParamType):
             return value
         name, sep, text = str(value).partition("=")
         text = text.strip()
+        if "_" in text:  # float() takes 1_0; a typo here must not pass for 10
+            text = "?"
         try:
             number = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)
         except ValueError:

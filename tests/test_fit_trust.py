@@ -18,6 +18,7 @@ from helpers import measured_frf
 from oracles import direct_solve
 
 from sysid_jms.cli import main
+from sysid_jms.exceptions import FitError
 from sysid_jms.fit import FitResult, fit
 from sysid_jms.fit.validation import ljung_box, p_value
 from sysid_jms.model import Parameters, preset
@@ -234,3 +235,51 @@ def test_the_report_of_dedicated_only_data_recommends_no_gain():
         "run a decoupled sweep (alpha > 0) as well."
     ]
     assert any("only the sum k_ag + k_theta is determined" in t for t in texts)
+
+
+def test_a_curved_profile_closes():
+    """The secant steps of the profile follow a profile that rises faster than a parabola."""
+    from sysid_jms.fit.profile import profile_interval
+
+    prof = profile_interval(lambda x: (x - 10) ** 2 + 0.5 * (x - 10) ** 4, 10.0, 1.0, lower=0.0)
+    # (x-10)^2 + 0.5 (x-10)^4 = 3.8415 at |x - 10| = 1.3983
+    assert prof.low == pytest.approx(10 - 1.3983, abs=0.01)
+    assert prof.high == pytest.approx(10 + 1.3983, abs=0.01)
+    at_zero = profile_interval(lambda x: (x - 1) ** 2, 1.0, 1.0, lower=0.0)
+    assert at_zero.low == 0.0 and at_zero.hit_bound
+    assert profile_interval(lambda x: 0.0, 1.0, 1.0).high is None  # flat: open
+
+
+def test_a_parameter_truly_at_zero_is_not_a_warning():
+    """c_ag = 0 truly (joint data): at its bound half the time, which is no model error.
+
+    Before, 9 of 10 such fits were warned ("sits at its bound"); 6 fits warn
+    at most once at the 1 % design rate (P(>= 2) < 0.002), and catch a 50 %
+    false-alarm rate with P(>= 2) = 0.89.
+    """
+    truth = SPEC.replace(c_ag=0.0)
+    rng = np.random.default_rng(12)
+    warned = 0
+    for _ in range(6):
+        res = fit(
+            frfs([0.0, 1.5], rng, truth), start=preset("damped"), fixed=TRUE_LC, tolerance=EXACT
+        )
+        assert confidently_wrong(res, truth) == []
+        lo, hi = res.parameters["c_ag"]["ci95"]
+        assert lo is not None and hi is not None and lo <= 0.0 + 1e-12 <= hi + 1e-12
+        warned += bool(res.warnings)
+    assert warned <= 1
+
+
+def test_a_partner_fixed_as_exact_is_named():
+    """Dedicated data with k_theta fixed (no tolerance): k_ag is determined only given it."""
+    data = frfs([0.0], np.random.default_rng(13))
+    wrong = dict(TRUE_LC, k_theta=1.3 * SPEC.k_theta)
+    res = fit(data, start=preset("damped"), fixed=wrong, tolerance=EXACT)
+    assert "k_theta" in res.identifiability["determined_only_given"]["k_ag"]
+    assert any("k_ag is determined only given k_theta" in line for line in res.verdict["lines"])
+    stated = fit(data, start=preset("damped"), fixed=wrong, tolerance=dict(EXACT, k_theta=0.3))
+    k_ag = stated.parameters["k_ag"]  # the tolerance carries k_theta's error into k_ag
+    assert not k_ag["determined"] or abs(k_ag["value"] - SPEC.k_ag) < 2 * k_ag["stderr"]
+    with pytest.raises(FitError, match="fixed at 0"):
+        fit(data, start=preset("damped"), fixed=dict(wrong, c_ag=0.0), tolerance={"c_ag": 0.3})

@@ -217,6 +217,7 @@ def _parameter(name: str, v: Any, where: str) -> dict[str, Any]:
     _req(out, "determined", where, lambda x, w: _bool(x, w, null=True))
     _opt(out, "ci95_profile", where, _pair)
     _opt(out, "at_bound", where, _bool)
+    _opt(out, "pushed_below_bound_se", where, _number_or_null)
     _opt(out, "interval", where, lambda x, w: _choice(x, w, INTERVAL_KINDS, null=True))
     _opt(out, "tolerance_rel", where, lambda x, w: _num(x, w, minimum=0.0))
     _opt(out, "start", where, physical)
@@ -275,6 +276,12 @@ def _identifiability(v: Any, where: str) -> dict[str, Any]:
     )
     _opt(out, "undetermined", where, lambda x, w: _list(x, w, _str))
     _opt(out, "combinations", where, lambda x, w: _list(x, w, _combination))
+    _opt(
+        out,
+        "determined_only_given",
+        where,
+        lambda x, w: {k: _list(y, _at(w, k), _str) for k, y in _obj(x, w).items()},
+    )
     _opt(out, "advice", where, lambda x, w: _list(x, w, _str))
     return out
 

@@ -302,11 +302,17 @@ def blind_probes(
 
 
 def at_bound(info: Information, lower: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """Return True where a parameter sits on its lower bound, or within one standard error of it."""
+    """Return True where a parameter sits on its lower bound, or within one standard error of it.
+
+    Within one standard error counts where that error is at most the
+    parameter's reference scale; a larger one says the parameter is not
+    determined at all, wherever it is.
+    """
     se = info.stderr
     gap = info.values - lower
     tiny = 1e-6 * info.scale
-    return np.where(np.isfinite(se), gap <= np.maximum(se, tiny), gap <= tiny)
+    near = np.isfinite(se) & (se <= info.scale) & (gap <= se)
+    return near | (gap <= tiny)
 
 
 def report(info: Information, bound: NDArray[np.bool_]) -> dict[str, Any]:
@@ -327,7 +333,7 @@ def report(info: Information, bound: NDArray[np.bool_]) -> dict[str, Any]:
         if n not in undetermined:
             continue
         size = "infinite" if not math.isfinite(r) else f"{100 * r:.0f} %"
-        where = f"at its bound (value {v:.3g}, within one standard error of 0); " if b else ""
+        where = f"at or within one standard error of its lower bound (value {v:.3g}); " if b else ""
         advice.append(
             f"{n} is not determined by these data ({where}relative standard error {size}): "
             f"fix it with --fix {n}=VALUE, or add data that show it"

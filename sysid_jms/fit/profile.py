@@ -93,7 +93,7 @@ def profile_interval(
                 return lower, True
             if abs(r1 - target) <= 0.02 * target:
                 return x1, False
-            if r1 <= r0 + 1e-12:  # flat: step out
+            if sign * (r1 - r0) / (x1 - x0) <= 1e-12:  # flat (not rising outwards): step out
                 x2 = x0 + 2.0 * (x1 - x0)
             else:
                 x2 = x1 + (target - r1) * (x1 - x0) / (r1 - r0)

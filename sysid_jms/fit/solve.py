@@ -197,6 +197,12 @@ def fit(
     if not free_names:
         raise FitError("nothing to fit: every parameter is fixed")
     tol = _tolerances(tolerance or {}, free_names)
+    for name in sorted(set(tolerance or {}) & set(tol)):
+        if getattr(base, name) == 0:
+            raise FitError(
+                f"--tolerance {name}: {name} is fixed at 0, where a relative tolerance means "
+                "nothing; fix it at a value > 0, or give no tolerance"
+            )
     datasets = prepare(frfs, include_flagged=include_flagged)
     problem = FitProblem(datasets)
     n_res = 2 * problem.n_points
@@ -220,16 +226,36 @@ def fit(
     stderr = info.stderr
     rel = stderr / info.scale
     intervals = _intervals(problem, values, free_names, info, bound, chi2, profile, max_nfev)
-    bound = bound | np.array([intervals[n][2] for n in free_names])
     ident = report(info, bound)
-    for n, (lo, hi, _, _) in intervals.items():
-        if (lo is None or hi is None) and n not in ident["undetermined"]:
+    for n, (lo, hi, hit, _) in intervals.items():
+        if n in ident["undetermined"]:
+            continue
+        why = (
+            "its profile likelihood does not close"
+            if lo is None or hi is None
+            else "its 95 % interval reaches its lower bound"
+            if hit
+            else None
+        )
+        if why:
             ident["undetermined"].append(n)
             ident["advice"].append(
-                f"{n} is not determined by these data (its profile likelihood does not close): "
+                f"{n} is not determined by these data ({why}): "
                 f"fix it with --fix {n}=VALUE, or add data that show it"
             )
-    ident["at_bound"] = [n for n, b in zip(free_names, bound, strict=True) if b]
+    pushed = _pushed_below_bound(problem, values, free_names, info, lower, reference)
+    stated = set(tolerance or {}) | set(DEFAULT_TOLERANCE)
+    exact_fixed = [n for n in PARAMETER_NAMES if n not in free_names and n not in stated]
+    given = _determined_only_given(problem, values, free_names, exact_fixed, redchi, reference)
+    determined_now = [n for n in free_names if n not in ident["undetermined"]]
+    conditional = {n: given[n] for n in determined_now if given.get(n)}
+    for n, names in conditional.items():
+        ident["advice"].append(
+            f"{n} is determined only because {', '.join(names)} "
+            f"{'is' if len(names) == 1 else 'are'} fixed as exact: state how well with "
+            f"--tolerance {names[0]}=PCT%, or its value is only as good as theirs"
+        )
+    ident["determined_only_given"] = conditional
 
     params_out: dict[str, dict[str, Any]] = {}
     for name in PARAMETER_NAMES:
@@ -247,6 +273,8 @@ def fit(
             entry["ci95"] = [lo, hi]
             entry["interval"] = kind
             entry["at_bound"] = bool(bound[i])
+            if bound[i]:
+                entry["pushed_below_bound_se"] = float(pushed[i])
             entry["determined"] = name not in ident["undetermined"]
         else:
             t = tol.get(name, 0.0)
@@ -316,6 +344,57 @@ def fit(
         warnings=warnings,
         verdict=verdict(params_out, derived_out, ident, warnings),
     )
+
+
+def _determined_only_given(
+    problem: FitProblem,
+    values: dict[str, float],
+    free: list[str],
+    fixed: list[str],
+    redchi: float,
+    reference: Mapping[str, float],
+) -> dict[str, list[str]]:
+    """For each free parameter, the exactly fixed ones it would not be determined without.
+
+    Each fixed parameter in turn is freed in the information (no refit): a
+    free parameter that is determined now, and would not be with it free,
+    is determined only by the choice to fix it (dedicated data with k_theta
+    fixed determine k_ag, at whatever value k_theta was fixed).
+    """
+    out: dict[str, list[str]] = {n: [] for n in free}
+    if not fixed:
+        return out
+    jac = _jacobian(problem, values, free + fixed, reference)
+    base = analyse(jac[:, : len(free)], free, values, redchi, reference=reference).determined()
+    for j, name in enumerate(fixed):
+        cols = np.column_stack([jac[:, : len(free)], jac[:, len(free) + j]])
+        wider = analyse(cols, free + [name], values, redchi, reference=reference).determined()
+        for i, n in enumerate(free):
+            if base[i] and not wider[i]:
+                out[n].append(name)
+    return out
+
+
+def _pushed_below_bound(
+    problem: FitProblem,
+    values: dict[str, float],
+    free: list[str],
+    info: Information,
+    lower: NDArray[np.float64],
+    reference: Mapping[str, float],
+) -> NDArray[np.float64]:
+    """How far, in standard errors, the unconstrained Gauss-Newton step goes below each bound.
+
+    Positive where the data ask for a value the bound forbids: the step from
+    the estimate, ``-(J^T J)^+ J^T r``, ends below the bound by that many
+    standard errors. A parameter whose true value is at the bound lands there
+    half the time with a step of under a standard error: that is no evidence.
+    """
+    jac = _jacobian(problem, values, free, reference) * info.scale
+    step = -np.linalg.lstsq(jac, problem.residual(values), rcond=1e-8)[0] * info.scale
+    se = info.stderr
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(np.isfinite(se) & (se > 0), (lower - info.values - step) / se, 0.0)
 
 
 def _constrained(

@@ -47,6 +47,9 @@ __all__ = [
 #: False-alarm rate of each test, for the fit as a whole.
 FALSE_ALARM = 0.01
 _MAX_LAGS = 5
+#: A parameter at its bound is warned about when the data push below it by more than this
+#: many standard errors (one-sided, 1 %).
+_PUSHED_SE = 2.326
 
 
 def p_value(chi2: float, dof: int) -> float:
@@ -161,8 +164,9 @@ def warnings_for(
             f"the model misses the data by more than their noise (reduced chi-square "
             f"{statistics['redchi']:.2f}, p = {p:.1g}): likely a fixed parameter that is off "
             "(k_lc, c_lc: state how well it is known with --tolerance), dynamics the model "
-            "lacks, or sigma underestimated; the intervals are widened by the square root of "
-            "the reduced chi-square, which covers noise only"
+            "lacks, sigma underestimated, or the fit stopped in a local minimum (try another "
+            "--start); the intervals are widened by the square root of the reduced "
+            "chi-square, which covers noise only"
         )
     n_white = max(1, sum(1 for w in whiteness if w["p_value"] is not None))
     for w in whiteness:
@@ -182,11 +186,16 @@ def warnings_for(
                 "it lacks, or a fixed parameter that is off)"
             )
     for name, entry in parameters.items():
-        if entry.get("at_bound") and relative_stderr.get(name, math.inf) < UNDETERMINED_REL:
+        pushed = entry.get("pushed_below_bound_se", 0.0)
+        if (
+            entry.get("at_bound")
+            and relative_stderr.get(name, math.inf) < UNDETERMINED_REL
+            and pushed > _PUSHED_SE
+        ):
             out.append(
-                f"{name} sits at its bound ({entry['value']:.3g}) although the data would "
-                "otherwise determine it: they ask for a value the model does not allow (check "
-                "the model's structure, or the recording's sign conventions)"
+                f"{name} sits at its bound ({entry['value']:.3g}) and the data ask for less "
+                f"({pushed:.1f} standard errors below it): a value the model does not allow "
+                "(check the model's structure, or the recording's sign conventions)"
             )
     return out
 
@@ -214,6 +223,8 @@ def verdict(
     if undetermined:
         lines.append("not determined: " + ", ".join(undetermined))
         lines += [c["note"] for c in identifiability.get("combinations", [])]
+    for name, given in identifiability.get("determined_only_given", {}).items():
+        lines.append(f"{name} is determined only given {', '.join(given)} as fixed")
     if warnings:
         lines.append(f"{len(warnings)} warning{'s' if len(warnings) > 1 else ''} about the model")
     if warnings:
