@@ -93,6 +93,12 @@ def test_run_refuses_a_folder_that_holds_something(run_dir, capsys, tmp_path):
     protocols = [str(PROTOCOLS / f"elbow_fe_{m}.toml") for m in ("dedicated", "decoupled")]
     assert main(["run", *protocols, "--out", str(run_dir), "--resume"]) == 0
     assert {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir()} == stamps
+    # its last lines are the verdict: the gain, then any warnings
+    lines = capsys.readouterr().out.strip().splitlines()
+    last = max(i for i, line in enumerate(lines) if line.startswith("verdict: "))
+    assert lines[last] == "verdict: ok"
+    assert lines[last + 1].startswith("  ideal decoupling gain alpha* = ")
+    assert all(line.startswith(("  ", "warning: ")) for line in lines[last + 1 :])
     # ... but not with another seed, or another protocol of the same name
     assert main(["run", *protocols, "--out", str(run_dir), "--resume", "--seed", "5"]) == 2
     assert "recorded with seed 0, not 5" in capsys.readouterr().err

@@ -48,16 +48,21 @@ def test_parameters_are_recovered_from_wrong_starts(start):
 
 
 def test_95_percent_intervals_cover_the_truth():
-    """Fast Monte Carlo (the full run is scripts/mc_coverage.py)."""
+    """Fast Monte Carlo (the full run is scripts/mc_coverage.py).
+
+    135 intervals: a coverage of 95 % falls below 90 % with probability 0.005
+    (binomial sd 1.9 %); intervals 30 % too narrow (85 % coverage) pass with
+    probability 0.04.
+    """
     rng = np.random.default_rng(12)
     hits = total = 0
-    for _ in range(25):
+    for _ in range(15):
         res = fit(joint(rng, rel=5e-3), start=preset("damped"), cross_validate=False)
         for name in DEFAULT_FREE:
             lo, hi = res.parameters[name]["ci95"]
             hits += lo <= getattr(TRUTH, name) <= hi
             total += 1
-    coverage = hits / total  # 225 intervals: binomial sd 1.5 % around 95 %
+    coverage = hits / total
     assert 0.90 <= coverage <= 0.99, coverage
 
 

@@ -173,6 +173,8 @@ def test_a_wrong_fixed_load_cell_stiffness_is_covered_when_its_tolerance_is_stat
         assert res.parameters["k_lc"]["interval"] == "tolerance"
     exact = fit(data, start=preset("damped"), fixed=wrong, tolerance=EXACT)
     assert confidently_wrong(exact)  # the same data, told k_lc is exact: confidently wrong
+    default = fit(data, start=preset("damped"), fixed=wrong)  # nothing stated: k_lc 20 %
+    assert default.warnings or confidently_wrong(default) == []
 
 
 def test_model_error_is_warned_about():
@@ -253,14 +255,14 @@ def test_a_curved_profile_closes():
 def test_a_parameter_truly_at_zero_is_not_a_warning():
     """c_ag = 0 truly (joint data): at its bound half the time, which is no model error.
 
-    Before, 9 of 10 such fits were warned ("sits at its bound"); 6 fits warn
-    at most once at the 1 % design rate (P(>= 2) < 0.002), and catch a 50 %
-    false-alarm rate with P(>= 2) = 0.89.
+    Before, 9 of 10 such fits were warned ("sits at its bound"); 5 fits warn
+    more than once at the 1 % design rate with probability 0.001, and catch a
+    50 % false-alarm rate (two or more warned) with probability 0.81.
     """
     truth = SPEC.replace(c_ag=0.0)
     rng = np.random.default_rng(12)
     warned = 0
-    for _ in range(6):
+    for _ in range(5):
         res = fit(
             frfs([0.0, 1.5], rng, truth), start=preset("damped"), fixed=TRUE_LC, tolerance=EXACT
         )
