@@ -54,12 +54,32 @@ _Z95 = 1.959963984540054
 #: Relative standard uncertainty of the fixed load-cell parameters when none is stated:
 #: a load cell's stiffness from its data sheet is known to about 20 %, its damping hardly at all.
 DEFAULT_TOLERANCE: dict[str, float] = {"k_lc": 0.2, "c_lc": 1.0}
-_PROFILE_MAX_REL = 2.0  # beyond this relative stderr a profile is not attempted
+_PROFILE_MAX_REL = 2.0
+#: A fit whose chi-square test gives p below this is tried again from more starts.
+_RESTART_P = 0.01  # beyond this relative stderr a profile is not attempted
 
 
 def _lower(name: str) -> float:
     spec = PARAMETER_SPECS[name]
     return spec.minimum if spec.strictly_positive else 0.0
+
+
+def _rescue_starts(base: Parameters, free: Sequence[str]) -> list[Parameters]:
+    """Return more starts for a fit that ended far from the data.
+
+    The elbow's stiffnesses, mass and dampings scaled together by 1/3 and 3,
+    and the load side's by the same: a local minimum of this model is most
+    often a wrong split between the two subsystems.
+    """
+    elbow = ("k_ag", "k_theta", "m_el", "c_el", "c_ag")
+    load = ("k_ant", "m_lc", "c_ant")
+    starts = []
+    for group in (elbow, load):
+        for factor in (1 / 3, 3.0):
+            change = {n: getattr(base, n) * factor for n in group if n in free}
+            if change:
+                starts.append(base.replace(**change))
+    return starts
 
 
 def _optimise(
@@ -213,9 +233,13 @@ def fit(
     best = _optimise(problem, starts, free_names, max_nfev)
     if best is None:
         raise FitError("the fit failed from every start (the model gave no finite residual)")
+    dof = n_res - len(free_names)
+    if p_value(float(best[1].chisqr), dof) < _RESTART_P:  # a local minimum? more starts
+        rescue = _optimise(problem, _rescue_starts(base, free_names), free_names, max_nfev)
+        if rescue is not None and rescue[1].chisqr < best[1].chisqr:
+            best = rescue
     _, result, guess = best
     values = {k: float(result.params[k].value) for k in PARAMETER_NAMES}
-    dof = n_res - len(free_names)
     chi2 = float(result.chisqr)
     redchi = chi2 / dof
 
