@@ -285,3 +285,34 @@ def test_a_partner_fixed_as_exact_is_named():
     assert not k_ag["determined"] or abs(k_ag["value"] - SPEC.k_ag) < 2 * k_ag["stderr"]
     with pytest.raises(FitError, match="fixed at 0"):
         fit(data, start=preset("damped"), fixed=dict(wrong, c_ag=0.0), tolerance={"c_ag": 0.3})
+
+
+def test_a_local_minimum_is_left_for_the_data_s_own():
+    """Dedicated 20-80 Hz data: from the damped preset the two starts both stop in a local
+    minimum (reduced chi-square 1.5e5 in 3 of 3 seeds, k_ant confidently wrong); the
+    restarts that a failed chi-square test triggers reach the truth's (0.82-0.96)."""
+    spec = Parameters(
+        k_ag=9685.3,
+        k_ant=9295.6,
+        k_lc=1e7,
+        k_theta=9933.6,
+        m_el=5.6738,
+        m_lc=0.053718,
+        c_el=32.758,
+        c_ag=16.065,
+        c_ant=1.8007,
+        c_lc=27.0,
+        tau=1e-3,
+    )
+    f = np.geomspace(20.0, 80.0, 40)
+    truth = direct_solve(spec, f, 0.0)
+    data = []
+    for seed, o in enumerate(("tension", "position")):
+        g = np.random.default_rng(seed)
+        sigma = REL[o] * np.abs(truth[o])
+        noise = (g.standard_normal(f.size) + 1j * g.standard_normal(f.size)) * sigma / 2**0.5
+        data.append(measured_frf("d", 0.0, o, f, truth[o] + noise, sigma))
+    res = fit(data, start=preset("damped"), fixed={"k_lc": 1e7, "c_lc": 27.0}, tolerance=EXACT)
+    assert res.statistics["redchi"] < 1.3
+    assert res.warnings == []
+    assert confidently_wrong(res, spec) == []
