@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import measured_frf
 from oracles import direct_solve
 
 from sysid_jms.acquisition import SimulatedRig
@@ -58,32 +59,23 @@ def step_covariances(alpha):
 
 def frfs_of(alpha, ht, hp, cov, *, cross=True):
     """The two FRF records of one sweep, with their covariances."""
-    n = F_HZ.size
-    common = dict(
-        dataset=f"a{alpha:g}",
-        alpha=alpha,
-        frequency_hz=F_HZ,
-        snr_db=np.zeros(n),
-        thd_pct=np.zeros(n),
-        n_used=np.full(n, 4000),
-        flags=((),) * n,
-        step=np.arange(n),
-        window_start_s=np.zeros(n),
-        window_stop_s=np.full(n, 2.0),
-    )
     out = []
     for name, value, own, other, xc in (
         ("tension", ht, cov[:, :2, :2], "position", cov[:, :2, 2:]),
         ("position", hp, cov[:, 2:, 2:], "tension", cov[:, 2:, :2]),
     ):
+        sigma = np.sqrt(own[:, 0, 0] + own[:, 1, 1])
         out.append(
-            FrequencyResponse(
-                output=name,
-                value=value,
-                sigma=np.sqrt(own[:, 0, 0] + own[:, 1, 1]),
+            measured_frf(
+                f"a{alpha:g}",
+                alpha,
+                name,
+                F_HZ,
+                value,
+                sigma,
+                snr_db=np.zeros(F_HZ.size),
                 covariance=own,
                 cross_covariance={other: xc} if cross else {},
-                **common,
             )
         )
     return out

@@ -106,6 +106,9 @@ class Information:
         Reference scale of each (:func:`reference_scales`).
     vt, sv : ndarray
         Right singular vectors (rows) and singular values of the scaled Jacobian.
+    u : ndarray
+        Its left singular vectors (residuals x parameters): ``u[:, keep]`` spans
+        what the fit's parameters can explain.
     inflate : float
         ``max(1, reduced chi-square)``: the factor on the data part of the covariance.
     consider : ndarray
@@ -121,6 +124,7 @@ class Information:
     vt: NDArray[np.float64]
     sv: NDArray[np.float64]
     inflate: float
+    u: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
     consider: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
     consider_var: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     consider_names: tuple[str, ...] = ()
@@ -196,16 +200,17 @@ class Information:
         out[k] = math.sqrt(self.inflate) / self.sv[k]
         return out
 
-    def stderr_of(self, gradient: NDArray[np.float64], fixed_gradient: Any = None) -> float:
-        """Return the standard error of a quantity with this gradient (inf: not determined)."""
-        return self.assess(gradient, fixed_gradient)[0]
-
     @property
     def stderr(self) -> NDArray[np.float64]:
         """Standard error of each free parameter (inf along a null direction)."""
         return np.array(
-            [self.stderr_of(np.eye(len(self.names))[i]) for i in range(len(self.names))]
+            [self.assess(np.eye(len(self.names))[i])[0] for i in range(len(self.names))]
         )
+
+    def gauss_newton_step(self, residual: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the least-squares step ``-(J^T J)^+ J^T r`` of the free parameters [absolute]."""
+        k = self.keep
+        return -(self.vt[k].T @ ((self.u[:, k].T @ residual) / self.sv[k])) * self.scale
 
     @property
     def condition(self) -> float:
@@ -237,7 +242,7 @@ def analyse(
 ) -> Information:
     """Analyse the whitened residual's Jacobian ``jac`` (absolute units, one column per name)."""
     scale = reference_scales(values, names, reference)
-    _, sv, vt = np.linalg.svd(jac * scale, full_matrices=False)
+    u, sv, vt = np.linalg.svd(jac * scale, full_matrices=False)
     return Information(
         names=tuple(names),
         values=np.array([values[n] for n in names], dtype=float),
@@ -245,6 +250,7 @@ def analyse(
         vt=vt,
         sv=sv,
         inflate=max(1.0, float(redchi)),
+        u=u,
         consider=np.zeros((len(names), 0)) if consider is None else np.asarray(consider),
         consider_var=np.asarray(consider_var, dtype=float),
         consider_names=tuple(consider_names),

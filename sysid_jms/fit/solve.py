@@ -126,6 +126,13 @@ def _jacobian(
     return np.column_stack(cols) if cols else np.zeros((2 * problem.n_points, 0))
 
 
+def _considered(free: Sequence[str], tolerance: Mapping[str, float], values: dict[str, float]):
+    """Return the fixed parameters whose stated tolerance gives them a variance."""
+    return [
+        n for n in PARAMETER_NAMES if n in tolerance and n not in free and tolerance[n] * values[n]
+    ]
+
+
 def _information(
     problem: FitProblem,
     values: dict[str, float],
@@ -133,12 +140,13 @@ def _information(
     tolerance: Mapping[str, float],
     redchi: float,
     reference: Mapping[str, float],
+    jac: NDArray | None = None,
 ) -> Information:
-    considered = [
-        n for n in PARAMETER_NAMES if n in tolerance and n not in free and tolerance[n] * values[n]
-    ]
-    jac = _jacobian(problem, values, free + considered, reference)
-    j_free, j_fixed = jac[:, : len(free)], jac[:, len(free) :]
+    """Return the information at ``values``; ``jac``: free, then considered columns, if known."""
+    considered = _considered(free, tolerance, values)
+    if jac is None:
+        jac = _jacobian(problem, values, free + considered, reference)
+    j_free, j_fixed = jac[:, : len(free)], jac[:, len(free) : len(free) + len(considered)]
     info = analyse(j_free, free, values, redchi, reference=reference)
     if not considered:
         return info
@@ -244,7 +252,12 @@ def fit(
     redchi = chi2 / dof
 
     reference = start.to_dict()
-    info = _information(problem, values, free_names, tol, redchi, reference)
+    # one Jacobian at the optimum: the free parameters, the considered and the exactly fixed
+    considered = _considered(free_names, tol, values)
+    stated = set(tolerance or {}) | set(DEFAULT_TOLERANCE)
+    exact_fixed = [n for n in PARAMETER_NAMES if n not in free_names and n not in stated]
+    jac = _jacobian(problem, values, free_names + considered + exact_fixed, reference)
+    info = _information(problem, values, free_names, tol, redchi, reference, jac)
     lower = np.array([_lower(n) for n in free_names])
     bound = at_bound(info, lower)
     stderr = info.stderr
@@ -267,10 +280,12 @@ def fit(
                 f"{n} is not determined by these data ({why}): "
                 f"fix it with --fix {n}=VALUE, or add data that show it"
             )
-    pushed = _pushed_below_bound(problem, values, free_names, info, lower, reference)
-    stated = set(tolerance or {}) | set(DEFAULT_TOLERANCE)
-    exact_fixed = [n for n in PARAMETER_NAMES if n not in free_names and n not in stated]
-    given = _determined_only_given(problem, values, free_names, exact_fixed, redchi, reference)
+    residual = problem.residual(values)
+    pushed = _pushed_below_bound(residual, info, lower)
+    n_free, n_known = len(free_names), len(free_names) + len(considered)
+    given = _determined_only_given(
+        jac[:, :n_free], jac[:, n_known:], free_names, exact_fixed, values, redchi, reference
+    )
     determined_now = [n for n in free_names if n not in ident["undetermined"]]
     conditional = {n: given[n] for n in determined_now if given.get(n)}
     for n, names in conditional.items():
@@ -316,8 +331,7 @@ def fit(
     cov = info.cov
     sd = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
     corr = np.where(np.isfinite(np.outer(stderr, stderr)), cov / np.outer(sd, sd), np.nan)
-    residual = problem.residual(values)
-    null = fitted_noise(_fitted_basis(info, problem, values, free_names, reference))
+    null = fitted_noise(info.u[:, info.keep])
     ds_out, whiteness = _datasets(problem, values, datasets, residual, null)
     stats: dict[str, Any] = {
         "chi2": chi2,
@@ -371,10 +385,11 @@ def fit(
 
 
 def _determined_only_given(
-    problem: FitProblem,
-    values: dict[str, float],
+    j_free: NDArray,
+    j_fixed: NDArray,
     free: list[str],
     fixed: list[str],
+    values: dict[str, float],
     redchi: float,
     reference: Mapping[str, float],
 ) -> dict[str, list[str]]:
@@ -383,15 +398,15 @@ def _determined_only_given(
     Each fixed parameter in turn is freed in the information (no refit): a
     free parameter that is determined now, and would not be with it free,
     is determined only by the choice to fix it (dedicated data with k_theta
-    fixed determine k_ag, at whatever value k_theta was fixed).
+    fixed determine k_ag, at whatever value k_theta was fixed). ``j_fixed``
+    holds the fixed parameters' Jacobian columns, in ``fixed`` order.
     """
     out: dict[str, list[str]] = {n: [] for n in free}
     if not fixed:
         return out
-    jac = _jacobian(problem, values, free + fixed, reference)
-    base = analyse(jac[:, : len(free)], free, values, redchi, reference=reference).determined()
+    base = analyse(j_free, free, values, redchi, reference=reference).determined()
     for j, name in enumerate(fixed):
-        cols = np.column_stack([jac[:, : len(free)], jac[:, len(free) + j]])
+        cols = np.column_stack([j_free, j_fixed[:, j]])
         wider = analyse(cols, free + [name], values, redchi, reference=reference).determined()
         for i, n in enumerate(free):
             if base[i] and not wider[i]:
@@ -400,12 +415,7 @@ def _determined_only_given(
 
 
 def _pushed_below_bound(
-    problem: FitProblem,
-    values: dict[str, float],
-    free: list[str],
-    info: Information,
-    lower: NDArray[np.float64],
-    reference: Mapping[str, float],
+    residual: NDArray[np.float64], info: Information, lower: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """How far, in standard errors, the unconstrained Gauss-Newton step goes below each bound.
 
@@ -414,8 +424,7 @@ def _pushed_below_bound(
     standard errors. A parameter whose true value is at the bound lands there
     half the time with a step of under a standard error: that is no evidence.
     """
-    jac = _jacobian(problem, values, free, reference) * info.scale
-    step = -np.linalg.lstsq(jac, problem.residual(values), rcond=1e-8)[0] * info.scale
+    step = info.gauss_newton_step(residual)
     se = info.stderr
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(np.isfinite(se) & (se > 0), (lower - info.values - step) / se, 0.0)
@@ -494,19 +503,6 @@ def _intervals(
         else:
             out[name] = (None, None, bool(bound[i]), "none")
     return out
-
-
-def _fitted_basis(
-    info: Information,
-    problem: FitProblem,
-    values: dict[str, float],
-    free: list[str],
-    reference: Mapping[str, float],
-) -> NDArray:
-    """Orthonormal basis (residuals x rank) of what the fit's parameters can explain."""
-    jac = _jacobian(problem, values, free, reference) * info.scale
-    u, s, _ = np.linalg.svd(jac, full_matrices=False)
-    return u[:, s > (s[0] if s.size else 0.0) * 1e-8]
 
 
 def _datasets(
