@@ -74,9 +74,9 @@ def main() -> None:
     ):
         st = res.statistics
         err = max(
-            abs(res.parameters[n]["value"] - getattr(TRUTH, n)) / res.parameters[n]["stderr"]
+            abs(res.parameters[n].value - getattr(TRUTH, n)) / res.parameters[n].stderr
             for n in res.parameters
-            if res.parameters[n]["vary"]
+            if res.parameters[n].vary
         )
         print(
             f"{label:30s} {wall:7.3f} s  {st['nfev']:4d} evaluations  reduced chi2 "

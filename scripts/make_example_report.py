@@ -26,7 +26,7 @@ def main() -> None:
     result = fit_inputs([a.relative_to(ROOT) for a in archives], FitSettings())
     result.write_json(fit_json)
     write_report([fit_json], report)
-    print(f"{report.relative_to(ROOT)}: reduced chi2 {result.statistics['redchi']:.3f}")
+    print(f"{report.relative_to(ROOT)}: reduced chi2 {result.statistics.redchi:.3f}")
 
 
 if __name__ == "__main__":

@@ -116,7 +116,7 @@ def main() -> None:
         z, redchi = [], []
         for _ in range(n):
             res = fit(datasets(rng, relative_sigma=5e-3), start=preset("damped"))
-            redchi.append(res.statistics["redchi"])
+            redchi.append(res.statistics.redchi)
             z.append([_z(res, name) for name in DEFAULT_FREE])
         report(f"{n} replicates, uncorrelated synthetic FRFs", z)
         print(f"  mean reduced chi2 {np.mean(redchi):.3f}")
@@ -133,7 +133,7 @@ def main() -> None:
             corr.append(np.median(coherence / (t.sigma * p.sigma)))
             for kind, data in (("block", frfs), ("plain", without_cross(frfs))):
                 res = fit(data, start=preset("damped"))
-                redchi[kind].append(res.statistics["redchi"])
+                redchi[kind].append(res.statistics.redchi)
                 z[kind].append([_z(res, name) for name in DEFAULT_FREE])
         print(
             f"{n} replicates, noisy command; median |correlation| of a step's tension and "
@@ -150,7 +150,7 @@ def main() -> None:
 
 def _z(res, name):
     p = res.parameters[name]
-    return (p["value"] - getattr(TRUTH, name)) / p["stderr"]
+    return (p.value - getattr(TRUTH, name)) / p.stderr
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 from rich.console import Console
@@ -39,6 +39,9 @@ from .model import (
     parse_assignment,
     preset,
 )
+
+if TYPE_CHECKING:
+    from .fit import FitResult
 
 __all__ = ["cli", "console_main", "main"]
 
@@ -656,56 +659,56 @@ def refit_command(
     return 1 if counts["failed"] else 0
 
 
-def _print_fit(result: Any, out: str) -> None:
+def _print_fit(result: FitResult, out: str) -> None:
     console = _console()
     st = result.statistics
     table = Table(
-        title=f"{out}: chi2 {st['chi2']:.1f}, reduced chi2 {st['redchi']:.3f} "
-        f"({st['n_points']} points, {st['n_free']} free)",
+        title=f"{out}: chi2 {st.chi2:.1f}, reduced chi2 {st.redchi:.3f} "
+        f"({st.n_points} points, {st.n_free} free)",
         title_justify="left",
     )
     for col in ("parameter", "unit", "start", "value", "stderr", "95 % interval", "determined"):
         table.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
     for name, p in result.parameters.items():
-        if p["vary"]:
-            lo, hi = p["ci95"]
-            det = "yes" if p["determined"] else ("NO, at bound" if p.get("at_bound") else "NO")
-            kind = " (profile)" if p.get("interval") == "profile" else ""
+        if p.vary:
+            lo, hi = p.ci95
+            det = "yes" if p.determined else ("NO, at bound" if p.at_bound else "NO")
+            kind = " (profile)" if p.interval == "profile" else ""
             table.add_row(
                 name,
-                p["unit"],
-                f"{p['start']:.5g}",
-                f"{p['value']:.6g}",
-                _g(p["stderr"], ".3g"),
+                p.unit,
+                f"{p.start:.5g}",
+                f"{p.value:.6g}",
+                _g(p.stderr, ".3g"),
                 f"[{_g(lo, '.5g')}, {_g(hi, '.5g')}]{kind}",
                 det,
             )
         else:
-            tol = p.get("tolerance_rel") or 0.0
+            tol = p.tolerance_rel or 0.0
             note = f"fixed +-{100 * tol:.0f} %" if tol else "fixed"
-            table.add_row(name, p["unit"], "", f"{p['value']:.6g}", note, "", "")
+            table.add_row(name, p.unit, "", f"{p.value:.6g}", note, "", "")
     console.print(table)
     ds = Table(title="Datasets", title_justify="left")
     for col in ("dataset", "output", "alpha", "points", "excluded", "reduced chi2", "fit %"):
         ds.add_column(col, justify="left" if col in ("dataset", "output") else "right")
     for d in result.datasets:
         ds.add_row(
-            d["dataset"],
-            d["output"],
-            f"{d['alpha']:g}",
-            str(d["n_points"]),
-            str(d["n_excluded"]),
-            f"{d['redchi']:.3f}",
-            f"{d['nrmse_fit_pct']:.3f}",
+            d.dataset,
+            d.output,
+            f"{d.alpha:g}",
+            str(d.n_points),
+            str(d.n_excluded),
+            f"{d.redchi:.3f}",
+            _g(d.nrmse_fit_pct, ".3f"),
         )
     console.print(ds)
-    for line in result.identifiability["advice"]:
+    for line in result.identifiability.advice:
         console.print(f"[bold]note:[/bold] {line}", highlight=False)
-    for combo in result.identifiability["combinations"]:
-        console.print(f"[bold]note:[/bold] {combo['note']}", highlight=False)
+    for combo in result.identifiability.combinations:
+        console.print(f"[bold]note:[/bold] {combo.note}", highlight=False)
     verdict = result.verdict
-    console.print(f"[bold]verdict: {verdict['status']}[/bold]", highlight=False)
-    for line in verdict["lines"]:
+    console.print(f"[bold]verdict: {verdict.status}[/bold]", highlight=False)
+    for line in verdict.lines:
         console.print(f"  {line}", highlight=False, soft_wrap=True)
     for line in result.warnings:
         console.print(f"[bold]warning:[/bold] {line}", highlight=False, soft_wrap=True)

@@ -72,11 +72,11 @@ def test_run_writes_archives_frfs_fit_and_report(run_dir):
         "report.html",
     ]
     fit = FitResult.read_json(run_dir / "FIT.json")
-    assert 0.7 < fit.statistics["redchi"] < 1.4
+    assert 0.7 < fit.statistics.redchi < 1.4
     truth = SimulatedRig().specimen
     for name in ("k_ag", "k_ant", "k_theta", "m_el", "c_el", "tau"):
         p = fit.parameters[name]
-        assert abs(p["value"] - getattr(truth, name)) < 5 * p["stderr"], name
+        assert abs(p.value - getattr(truth, name)) < 5 * p.stderr, name
     inputs = fit.provenance["inputs"]
     assert {i["protocol_name"] for i in inputs} == {"elbow_fe_dedicated", "elbow_fe_decoupled"}
     assert all(re.fullmatch(r"[0-9a-f]{64}", i["sha256"]) for i in inputs)
@@ -391,7 +391,7 @@ def test_result_folders_and_summary_are_published_never_followed(shelf, tmp_path
     (again,) = refit(good[:1], out, workers=1)
     assert again.status == "ok" and folder.stat().st_ino != old_inode
     assert again.values == first.values
-    assert FitResult.read_json(folder / "FIT.json").statistics["chi2"] == first.values["chi2"]
+    assert FitResult.read_json(folder / "FIT.json").statistics.chi2 == first.values["chi2"]
     assert sorted(p.name for p in out.iterdir()) == [folder.name, "summary.csv"]  # no leftovers
 
 
@@ -593,7 +593,7 @@ def test_a_run_killed_mid_sweep_resumes_to_what_an_uninterrupted_run_records(
     visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
     assert visible == ["FIT.json", "frf.csv", "report.html", "resume_a.h5", "resume_b.h5"]
     _assert_same_as_uninterrupted(out, protocols, 7, tmp_path)
-    assert FitResult.read_json(out / "FIT.json").statistics["n_points"] > 0
+    assert FitResult.read_json(out / "FIT.json").statistics.n_points > 0
 
 
 class _Crash(Exception):
@@ -704,7 +704,7 @@ def test_a_forged_fit_json_in_a_result_folder_is_refitted_not_copied(shelf, tmp_
     with (out / "summary.csv").open() as fh:
         (row,) = csv.DictReader(fh)
     assert float(row["k_ant [N/m]"]) == first.values["k_ant [N/m]"]
-    assert FitResult.read_json(fit_json).statistics["chi2"] == first.values["chi2"]
+    assert FitResult.read_json(fit_json).statistics.chi2 == first.values["chi2"]
 
 
 def test_a_symlink_loop_among_the_archives_is_a_failed_row(tmp_path, capsys):

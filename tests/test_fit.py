@@ -37,14 +37,14 @@ OFF = preset("damped").replace(
 )
 def test_parameters_are_recovered_from_wrong_starts(start):
     res = fit(joint(np.random.default_rng(1)), start=start)
-    assert res.statistics["success"]
-    assert 0.7 < res.statistics["redchi"] < 1.4
+    assert res.statistics.success
+    assert 0.7 < res.statistics.redchi < 1.4
     for name in DEFAULT_FREE:
         p = res.parameters[name]
-        assert p["vary"] and p["determined"], name
-        assert abs(p["value"] - getattr(TRUTH, name)) < 4 * p["stderr"], name
-    assert res.parameters["k_lc"]["vary"] is False
-    assert res.parameters["k_lc"]["value"] == 1e7  # fixed at the start value
+        assert p.vary and p.determined, name
+        assert abs(p.value - getattr(TRUTH, name)) < 4 * p.stderr, name
+    assert res.parameters["k_lc"].vary is False
+    assert res.parameters["k_lc"].value == 1e7  # fixed at the start value
 
 
 def test_95_percent_intervals_cover_the_truth():
@@ -59,7 +59,7 @@ def test_95_percent_intervals_cover_the_truth():
     for _ in range(15):
         res = fit(joint(rng, rel=5e-3), start=preset("damped"), cross_validate=False)
         for name in DEFAULT_FREE:
-            lo, hi = res.parameters[name]["ci95"]
+            lo, hi = res.parameters[name].ci95
             hits += lo <= getattr(TRUTH, name) <= hi
             total += 1
     coverage = hits / total
@@ -70,31 +70,29 @@ def test_dedicated_data_cannot_separate_k_ag_and_k_theta():
     rng = np.random.default_rng(3)
     res = fit([synthetic(0.0, o, rng) for o in ("tension", "position")], start=preset("damped"))
     ident = res.identifiability
-    assert {"k_ag", "k_theta"} <= set(ident["undetermined"])
-    assert res.parameters["k_ag"]["determined"] is False
-    assert ident["rank"] < ident["n_free"]
-    notes = [c["note"] for c in ident["combinations"]]
+    assert {"k_ag", "k_theta"} <= set(ident.undetermined)
+    assert res.parameters["k_ag"].determined is False
+    assert ident.rank < ident.n_free
+    notes = [c.note for c in ident.combinations]
     assert "only the sum k_ag + k_theta is determined" in notes
-    assert any("--fix k_ag=" in a for a in ident["advice"])
+    assert any("--fix k_ag=" in a for a in ident.advice)
     # the sum is determined, and so is what depends only on it
     p = res.parameters
-    assert abs(p["k_ag"]["value"] + p["k_theta"]["value"] - (TRUTH.k_ag + TRUTH.k_theta)) < 50
-    lfz = res.derived["alpha=0"]["approx_hz"]["lfz"]
-    assert np.isfinite(lfz["stderr"]) and lfz["stderr"] < 0.01
-    exact = res.derived["ideal_alpha"]["exact"]  # needs k_ag alone
-    assert exact["determined"] is False and exact["stderr"] is None
-    assert "decoupled sweep" in exact["advice"]
-    assert res.verdict["status"] == "undetermined" and res.verdict["ideal_alpha"] is None
+    assert abs(p["k_ag"].value + p["k_theta"].value - (TRUTH.k_ag + TRUTH.k_theta)) < 50
+    lfz = res.derived.at(0).approx_hz["lfz"]
+    assert np.isfinite(lfz.stderr) and lfz.stderr < 0.01
+    exact = res.derived.ideal_alpha.exact  # needs k_ag alone
+    assert exact.determined is False and exact.stderr is None
+    assert "decoupled sweep" in exact.advice
+    assert res.verdict.status == "undetermined" and res.verdict.ideal_alpha is None
     # fixing one of them makes the rest determined
     fixed = fit(
         [synthetic(0.0, o, rng) for o in ("tension", "position")],
         start=preset("damped"),
         fixed={"k_theta": TRUTH.k_theta, "c_el": TRUTH.c_el},
     )
-    assert fixed.identifiability["undetermined"] == []
-    assert (
-        abs(fixed.parameters["k_ag"]["value"] - TRUTH.k_ag) < 4 * fixed.parameters["k_ag"]["stderr"]
-    )
+    assert fixed.identifiability.undetermined == ()
+    assert abs(fixed.parameters["k_ag"].value - TRUTH.k_ag) < 4 * fixed.parameters["k_ag"].stderr
 
 
 def test_flagged_points_are_excluded_by_default():
@@ -107,22 +105,22 @@ def test_flagged_points_are_excluded_by_default():
     flags[5] = ("clipped",)  # ... that the estimator flagged
     frfs[0] = FrequencyResponse(**{**bad.__dict__, "value": value, "flags": tuple(flags)})
     res = fit(frfs, start=preset("damped"))
-    assert res.datasets[0]["n_excluded"] == 1 and res.datasets[0]["n_points"] == 39
-    assert res.statistics["redchi"] < 1.4
+    assert res.datasets[0].n_excluded == 1 and res.datasets[0].n_points == 39
+    assert res.statistics.redchi < 1.4
     worse = fit(frfs, start=preset("damped"), include_flagged=True)
-    assert worse.statistics["redchi"] > 5
+    assert worse.statistics.redchi > 5
 
 
 def test_derived_dynamics_carry_uncertainty():
     res = fit(joint(np.random.default_rng(5)), start=preset("damped"))
     d = res.derived
-    lfp = d["alpha=1.5"]["poles"][0]["frequency_hz"]
+    lfp = d.at(1.5).poles[0].frequency_hz
     from sysid_jms.model import poles
 
-    assert abs(lfp["value"] - poles(TRUTH)[0].frequency_hz) < 4 * lfp["stderr"]
-    assert 0 < lfp["stderr"] < 0.01
-    assert set(d["alpha=0"]["zeros"]) == {"tension", "applied", "position"}
-    assert d["ideal_alpha"]["approx"]["value"] == pytest.approx(TRUTH.k_ant / TRUTH.k_ag, rel=1e-3)
+    assert abs(lfp.value - poles(TRUTH)[0].frequency_hz) < 4 * lfp.stderr
+    assert 0 < lfp.stderr < 0.01
+    assert set(d.at(0).zeros) == {"tension", "applied", "position"}
+    assert d.ideal_alpha.approx.value == pytest.approx(TRUTH.k_ant / TRUTH.k_ag, rel=1e-3)
 
 
 def test_bad_fit_requests_are_fit_errors():

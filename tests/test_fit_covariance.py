@@ -129,7 +129,7 @@ def noise_free(*, cross=True):
 
 
 def relative_stderr(result):
-    return np.array([result.parameters[n]["stderr"] / getattr(TRUTH, n) for n in DEFAULT_FREE])
+    return np.array([result.parameters[n].stderr / getattr(TRUTH, n) for n in DEFAULT_FREE])
 
 
 def test_the_oracle_shows_that_cross_terms_matter():
@@ -141,7 +141,7 @@ def test_the_oracle_shows_that_cross_terms_matter():
 def test_fit_stderr_is_the_generalised_least_squares_sd():
     gls, diag_reported, _ = oracle_sd()
     res = fit(noise_free(), start=preset("damped"))
-    assert res.statistics["redchi"] < 1e-3  # at the truth: no scaling by it
+    assert res.statistics.redchi < 1e-3  # at the truth: no scaling by it
     np.testing.assert_allclose(relative_stderr(res), gls, rtol=0.03)
     # without the cross terms the same code gives the diagonal weighting's (wrong) sd
     plain = fit(noise_free(cross=False), start=preset("damped"))
@@ -182,7 +182,7 @@ def test_noisy_correlated_data_give_intervals_that_cover():
             frfs += frfs_of(alpha, ht + e[:, 0] + 1j * e[:, 1], hp + e[:, 2] + 1j * e[:, 3], cov)
         res = fit(frfs, start=preset("damped"))
         for name in DEFAULT_FREE:
-            lo, hi = res.parameters[name]["ci95"]
+            lo, hi = res.parameters[name].ci95
             hits += lo <= getattr(TRUTH, name) <= hi
             total += 1
     assert hits / total >= 0.85, hits / total

@@ -118,14 +118,15 @@ def test_model_params_reads_the_example_fit_json(capsys):
     assert load_parameters(EXAMPLE_PATH).tau == EXAMPLE["parameters"]["tau"]["value"]
 
 
-def test_unknown_keys_are_kept_and_optional_parts_may_be_absent(tmp_path):
+def test_unknown_keys_are_ignored_and_optional_parts_may_be_absent(tmp_path):
     doc = copy.deepcopy(EXAMPLE)
     doc["added_later"] = {"anything": [1, "x"]}
     doc["parameters"]["k_ag"]["note"] = "hand-made"
     del doc["derived"], doc["provenance"], doc["parameters"]["c_lc"]
     fit = FitResult.read_json(dump(tmp_path, doc))
-    assert fit.derived == {} and fit.provenance == {}
-    assert fit.parameters["k_ag"]["note"] == "hand-made" and "c_lc" not in fit.parameters
+    assert fit.derived.alphas == () and fit.derived.ideal_alpha is None and fit.provenance == {}
+    assert "c_lc" not in fit.parameters and fit.to_dict()["derived"] == {}
+    assert "added_later" not in fit.to_dict()  # read, and ignored
     assert fit.values.c_lc == 0.0
 
 
@@ -234,7 +235,7 @@ MISSING = [
 def test_missing_key(capsys, tmp_path, path, needle):
     fit_json = dump(tmp_path, changed(path, delete=True))
     if needle is None:
-        assert FitResult.read_json(fit_json).identifiability.get("combinations") is None
+        assert FitResult.read_json(fit_json).identifiability.combinations == ()
         return
     assert main(["report", str(fit_json), "--out", str(tmp_path / "r.html")]) == 2
     line = one_error_line(capsys)
@@ -388,9 +389,9 @@ def test_integers_where_floats_belong_still_read(tmp_path):
     points["frequency_hz"][0] = 1
     doc["parameters"]["k_ag"]["value"] = 13000
     fit = FitResult.read_json(dump(tmp_path, doc))
-    assert fit.datasets[0]["points"]["frequency_hz"][0] == 1.0
-    assert all(type(x) is float for x in fit.datasets[0]["points"]["re"])
-    assert type(fit.parameters["k_ag"]["value"]) is float and fit.values.k_ag == 13000.0
+    assert fit.datasets[0].points.frequency_hz[0] == 1.0
+    assert fit.datasets[0].points.value.dtype == complex
+    assert type(fit.parameters["k_ag"].value) is float and fit.values.k_ag == 13000.0
 
 
 # --- model --params: what it reads of a FIT.json -----------------------------------------
@@ -508,8 +509,8 @@ def test_write_json_file_appearing_meanwhile_is_kept(tmp_path, example_fit, monk
             "datasets: expected a list of at most 1000 items, got a list of 1004 item(s)",
         ),
         (
-            lambda fit: replace(fit, statistics={**fit.statistics, "chi2": float("nan")}),
-            "statistics/chi2: expected a finite number >= 0, got null",
+            lambda fit: replace(fit, statistics=replace(fit.statistics, redchi=float("inf"))),
+            "statistics/redchi: expected a finite number >= 0, got null",
         ),
         (
             lambda fit: replace(fit, provenance={**fit.provenance, "inputs": [{"path": 7}]}),
@@ -680,20 +681,20 @@ def test_a_schema_1_fit_json_still_reads_as_schema_2():
     v1 = json.loads((ROOT / "tests" / "data" / "fit_v1.json").read_text(encoding="utf-8"))
     assert v1["schema_version"] == 1 and "verdict" not in v1
     fit = FitResult.from_dict(v1)
-    exact = fit.derived["ideal_alpha"]["exact"]
-    assert exact["determined"] is True and exact["stderr"] > 0
-    assert fit.warnings == []
-    assert fit.verdict["status"] == "ok"
-    assert fit.verdict["ideal_alpha"] == exact["value"]
-    assert "schema-1" in fit.verdict["lines"][-1]
+    exact = fit.ideal_gain
+    assert exact.determined is True and exact.stderr > 0
+    assert fit.warnings == ()
+    assert fit.verdict.status == "ok"
+    assert fit.verdict.ideal_alpha == exact.value
+    assert "schema-1" in fit.verdict.lines[-1]
     out = fit.to_dict()
     assert out["schema_version"] == SCHEMA_VERSION == 2
     assert FitResult.from_dict(out).to_dict() == out
     # a v1 derived quantity without a stderr is read as not determined
     v1["derived"]["ideal_alpha"]["exact"]["stderr"] = None
     fit = FitResult.from_dict(v1)
-    assert fit.derived["ideal_alpha"]["exact"]["determined"] is False
-    assert fit.verdict["status"] == "undetermined" and fit.verdict["ideal_alpha"] is None
+    assert fit.ideal_gain.determined is False
+    assert fit.verdict.status == "undetermined" and fit.verdict.ideal_alpha is None
 
 
 @pytest.mark.parametrize(

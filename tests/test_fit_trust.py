@@ -77,20 +77,19 @@ def confidently_wrong(res, truth=SPEC):
     """Names of determined parameters or checked derived quantities > 4 stderr from the truth."""
     out = []
     for name, q in res.parameters.items():
-        if q["vary"] and q["determined"]:
-            if abs(q["value"] - getattr(truth, name)) > 4 * q["stderr"]:
+        if q.vary and q.determined:
+            if abs(q.value - getattr(truth, name)) > 4 * q.stderr:
                 out.append(name)
-    ia = res.derived["ideal_alpha"]["exact"]
-    if ia["determined"] and abs(ia["value"] - true_ideal_gain(truth)) > 4 * ia["stderr"]:
+    ia = res.derived.ideal_alpha.exact
+    if ia.determined and abs(ia.value - true_ideal_gain(truth)) > 4 * ia.stderr:
         out.append("ideal_alpha")
-    alpha_key = next(k for k in res.derived if k.startswith("alpha="))
-    lfp = res.derived[alpha_key]["approx_hz"]["lfp"]  # eq. (14)
+    lfp = res.derived.alphas[0].approx_hz["lfp"]  # eq. (14)
     want = math.sqrt((truth.k_ant + truth.k_ag + truth.k_theta) / truth.m_el) / (2 * math.pi)
-    if lfp["determined"] and abs(lfp["value"] - want) > 4 * lfp["stderr"]:
+    if lfp.determined and abs(lfp.value - want) > 4 * lfp.stderr:
         out.append("lfp")
-    for got, want in zip(res.derived[alpha_key]["poles"], true_poles_hz(truth), strict=True):
-        f = got["frequency_hz"]
-        if f["determined"] and abs(f["value"] - want) > 4 * f["stderr"] + 1e-9 * want:
+    for got, want in zip(res.derived.alphas[0].poles, true_poles_hz(truth), strict=True):
+        f = got.frequency_hz
+        if f.determined and abs(f.value - want) > 4 * f.stderr + 1e-9 * want:
             out.append(f"pole {want:.1f} Hz")
     return out
 
@@ -106,13 +105,13 @@ def test_dedicated_only_data_give_no_confident_wrong_number_and_no_gain():
     for _ in range(8):
         res = fit(frfs([0.0], rng), start=preset("damped"), fixed=TRUE_LC, tolerance=EXACT)
         assert confidently_wrong(res) == []
-        assert res.verdict["status"] in ("undetermined", "warnings")
-        assert res.verdict["ideal_alpha"] is None
-        ia = res.derived["ideal_alpha"]["exact"]
-        assert ia["stderr"] is None and "decoupled sweep" in ia["advice"]
-        assert {"k_ag", "k_theta"} <= set(res.identifiability["undetermined"])
-        for name in res.identifiability["at_bound"]:
-            assert res.parameters[name]["at_bound"] and not res.parameters[name]["determined"]
+        assert res.verdict.status in ("undetermined", "warnings")
+        assert res.verdict.ideal_alpha is None
+        ia = res.derived.ideal_alpha.exact
+        assert ia.stderr is None and "decoupled sweep" in ia.advice
+        assert {"k_ag", "k_theta"} <= set(res.identifiability.undetermined)
+        for name in res.identifiability.at_bound:
+            assert res.parameters[name].at_bound and not res.parameters[name].determined
 
 
 def test_decoupled_only_data_give_no_confident_wrong_number():
@@ -126,7 +125,7 @@ def test_decoupled_only_data_give_no_confident_wrong_number():
     for _ in range(5):
         res = fit(frfs([1.5], rng), start=preset("damped"), fixed=TRUE_LC, tolerance=EXACT)
         assert confidently_wrong(res) == []
-        assert res.verdict["status"] != "ok"
+        assert res.verdict.status != "ok"
 
 
 def test_joint_data_are_determined_covered_and_rarely_warned():
@@ -146,14 +145,14 @@ def test_joint_data_are_determined_covered_and_rarely_warned():
         assert confidently_wrong(res) == []
         warned += bool(res.warnings)
         for name, q in res.parameters.items():
-            if q["vary"]:
-                assert q["determined"], name
-                lo, hi = q["ci95"]
+            if q.vary:
+                assert q.determined, name
+                lo, hi = q.ci95
                 hits += lo <= getattr(SPEC, name) <= hi
                 total += 1
-        ia = res.derived["ideal_alpha"]["exact"]
-        assert ia["determined"] and res.verdict["ideal_alpha"] == ia["value"]
-        assert len(res.statistics["cross_validation"]) == 2
+        ia = res.derived.ideal_alpha.exact
+        assert ia.determined and res.verdict.ideal_alpha == ia.value
+        assert len(res.statistics.cross_validation) == 2
     assert hits / total >= 0.88
     assert warned <= 2
 
@@ -170,7 +169,7 @@ def test_a_wrong_fixed_load_cell_stiffness_is_covered_when_its_tolerance_is_stat
         data = frfs([0.0, 1.5], rng)
         res = fit(data, start=preset("damped"), fixed=wrong, tolerance={"k_lc": 0.3, "c_lc": 0})
         assert res.warnings or confidently_wrong(res) == []
-        assert res.parameters["k_lc"]["interval"] == "tolerance"
+        assert res.parameters["k_lc"].interval == "tolerance"
     exact = fit(data, start=preset("damped"), fixed=wrong, tolerance=EXACT)
     assert confidently_wrong(exact)  # the same data, told k_lc is exact: confidently wrong
     default = fit(data, start=preset("damped"), fixed=wrong)  # nothing stated: k_lc 20 %
@@ -182,8 +181,8 @@ def test_model_error_is_warned_about():
     rng = np.random.default_rng(11)
     data = frfs([0.0, 1.5], rng)
     res = fit(data, start=preset("damped"), fixed={"k_lc": 1e6, "c_lc": 24.0}, tolerance=EXACT)
-    assert res.statistics["p_value"] < 0.01
-    assert res.verdict["status"] == "warnings"
+    assert res.statistics.p_value < 0.01
+    assert res.verdict.status == "warnings"
     assert any("misses the data" in w for w in res.warnings)
 
 
@@ -210,8 +209,8 @@ def test_cli_states_a_tolerance_and_prints_the_verdict_last(tmp_path, capsys):
     tail = text.strip().splitlines()
     assert any(line.startswith("verdict: undetermined") for line in tail)
     res = FitResult.read_json(out)
-    assert res.parameters["k_lc"]["tolerance_rel"] == pytest.approx(0.3)
-    assert res.verdict["ideal_alpha"] is None
+    assert res.parameters["k_lc"].tolerance_rel == pytest.approx(0.3)
+    assert res.verdict.ideal_alpha is None
     for bad in ("k_lc", "k_lc=lots", "k_lc=-5%", "=3%"):
         assert main(["fit", *paths, "--tolerance", bad, "--out", str(tmp_path / "x.json")]) == 2
         assert "expected NAME=PCT%" in capsys.readouterr().err
@@ -229,7 +228,7 @@ def test_the_report_of_dedicated_only_data_recommends_no_gain():
 
     root = Path(__file__).resolve().parents[1]
     res = fit_inputs([root / "data" / "elbow_fe_dedicated_example.h5"], FitSettings())
-    assert res.verdict["status"] == "undetermined" and res.verdict["ideal_alpha"] is None
+    assert res.verdict.status == "undetermined" and res.verdict.ideal_alpha is None
     texts = [b.text for b in build_document([("dedicated", res)]) if b.kind == "text"]
     gain = [t for t in texts if t.startswith("Recommended decoupling gain")]
     assert gain == [
@@ -267,7 +266,7 @@ def test_a_parameter_truly_at_zero_is_not_a_warning():
             frfs([0.0, 1.5], rng, truth), start=preset("damped"), fixed=TRUE_LC, tolerance=EXACT
         )
         assert confidently_wrong(res, truth) == []
-        lo, hi = res.parameters["c_ag"]["ci95"]
+        lo, hi = res.parameters["c_ag"].ci95
         assert lo is not None and hi is not None and lo <= 0.0 + 1e-12 <= hi + 1e-12
         warned += bool(res.warnings)
     assert warned <= 1
@@ -278,11 +277,11 @@ def test_a_partner_fixed_as_exact_is_named():
     data = frfs([0.0], np.random.default_rng(13))
     wrong = dict(TRUE_LC, k_theta=1.3 * SPEC.k_theta)
     res = fit(data, start=preset("damped"), fixed=wrong, tolerance=EXACT)
-    assert "k_theta" in res.identifiability["determined_only_given"]["k_ag"]
-    assert any("k_ag is determined only given k_theta" in line for line in res.verdict["lines"])
+    assert "k_theta" in res.identifiability.determined_only_given["k_ag"]
+    assert any("k_ag is determined only given k_theta" in line for line in res.verdict.lines)
     stated = fit(data, start=preset("damped"), fixed=wrong, tolerance=dict(EXACT, k_theta=0.3))
     k_ag = stated.parameters["k_ag"]  # the tolerance carries k_theta's error into k_ag
-    assert not k_ag["determined"] or abs(k_ag["value"] - SPEC.k_ag) < 2 * k_ag["stderr"]
+    assert not k_ag.determined or abs(k_ag.value - SPEC.k_ag) < 2 * k_ag.stderr
     with pytest.raises(FitError, match="fixed at 0"):
         fit(data, start=preset("damped"), fixed=dict(wrong, c_ag=0.0), tolerance={"c_ag": 0.3})
 
@@ -313,6 +312,6 @@ def test_a_local_minimum_is_left_for_the_data_s_own():
         noise = (g.standard_normal(f.size) + 1j * g.standard_normal(f.size)) * sigma / 2**0.5
         data.append(measured_frf("d", 0.0, o, f, truth[o] + noise, sigma))
     res = fit(data, start=preset("damped"), fixed={"k_lc": 1e7, "c_lc": 27.0}, tolerance=EXACT)
-    assert res.statistics["redchi"] < 1.3
-    assert res.warnings == []
+    assert res.statistics.redchi < 1.3
+    assert res.warnings == ()
     assert confidently_wrong(res, spec) == []

@@ -125,28 +125,28 @@ def _result_name(archive: Path) -> str:
 def _values(result: FitResult) -> dict[str, Any]:
     """Return the summary.csv values of a checked fit (as :meth:`FitResult.read_json` gives)."""
     st = result.statistics
-    undetermined = [n for n, p in result.parameters.items() if p["vary"] and not p["determined"]]
-    exact = result.derived.get("ideal_alpha", {}).get("exact") or {}
-    determined = bool(exact.get("determined")) and exact.get("stderr") is not None
+    undetermined = result.undetermined
+    gain = result.ideal_gain
+    determined = gain is not None and gain.interval95() is not None
     out: dict[str, Any] = {
-        "verdict": result.verdict["status"],
-        "ideal_alpha": exact["value"] if determined else "",
-        "ideal_alpha stderr": exact["stderr"] if determined else "",
+        "verdict": result.verdict.status,
+        "ideal_alpha": gain.value if determined else "",
+        "ideal_alpha stderr": gain.stderr if determined else "",
         "n_undetermined": len(undetermined),
         "undetermined": " ".join(undetermined),
         "n_warnings": len(result.warnings),
-        "p_value": "" if st.get("p_value") is None else st["p_value"],
-        "chi2": st["chi2"],
-        "redchi": st["redchi"],
-        "n_points": st["n_points"],
+        "p_value": "" if st.p_value is None else st.p_value,
+        "chi2": st.chi2,
+        "redchi": st.redchi,
+        "n_points": st.n_points,
     }
     for name in PARAMETER_NAMES:
         unit = PARAMETER_SPECS[name].unit
         p = result.parameters[name]
-        out[f"{name} [{unit}]"] = p["value"]
+        out[f"{name} [{unit}]"] = p.value
         # a parameter the data do not determine has an infinite standard error
-        stderr = p["stderr"] if p["stderr"] is not None else float("inf")
-        out[f"{name} stderr [{unit}]"] = stderr if p["vary"] else ""
+        stderr = p.stderr if p.stderr is not None else float("inf")
+        out[f"{name} stderr [{unit}]"] = stderr if p.vary else ""
     return out
 
 

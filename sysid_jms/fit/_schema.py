@@ -4,10 +4,11 @@
 where numbers belong, as floats or ints) of everything
 :class:`~sysid_jms.fit.FitResult`, the report and the CLI use, or raises
 :class:`InvalidFitJson` naming the key path (``parameters/k_ag/ci95/1``) and
-what was expected there. Keys it does not know are kept as they are and never
-used. Schema version 2 is written; version 1 still reads: its derived
-quantities are determined where their stderr is finite, and its verdict is
-rebuilt from them (:func:`upgrade_v1`), saying no goodness-of-fit tests ran.
+what was expected there. Keys it does not know are left as they are; the
+records (:mod:`.records`) ignore them. Schema version 2 is written; version
+1 still reads: its derived quantities are determined where their stderr is
+finite (:func:`upgrade_v1`), and its verdict is rebuilt from the records,
+saying no goodness-of-fit tests ran.
 """
 
 from __future__ import annotations
@@ -274,7 +275,14 @@ def _identifiability(v: Any, where: str) -> dict[str, Any]:
         where,
         lambda x, w: {k: _stderr(y, _at(w, k)) for k, y in _obj(x, w).items()},
     )
+    _opt(
+        out,
+        "scale",
+        where,
+        lambda x, w: {k: _num(y, _at(w, k), positive=True) for k, y in _obj(x, w).items()},
+    )
     _opt(out, "undetermined", where, lambda x, w: _list(x, w, _str))
+    _opt(out, "at_bound", where, lambda x, w: _list(x, w, _str))
     _opt(out, "combinations", where, lambda x, w: _list(x, w, _combination))
     _opt(
         out,
@@ -442,12 +450,13 @@ def _alpha_node(v: Any, where: str) -> dict[str, Any]:
         where,
         lambda x, w: {k: _list(y, _at(w, k), _root) for k, y in _obj(x, w).items()},
     )
-    _opt(
-        out,
-        "approx_hz",
-        where,
-        lambda x, w: {k: _quantity(y, _at(w, k)) for k, y in _obj(x, w).items()},
-    )
+    for key in ("approx_hz", "exact_hz"):
+        _opt(
+            out,
+            key,
+            where,
+            lambda x, w: {k: _quantity(y, _at(w, k)) for k, y in _obj(x, w).items()},
+        )
     return out
 
 
@@ -455,7 +464,14 @@ def _derived(v: Any, where: str) -> dict[str, Any]:
     out = dict(_obj(v, where))
     for key in out:
         if key.startswith("alpha="):
-            out[key] = _alpha_node(out[key], _at(where, key))
+            w = _at(where, key)
+            try:
+                alpha = float(key[len("alpha=") :])
+            except ValueError:
+                alpha = math.nan
+            if not (math.isfinite(alpha) and alpha >= 0):
+                raise _bad(w, "a key alpha=<gain >= 0>", key)
+            out[key] = _alpha_node(out[key], w)
     if "ideal_alpha" in out:
         w = _at(where, "ideal_alpha")
         ia = dict(_obj(out["ideal_alpha"], w))
@@ -558,16 +574,15 @@ def _leaves(node: Any) -> Any:
 
 
 def upgrade_v1(data: dict[str, Any]) -> dict[str, Any]:
-    """Read checked schema-1 content as schema 2 (no warnings: those tests were never run)."""
-    from .validation import verdict
+    """Read checked schema-1 content as schema 2 (no warnings: those tests were never run).
 
+    Derived quantities are determined where their stderr is finite; the
+    verdict is rebuilt from the records (:meth:`~sysid_jms.fit.FitResult.from_dict`).
+    """
     for leaf in _leaves(data["derived"]):
         leaf.setdefault("determined", leaf["stderr"] is not None)
         if not leaf["determined"]:
             leaf["stderr"] = None
             leaf.setdefault("advice", "not determined from these data")
     data["warnings"] = []
-    v = verdict(data["parameters"], data["derived"], data["identifiability"], [])
-    v["lines"].append("read from a schema-1 FIT.json: no goodness-of-fit tests were run")
-    data["verdict"] = v
     return data

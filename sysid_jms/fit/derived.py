@@ -15,33 +15,47 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import numpy as np
 
-from ..model import OUTPUTS, PARAMETER_SPECS, Parameters, approximations, ideal_alpha, poles, zeros
+from ..model import OUTPUTS, PARAMETER_SPECS, Parameters, analyse, ideal_alpha
 from .identifiability import UNDETERMINED_REL, Information
+from .records import AlphaDynamics, Derived, IdealGain, Quantity, Root
 
 __all__ = ["derived", "derived_values", "what_to_measure"]
 
 
-def derived_values(p: Parameters, alphas: Sequence[float]) -> dict[str, float]:
-    """Every derived quantity at ``p``, keyed by its path (``alpha=1.5/poles/0/frequency_hz``)."""
-    out: dict[str, float] = {}
-    roots = poles(p)  # they do not depend on alpha
+#: Where a quantity sits: (alpha, "poles", i, "frequency_hz"), ("ideal_alpha", "exact"), ...
+Key = tuple
+
+
+def derived_values(p: Parameters, alphas: Sequence[float]) -> dict[Key, float]:
+    """Every derived quantity at ``p``, keyed by where it sits in :class:`.records.Derived`.
+
+    Keys: ``(alpha, "poles", i, field)``, ``(alpha, "zeros", output, i, field)``
+    with ``field`` ``frequency_hz`` or ``damping_ratio``; ``(alpha, "approx_hz",
+    name)`` and ``(alpha, "exact_hz", name)`` for ``lfp``, ``lfz``, ``mrz`` (the
+    exact pole, or zero of the measured tension, that an approximation stands
+    for, as :func:`~sysid_jms.model.analyse` pairs them); ``("ideal_alpha",
+    "exact" | "approx")``.
+    """
+    out: dict[Key, float] = {}
     for a in alphas:
-        key = f"alpha={a:g}"
-        for i, r in enumerate(roots):
-            out[f"{key}/poles/{i}/frequency_hz"] = r.frequency_hz
-            out[f"{key}/poles/{i}/damping_ratio"] = r.damping_ratio
+        an = analyse(p, alpha=a)
+        for i, r in enumerate(an.poles):
+            out[(a, "poles", i, "frequency_hz")] = r.frequency_hz
+            out[(a, "poles", i, "damping_ratio")] = r.damping_ratio
         for name in OUTPUTS:
-            for i, r in enumerate(zeros(p, name, alpha=a)):
-                out[f"{key}/zeros/{name}/{i}/frequency_hz"] = r.frequency_hz
-                out[f"{key}/zeros/{name}/{i}/damping_ratio"] = r.damping_ratio
-        for name, v in approximations(p, alpha=a).items():
-            out[f"{key}/approx_hz/{name}"] = v
+            for i, r in enumerate(an.zeros[name]):
+                out[(a, "zeros", name, i, "frequency_hz")] = r.frequency_hz
+                out[(a, "zeros", name, i, "damping_ratio")] = r.damping_ratio
+        for name, v in an.approx_hz.items():
+            out[(a, "approx_hz", name)] = v
+        for e in an.approx_errors:  # the measured tension's (lfz also pairs with F_A's)
+            if e["of"] in ("poles", "tension"):
+                out[(a, "exact_hz", e["name"])] = e["exact_hz"]
     for name, v in ideal_alpha(p).items():
-        out[f"ideal_alpha/{name}"] = v
+        out[("ideal_alpha", name)] = v
     return out
 
 
@@ -62,9 +76,9 @@ def _gradients(
     p: Parameters,
     names: Sequence[str],
     alphas: Sequence[float],
-    base: dict[str, float],
+    base: dict[Key, float],
     scale: Sequence[float],
-) -> dict[str, np.ndarray]:
+) -> dict[Key, np.ndarray]:
     grads = {k: np.zeros(len(names)) for k in base}
     for j, name in enumerate(names):
         x = getattr(p, name)
@@ -87,43 +101,57 @@ def derived(
     alphas: Sequence[float],
     advice: str,
     probes: Sequence[Mapping[str, float]] = (),
-) -> dict[str, Any]:
-    """Return the ``derived`` record of FIT.json: value, stderr, determined and advice."""
+) -> Derived:
+    """Return the derived record: each quantity's value, stderr, determined and advice."""
     base = derived_values(p, alphas)
     names = list(info.names) + list(info.consider_names)
     fixed_scale = [max(abs(getattr(p, n)), 1e-300) for n in info.consider_names]
     grads = _gradients(p, names, alphas, base, list(info.scale) + fixed_scale)
     probed = []
-    for q in probes:
+    for probe in probes:
         try:
-            probed.append(derived_values(Parameters(**q), alphas))
+            probed.append(derived_values(Parameters(**probe), alphas))
         except (ValueError, ArithmeticError):  # a probe the model cannot take: no evidence
             continue
     n_free = len(info.names)
-    out: dict[str, Any] = {}
+    quantities: dict[Key, Quantity] = {}
     for k, v in base.items():
         g = grads[k]
         err, seen = info.assess(g[:n_free], g[n_free:] if len(names) > n_free else None)
         ok = bool(seen and math.isfinite(err) and abs(v) > 0 and err / abs(v) < UNDETERMINED_REL)
-        if ok and any(abs(q.get(k, math.inf) - v) > 0.5 * err for q in probed):
+        if ok and any(abs(pr.get(k, math.inf) - v) > 0.5 * err for pr in probed):
             ok = False  # it moves along a blind direction (see blind_probes)
-        node = out
-        parts = k.split("/")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = {
-            "value": v,
-            "stderr": err if ok else None,
-            "determined": ok,
-            "advice": None if ok else f"not determined from these data: {advice}",
-        }
-    return _lists(out)
+        quantities[k] = Quantity(
+            value=v,
+            stderr=err if ok else None,
+            determined=ok,
+            advice=None if ok else f"not determined from these data: {advice}",
+        )
+    return _record(quantities, alphas)
 
 
-def _lists(node: Any) -> Any:
-    """Turn dicts keyed "0", "1", ... into lists."""
-    if isinstance(node, dict):
-        node = {k: _lists(v) for k, v in node.items()}
-        if node and all(k.isdigit() for k in node):
-            return [node[str(i)] for i in range(len(node))]
-    return node
+def _record(q: dict[Key, Quantity], alphas: Sequence[float]) -> Derived:
+    """Assemble the quantities into the :class:`.records.Derived` record."""
+
+    def roots(prefix: Key) -> tuple[Root, ...]:
+        n = sum(1 for k in q if k[: len(prefix)] == prefix and k[-1] == "frequency_hz")
+        return tuple(
+            Root(q[(*prefix, i, "frequency_hz")], q[(*prefix, i, "damping_ratio")])
+            for i in range(n)
+        )
+
+    def named(a: float, group: str) -> dict[str, Quantity]:
+        return {k[2]: v for k, v in q.items() if k[:2] == (a, group)}
+
+    dynamics = tuple(
+        AlphaDynamics(
+            alpha=a,
+            poles=roots((a, "poles")),
+            zeros={name: roots((a, "zeros", name)) for name in OUTPUTS},
+            approx_hz=named(a, "approx_hz"),
+            exact_hz=named(a, "exact_hz"),
+        )
+        for a in sorted(alphas)
+    )
+    gain = IdealGain(exact=q[("ideal_alpha", "exact")], approx=q[("ideal_alpha", "approx")])
+    return Derived(dynamics, gain)

@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .records import Combination, Identifiability
+
 __all__ = [
     "NEAR_BOUND_SE",
     "UNDETERMINED_REL",
@@ -321,8 +323,14 @@ def at_bound(info: Information, lower: NDArray[np.float64]) -> NDArray[np.bool_]
     return near | (gap <= tiny)
 
 
-def report(info: Information, bound: NDArray[np.bool_]) -> dict[str, Any]:
-    """Return the identifiability record of FIT.json: rank, condition, what is undetermined."""
+def report(
+    info: Information, bound: NDArray[np.bool_], also: Mapping[str, str] | None = None
+) -> Identifiability:
+    """Return the identifiability record: rank, condition, what is undetermined and why.
+
+    ``also`` names further parameters that are not determined, with the
+    reason (e.g. "its profile likelihood does not close").
+    """
     names = list(info.names)
     se = info.stderr
     rel = se / info.scale
@@ -340,22 +348,30 @@ def report(info: Information, bound: NDArray[np.bool_]) -> dict[str, Any]:
             continue
         size = "infinite" if not math.isfinite(r) else f"{100 * r:.0f} %"
         where = f"at or within one standard error of its lower bound (value {v:.3g}); " if b else ""
-        advice.append(
-            f"{n} is not determined by these data ({where}relative standard error {size}): "
-            f"fix it with --fix {n}=VALUE, or add data that show it"
-        )
-    return {
-        "rank": int(info.keep.sum()),
-        "n_free": len(names),
-        "condition": info.condition,
-        "singular_values": info.sv,
-        "relative_stderr": dict(zip(names, rel, strict=True)),
-        "scale": dict(zip(names, info.scale, strict=True)),
-        "undetermined": undetermined,
-        "at_bound": [n for n, b in zip(names, bound, strict=True) if b],
-        "combinations": [c for c in combos if c is not None],
-        "advice": advice,
-    }
+        advice.append(_advice(n, f"{where}relative standard error {size}"))
+    for n, why in (also or {}).items():
+        if n not in undetermined:
+            undetermined.append(n)
+            advice.append(_advice(n, why))
+    return Identifiability(
+        rank=int(info.keep.sum()),
+        n_free=len(names),
+        condition=float(info.condition),
+        singular_values=tuple(float(x) for x in info.sv),
+        relative_stderr={n: float(x) for n, x in zip(names, rel, strict=True)},
+        scale={n: float(x) for n, x in zip(names, info.scale, strict=True)},
+        undetermined=tuple(undetermined),
+        at_bound=tuple(n for n, b in zip(names, bound, strict=True) if b),
+        combinations=tuple(c for c in combos if c is not None),
+        advice=tuple(advice),
+    )
+
+
+def _advice(name: str, why: str) -> str:
+    return (
+        f"{name} is not determined by these data ({why}): "
+        f"fix it with --fix {name}=VALUE, or add data that show it"
+    )
 
 
 def _echelon(rows: NDArray) -> NDArray:
@@ -379,7 +395,7 @@ def _echelon(rows: NDArray) -> NDArray:
     return m[:r]
 
 
-def _describe(direction: NDArray, names: list[str]) -> dict[str, Any] | None:
+def _describe(direction: NDArray, names: list[str]) -> Combination | None:
     """Say, in absolute units, which combination of parameters the data leave free."""
     direction = np.where(np.abs(direction) > 1e-6 * np.abs(direction).max(), direction, 0.0)
     involved = {names[j]: float(direction[j]) for j in np.flatnonzero(direction)}
@@ -393,4 +409,4 @@ def _describe(direction: NDArray, names: list[str]) -> dict[str, Any] | None:
     else:
         moves = ", ".join(f"{n} by {w:+.3g}" for n, w in involved.items())
         note = f"moving {moves} (per unit) leaves the fit unchanged"
-    return {"parameters": involved, "note": note}
+    return Combination(note, involved)

@@ -1,5 +1,10 @@
 """What a fit returns, and FIT.json: the result record, written and read at the edge.
 
+:class:`FitResult` holds the typed records of :mod:`.records`; this module is
+the only place they become JSON (:meth:`FitResult.to_dict`) or are rebuilt
+from it (:meth:`FitResult.from_dict`, after the key-by-key check of
+:mod:`._schema`).
+
 FIT.json is schema version 2 (parameters say whether they are at a bound and
 which kind of interval they carry; derived quantities say whether they are
 determined; ``statistics`` gives the chi-square test's p-value, whiteness
@@ -25,50 +30,80 @@ from .._json import read_json as read_json_file
 from ..exceptions import FitError, InputFileError
 from ..model import Parameters
 from ._schema import SCHEMA_VERSION, InvalidFitJson, check_fit_json
+from .records import (
+    Correlation,
+    DatasetFit,
+    Derived,
+    Identifiability,
+    ParameterEstimate,
+    Quantity,
+    Statistics,
+    Verdict,
+)
+from .validation import verdict
 
 __all__ = ["FitResult"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FitResult:
     """Everything a fit found, ready for FIT.json and for reports.
 
     Attributes
     ----------
-    parameters : dict
-        Name -> {"value", "stderr", "ci95", "vary", "start", "unit", "determined"}.
-    correlation : dict
-        {"names": free names, "matrix": correlation of their estimates}.
-    identifiability : dict
-        {"rank", "n_free", "condition", "undetermined", "combinations", "advice"}.
-    statistics : dict
-        Global chi-square, reduced chi-square, dof, points, evaluations, convergence.
-    datasets : list of dict
+    parameters : mapping of str to ParameterEstimate
+        Every parameter, free or fixed, in the model's order.
+    correlation : Correlation
+        Correlation of the free parameters' estimates.
+    identifiability : Identifiability
+        Rank, condition, what is undetermined and why, and advice.
+    statistics : Statistics
+        Chi-square and its p-value, the optimiser's report, whiteness per
+        dataset and cross-validation.
+    datasets : tuple of DatasetFit
         Per dataset: name, output, alpha, points used and excluded, chi-square,
         reduced chi-square, NRMSE fit %, and the points themselves.
-    derived : dict
+    derived : Derived
         Exact and approximate poles and zeros per alpha, and the ideal
         decoupling gain, each with its propagated standard error and whether
         it is determined.
-    provenance : dict
-        Software version, time, and the inputs (paths, SHA-256, protocols).
-    warnings : list of str
+    provenance : mapping
+        Software version, time, and the inputs (paths, SHA-256, protocols), as
+        plain JSON.
+    warnings : tuple of str
         Plain-English warnings about the model (goodness of fit, whiteness,
         cross-validation, a parameter at its bound), each naming likely causes.
-    verdict : dict
-        ``{"status": "ok" | "warnings" | "undetermined", "ideal_alpha": value or
-        None, "lines": [...]}``.
+    verdict : Verdict
+        Status (``ok``, ``warnings`` or ``undetermined``), the ideal gain when
+        determined, and summary lines.
     """
 
-    parameters: dict[str, dict[str, Any]]
-    correlation: dict[str, Any]
-    identifiability: dict[str, Any]
-    statistics: dict[str, Any]
-    datasets: list[dict[str, Any]]
-    derived: dict[str, Any] = field(default_factory=dict)
-    provenance: dict[str, Any] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-    verdict: dict[str, Any] = field(default_factory=dict)
+    parameters: Mapping[str, ParameterEstimate]
+    correlation: Correlation
+    identifiability: Identifiability
+    statistics: Statistics
+    datasets: tuple[DatasetFit, ...]
+    derived: Derived = field(default_factory=Derived)
+    provenance: Mapping[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    verdict: Verdict = field(default_factory=lambda: Verdict("undetermined", None))
+
+    def __post_init__(self) -> None:
+        for name, p in self.parameters.items():
+            if name != p.name:
+                raise ValueError(f"parameters: {name!r} holds the estimate of {p.name!r}")
+        object.__setattr__(self, "datasets", tuple(self.datasets))
+        object.__setattr__(self, "warnings", tuple(self.warnings))
+
+    @property
+    def undetermined(self) -> list[str]:
+        """Free parameters the data do not determine."""
+        return [n for n, p in self.parameters.items() if p.vary and not p.determined]
+
+    @property
+    def ideal_gain(self) -> Quantity | None:
+        """The exact ideal decoupling gain, or None when the fit has none."""
+        return None if self.derived.ideal_alpha is None else self.derived.ideal_alpha.exact
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FitResult:
@@ -76,7 +111,7 @@ class FitResult:
 
         Every key the report and the CLI use is checked for its type and range
         (schema version 2, or 1, read as described above); keys not known are
-        kept and never used.
+        ignored.
 
         Raises
         ------
@@ -92,17 +127,30 @@ class FitResult:
     @classmethod
     def _checked(cls, data: Any) -> FitResult:
         clean = check_fit_json(data)
-        return cls(
-            parameters=clean["parameters"],
-            correlation=clean["correlation"],
-            identifiability=clean["identifiability"],
-            statistics=clean["statistics"],
-            datasets=clean["datasets"],
-            derived=clean["derived"],
-            provenance=clean["provenance"],
-            warnings=clean["warnings"],
-            verdict=clean["verdict"],
-        )
+        try:
+            params = {k: ParameterEstimate.from_json(k, v) for k, v in clean["parameters"].items()}
+            derived = Derived.from_json(clean["derived"])
+            ident = Identifiability.from_json(clean["identifiability"])
+            if clean["schema_version"] == 1:
+                v = verdict(params, derived, ident, [])
+                old = "read from a schema-1 FIT.json: no goodness-of-fit tests were run"
+                lines = (*v.lines, old)
+                decided = Verdict(v.status, v.ideal_alpha, lines)
+            else:
+                decided = Verdict.from_json(clean["verdict"])
+            return cls(
+                parameters=params,
+                correlation=Correlation.from_json(clean["correlation"]),
+                identifiability=ident,
+                statistics=Statistics.from_json(clean["statistics"]),
+                datasets=tuple(DatasetFit.from_json(d) for d in clean["datasets"]),
+                derived=derived,
+                provenance=clean["provenance"],
+                warnings=tuple(clean.get("warnings", ())),
+                verdict=decided,
+            )
+        except ValueError as exc:  # a record's own check: content that contradicts itself
+            raise InvalidFitJson(str(exc)) from None
 
     @classmethod
     def read_json(cls, path: str | Path) -> FitResult:
@@ -130,7 +178,12 @@ class FitResult:
     @property
     def values(self) -> Parameters:
         """Fitted parameters as a Parameters record."""
-        return Parameters(**{k: v["value"] for k, v in self.parameters.items()})
+        return Parameters(**{k: p.value for k, p in self.parameters.items()})
+
+    @property
+    def nominal(self) -> Parameters:
+        """The preset values the fit is compared with, as a Parameters record."""
+        return Parameters(**{k: p.nominal for k, p in self.parameters.items()})
 
     def to_dict(self) -> dict[str, Any]:
         """Return the plain-JSON FIT.json content (NaN and inf become null)."""
@@ -138,14 +191,14 @@ class FitResult:
             {
                 "format": "sysid_jms.fit",
                 "schema_version": SCHEMA_VERSION,
-                "verdict": self.verdict,
-                "warnings": self.warnings,
-                "parameters": self.parameters,
-                "correlation": self.correlation,
-                "identifiability": self.identifiability,
-                "statistics": self.statistics,
-                "derived": self.derived,
-                "datasets": self.datasets,
+                "verdict": self.verdict.to_json(),
+                "warnings": list(self.warnings),
+                "parameters": {k: p.to_json() for k, p in self.parameters.items()},
+                "correlation": self.correlation.to_json(),
+                "identifiability": self.identifiability.to_json(),
+                "statistics": self.statistics.to_json(),
+                "derived": self.derived.to_json(),
+                "datasets": [d.to_json() for d in self.datasets],
                 "provenance": self.provenance,
             }
         )

@@ -19,6 +19,7 @@ start and the given one) and keeps the better. At the optimum:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -43,6 +44,16 @@ from .identifiability import (
     report,
 )
 from .profile import profile_interval
+from .records import (
+    Correlation,
+    CrossValidation,
+    DatasetFit,
+    Identifiability,
+    ParameterEstimate,
+    Points,
+    Statistics,
+    Whiteness,
+)
 from .residuals import DEFAULT_FREE, Dataset, FitProblem, prepare
 from .result import FitResult
 from .start import initial_guess, lmfit_parameters
@@ -263,95 +274,64 @@ def fit(
     stderr = info.stderr
     rel = stderr / info.scale
     intervals = _intervals(problem, values, free_names, info, bound, chi2, profile, max_nfev)
-    ident = report(info, bound)
+    why_not: dict[str, str] = {}
     for n, (lo, hi, hit, _) in intervals.items():
-        if n in ident["undetermined"]:
-            continue
-        why = (
-            "its profile likelihood does not close"
-            if lo is None or hi is None
-            else "its 95 % interval reaches its lower bound"
-            if hit
-            else None
-        )
-        if why:
-            ident["undetermined"].append(n)
-            ident["advice"].append(
-                f"{n} is not determined by these data ({why}): "
-                f"fix it with --fix {n}=VALUE, or add data that show it"
-            )
+        if lo is None or hi is None:
+            why_not[n] = "its profile likelihood does not close"
+        elif hit:
+            why_not[n] = "its 95 % interval reaches its lower bound"
+    ident = report(info, bound, also=why_not)
     residual = problem.residual(values)
     pushed = _pushed_below_bound(residual, info, lower)
     n_free, n_known = len(free_names), len(free_names) + len(considered)
     given = _determined_only_given(
         jac[:, :n_free], jac[:, n_known:], free_names, exact_fixed, values, redchi, reference
     )
-    determined_now = [n for n in free_names if n not in ident["undetermined"]]
-    conditional = {n: given[n] for n in determined_now if given.get(n)}
-    for n, names in conditional.items():
-        ident["advice"].append(
+    conditional = {
+        n: tuple(given[n]) for n in free_names if n not in ident.undetermined and given.get(n)
+    }
+    ident = dataclasses.replace(
+        ident,
+        advice=ident.advice
+        + tuple(
             f"{n} is determined only because {', '.join(names)} "
             f"{'is' if len(names) == 1 else 'are'} fixed as exact: state how well with "
             f"--tolerance {names[0]}=PCT%, or its value is only as good as theirs"
+            for n, names in conditional.items()
+        ),
+        determined_only_given=conditional,
+    )
+    params_out = {
+        name: _estimate(
+            name, values, free_names, guess, start, stderr, intervals, bound, pushed, ident, tol
         )
-    ident["determined_only_given"] = conditional
-
-    params_out: dict[str, dict[str, Any]] = {}
-    for name in PARAMETER_NAMES:
-        entry: dict[str, Any] = {
-            "value": values[name],
-            "vary": name in free_names,
-            "unit": PARAMETER_SPECS[name].unit,
-            "start": float(getattr(guess, name)),
-            "nominal": float(getattr(start, name)),
-        }
-        if name in free_names:
-            i = free_names.index(name)
-            lo, hi, _, kind = intervals[name]
-            entry["stderr"] = float(stderr[i])
-            entry["ci95"] = [lo, hi]
-            entry["interval"] = kind
-            entry["at_bound"] = bool(bound[i])
-            if bound[i]:
-                entry["pushed_below_bound_se"] = float(pushed[i])
-            entry["determined"] = name not in ident["undetermined"]
-        else:
-            t = tol.get(name, 0.0)
-            entry["stderr"] = t * values[name]
-            entry["ci95"] = [
-                max(values[name] * (1.0 - _Z95 * t), _lower(name)),
-                values[name] * (1.0 + _Z95 * t),
-            ]
-            entry["interval"] = "tolerance" if t > 0 else None
-            entry["tolerance_rel"] = t
-            entry["at_bound"] = False
-            entry["determined"] = None
-        params_out[name] = entry
+        for name in PARAMETER_NAMES
+    }
 
     cov = info.cov
     sd = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
     corr = np.where(np.isfinite(np.outer(stderr, stderr)), cov / np.outer(sd, sd), np.nan)
     null = fitted_noise(info.u[:, info.keep])
     ds_out, whiteness = _datasets(problem, values, datasets, residual, null)
-    stats: dict[str, Any] = {
-        "chi2": chi2,
-        "redchi": redchi,
-        "dof": dof,
-        "p_value": p_value(chi2, dof),
-        "n_points": problem.n_points,
-        "n_residuals": n_res,
-        "n_free": len(free_names),
-        "nfev": int(result.nfev),
-        "success": bool(result.success),
-        "message": str(result.message),
-        "covariance_scaled_by_redchi": redchi > 1.0,
-        "whiteness": whiteness,
-        "cross_validation": (
+    stats = Statistics(
+        chi2=chi2,
+        redchi=redchi,
+        dof=dof,
+        p_value=p_value(chi2, dof),
+        n_points=problem.n_points,
+        n_residuals=n_res,
+        n_free=len(free_names),
+        nfev=int(result.nfev),
+        success=bool(result.success),
+        message=str(result.message),
+        covariance_scaled_by_redchi=redchi > 1.0,
+        whiteness=tuple(whiteness),
+        cross_validation=(
             _cross_validation(datasets, values, free_names, tol, max_nfev, reference)
             if cross_validate
-            else []
+            else ()
         ),
-    }
+    )
     alphas = sorted({d.frf.alpha for d in datasets})
     outputs = sorted({d.frf.output for d in datasets})
     fitted = Parameters(**values)
@@ -365,22 +345,63 @@ def fit(
         reference,
     )
     derived_out = derived(fitted, info, alphas, what_to_measure(alphas, outputs), probes)
-    warnings = warnings_for(
-        stats,
-        whiteness,
-        stats["cross_validation"],
-        params_out,
-        dict(zip(free_names, rel, strict=True)),
-    )
+    warnings = warnings_for(stats, params_out, dict(zip(free_names, rel, strict=True)))
     return FitResult(
         parameters=params_out,
-        correlation={"names": free_names, "matrix": corr},
+        correlation=Correlation(tuple(free_names), corr),
         identifiability=ident,
         statistics=stats,
-        datasets=ds_out,
+        datasets=tuple(ds_out),
         derived=derived_out,
-        warnings=warnings,
+        warnings=tuple(warnings),
         verdict=verdict(params_out, derived_out, ident, warnings),
+    )
+
+
+def _estimate(
+    name: str,
+    values: Mapping[str, float],
+    free: Sequence[str],
+    guess: Parameters,
+    start: Parameters,
+    stderr: NDArray[np.float64],
+    intervals: Mapping[str, tuple[float | None, float | None, bool, str]],
+    bound: NDArray[np.bool_],
+    pushed: NDArray[np.float64],
+    ident: Identifiability,
+    tolerance: Mapping[str, float],
+) -> ParameterEstimate:
+    """Return one parameter's record: a free one's interval and state, a fixed one's tolerance."""
+    common = {
+        "name": name,
+        "value": values[name],
+        "vary": name in free,
+        "unit": PARAMETER_SPECS[name].unit,
+        "start": float(getattr(guess, name)),
+        "nominal": float(getattr(start, name)),
+    }
+    if name in free:
+        i = list(free).index(name)
+        lo, hi, _, kind = intervals[name]
+        return ParameterEstimate(
+            **common,
+            stderr=float(stderr[i]),
+            ci95=(lo, hi),
+            interval=kind,  # type: ignore[arg-type]
+            at_bound=bool(bound[i]),
+            determined=name not in ident.undetermined,
+            pushed_below_bound_se=float(pushed[i]) if bound[i] else None,
+        )
+    t = tolerance.get(name, 0.0)
+    v = values[name]
+    return ParameterEstimate(
+        **common,
+        stderr=t * v,
+        ci95=(max(v * (1.0 - _Z95 * t), _lower(name)), v * (1.0 + _Z95 * t)),
+        interval="tolerance" if t > 0 else None,
+        at_bound=False,
+        determined=None,
+        tolerance_rel=t,
     )
 
 
@@ -511,7 +532,7 @@ def _datasets(
     datasets: Sequence[Dataset],
     residual: NDArray,
     null: NDArray,
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+) -> tuple[list[DatasetFit], list[Whiteness]]:
     """Per dataset: its fit record, and the whiteness of its residuals across frequency."""
     out, whiteness, offset = [], [], 0
     for i, d in enumerate(datasets):
@@ -527,28 +548,28 @@ def _datasets(
         rows = np.concatenate([order, n + order])
         q, q_dof, q_p = ljung_box(r[:n][order], r[n:][order], drawn[:, rows])
         whiteness.append(
-            {
-                "dataset": d.frf.dataset,
-                "output": d.frf.output,
-                "alpha": d.frf.alpha,
-                "statistic": q,
-                "dof": q_dof,
-                "p_value": q_p if math.isfinite(q_p) else None,
-            }
+            Whiteness(
+                dataset=d.frf.dataset,
+                output=d.frf.output,
+                alpha=d.frf.alpha,
+                statistic=q,
+                dof=q_dof,
+                p_value=q_p if math.isfinite(q_p) else None,
+            )
         )
         out.append(
-            {
-                "dataset": d.frf.dataset,
-                "output": d.frf.output,
-                "alpha": d.frf.alpha,
-                "unit": d.frf.unit,
-                "n_points": n,
-                "n_excluded": d.n_excluded,
-                "chi2": c2,
-                "redchi": c2 / (2 * n),
-                "nrmse_fit_pct": float(fit_pct),
-                "points": _points(values, d),
-            }
+            DatasetFit(
+                dataset=d.frf.dataset,
+                output=d.frf.output,
+                alpha=d.frf.alpha,
+                unit=d.frf.unit,
+                n_points=n,
+                n_excluded=d.n_excluded,
+                chi2=c2,
+                redchi=c2 / (2 * n),
+                nrmse_fit_pct=float(fit_pct),
+                points=_points(values, d),
+            )
         )
     return out, whiteness
 
@@ -560,11 +581,11 @@ def _cross_validation(
     tolerance: Mapping[str, float],
     max_nfev: int,
     reference: Mapping[str, float],
-) -> list[dict[str, Any]]:
+) -> tuple[CrossValidation, ...]:
     """Leave each alpha out: refit on the rest, test the prediction of the left-out data."""
     alphas = sorted({d.frf.alpha for d in datasets})
     if len(alphas) < 2:
-        return []
+        return ()
     out = []
     for a in alphas:
         train = [d for d in datasets if d.frf.alpha != a]
@@ -594,33 +615,30 @@ def _cross_validation(
         )
         p = p_value(stat, dof)
         out.append(
-            {
-                "left_out_alpha": a,
-                "statistic": stat,
-                "dof": dof,
-                "normalised": stat / dof if dof > 0 else None,
-                "p_value": p if math.isfinite(p) else None,
-            }
+            CrossValidation(
+                left_out_alpha=a,
+                statistic=stat,
+                dof=dof,
+                normalised=stat / dof if dof > 0 else None,
+                p_value=p if math.isfinite(p) else None,
+            )
         )
-    return out
+    return tuple(out)
 
 
-def _points(values: dict[str, float], d: Dataset) -> dict[str, Any]:
+def _points(values: dict[str, float], d: Dataset) -> Points:
     """Every point of a dataset, used or not, with its quality and the fitted model there."""
     src = d.source if d.source is not None else d.frf
     used = d.used if d.used is not None else np.ones(len(src), dtype=bool)
-    model = FitProblem([type(d)(src, 0)]).model(values, 0)
-    return {
-        "frequency_hz": src.frequency_hz,
-        "re": src.value.real,
-        "im": src.value.imag,
-        "sigma": src.sigma,
-        "snr_db": src.snr_db,
-        "thd_pct": src.thd_pct,
-        "n_used": src.n_used,
-        "step": src.step,
-        "flags": [list(f) for f in src.flags],
-        "used": used,
-        "model_re": model.real,
-        "model_im": model.imag,
-    }
+    return Points(
+        frequency_hz=src.frequency_hz,
+        value=src.value,
+        sigma=src.sigma,
+        snr_db=src.snr_db,
+        thd_pct=src.thd_pct,
+        n_used=src.n_used,
+        step=src.step,
+        flags=tuple(tuple(f) for f in src.flags),
+        used=used,
+        model=FitProblem([type(d)(src, 0)]).model(values, 0),
+    )

@@ -26,13 +26,13 @@ it). Warnings are plain-English lines that name the likely causes.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .identifiability import UNDETERMINED_REL, Information
+from .records import Derived, Identifiability, ParameterEstimate, Statistics, Verdict
 
 __all__ = [
     "FALSE_ALARM",
@@ -150,50 +150,50 @@ def prediction_test(
 
 
 def warnings_for(
-    statistics: dict[str, Any],
-    whiteness: Sequence[dict[str, Any]],
-    cross_validation: Sequence[dict[str, Any]],
-    parameters: dict[str, dict[str, Any]],
-    relative_stderr: dict[str, float],
+    statistics: Statistics,
+    parameters: Mapping[str, ParameterEstimate],
+    relative_stderr: Mapping[str, float],
 ) -> list[str]:
     """Plain-English warnings, each naming the likely causes."""
     out = []
-    p = statistics.get("p_value")
+    p = statistics.p_value
     if p is not None and math.isfinite(p) and p < FALSE_ALARM:
         out.append(
             f"the model misses the data by more than their noise (reduced chi-square "
-            f"{statistics['redchi']:.2f}, p = {p:.1g}): likely a fixed parameter that is off "
+            f"{statistics.redchi:.2f}, p = {p:.1g}): likely a fixed parameter that is off "
             "(k_lc, c_lc: state how well it is known with --tolerance), dynamics the model "
             "lacks, sigma underestimated, or the fit stopped in a local minimum (try another "
             "--start); the intervals are widened by the square root of the reduced "
             "chi-square, which covers noise only"
         )
-    n_white = max(1, sum(1 for w in whiteness if w["p_value"] is not None))
+    whiteness = statistics.whiteness
+    n_white = max(1, sum(1 for w in whiteness if w.p_value is not None))
     for w in whiteness:
-        if w["p_value"] is not None and w["p_value"] < FALSE_ALARM / n_white:
+        if w.p_value is not None and w.p_value < FALSE_ALARM / n_white:
             out.append(
-                f"{w['dataset']} {w['output']} (alpha = {w['alpha']:g}): the residuals run in "
-                f"patterns across frequency (Ljung-Box p = {w['p_value']:.1g}): the model misses "
+                f"{w.dataset} {w.output} (alpha = {w.alpha:g}): the residuals run in "
+                f"patterns across frequency (Ljung-Box p = {w.p_value:.1g}): the model misses "
                 "a trend there (dynamics it lacks, or a fixed parameter that is off)"
             )
-    n_cv = max(1, len(cross_validation))
-    for c in cross_validation:
-        if c["p_value"] is not None and c["p_value"] < FALSE_ALARM / n_cv:
+    cross = statistics.cross_validation
+    n_cv = max(1, len(cross))
+    for c in cross:
+        if c.p_value is not None and c.p_value < FALSE_ALARM / n_cv:
             out.append(
-                f"fitted without the alpha = {c['left_out_alpha']:g} data, the model predicts "
-                f"them poorly (normalised prediction error {c['normalised']:.2f}, p = "
-                f"{c['p_value']:.1g}): it does not carry over between control modes (dynamics "
+                f"fitted without the alpha = {c.left_out_alpha:g} data, the model predicts "
+                f"them poorly (normalised prediction error {c.normalised:.2f}, p = "
+                f"{c.p_value:.1g}): it does not carry over between control modes (dynamics "
                 "it lacks, or a fixed parameter that is off)"
             )
     for name, entry in parameters.items():
-        pushed = entry.get("pushed_below_bound_se", 0.0)
+        pushed = entry.pushed_below_bound_se or 0.0
         if (
-            entry.get("at_bound")
+            entry.at_bound
             and relative_stderr.get(name, math.inf) < UNDETERMINED_REL
             and pushed > _PUSHED_SE
         ):
             out.append(
-                f"{name} sits at its bound ({entry['value']:.3g}) and the data ask for less "
+                f"{name} sits at its bound ({entry.value:.3g}) and the data ask for less "
                 f"({pushed:.1f} standard errors below it): a value the model does not allow "
                 "(check the model's structure, or the recording's sign conventions)"
             )
@@ -201,29 +201,29 @@ def warnings_for(
 
 
 def verdict(
-    parameters: dict[str, dict[str, Any]],
-    derived: dict[str, Any],
-    identifiability: dict[str, Any],
+    parameters: Mapping[str, ParameterEstimate],
+    derived: Derived,
+    identifiability: Identifiability,
     warnings: Sequence[str],
-) -> dict[str, Any]:
+) -> Verdict:
     """Return the fit's verdict: status, the ideal gain when determined, and summary lines."""
     lines = []
-    exact = derived.get("ideal_alpha", {}).get("exact")
+    exact = None if derived.ideal_alpha is None else derived.ideal_alpha.exact
     ideal = None
-    if exact is not None and exact.get("determined"):
-        ideal = exact["value"]
-        se = exact["stderr"]
+    interval = None if exact is None else exact.interval95()
+    if exact is not None and interval is not None:
+        ideal = exact.value
         lines.append(
-            f"ideal decoupling gain alpha* = {ideal:.4g} (95 % interval {ideal - 1.96 * se:.4g} "
-            f"to {ideal + 1.96 * se:.4g})"
+            f"ideal decoupling gain alpha* = {ideal:.4g} (95 % interval {interval[0]:.4g} "
+            f"to {interval[1]:.4g})"
         )
     elif exact is not None:
-        lines.append(f"ideal decoupling gain: {exact.get('advice') or 'not determined'}")
-    undetermined = [n for n, p in parameters.items() if p.get("vary") and not p.get("determined")]
+        lines.append(f"ideal decoupling gain: {exact.advice or 'not determined'}")
+    undetermined = [n for n, p in parameters.items() if p.vary and not p.determined]
     if undetermined:
         lines.append("not determined: " + ", ".join(undetermined))
-        lines += [c["note"] for c in identifiability.get("combinations", [])]
-    for name, given in identifiability.get("determined_only_given", {}).items():
+        lines += [c.note for c in identifiability.combinations]
+    for name, given in identifiability.determined_only_given.items():
         lines.append(f"{name} is determined only given {', '.join(given)} as fixed")
     if warnings:
         lines.append(f"{len(warnings)} warning{'s' if len(warnings) > 1 else ''} about the model")
@@ -233,4 +233,4 @@ def verdict(
         status = "undetermined"
     else:
         status = "ok"
-    return {"status": status, "ideal_alpha": ideal, "lines": lines}
+    return Verdict(status, ideal, tuple(lines))

@@ -9,12 +9,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 from matplotlib.figure import Figure
 
 from ..fit import FitResult, measured_dynamics
-from ..frf import FrequencyResponse
-from ..model import PARAMETER_SPECS, Parameters, analyse
+from ..model import PARAMETER_SPECS, analyse
 from .figures import plot_bode_magnitude, plot_bode_phase, plot_family, plot_residuals
 
 __all__ = ["Block", "build_document", "dynamics_rows", "parameter_rows", "quality_rows"]
@@ -57,49 +55,23 @@ def _pm(value: float | None, stderr: float | None) -> str:
     return f"{_fmt(value)} ± {_fmt(None if stderr is None else _Z95 * stderr, 2)}"
 
 
-def _nominal(fit: FitResult) -> Parameters:
-    return Parameters(**{k: v["nominal"] for k, v in fit.parameters.items()})
-
-
-def _frf_of(ds: dict[str, Any]) -> FrequencyResponse:
-    p = ds["points"]
-    n = len(p["frequency_hz"])
-    used = np.asarray(p["used"], dtype=bool)
-    frf = FrequencyResponse(
-        dataset=ds["dataset"],
-        alpha=ds["alpha"],
-        output=ds["output"],
-        frequency_hz=np.asarray(p["frequency_hz"], float),
-        value=np.asarray(p["re"], float) + 1j * np.asarray(p["im"], float),
-        sigma=np.asarray([np.inf if s is None else s for s in p["sigma"]], float),
-        snr_db=np.zeros(n),
-        thd_pct=np.zeros(n),
-        n_used=np.zeros(n, int),
-        flags=tuple(tuple(f) for f in p["flags"]),
-        step=np.asarray(p["step"], int),
-        window_start_s=np.zeros(n),
-        window_stop_s=np.zeros(n),
-    )
-    return frf.select(used)
-
-
 def parameter_rows(fit: FitResult) -> list[list[str]]:
     """Rows of the parameter table: nominal, fitted, stderr, 95 % interval, change %."""
     rows = []
     for name, p in fit.parameters.items():
-        nominal, value = p["nominal"], p["value"]
+        nominal, value = p.nominal, p.value
         change = 100 * (value - nominal) / nominal if nominal else math.nan
-        if p["vary"]:
-            lo, hi = p.get("ci95_profile") or p["ci95"]
+        if p.vary:
+            lo, hi = p.ci95
             interval = f"[{_fmt(lo)}, {_fmt(hi)}]"
-            if p.get("interval") == "profile":
+            if p.interval == "profile":
                 interval += " (profile)"
-            state = "yes" if p["determined"] else "NOT DETERMINED"
-            if p.get("at_bound"):
+            state = "yes" if p.determined else "NOT DETERMINED"
+            if p.at_bound:
                 state += ", at bound"
-            stderr = _fmt(p["stderr"], 3)
+            stderr = _fmt(p.stderr, 3)
         else:
-            tol = p.get("tolerance_rel") or 0.0
+            tol = p.tolerance_rel or 0.0
             interval, state, stderr = "", f"fixed, ± {100 * tol:.0f} %" if tol else "fixed", ""
         rows.append(
             [
@@ -118,18 +90,19 @@ def parameter_rows(fit: FitResult) -> list[list[str]]:
 
 def dynamics_rows(fit: FitResult) -> list[list[str]]:
     """Pole/zero table: measured off the FRF, exact from the fit, the paper's approximations."""
-    fitted, nominal = fit.values, _nominal(fit)
+    fitted, nominal = fit.values, fit.nominal
     rows = []
     done = set()
     for ds in fit.datasets:
-        if ds["output"] != "tension" or ds["alpha"] in done:
+        if ds.output != "tension" or ds.alpha in done:
             continue
-        done.add(ds["alpha"])
-        alpha = ds["alpha"]
-        measured = measured_dynamics(_frf_of(ds), fitted)
+        done.add(ds.alpha)
+        alpha = ds.alpha
+        measured = measured_dynamics(ds.frf(), fitted)
         exact = {(e["name"], e["of"]): e for e in analyse(fitted, alpha=alpha).approx_errors}
         nominal_approx = analyse(nominal, alpha=alpha).approx_hz
-        derived = fit.derived.get(f"alpha={alpha:g}", {})
+        derived = fit.derived.at(alpha)
+        exact_hz = {} if derived is None else derived.exact_hz
         for name, of, label in (
             ("lfp", "poles", "low-frequency pole (14)"),
             ("lfz", "tension", "low-frequency zero (15)"),
@@ -138,7 +111,8 @@ def dynamics_rows(fit: FitResult) -> list[list[str]]:
             e = exact.get((name, of))
             if e is None:
                 continue
-            stderr = _stderr_of(derived, e["exact_hz"])
+            q = exact_hz.get(name)
+            stderr = None if q is None else q.stderr
             meas = measured[name]
             row = [
                 f"{alpha:g}",
@@ -157,39 +131,27 @@ def dynamics_rows(fit: FitResult) -> list[list[str]]:
     return rows
 
 
-def _stderr_of(derived: dict[str, Any], frequency_hz: float) -> float | None:
-    """Find the derived entry with this frequency and return its standard error."""
-    best = None
-    for group in [derived.get("poles", [])] + list(derived.get("zeros", {}).values()):
-        for root in group:
-            fr = root["frequency_hz"]
-            if fr["value"] is not None and abs(fr["value"] - frequency_hz) <= 1e-9 * frequency_hz:
-                best = fr["stderr"]
-    return best
-
-
 def quality_rows(fit: FitResult) -> list[list[str]]:
     """List data quality per step and output: SNR, THD, samples, flags, used by the fit."""
     rows = []
     for ds in fit.datasets:
-        p = ds["points"]
-        for i in range(len(p["frequency_hz"])):
-            h = complex(p["re"][i], p["im"][i])
-            sigma = p["sigma"][i]
-            rel = 100 * sigma / abs(h) if sigma is not None and abs(h) > 0 else math.nan
+        p = ds.points
+        for i in range(len(p)):
+            h, sigma = complex(p.value[i]), float(p.sigma[i])
+            rel = 100 * sigma / abs(h) if math.isfinite(sigma) and abs(h) > 0 else math.nan
             rows.append(
                 [
-                    ds["dataset"],
-                    ds["output"],
-                    str(p["step"][i]),
-                    _fmt(p["frequency_hz"][i]),
+                    ds.dataset,
+                    ds.output,
+                    str(p.step[i]),
+                    _fmt(float(p.frequency_hz[i])),
                     _fmt(abs(h)),
                     f"{rel:.3g}",
-                    _fmt(p["snr_db"][i], 3),
-                    _fmt(p["thd_pct"][i], 3),
-                    str(p["n_used"][i]),
-                    ", ".join(p["flags"][i]) or "-",
-                    "yes" if p["used"][i] else "no",
+                    _fmt(_number(p.snr_db[i]), 3),
+                    _fmt(_number(p.thd_pct[i]), 3),
+                    str(p.n_used[i]),
+                    ", ".join(p.flags[i]) or "-",
+                    "yes" if p.used[i] else "no",
                 ]
             )
     return rows
@@ -209,43 +171,34 @@ def build_document(fits: list[tuple[str, FitResult]]) -> list[Block]:
     return blocks
 
 
-def _for_plots(ds: dict[str, Any]) -> dict[str, Any]:
-    """Return the dataset as the figures take it.
-
-    Its name escaped (a ``$`` would start matplotlib's mathtext), and an unknown
-    sigma (null, for a point that was not fitted) as infinite, as in
-    :func:`_frf_of` (a NaN would make the complex residual's division invalid).
-    """
-    p = ds["points"]
-    sigma = [math.inf if s is None else s for s in p["sigma"]]
-    return {**ds, "dataset": ds["dataset"].replace("$", r"\$"), "points": {**p, "sigma": sigma}}
+def _number(x: float) -> float | None:
+    """Return a number as the tables show it: None (n/a) where it is unknown (NaN)."""
+    return None if math.isnan(x) else float(x)
 
 
 def _verdict_blocks(fit: FitResult) -> list[Block]:
     """Return the verdict, the gain only where the data determine it, and the warnings."""
-    verdict = fit.verdict
-    undetermined = [n for n, p in fit.parameters.items() if p["vary"] and not p["determined"]]
+    undetermined = fit.undetermined
     why = f" (not determined: {', '.join(undetermined)}; see the notes)" if undetermined else ""
-    out = [Block("text", f"Verdict: {verdict['status']}{why}.")]
-    ia = fit.derived.get("ideal_alpha", {})
-    ex, ap = ia.get("exact"), ia.get("approx")
-    if ex and ex.get("determined") and ex.get("stderr") is not None:
+    out = [Block("text", f"Verdict: {fit.verdict.status}{why}.")]
+    gain = fit.derived.ideal_alpha
+    interval = None if gain is None else gain.exact.interval95()
+    if gain is not None and interval is not None:
         approx = (
-            f"; eq. 23 gives k_ant/k_ag = {_fmt(ap['value'], 4)}"
-            if ap and ap.get("determined")
+            f"; eq. 23 gives k_ant/k_ag = {_fmt(gain.approx.value, 4)}"
+            if gain.approx.determined
             else ""
         )
         out.append(
             Block(
                 "text",
-                f"Recommended decoupling gain: alpha = {_fmt(ex['value'], 4)}, 95 % interval "
-                f"[{_fmt(ex['value'] - _Z95 * ex['stderr'])}, "
-                f"{_fmt(ex['value'] + _Z95 * ex['stderr'])}] (exact: the numerator of eq. 11 "
+                f"Recommended decoupling gain: alpha = {_fmt(gain.exact.value, 4)}, 95 % interval "
+                f"[{_fmt(interval[0])}, {_fmt(interval[1])}] (exact: the numerator of eq. 11 "
                 f"vanishes at DC){approx}.",
             )
         )
-    elif ex:
-        advice = (ex.get("advice") or "not determined from these data").rstrip(".")
+    elif gain is not None:
+        advice = (gain.exact.advice or "not determined from these data").rstrip(".")
         out.append(Block("text", f"Recommended decoupling gain: {advice}."))
     for line in fit.warnings:
         out.append(Block("text", f"Warning: {line}."))
@@ -253,15 +206,15 @@ def _verdict_blocks(fit: FitResult) -> list[Block]:
 
 
 def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
-    fitted, nominal = fit.values, _nominal(fit)
+    fitted, nominal = fit.values, fit.nominal
     st = fit.statistics
     out = [
         Block("heading", title),
         Block(
             "text",
-            f"Joint fit of {len(fit.datasets)} datasets, {st['n_points']} points, "
-            f"{st['n_free']} free parameters: chi-square {st['chi2']:.1f}, reduced "
-            f"chi-square {st['redchi']:.3f} (near 1 when the model explains the data "
+            f"Joint fit of {len(fit.datasets)} datasets, {st.n_points} points, "
+            f"{st.n_free} free parameters: chi-square {st.chi2:.1f}, reduced "
+            f"chi-square {st.redchi:.3f} (near 1 when the model explains the data "
             f"within the measured uncertainty).",
         ),
     ]
@@ -283,19 +236,17 @@ def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
             parameter_rows(fit),
         )
     )
-    notes = fit.identifiability.get("advice", []) + [
-        c["note"] for c in fit.identifiability.get("combinations", [])
-    ]
+    notes = list(fit.identifiability.advice) + [c.note for c in fit.identifiability.combinations]
     for note in notes:
         out.append(Block("text", f"Note: {note}."))
     for ds in fit.datasets:
         fig, ax = _figure(5.5, rows=2)
-        plot_bode_magnitude(_for_plots(ds), fitted=fitted, nominal=nominal, ax=ax[0, 0])
-        plot_bode_phase(_for_plots(ds), fitted=fitted, nominal=nominal, ax=ax[1, 0])
+        plot_bode_magnitude(ds, fitted=fitted, nominal=nominal, ax=ax[0, 0])
+        plot_bode_phase(ds, fitted=fitted, nominal=nominal, ax=ax[1, 0])
         out.append(
             Block(
                 "figure",
-                f"Bode plot of {ds['dataset']} ({ds['output']}): measured "
+                f"Bode plot of {ds.dataset} ({ds.output}): measured "
                 "points with 95 % bars, fitted and nominal model.",
                 figure=fig,
             )
@@ -304,7 +255,7 @@ def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
         2.6 * math.ceil(len(fit.datasets) / 2), rows=math.ceil(len(fit.datasets) / 2), cols=2
     )
     for ax, ds in zip(axes.flat, fit.datasets, strict=False):
-        plot_residuals(_for_plots(ds), ax=ax)
+        plot_residuals(ds, ax=ax)
     for ax in list(axes.flat)[len(fit.datasets) :]:
         ax.set_visible(False)
     out.append(

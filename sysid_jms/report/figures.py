@@ -1,16 +1,15 @@
 """Report figures. Each function draws on the ``ax`` it is given and returns it.
 
-They take FIT.json content (a :class:`~sysid_jms.fit.FitResult`) and model
-parameters; nothing here computes a fit or reads a file.
+They take a fit's dataset records (:class:`~sysid_jms.fit.records.DatasetFit`)
+and model parameters; nothing here computes a fit or reads a file.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from matplotlib.axes import Axes
 
+from ..fit.records import DatasetFit
 from ..model import Parameters, frequency_response, ideal_alpha
 
 __all__ = [
@@ -30,23 +29,24 @@ def dense_grid(frequency_hz: np.ndarray, n: int = 400) -> np.ndarray:
     return np.geomspace(f.min() / 1.2, f.max() * 1.2, n)
 
 
-def _points(ds: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    p = ds["points"]
-    f = np.asarray(p["frequency_hz"], dtype=float)
-    h = np.asarray(p["re"], dtype=float) + 1j * np.asarray(p["im"], dtype=float)
-    sigma = np.asarray([np.nan if s is None else s for s in p["sigma"]], dtype=float)
-    used = np.asarray(p["used"], dtype=bool)
-    return f, h, sigma, used
+def _points(ds: DatasetFit) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    p = ds.points
+    return p.frequency_hz, p.value, p.sigma, p.used
+
+
+def _name(ds: DatasetFit) -> str:
+    """Return the dataset's name as matplotlib shows it (a ``$`` would start mathtext)."""
+    return ds.dataset.replace("$", r"\$")
 
 
 def plot_bode_magnitude(
-    ds: dict[str, Any], *, fitted: Parameters, nominal: Parameters, ax: Axes
+    ds: DatasetFit, *, fitted: Parameters, nominal: Parameters, ax: Axes
 ) -> Axes:
     """Plot measured |H| with 95 % bars, the fitted and the nominal model (Figs. 4-5)."""
     f, h, sigma, used = _points(ds)
     grid = dense_grid(f)
     for params, label, style in ((nominal, "nominal model", "--"), (fitted, "fitted model", "-")):
-        model = frequency_response(params, grid, alpha=ds["alpha"]).output(ds["output"])
+        model = frequency_response(params, grid, alpha=ds.alpha).output(ds.output)
         ax.loglog(grid, np.abs(model), style, lw=1.4, label=label)
     half = _Z95 * sigma / np.sqrt(2)
     mag = np.abs(h)
@@ -63,23 +63,21 @@ def plot_bode_magnitude(
     )
     if (~used).any():
         ax.loglog(f[~used], mag[~used], "x", color="tab:red", ms=6, label="flagged, not fitted")
-    ax.set_ylabel(f"|{_symbol(ds['output'])}| [{ds['unit']}]")
-    ax.set_title(f"{ds['dataset']}: {_symbol(ds['output'])}, alpha = {ds['alpha']:g}")
+    ax.set_ylabel(f"|{_symbol(ds.output)}| [{ds.unit}]")
+    ax.set_title(f"{_name(ds)}: {_symbol(ds.output)}, alpha = {ds.alpha:g}")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     return ax
 
 
-def plot_bode_phase(
-    ds: dict[str, Any], *, fitted: Parameters, nominal: Parameters, ax: Axes
-) -> Axes:
+def plot_bode_phase(ds: DatasetFit, *, fitted: Parameters, nominal: Parameters, ax: Axes) -> Axes:
     """Measured phase with 95 % bars, the fitted and the nominal model [deg]."""
     f, h, sigma, used = _points(ds)
     grid = dense_grid(f)
     for params, style in ((nominal, "--"), (fitted, "-")):
-        model = frequency_response(params, grid, alpha=ds["alpha"]).output(ds["output"])
+        model = frequency_response(params, grid, alpha=ds.alpha).output(ds.output)
         ax.semilogx(grid, np.degrees(np.unwrap(np.angle(model))), style, lw=1.4)
-    ref = frequency_response(fitted, f, alpha=ds["alpha"]).output(ds["output"])
+    ref = frequency_response(fitted, f, alpha=ds.alpha).output(ds.output)
     # measured phase, unwrapped next to the model's so the curves do not jump apart
     phase = np.degrees(np.angle(ref)) + np.degrees(np.angle(h / ref))
     offset = np.degrees(np.unwrap(np.angle(ref))) - np.degrees(np.angle(ref))
@@ -95,12 +93,10 @@ def plot_bode_phase(
     return ax
 
 
-def plot_residuals(ds: dict[str, Any], *, ax: Axes) -> Axes:
+def plot_residuals(ds: DatasetFit, *, ax: Axes) -> Axes:
     """Residuals normalised by sigma: Re and Im parts, each (H - H_model) / (sigma / sqrt 2)."""
     f, h, sigma, used = _points(ds)
-    p = ds["points"]
-    model = np.asarray(p["model_re"], dtype=float) + 1j * np.asarray(p["model_im"], dtype=float)
-    r = (h - model) / (sigma / np.sqrt(2))
+    r = (h - ds.points.model) / (sigma / np.sqrt(2))
     ax.semilogx(f[used], r.real[used], "o", ms=3.5, label="real part")
     ax.semilogx(f[used], r.imag[used], "s", ms=3.5, label="imaginary part")
     for y in (-2, 2):
@@ -109,7 +105,7 @@ def plot_residuals(ds: dict[str, Any], *, ax: Axes) -> Axes:
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("residual / sigma")
     ax.set_title(
-        f"{ds['dataset']}\n{_symbol(ds['output'])} residuals, reduced chi2 {ds['redchi']:.2f}",
+        f"{_name(ds)}\n{_symbol(ds.output)} residuals, reduced chi2 {ds.redchi:.2f}",
         fontsize=9,
     )
     ax.grid(True, which="both", alpha=0.3)
