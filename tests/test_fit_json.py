@@ -656,15 +656,15 @@ def test_odd_but_valid_fit_json_is_reported_as_html(capsys, tmp_path):
     page = out.read_text(encoding="utf-8")
     assert r"a $\foo$ b" in page and "NOT DETERMINED" in page and "only k_ag + k_ant" in page
     assert "[n/a, n/a]" in page and "clipped, slack" in page
-    assert page.count("data:image/png;base64,") == 3  # Bode, residuals, family
+    assert page.count("data:image/png;base64,") == 4  # response, residuals, family, SNR
     assert sorted(os.listdir(tmp_path)) == ["FIT.json", "r.html"]
 
 
 def test_odd_but_valid_fit_json_is_reported_as_pdf(capsys, tmp_path, monkeypatch):
     real_build = render.build_document
 
-    def small_figures(fits):  # the captions stay; the figures are empty (quick to draw)
-        blocks = real_build(fits)
+    def small_figures(fits, **kw):  # the captions stay; the figures are empty (quick to draw)
+        blocks = real_build(fits, **kw)
         return [replace(b, figure=Figure(figsize=(2, 2))) if b.figure else b for b in blocks]
 
     monkeypatch.setattr(render, "build_document", small_figures)

@@ -62,7 +62,7 @@ def test_a_null_stderr_reads_as_not_determined():
 
 
 def test_the_exact_root_of_each_approximation_is_the_nearest_pair():
-    """exact_hz pairs each approximation with the model's nearest complex pole or zero.
+    """exact_roots pairs each approximation with the model's nearest complex pole or zero.
 
     The oracle is the roots of the characteristic polynomial, solved here by
     numpy from the mass-spring equations of the two bodies (no sysid_jms code).
@@ -75,7 +75,7 @@ def test_the_exact_root_of_each_approximation_is_the_nearest_pair():
     a = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.linalg.solve(m, k), -np.linalg.solve(m, c)]])
     true_hz = sorted(abs(r) / (2 * math.pi) for r in np.linalg.eigvals(a) if r.imag > 0)
     for dyn in EXAMPLE.derived.alphas:
-        lfp = dyn.exact_hz["lfp"]
+        lfp = dyn.exact_roots["lfp"].frequency_hz
         assert lfp.determined and lfp.value == pytest.approx(true_hz[0], rel=1e-6)
         approx = dyn.approx_hz["lfp"].value
         assert abs(math.log(lfp.value / approx)) < abs(math.log(true_hz[1] / approx))
@@ -84,7 +84,7 @@ def test_the_exact_root_of_each_approximation_is_the_nearest_pair():
         pole = next(r for r in dyn.poles if r.frequency_hz.value == lfp.value)
         assert lfp.stderr == pytest.approx(pole.frequency_hz.stderr, rel=1e-6)
         for name in ("lfz", "mrz"):
-            zero = dyn.exact_hz[name].value
+            zero = dyn.exact_roots[name].frequency_hz.value
             assert zero in [r.frequency_hz.value for r in dyn.zeros["tension"]], name
 
 
@@ -92,9 +92,9 @@ def test_records_round_trip_and_old_files_without_exact_roots_read():
     doc = EXAMPLE.to_dict()
     assert json.loads(json.dumps(doc)) == doc
     for key in ("alpha=0", "alpha=1.5"):
-        del doc["derived"][key]["exact_hz"]
+        del doc["derived"][key]["exact_roots"]
     old = FitResult.from_dict(doc)
-    assert all(d.exact_hz == {} for d in old.derived.alphas)
+    assert all(d.exact_roots == {} for d in old.derived.alphas)
     assert FitResult.from_dict(old.to_dict()).to_dict() == old.to_dict()
 
 

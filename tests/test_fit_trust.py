@@ -229,13 +229,17 @@ def test_the_report_of_dedicated_only_data_recommends_no_gain():
     root = Path(__file__).resolve().parents[1]
     res = fit_inputs([root / "data" / "elbow_fe_dedicated_example.h5"], FitSettings())
     assert res.verdict.status == "undetermined" and res.verdict.ideal_alpha is None
-    texts = [b.text for b in build_document([("dedicated", res)]) if b.kind == "text"]
-    gain = [t for t in texts if t.startswith("Recommended decoupling gain")]
+    blocks = build_document([("dedicated", res)])
+    texts = [b.text for b in blocks if b.kind == "text"]
+    (box,) = [b.lines for b in blocks if b.kind == "box"]
+    gain = [t for t in box if t.startswith("Recommended decoupling gain")]
     assert gain == [
         "Recommended decoupling gain: not determined from these data: "
         "run a decoupled sweep (alpha > 0) as well."
     ]
+    assert box[0].startswith("Verdict: undetermined") and "set alpha" not in " ".join(box)
     assert any("only the sum k_ag + k_theta is determined" in t for t in texts)
+    assert any(t.startswith("Tension-control bandwidth and coupling") for t in texts)
 
 
 def test_a_curved_profile_closes():

@@ -450,13 +450,18 @@ def _alpha_node(v: Any, where: str) -> dict[str, Any]:
         where,
         lambda x, w: {k: _list(y, _at(w, k), _root) for k, y in _obj(x, w).items()},
     )
-    for key in ("approx_hz", "exact_hz"):
-        _opt(
-            out,
-            key,
-            where,
-            lambda x, w: {k: _quantity(y, _at(w, k)) for k, y in _obj(x, w).items()},
-        )
+    _opt(
+        out,
+        "approx_hz",
+        where,
+        lambda x, w: {k: _quantity(y, _at(w, k)) for k, y in _obj(x, w).items()},
+    )
+    _opt(
+        out,
+        "exact_roots",
+        where,
+        lambda x, w: {k: _root(y, _at(w, k)) for k, y in _obj(x, w).items()},
+    )
     return out
 
 

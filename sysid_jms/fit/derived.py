@@ -34,7 +34,7 @@ def derived_values(p: Parameters, alphas: Sequence[float]) -> dict[Key, float]:
 
     Keys: ``(alpha, "poles", i, field)``, ``(alpha, "zeros", output, i, field)``
     with ``field`` ``frequency_hz`` or ``damping_ratio``; ``(alpha, "approx_hz",
-    name)`` and ``(alpha, "exact_hz", name)`` for ``lfp``, ``lfz``, ``mrz`` (the
+    name)`` and ``(alpha, "exact_roots", name, field)`` for ``lfp``, ``lfz``, ``mrz`` (the
     exact pole, or zero of the measured tension, that an approximation stands
     for, as :func:`~sysid_jms.model.analyse` pairs them); ``("ideal_alpha",
     "exact" | "approx")``.
@@ -53,7 +53,10 @@ def derived_values(p: Parameters, alphas: Sequence[float]) -> dict[Key, float]:
             out[(a, "approx_hz", name)] = v
         for e in an.approx_errors:  # the measured tension's (lfz also pairs with F_A's)
             if e["of"] in ("poles", "tension"):
-                out[(a, "exact_hz", e["name"])] = e["exact_hz"]
+                roots = an.poles if e["of"] == "poles" else an.zeros["tension"]
+                paired = next(r for r in roots if r.frequency_hz == e["exact_hz"])
+                out[(a, "exact_roots", e["name"], "frequency_hz")] = paired.frequency_hz
+                out[(a, "exact_roots", e["name"], "damping_ratio")] = paired.damping_ratio
     for name, v in ideal_alpha(p).items():
         out[("ideal_alpha", name)] = v
     return out
@@ -143,13 +146,22 @@ def _record(q: dict[Key, Quantity], alphas: Sequence[float]) -> Derived:
     def named(a: float, group: str) -> dict[str, Quantity]:
         return {k[2]: v for k, v in q.items() if k[:2] == (a, group)}
 
+    def paired(a: float) -> dict[str, Root]:
+        names = [k[2] for k in q if k[:2] == (a, "exact_roots") and k[3] == "frequency_hz"]
+        return {
+            n: Root(
+                q[(a, "exact_roots", n, "frequency_hz")], q[(a, "exact_roots", n, "damping_ratio")]
+            )
+            for n in names
+        }
+
     dynamics = tuple(
         AlphaDynamics(
             alpha=a,
             poles=roots((a, "poles")),
             zeros={name: roots((a, "zeros", name)) for name in OUTPUTS},
             approx_hz=named(a, "approx_hz"),
-            exact_hz=named(a, "exact_hz"),
+            exact_roots=paired(a),
         )
         for a in sorted(alphas)
     )

@@ -33,6 +33,7 @@ __all__ = [
     "IdealGain",
     "Identifiability",
     "IntervalKind",
+    "MeasuredRoot",
     "ParameterEstimate",
     "Points",
     "Quantity",
@@ -120,6 +121,19 @@ class Quantity:
 
 
 @dataclass(frozen=True)
+class MeasuredRoot:
+    """A pole or zero read off a measured FRF by a local rational fit, with standard errors."""
+
+    frequency_hz: float
+    frequency_se: float
+    damping_ratio: float
+    damping_se: float
+
+    def __post_init__(self) -> None:
+        _check(self.frequency_hz > 0, f"a root's frequency is > 0, got {self.frequency_hz}")
+
+
+@dataclass(frozen=True)
 class Root:
     """A pole or zero: its natural frequency and damping ratio."""
 
@@ -152,25 +166,25 @@ class AlphaDynamics:
         Output -> its exact zeros.
     approx_hz : mapping
         ``lfp``, ``lfz``, ``mrz`` -> the paper's approximation (eqs. 14, 15, 21).
-    exact_hz : mapping
+    exact_roots : mapping
         The same names -> the exact root each approximation stands for (the
         nearest complex pair: a pole for ``lfp``, a zero of the measured
-        tension for ``lfz`` and ``mrz``), with its own standard error. Absent from
-        FIT.json files written before it was added: then empty.
+        tension for ``lfz`` and ``mrz``), with its own standard errors. Absent
+        from FIT.json files written before it was added: then empty.
     """
 
     alpha: float
     poles: tuple[Root, ...] = ()
     zeros: Mapping[str, tuple[Root, ...]] = field(default_factory=dict)
     approx_hz: Mapping[str, Quantity] = field(default_factory=dict)
-    exact_hz: Mapping[str, Quantity] = field(default_factory=dict)
+    exact_roots: Mapping[str, Root] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check(
             math.isfinite(self.alpha) and self.alpha >= 0, f"alpha must be >= 0, got {self.alpha}"
         )
-        unknown = set(self.exact_hz) - set(APPROXIMATIONS)
-        _check(not unknown, f"exact_hz: unknown approximation {sorted(unknown)}")
+        unknown = set(self.exact_roots) - set(APPROXIMATIONS)
+        _check(not unknown, f"exact_roots: unknown approximation {sorted(unknown)}")
 
     @property
     def key(self) -> str:
@@ -183,7 +197,9 @@ class AlphaDynamics:
             yield root.frequency_hz
             yield root.damping_ratio
         yield from self.approx_hz.values()
-        yield from self.exact_hz.values()
+        for root in self.exact_roots.values():
+            yield root.frequency_hz
+            yield root.damping_ratio
 
     @classmethod
     def from_json(cls, key: str, d: Mapping[str, Any]) -> AlphaDynamics:
@@ -193,9 +209,9 @@ class AlphaDynamics:
             poles=tuple(Root.from_json(r) for r in d.get("poles", [])),
             zeros={k: tuple(Root.from_json(r) for r in v) for k, v in d.get("zeros", {}).items()},
             approx_hz={k: Quantity.from_json(v) for k, v in d.get("approx_hz", {}).items()},
-            exact_hz={
-                k: Quantity.from_json(v)
-                for k, v in d.get("exact_hz", {}).items()
+            exact_roots={
+                k: Root.from_json(v)
+                for k, v in d.get("exact_roots", {}).items()
                 if k in APPROXIMATIONS
             },
         )
@@ -207,8 +223,8 @@ class AlphaDynamics:
             "zeros": {k: [r.to_json() for r in v] for k, v in self.zeros.items()},
             "approx_hz": {k: q.to_json() for k, q in self.approx_hz.items()},
         }
-        if self.exact_hz:
-            out["exact_hz"] = {k: q.to_json() for k, q in self.exact_hz.items()}
+        if self.exact_roots:
+            out["exact_roots"] = {k: r.to_json() for k, r in self.exact_roots.items()}
         return out
 
 

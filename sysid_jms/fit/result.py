@@ -105,6 +105,30 @@ class FitResult:
         """The exact ideal decoupling gain, or None when the fit has none."""
         return None if self.derived.ideal_alpha is None else self.derived.ideal_alpha.exact
 
+    def covariance(self) -> tuple[list[str], np.ndarray] | None:
+        """Return the parameters' covariance: the free ones', then fixed ones with a tolerance.
+
+        The free block is the correlation matrix scaled by the standard
+        errors; a fixed parameter with a tolerance adds its variance,
+        uncorrelated with the rest. None when a free parameter has no finite
+        standard error (the data do not determine it, so no band holds).
+        """
+        free = list(self.correlation.names)
+        se = np.array([self.parameters[n].stderr or math.nan for n in free], dtype=float)
+        if not np.all(np.isfinite(se)) or not np.all(np.isfinite(self.correlation.matrix)):
+            return None
+        fixed = [
+            n
+            for n, p in self.parameters.items()
+            if not p.vary and p.stderr is not None and p.stderr > 0 and math.isfinite(p.stderr)
+        ]
+        n_free = len(free)
+        cov = np.zeros((n_free + len(fixed),) * 2)
+        cov[:n_free, :n_free] = self.correlation.matrix * np.outer(se, se)
+        for i, n in enumerate(fixed):
+            cov[n_free + i, n_free + i] = float(self.parameters[n].stderr) ** 2  # type: ignore[arg-type]
+        return free + fixed, cov
+
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FitResult:
         """Rebuild a result from FIT.json content (as written by :meth:`to_dict`).

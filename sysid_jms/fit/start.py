@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from ..frf import FrequencyResponse
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, approximations, transfer_parts
+from .records import MeasuredRoot
 from .residuals import Dataset
 
 __all__ = ["initial_guess", "lmfit_parameters", "measured_dynamics"]
@@ -49,11 +50,18 @@ def _dip(frf: FrequencyResponse, lo: float, hi: float) -> float | None:
     return float(f[i])
 
 
-def _local_fit(f: NDArray, h: NDArray, sigma: NDArray, model, x0: list[float]) -> NDArray | None:
-    """Weighted least squares of a low-order local model to s H(s); None if it fails."""
+def _local_fit(
+    f: NDArray, h: NDArray, sigma: NDArray, model, x0: list[float]
+) -> tuple[NDArray, NDArray] | None:
+    """Weighted least squares of a low-order local model to s H(s).
+
+    Returns the estimate and its covariance (the Re and Im parts of each
+    point's error have variance sigma^2 / 2; the covariance is scaled up by
+    the reduced chi-square when that exceeds 1), or None if the fit fails.
+    """
     w = 2 * np.pi * f
     data = h * 1j * w
-    weight = 1.0 / (sigma * w)
+    weight = np.sqrt(2.0) / (sigma * w)
 
     def residual(x):
         e = (model(x, 1j * w) - data) * weight
@@ -63,10 +71,27 @@ def _local_fit(f: NDArray, h: NDArray, sigma: NDArray, model, x0: list[float]) -
         sol = scipy.optimize.least_squares(residual, x0, x_scale="jac", max_nfev=4000)
     except (ValueError, FloatingPointError):
         return None
-    return sol.x if sol.success else None
+    if not sol.success:
+        return None
+    dof = 2 * len(f) - len(x0)
+    redchi = float(np.sum(sol.fun**2)) / dof if dof > 0 else math.inf
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * max(1.0, redchi)
+    return sol.x, cov
 
 
-def measured_dynamics(frf: FrequencyResponse, reference: Parameters) -> dict[str, float | None]:
+def _root(x: NDArray, cov: NDArray, w_index: int, zeta_index: int) -> MeasuredRoot:
+    se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return MeasuredRoot(
+        frequency_hz=float(abs(x[w_index]) / (2 * np.pi)),
+        frequency_se=float(se[w_index] / (2 * np.pi)),
+        damping_ratio=float(x[zeta_index]),
+        damping_se=float(se[zeta_index]),
+    )
+
+
+def measured_dynamics(
+    frf: FrequencyResponse, reference: Parameters
+) -> dict[str, MeasuredRoot | None]:
     """Read the low-frequency pole and zero and the mid-range zero off a measured tension FRF.
 
     This is what one reads off a Bode plot, made precise: low-order rational
@@ -76,16 +101,20 @@ def measured_dynamics(frf: FrequencyResponse, reference: Parameters) -> dict[str
     pole pair, with a delay, gives the pole and the zero. Above 2.5 times the
     pole, a gain times one zero pair, with a delay, gives the mid-range zero.
     ``reference`` (e.g. the fitted parameters) only gives the start values.
+    Each root carries the standard errors of its frequency and damping ratio
+    from the local fit's covariance (which holds as far as the local model
+    describes the data in its band).
 
     Returns
     -------
     dict
-        ``lfp``, ``lfz``, ``mrz`` [Hz]; None when the data do not show it (the
-        feature outside the measured band, or the local fit failing).
+        ``lfp``, ``lfz``, ``mrz`` -> :class:`~sysid_jms.fit.records.MeasuredRoot`;
+        None when the data do not show it (the feature outside the measured
+        band, or the local fit failing).
     """
     f, h, sig = frf.frequency_hz, frf.value, frf.sigma
     approx = approximations(reference, alpha=frf.alpha)
-    out: dict[str, float | None] = {"lfp": None, "lfz": None, "mrz": None}
+    out: dict[str, MeasuredRoot | None] = {"lfp": None, "lfz": None, "mrz": None}
     wp, wz, wm = (2 * np.pi * approx[k] for k in ("lfp", "lfz", "mrz"))
 
     def pole_zero(x, s):
@@ -100,9 +129,11 @@ def measured_dynamics(frf: FrequencyResponse, reference: Parameters) -> dict[str
     low = f <= 3 * approx["lfp"]
     if low.sum() >= 8 and f[low].max() > 1.2 * max(approx["lfp"], approx["lfz"]):
         k0 = float(np.abs(h[low][0]) * 2 * np.pi * f[low][0])
-        x = _local_fit(f[low], h[low], sig[low], pole_zero, [k0, wz, 0.05, wp, 0.05, reference.tau])
-        if x is not None and x[1] > 0 and x[3] > 0:
-            out["lfz"], out["lfp"] = float(abs(x[1]) / (2 * np.pi)), float(abs(x[3]) / (2 * np.pi))
+        got = _local_fit(
+            f[low], h[low], sig[low], pole_zero, [k0, wz, 0.05, wp, 0.05, reference.tau]
+        )
+        if got is not None and got[0][1] > 0 and got[0][3] > 0:
+            out["lfz"], out["lfp"] = _root(*got, 1, 2), _root(*got, 3, 4)
 
     def zero_only(x, s):
         k, a, zz, tau = x
@@ -111,9 +142,9 @@ def measured_dynamics(frf: FrequencyResponse, reference: Parameters) -> dict[str
     high = f >= 2.5 * approx["lfp"]
     if high.sum() >= 5 and f[high].min() < 0.9 * approx["mrz"] < f[high].max() / 1.1:
         k0 = float(np.abs(h[high][0]) * 2 * np.pi * f[high][0])
-        x = _local_fit(f[high], h[high], sig[high], zero_only, [k0, wm, 0.05, reference.tau])
-        if x is not None and x[1] > 0:
-            out["mrz"] = float(abs(x[1]) / (2 * np.pi))
+        got = _local_fit(f[high], h[high], sig[high], zero_only, [k0, wm, 0.05, reference.tau])
+        if got is not None and got[0][1] > 0:
+            out["mrz"] = _root(*got, 1, 2)
     return out
 
 

@@ -1,6 +1,9 @@
 """Report: figure functions (each takes ``ax=`` and returns it), tables, and HTML/PDF writers.
 
-Seventh stage of the data flow; it reads FIT.json content and uses the model.
+Seventh stage of the data flow; it reads fits (FIT.json) and uses the model.
+By role: :mod:`.document` (the blocks), :mod:`.verdict` (the verdict box),
+:mod:`.tables`, :mod:`.figures` with :mod:`.bands` (model bands), and
+:mod:`.render` (HTML, and that HTML printed to PDF).
 """
 
 from __future__ import annotations
@@ -12,10 +15,13 @@ from .figures import (
     plot_bode_phase,
     plot_family,
     plot_residuals,
+    plot_sigma,
+    plot_snr,
 )
-from .render import load_fits, render_html, write_pdf, write_report
+from .render import REPORT_SUFFIXES, load_fits, render_html, write_pdf, write_report
 
 __all__ = [
+    "REPORT_SUFFIXES",
     "Block",
     "build_document",
     "dense_grid",
@@ -26,6 +32,8 @@ __all__ = [
     "plot_bode_phase",
     "plot_family",
     "plot_residuals",
+    "plot_sigma",
+    "plot_snr",
     "quality_rows",
     "render_html",
     "write_pdf",

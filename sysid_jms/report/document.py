@@ -1,23 +1,57 @@
-"""The report's content, as a list of blocks (headings, text, tables, figures) built from fits.
+"""The report's content: blocks (headings, text, boxes, tables, figures) built from fits.
 
-The HTML and PDF writers render the same blocks, so both formats carry the same content.
+The HTML writer renders the blocks, and the PDF is that HTML printed
+(:mod:`.render`), so both formats carry the same content. Each fit gets a
+titled section that opens with its verdict box; several fits also get a
+comparison table, side by side, at the top.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Literal
 
 from matplotlib.figure import Figure
 
-from ..fit import FitResult, measured_dynamics
-from ..model import PARAMETER_SPECS, analyse
-from .figures import plot_bode_magnitude, plot_bode_phase, plot_family, plot_residuals
+from ..fit import FitResult
+from ..fit.records import DatasetFit
+from ..model import ideal_alpha
+from .bands import model_band
+from .figures import (
+    dense_grid,
+    plot_bode_magnitude,
+    plot_bode_phase,
+    plot_family,
+    plot_residuals,
+    plot_sigma,
+    plot_snr,
+)
+from .tables import (
+    BANDWIDTH_HEADER,
+    DYNAMICS_HEADER,
+    PARAMETER_HEADER,
+    QUALITY_HEADER,
+    bandwidth_rows,
+    comparison_rows,
+    dynamics_rows,
+    parameter_rows,
+    provenance_rows,
+    quality_rows,
+)
+from .verdict import run_alphas, verdict_lines
 
-__all__ = ["Block", "build_document", "dynamics_rows", "parameter_rows", "quality_rows"]
+__all__ = [
+    "Block",
+    "build_document",
+    "dynamics_rows",
+    "parameter_rows",
+    "quality_rows",
+]
 
-_Z95 = 1.959963984540054
+BlockKind = Literal["heading", "text", "box", "table", "figure", "code"]
+Tone = Literal["", "ok", "warnings", "undetermined"]
 
 
 @dataclass(frozen=True)
@@ -26,242 +60,121 @@ class Block:
 
     Attributes
     ----------
-    kind : {"heading", "text", "table", "figure", "code"}
+    kind : {"heading", "text", "box", "table", "figure", "code"}
     text : str
-        Heading, paragraph or code text; a figure's caption; a table's title.
+        Heading, paragraph or code text; a figure's caption; a table's title;
+        a box's title; a code block's summary line.
     header : list of str
         Table header.
     rows : list of list of str
         Table rows.
     figure : matplotlib Figure or None
+    level : int
+        Heading level (1 for the report's title).
+    lines : tuple of str
+        A box's lines.
+    tone : {"", "ok", "warnings", "undetermined"}
+        A box's tone (its colour).
+    code : str
+        A code block's text.
     """
 
-    kind: str
+    kind: BlockKind
     text: str = ""
     header: list[str] = field(default_factory=list)
     rows: list[list[str]] = field(default_factory=list)
     figure: Figure | None = None
+    level: int = 2
+    lines: tuple[str, ...] = ()
+    tone: Tone = ""
+    code: str = ""
 
 
-def _fmt(x: Any, digits: int = 5) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "n/a" if x is None or math.isnan(x) else "inf"
-    return f"{x:.{digits}g}"
-
-
-def _pm(value: float | None, stderr: float | None) -> str:
-    if value is None:
-        return "n/a"
-    return f"{_fmt(value)} ± {_fmt(None if stderr is None else _Z95 * stderr, 2)}"
-
-
-def parameter_rows(fit: FitResult) -> list[list[str]]:
-    """Rows of the parameter table: nominal, fitted, stderr, 95 % interval, change %."""
-    rows = []
-    for name, p in fit.parameters.items():
-        nominal, value = p.nominal, p.value
-        change = 100 * (value - nominal) / nominal if nominal else math.nan
-        if p.vary:
-            lo, hi = p.ci95
-            interval = f"[{_fmt(lo)}, {_fmt(hi)}]"
-            if p.interval == "profile":
-                interval += " (profile)"
-            state = "yes" if p.determined else "NOT DETERMINED"
-            if p.at_bound:
-                state += ", at bound"
-            stderr = _fmt(p.stderr, 3)
-        else:
-            tol = p.tolerance_rel or 0.0
-            interval, state, stderr = "", f"fixed, ± {100 * tol:.0f} %" if tol else "fixed", ""
-        rows.append(
-            [
-                name,
-                PARAMETER_SPECS[name].unit,
-                _fmt(nominal),
-                _fmt(value, 6),
-                stderr,
-                interval,
-                "" if not nominal else f"{change:+.2f}",
-                state,
-            ]
-        )
-    return rows
-
-
-def dynamics_rows(fit: FitResult) -> list[list[str]]:
-    """Pole/zero table: measured off the FRF, exact from the fit, the paper's approximations."""
-    fitted, nominal = fit.values, fit.nominal
-    rows = []
-    done = set()
-    for ds in fit.datasets:
-        if ds.output != "tension" or ds.alpha in done:
-            continue
-        done.add(ds.alpha)
-        alpha = ds.alpha
-        measured = measured_dynamics(ds.frf(), fitted)
-        exact = {(e["name"], e["of"]): e for e in analyse(fitted, alpha=alpha).approx_errors}
-        nominal_approx = analyse(nominal, alpha=alpha).approx_hz
-        derived = fit.derived.at(alpha)
-        exact_hz = {} if derived is None else derived.exact_hz
-        for name, of, label in (
-            ("lfp", "poles", "low-frequency pole (14)"),
-            ("lfz", "tension", "low-frequency zero (15)"),
-            ("mrz", "tension", "mid-range zero (21)"),
-        ):
-            e = exact.get((name, of))
-            if e is None:
-                continue
-            q = exact_hz.get(name)
-            stderr = None if q is None else q.stderr
-            meas = measured[name]
-            row = [
-                f"{alpha:g}",
-                label,
-                _fmt(meas),
-                _pm(e["exact_hz"], stderr),
-                _fmt(e["approx_hz"]),
-                _fmt(nominal_approx[name]),
-            ]
-            for model in (e["exact_hz"], nominal_approx[name]):
-                if meas is None:
-                    row += ["n/a", "n/a"]
-                else:
-                    row += [f"{model - meas:+.3f}", f"{100 * (model - meas) / meas:+.2f}"]
-            rows.append(row)
-    return rows
-
-
-def quality_rows(fit: FitResult) -> list[list[str]]:
-    """List data quality per step and output: SNR, THD, samples, flags, used by the fit."""
-    rows = []
-    for ds in fit.datasets:
-        p = ds.points
-        for i in range(len(p)):
-            h, sigma = complex(p.value[i]), float(p.sigma[i])
-            rel = 100 * sigma / abs(h) if math.isfinite(sigma) and abs(h) > 0 else math.nan
-            rows.append(
-                [
-                    ds.dataset,
-                    ds.output,
-                    str(p.step[i]),
-                    _fmt(float(p.frequency_hz[i])),
-                    _fmt(abs(h)),
-                    f"{rel:.3g}",
-                    _fmt(_number(p.snr_db[i]), 3),
-                    _fmt(_number(p.thd_pct[i]), 3),
-                    str(p.n_used[i]),
-                    ", ".join(p.flags[i]) or "-",
-                    "yes" if p.used[i] else "no",
-                ]
-            )
-    return rows
-
-
-def _figure(height: float = 4.0, width: float = 7.5, rows: int = 1, cols: int = 1) -> tuple:
+def _figure(height: float, width: float = 7.5, rows: int = 1, cols: int = 1, **kw) -> tuple:
     fig = Figure(figsize=(width, height), layout="constrained")
-    axes = fig.subplots(rows, cols, squeeze=False)
+    axes = fig.subplots(rows, cols, squeeze=False, **kw)
     return fig, axes
 
 
-def build_document(fits: list[tuple[str, FitResult]]) -> list[Block]:
-    """Build every block of the report, for one or several fits."""
-    blocks: list[Block] = [Block("heading", "sysid_jms identification report")]
-    for title, fit in fits:
-        blocks += _fit_blocks(title, fit)
-    return blocks
-
-
-def _number(x: float) -> float | None:
-    """Return a number as the tables show it: None (n/a) where it is unknown (NaN)."""
-    return None if math.isnan(x) else float(x)
-
-
-def _verdict_blocks(fit: FitResult) -> list[Block]:
-    """Return the verdict, the gain only where the data determine it, and the warnings."""
-    undetermined = fit.undetermined
-    why = f" (not determined: {', '.join(undetermined)}; see the notes)" if undetermined else ""
-    out = [Block("text", f"Verdict: {fit.verdict.status}{why}.")]
-    gain = fit.derived.ideal_alpha
-    interval = None if gain is None else gain.exact.interval95()
-    if gain is not None and interval is not None:
-        approx = (
-            f"; eq. 23 gives k_ant/k_ag = {_fmt(gain.approx.value, 4)}"
-            if gain.approx.determined
-            else ""
-        )
-        out.append(
-            Block(
-                "text",
-                f"Recommended decoupling gain: alpha = {_fmt(gain.exact.value, 4)}, 95 % interval "
-                f"[{_fmt(interval[0])}, {_fmt(interval[1])}] (exact: the numerator of eq. 11 "
-                f"vanishes at DC){approx}.",
-            )
-        )
-    elif gain is not None:
-        advice = (gain.exact.advice or "not determined from these data").rstrip(".")
-        out.append(Block("text", f"Recommended decoupling gain: {advice}."))
-    for line in fit.warnings:
-        out.append(Block("text", f"Warning: {line}."))
+def _titles(fits: Sequence[tuple[str, FitResult]]) -> list[str]:
+    """Return a distinct, non-empty title per fit."""
+    out: list[str] = []
+    for i, (title, _) in enumerate(fits, start=1):
+        base = title or f"fit {i}"
+        name, n = base, 2
+        while name in out:
+            name, n = f"{base} ({n})", n + 1
+        out.append(name)
     return out
 
 
-def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
-    fitted, nominal = fit.values, fit.nominal
+def build_document(fits: list[tuple[str, FitResult]], *, db: bool = False) -> list[Block]:
+    """Build every block of the report, for one or several fits.
+
+    Parameters
+    ----------
+    fits : list of (title, FitResult)
+    db : bool, optional
+        Magnitudes in dB rather than on a log axis.
+    """
+    blocks: list[Block] = [Block("heading", "sysid_jms identification report", level=1)]
+    titles = _titles(fits)
+    if len(fits) > 1:
+        named = list(zip(titles, (f for _, f in fits), strict=True))
+        blocks.append(Block("heading", "Comparison of the fits"))
+        blocks.append(
+            Block(
+                "table",
+                "The fits side by side (values ± 95 %)",
+                ["", *titles],
+                comparison_rows(named),
+            )
+        )
+    for title, (_, fit) in zip(titles, fits, strict=True):
+        blocks += _fit_blocks(title, fit, db=db)
+    return blocks
+
+
+def _by_output(fit: FitResult) -> dict[str, list[DatasetFit]]:
+    out: dict[str, list[DatasetFit]] = {}
+    for ds in fit.datasets:
+        out.setdefault(ds.output, []).append(ds)
+    return out
+
+
+def _fit_blocks(title: str, fit: FitResult, *, db: bool) -> list[Block]:
+    fitted = fit.values
     st = fit.statistics
     out = [
-        Block("heading", title),
+        Block("heading", f"Fit: {title}"),
+        Block("box", "Verdict", lines=tuple(verdict_lines(fit)), tone=fit.verdict.status),
+    ]
+    out += [Block("text", f"Warning: {line}.") for line in fit.warnings]
+    out.append(
         Block(
             "text",
             f"Joint fit of {len(fit.datasets)} datasets, {st.n_points} points, "
             f"{st.n_free} free parameters: chi-square {st.chi2:.1f}, reduced "
             f"chi-square {st.redchi:.3f} (near 1 when the model explains the data "
-            f"within the measured uncertainty).",
-        ),
-    ]
-    out += _verdict_blocks(fit)
-    out.append(
-        Block(
-            "table",
-            "Parameters",
-            [
-                "parameter",
-                "unit",
-                "nominal",
-                "fitted",
-                "stderr",
-                "95 % interval",
-                "change %",
-                "determined",
-            ],
-            parameter_rows(fit),
+            f"within the measured uncertainty)"
+            + (f", p = {st.p_value:.2g}." if st.p_value is not None else "."),
         )
     )
+    out += _control_blocks(fit)
+    out.append(Block("table", "Parameters", PARAMETER_HEADER, parameter_rows(fit)))
     notes = list(fit.identifiability.advice) + [c.note for c in fit.identifiability.combinations]
-    for note in notes:
-        out.append(Block("text", f"Note: {note}."))
-    for ds in fit.datasets:
-        fig, ax = _figure(5.5, rows=2)
-        plot_bode_magnitude(ds, fitted=fitted, nominal=nominal, ax=ax[0, 0])
-        plot_bode_phase(ds, fitted=fitted, nominal=nominal, ax=ax[1, 0])
-        out.append(
-            Block(
-                "figure",
-                f"Bode plot of {ds.dataset} ({ds.output}): measured "
-                "points with 95 % bars, fitted and nominal model.",
-                figure=fig,
-            )
-        )
-    fig, axes = _figure(
-        2.6 * math.ceil(len(fit.datasets) / 2), rows=math.ceil(len(fit.datasets) / 2), cols=2
-    )
+    out += [Block("text", f"Note: {note}.") for note in notes]
+    out += _response_figures(fit, db=db)
+    n = len(fit.datasets)
+    fig, axes = _figure(2.5 * math.ceil(n / 2), width=10, rows=math.ceil(n / 2), cols=2)
     for ax, ds in zip(axes.flat, fit.datasets, strict=False):
         plot_residuals(ds, ax=ax)
-    for ax in list(axes.flat)[len(fit.datasets) :]:
+    for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     out.append(
         Block(
             "figure",
-            "Residuals normalised by sigma: within +-2 for about 95 % of "
+            "Residuals normalised by sigma: within ±2 for about 95 % of "
             "points when sigma is right and the model fits.",
             figure=fig,
         )
@@ -269,69 +182,118 @@ def _fit_blocks(title: str, fit: FitResult) -> list[Block]:
     out.append(
         Block(
             "table",
-            "Poles and zeros: measured, model, and how far apart",
-            [
-                "alpha",
-                "dynamics",
-                "measured [Hz]",
-                "fitted exact [Hz] (± 95 %)",
-                "fitted approx [Hz]",
-                "nominal approx [Hz]",
-                "fit - measured [Hz]",
-                "[%]",
-                "nominal - measured [Hz]",
-                "[%]",
-            ],
+            "Poles and zeros: measured, fitted, approximated",
+            DYNAMICS_HEADER,
             dynamics_rows(fit),
         )
     )
-    fig, ax = _figure(3.6, rows=1, cols=2, width=10)
-    plot_family(fitted, output="applied", ax=ax[0, 0])
-    plot_family(fitted, output="position", ax=ax[0, 1])
+    out.append(
+        Block(
+            "text",
+            "Measured values come from local rational fits to the tension FRF alone "
+            "(independent of the physical model); fitted exact values are the model's roots at "
+            "the fitted parameters; the paper's approximations are eqs. 14, 15 and 21 at the "
+            "fitted and at the nominal parameters.",
+        )
+    )
+    out += _family_blocks(fit, fitted)
+    fig, ax = _figure(3.2, width=10)
+    plot_snr(list(fit.datasets), ax=ax[0, 0])
     out.append(
         Block(
             "figure",
-            "Applied tension and joint position over decoupling gains, for "
-            "the identified parameters (the paper's Figs. 6 and 7).",
+            "Measurement quality: signal-to-noise ratio of every point; a red x marks a point "
+            "the fit left out for its flags (listed in the table below).",
             figure=fig,
         )
     )
-    out.append(
+    out.append(Block("table", "Data quality per step", QUALITY_HEADER, quality_rows(fit)))
+    out.append(Block("table", "Provenance", ["item", "value"], provenance_rows(fit)))
+    for item in fit.provenance.get("inputs", []):
+        if item.get("protocol_text"):
+            out.append(
+                Block(
+                    "code",
+                    f"protocol {item.get('protocol_name') or ''} ({item['path']})",
+                    code=item["protocol_text"],
+                )
+            )
+    return out
+
+
+def _control_blocks(fit: FitResult) -> list[Block]:
+    """Return the paper's claim in numbers for this rig, or why the data cannot give it."""
+    undetermined = fit.undetermined
+    if undetermined:
+        gain = fit.ideal_gain
+        advice = gain.advice if gain is not None and gain.advice else "not determined"
+        return [
+            Block(
+                "text",
+                "Tension-control bandwidth and coupling to joint position: not determined from "
+                f"these data ({', '.join(undetermined)} not determined; {advice.rstrip('.')}).",
+            )
+        ]
+    return [
         Block(
             "table",
-            "Data quality per step",
-            [
-                "dataset",
-                "output",
-                "step",
-                "f [Hz]",
-                "|H|",
-                "sigma/|H| [%]",
-                "SNR [dB]",
-                "THD [%]",
-                "samples",
-                "flags",
-                "fitted",
-            ],
-            quality_rows(fit),
+            "Tension control at the fitted parameters: bandwidth within ±3 dB of the ideal "
+            "stiffness response, and coupling to joint position (the paper's Figs. 6-7)",
+            BANDWIDTH_HEADER,
+            bandwidth_rows(fit),
         )
-    )
-    prov = fit.provenance
-    rows = [
-        ["software", str(prov.get("software_version", "n/a"))],
-        ["fitted (UTC)", str(prov.get("created_utc", "n/a"))],
-        ["settings", str(prov.get("settings", {}))],
     ]
-    for item in prov.get("inputs", []):
-        rows.append(
-            [
-                str(item.get("path")),
-                f"sha256 {item.get('sha256')}"
-                + (f", protocol {item.get('protocol_name')}" if "protocol_name" in item else ""),
-            ]
+
+
+def _response_figures(fit: FitResult, *, db: bool) -> list[Block]:
+    """One figure per output: dedicated and decoupled overlaid, with bands and sigma/|H|."""
+    out = []
+    fitted, nominal = fit.values, fit.nominal
+    for output, group in _by_output(fit).items():
+        bands = [model_band(fit, ds, dense_grid(ds.points.frequency_hz)) for ds in group]
+        fig, ax = _figure(7.0, width=8.5, rows=3, sharex=True, height_ratios=[3, 2, 1.4])
+        plot_bode_magnitude(group, fitted=fitted, nominal=nominal, ax=ax[0, 0], bands=bands, db=db)
+        plot_bode_phase(group, fitted=fitted, ax=ax[1, 0], bands=bands)
+        plot_sigma(group, ax=ax[2, 0])
+        ax[0, 0].set_xlabel("")
+        ax[1, 0].set_xlabel("")
+        missing = [ds.alpha for ds, b in zip(group, bands, strict=True) if b is None]
+        band_note = (
+            "shaded: the fitted model's 95 % band"
+            if not missing
+            else "no model band: the data do not determine every free parameter"
         )
-    out.append(Block("table", "Provenance", ["item", "value"], rows))
-    for item in prov.get("inputs", []):
-        if item.get("protocol_text"):
-            out.append(Block("code", f"# protocol of {item['path']}\n{item['protocol_text']}"))
+        names = ", ".join(sorted({ds.dataset for ds in group}))
+        out.append(
+            Block(
+                "figure",
+                f"{output.capitalize()} response ({names}): measured points with 95 % bars, the "
+                f"fitted model per alpha ({band_note}), the nominal model dashed, and each "
+                "point's relative uncertainty sigma/|H| below.",
+                figure=fig,
+            )
+        )
     return out
+
+
+def _family_blocks(fit: FitResult, fitted) -> list[Block]:
+    alphas: list[tuple[float, str]] = [(0.0, "dedicated (alpha = 0)")]
+    alphas += [(a, f"as run (alpha = {a:g})") for a in run_alphas(fit) if a != 0]
+    gain = fit.ideal_gain
+    if gain is not None and gain.interval95() is not None and gain.value is not None:
+        alphas.append((gain.value, f"recommended (alpha = {gain.value:.3g})"))
+    else:
+        ideal = ideal_alpha(fitted)["exact"]
+        alphas.append((ideal, f"ideal at the fitted values ({ideal:.3g}; not determined)"))
+    fig, ax = _figure(3.4, rows=1, cols=2, width=10)
+    plot_family(fitted, output="applied", ax=ax[0, 0], alphas=alphas)
+    plot_family(fitted, output="position", ax=ax[0, 1], alphas=alphas)
+    return [
+        Block(
+            "figure",
+            "Applied tension against the ideal stiffness response (dotted: ±3 dB, the "
+            "bandwidth's limits) and joint motion per actuator motion, for the identified "
+            "parameters (the paper's Figs. 6 and 7).",
+            figure=fig,
+        )
+    ]

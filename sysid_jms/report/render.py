@@ -1,4 +1,9 @@
-"""Writing the report: one self-contained HTML file, or a PDF with the same content."""
+"""Writing the report: one self-contained HTML file, or that HTML printed to PDF.
+
+The PDF is the same HTML rendered by WeasyPrint with a print stylesheet: A4
+pages, table headers repeated on every page a table spans, and long cells
+wrapped rather than cut.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,6 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
-from matplotlib.backends.backend_pdf import PdfPages
 from matplotlib.figure import Figure
 
 from .._files import write_text, write_with
@@ -19,21 +23,47 @@ from ..exceptions import FitError, InputFileError
 from ..fit import FitResult
 from .document import Block, build_document
 
-__all__ = ["load_fits", "render_html", "write_pdf", "write_report"]
+__all__ = ["REPORT_SUFFIXES", "load_fits", "render_html", "write_pdf", "write_report"]
+
+#: What a report file may be called: its format follows from its suffix.
+REPORT_SUFFIXES = {".html": "html", ".htm": "html", ".pdf": "pdf"}
 
 _CSS = """
-body { font-family: system-ui, sans-serif; max-width: 72rem; margin: 2rem auto; padding: 0 1rem;
-       color: #222; }
+body { font-family: "DejaVu Sans", system-ui, sans-serif; max-width: 72rem; margin: 2rem auto;
+       padding: 0 1rem; color: #222; line-height: 1.35; }
 h1, h2 { border-bottom: 1px solid #ccc; padding-bottom: .2rem; }
-table { border-collapse: collapse; margin: .5rem 0 1.5rem; font-size: .85rem; }
-th, td { border: 1px solid #ccc; padding: .2rem .5rem; text-align: right; }
-th { background: #f2f2f2; }
+h1 { font-size: 1.6rem; }
+h2 { font-size: 1.3rem; margin-top: 2rem; }
+p { max-width: 60rem; overflow-wrap: break-word; }
+table { border-collapse: collapse; margin: .5rem 0 1.5rem; font-size: .8rem; max-width: 100%; }
+th, td { border: 1px solid #ccc; padding: .2rem .45rem; text-align: right;
+         overflow-wrap: break-word; }
+th { background: #f2f2f2; vertical-align: bottom; }
 td:first-child, th:first-child { text-align: left; }
-figure { margin: 1rem 0 2rem; }
-figure img { max-width: 100%; height: auto; }
-figcaption { font-size: .85rem; color: #555; }
-pre { background: #f7f7f7; padding: .5rem; overflow-x: auto; font-size: .8rem; }
-caption { text-align: left; font-weight: bold; padding: .3rem 0; }
+thead { display: table-header-group; }
+tr { break-inside: avoid; }
+figure { margin: 1rem 0 2rem; break-inside: avoid; }
+figure img { max-width: 100%; height: auto; display: block; }
+figcaption { font-size: .85rem; color: #555; max-width: 60rem; }
+pre { background: #f7f7f7; padding: .5rem; font-size: .75rem; white-space: pre-wrap;
+      overflow-wrap: anywhere; }
+caption { text-align: left; font-weight: bold; padding: .3rem 0; caption-side: top; }
+.verdict { border: 2px solid #888; border-radius: 6px; padding: .6rem 1rem; margin: 1rem 0;
+           background: #f8f8f8; break-inside: avoid; max-width: 60rem; }
+.verdict h3 { margin: 0 0 .4rem; font-size: 1.05rem; }
+.verdict p { margin: .3rem 0; }
+.verdict.ok { border-color: #2e7d32; background: #f1f8f1; }
+.verdict.warnings { border-color: #c62828; background: #fdf2f2; }
+.verdict.undetermined { border-color: #b26a00; background: #fdf7ec; }
+@page { size: A4; margin: 14mm 12mm; }
+@media print {
+  body { max-width: none; margin: 0; padding: 0; font-size: 9.5pt; }
+  table { font-size: 7.5pt; width: 100%; }
+  th, td { padding: 1.5pt 3pt; overflow-wrap: anywhere; }
+  h2 { break-before: auto; break-after: avoid; }
+  caption { break-after: avoid; }
+  details > summary { font-weight: bold; }
+}
 """
 
 
@@ -57,12 +87,11 @@ def load_fits(sources: Sequence[str | Path]) -> list[tuple[str, FitResult]]:
             path = path / "FIT.json"
             if not os.path.lexists(path):
                 raise InputFileError(f"{str(src)!r} holds no FIT.json")
-        fits.append(
-            (
-                str(path.parent.name if path.name == "FIT.json" else path.stem),
-                FitResult.read_json(path),
-            )
-        )
+        if path.name == "FIT.json":
+            title = path.absolute().parent.name or "FIT.json"
+        else:
+            title = path.stem
+        fits.append((title, FitResult.read_json(path)))
     return fits
 
 
@@ -72,25 +101,35 @@ def _png(fig: Figure) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def render_html(blocks: Sequence[Block]) -> str:
-    """Render blocks as one HTML page: inline CSS, figures as embedded PNG, no network."""
+def render_html(blocks: Sequence[Block], *, printable: bool = False) -> str:
+    """Render blocks as one HTML page: inline CSS, figures as embedded PNG, no network.
+
+    ``printable`` opens the collapsed blocks (protocol texts), for the PDF.
+    """
     parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
         "<title>sysid_jms report</title>",
         f"<style>{_CSS}</style></head><body>",
     ]
-    first = True
     for b in blocks:
         if b.kind == "heading":
-            tag = "h1" if first else "h2"
-            first = False
+            tag = f"h{min(max(b.level, 1), 4)}"
             parts.append(f"<{tag}>{html.escape(b.text)}</{tag}>")
         elif b.kind == "text":
             parts.append(f"<p>{html.escape(b.text)}</p>")
-        elif b.kind == "code":
+        elif b.kind == "box":
+            tone = f" {b.tone}" if b.tone else ""
+            body = "".join(f"<p>{html.escape(line)}</p>" for line in b.lines)
             parts.append(
-                f"<details><summary>protocol</summary><pre>{html.escape(b.text)}</pre></details>"
+                f'<section class="verdict{tone}"><h3>{html.escape(b.text)}</h3>{body}</section>'
+            )
+        elif b.kind == "code":
+            state = " open" if printable else ""
+            parts.append(
+                f"<details{state}><summary>{html.escape(b.text)}</summary>"
+                f"<pre>{html.escape(b.code)}</pre></details>"
             )
         elif b.kind == "table":
             head = "".join(f"<th>{html.escape(h)}</th>" for h in b.header)
@@ -112,20 +151,8 @@ def render_html(blocks: Sequence[Block]) -> str:
     return "\n".join(parts)
 
 
-def _text_page(pdf: PdfPages, lines: list[str], title: str = "") -> None:
-    fig = Figure(figsize=(8.27, 11.69))
-    y = 0.96
-    if title:
-        fig.text(0.06, y, title, fontsize=13, weight="bold", va="top", parse_math=False)
-        y -= 0.04
-    for line in lines:
-        fig.text(0.06, y, line, fontsize=7.5, family="monospace", va="top", parse_math=False)
-        y -= 0.016
-    pdf.savefig(fig)
-
-
 def write_pdf(blocks: Sequence[Block], path: str | Path) -> Path:
-    """Write blocks as a PDF: text and tables as monospaced pages, figures as they are.
+    """Write blocks as a PDF: the report's HTML printed by WeasyPrint (A4, print stylesheet).
 
     The file is written atomically and never overwrites anything.
 
@@ -138,51 +165,23 @@ def write_pdf(blocks: Sequence[Block], path: str | Path) -> Path:
     InputFileError
         If something exists at ``path`` or it cannot be written.
     """
-    return write_with(path, lambda fh: _pdf(blocks, fh), error=InputFileError)
+    page = render_html(blocks, printable=True)
+    return write_with(path, lambda fh: _pdf(page, fh), error=InputFileError)
 
 
-def _pdf(blocks: Sequence[Block], fh: IO[bytes]) -> None:
-    with PdfPages(fh) as pdf:
-        lines: list[str] = []
-        title = ""
+def _pdf(page: str, fh: IO[bytes]) -> None:
+    import logging
 
-        def flush() -> None:
-            nonlocal lines, title
-            while lines:
-                _text_page(pdf, lines[:55], title)
-                lines, title = lines[55:], ""
+    import weasyprint
 
-        for b in blocks:
-            if b.kind == "heading":
-                flush()
-                title = f"{title}: {b.text}" if title else b.text  # headings with no text between
-            elif b.kind in ("text", "code"):
-                for para in b.text.splitlines() or [""]:
-                    while len(para) > 110:
-                        cut = para.rfind(" ", 0, 110)
-                        cut = cut if cut > 0 else 110
-                        lines.append(para[:cut])
-                        para = para[cut:].lstrip()
-                    lines.append(para)
-                lines.append("")
-            elif b.kind == "table":
-                widths = [
-                    max(len(h), *(len(r[i]) for r in b.rows)) if b.rows else len(h)
-                    for i, h in enumerate(b.header)
-                ]
-                lines.append(b.text)
-                lines.append("  ".join(h.ljust(w) for h, w in zip(b.header, widths, strict=True)))
-                for row in b.rows:
-                    lines.append("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)))
-                lines.append("")
-            elif b.kind == "figure" and b.figure is not None:
-                flush()
-                b.figure.suptitle(b.text, fontsize=8, parse_math=False)
-                pdf.savefig(b.figure)
-        flush()
+    logging.getLogger("weasyprint").setLevel(logging.ERROR)  # its font notes are not ours
+    logging.getLogger("fontTools").setLevel(logging.ERROR)
+    weasyprint.HTML(string=page, base_url=None).render().write_pdf(fh)
 
 
-def write_report(sources: Sequence[str | Path], out: str | Path, *, fmt: str | None = None) -> Path:
+def write_report(
+    sources: Sequence[str | Path], out: str | Path, *, fmt: str | None = None, db: bool = False
+) -> Path:
     """Build the report of the given fits and write it, atomically, as HTML or PDF.
 
     Parameters
@@ -192,7 +191,9 @@ def write_report(sources: Sequence[str | Path], out: str | Path, *, fmt: str | N
     out : path
         The report to write (never overwritten).
     fmt : {"html", "pdf"}, optional
-        Default: from the suffix of ``out``.
+        Default: from the suffix of ``out`` (.html, .htm or .pdf; any other is refused).
+    db : bool, optional
+        Magnitudes in dB rather than on a log axis.
 
     Returns
     -------
@@ -206,7 +207,12 @@ def write_report(sources: Sequence[str | Path], out: str | Path, *, fmt: str | N
         If a FIT.json is not valid.
     """
     out = Path(out)
-    fmt = fmt or ("pdf" if out.suffix.lower() == ".pdf" else "html")
+    if fmt is None:
+        fmt = REPORT_SUFFIXES.get(out.suffix.lower())
+        if fmt is None:
+            raise InputFileError(
+                f"cannot write a report to {str(out)!r}: its name must end in .html or .pdf"
+            )
     if fmt not in ("html", "pdf"):
         raise InputFileError(f"unknown report format {fmt!r}; use html or pdf")
     # fail before the slow part (publishing checks again, atomically, and never overwrites)
@@ -219,7 +225,7 @@ def write_report(sources: Sequence[str | Path], out: str | Path, *, fmt: str | N
     # model or the plots: one line, rather than warnings or a traceback.
     try:
         with np.errstate(divide="raise", over="raise", invalid="raise"):
-            blocks = build_document(fits)
+            blocks = build_document(fits, db=db)
             if fmt == "pdf":
                 return write_pdf(blocks, out)
             return write_text(out, render_html(blocks), error=InputFileError)

@@ -1,0 +1,293 @@
+"""The report's tables, as rows of strings: parameters, control, dynamics, quality, comparison."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from ..fit import FitResult, measured_dynamics
+from ..fit.records import MeasuredRoot, Root
+from ..model import PARAMETER_SPECS, analyse
+from ..model.bandwidth import control_metrics
+from .verdict import run_alphas
+
+__all__ = [
+    "BANDWIDTH_HEADER",
+    "DYNAMICS_HEADER",
+    "PARAMETER_HEADER",
+    "QUALITY_HEADER",
+    "bandwidth_rows",
+    "comparison_rows",
+    "dynamics_rows",
+    "parameter_rows",
+    "provenance_rows",
+    "quality_rows",
+]
+
+_Z95 = 1.959963984540054
+
+PARAMETER_HEADER = [
+    "parameter",
+    "unit",
+    "nominal",
+    "fitted",
+    "stderr",
+    "95 % interval",
+    "change from nominal [%]",
+    "determined",
+]
+BANDWIDTH_HEADER = [
+    "control",
+    "alpha",
+    "static stiffness k_0 [N/m]",
+    "bandwidth, ±3 dB [Hz]",
+    "largest deviation, 1-40 Hz [dB]",
+    "joint motion per actuator motion at 1 Hz [m/m]",
+]
+DYNAMICS_HEADER = [
+    "alpha",
+    "dynamics",
+    "measured f [Hz] (± 95 %)",
+    "measured damping ratio",
+    "fitted exact f [Hz] (± 95 %)",
+    "fitted exact damping ratio",
+    "paper's approximation [Hz]",
+    "nominal approximation [Hz]",
+    "fitted − measured [% of measured]",
+]
+QUALITY_HEADER = [
+    "dataset",
+    "output",
+    "step",
+    "f [Hz]",
+    "|H|",
+    "sigma/|H| [%]",
+    "SNR [dB]",
+    "THD [%]",
+    "samples",
+    "flags",
+    "fitted",
+]
+
+
+def _fmt(x: Any, digits: int = 5) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a" if x is None or math.isnan(x) else "inf"
+    return f"{x:.{digits}g}"
+
+
+def _pm(value: float | None, stderr: float | None, digits: int = 5) -> str:
+    if value is None:
+        return "n/a"
+    if stderr is None or not math.isfinite(stderr):
+        return _fmt(value, digits)
+    return f"{_fmt(value, digits)} ± {_fmt(_Z95 * stderr, 2)}"
+
+
+def parameter_rows(fit: FitResult) -> list[list[str]]:
+    """Rows of the parameter table: nominal, fitted, stderr, 95 % interval, change %."""
+    rows = []
+    for name, p in fit.parameters.items():
+        change = 100 * (p.value - p.nominal) / p.nominal if p.nominal else math.nan
+        if p.vary:
+            lo, hi = p.ci95
+            interval = f"[{_fmt(lo)}, {_fmt(hi)}]"
+            if p.interval == "profile":
+                interval += " (profile)"
+            state = "yes" if p.determined else "NOT DETERMINED"
+            if p.at_bound:
+                state += ", at bound"
+            stderr = _fmt(p.stderr, 3)
+        else:
+            tol = p.tolerance_rel or 0.0
+            interval, state, stderr = "", f"fixed, ± {100 * tol:.0f} %" if tol else "fixed", ""
+        rows.append(
+            [
+                name,
+                PARAMETER_SPECS[name].unit,
+                _fmt(p.nominal),
+                _fmt(p.value, 6),
+                stderr,
+                interval,
+                "" if not p.nominal else f"{change:+.2f}",
+                state,
+            ]
+        )
+    return rows
+
+
+def bandwidth_rows(fit: FitResult) -> list[list[str]]:
+    """Tension-control bandwidth, largest deviation and coupling per gain, at the fitted values.
+
+    Rows: dedicated control, every other alpha that was run, and the
+    recommended gain when the data determine it.
+    """
+    p = fit.values
+    cases: list[tuple[str, float]] = [("dedicated", 0.0)]
+    cases += [("as run", a) for a in run_alphas(fit) if a != 0]
+    gain = fit.ideal_gain
+    if gain is not None and gain.interval95() is not None and gain.value is not None:
+        cases.append(("recommended", gain.value))
+    rows = []
+    for label, a in cases:
+        m = control_metrics(p, a)
+        if math.isinf(m.bandwidth_hz):
+            bw = f"> {m.max_hz:g}"
+        elif m.bandwidth_hz == 0:
+            bw = "< 1 (outside at 1 Hz)"
+        else:
+            bw = _fmt(m.bandwidth_hz, 3)
+        rows.append([label, _fmt(a, 4), bw, _fmt(m.max_deviation_db, 3), _fmt(m.coupling_1hz, 3)])
+    return rows
+
+
+def _measured(root: MeasuredRoot | None) -> tuple[str, str]:
+    if root is None:
+        return "n/a", "n/a"
+    return (
+        _pm(root.frequency_hz, root.frequency_se),
+        _pm(root.damping_ratio, root.damping_se, 3),
+    )
+
+
+def _exact(root: Root | None, fallback_hz: float) -> tuple[str, str, float]:
+    if root is None:  # a FIT.json written before exact roots were recorded
+        return _fmt(fallback_hz), "n/a", fallback_hz
+    f, z = root.frequency_hz, root.damping_ratio
+    return _pm(f.value, f.stderr), _pm(z.value, z.stderr, 3), f.value or fallback_hz
+
+
+def dynamics_rows(fit: FitResult) -> list[list[str]]:
+    """Pole/zero table: measured off the FRF, exact from the fit, the paper's approximations."""
+    fitted, nominal = fit.values, fit.nominal
+    rows = []
+    done = set()
+    for ds in fit.datasets:
+        if ds.output != "tension" or ds.alpha in done:
+            continue
+        done.add(ds.alpha)
+        alpha = ds.alpha
+        measured = measured_dynamics(ds.frf(), fitted)
+        exact = {(e["name"], e["of"]): e for e in analyse(fitted, alpha=alpha).approx_errors}
+        nominal_approx = analyse(nominal, alpha=alpha).approx_hz
+        derived = fit.derived.at(alpha)
+        roots = {} if derived is None else derived.exact_roots
+        for name, of, label in (
+            ("lfp", "poles", "low-frequency pole (eq. 14)"),
+            ("lfz", "tension", "low-frequency zero (eq. 15)"),
+            ("mrz", "tension", "mid-range zero (eq. 21)"),
+        ):
+            e = exact.get((name, of))
+            if e is None:
+                continue
+            f_text, z_text, f_exact = _exact(roots.get(name), e["exact_hz"])
+            meas = measured[name]
+            rows.append(
+                [
+                    f"{alpha:g}",
+                    label,
+                    *_measured(meas),
+                    f_text,
+                    z_text,
+                    _fmt(e["approx_hz"]),
+                    _fmt(nominal_approx[name]),
+                    "n/a"
+                    if meas is None
+                    else f"{100 * (f_exact - meas.frequency_hz) / meas.frequency_hz:+.2f}",
+                ]
+            )
+    return rows
+
+
+def quality_rows(fit: FitResult) -> list[list[str]]:
+    """List data quality per step and output: SNR, THD, samples, flags, used by the fit."""
+    rows = []
+    for ds in fit.datasets:
+        p = ds.points
+        for i in range(len(p)):
+            h, sigma = complex(p.value[i]), float(p.sigma[i])
+            rel = 100 * sigma / abs(h) if math.isfinite(sigma) and abs(h) > 0 else math.nan
+            rows.append(
+                [
+                    ds.dataset,
+                    ds.output,
+                    str(p.step[i]),
+                    _fmt(float(p.frequency_hz[i])),
+                    _fmt(abs(h)),
+                    f"{rel:.3g}",
+                    _fmt(_number(p.snr_db[i]), 3),
+                    _fmt(_number(p.thd_pct[i]), 3),
+                    str(p.n_used[i]),
+                    ", ".join(p.flags[i]) or "-",
+                    "yes" if p.used[i] else "no",
+                ]
+            )
+    return rows
+
+
+def _number(x: float) -> float | None:
+    """Return a number as the tables show it: None (n/a) where it is unknown (NaN)."""
+    return None if math.isnan(x) else float(x)
+
+
+def comparison_rows(fits: Sequence[tuple[str, FitResult]]) -> list[list[str]]:
+    """Rows comparing several fits side by side: verdict, gain, goodness of fit, parameters."""
+    rows = [["verdict", *(f.verdict.status for _, f in fits)]]
+    gains = []
+    for _, f in fits:
+        g = f.ideal_gain
+        gains.append(
+            _pm(g.value, g.stderr, 4) if g is not None and g.interval95() else "not determined"
+        )
+    rows.append(["ideal decoupling gain (± 95 %)", *gains])
+    rows.append(["reduced chi-square", *(_fmt(f.statistics.redchi, 4) for _, f in fits)])
+    rows.append(["p-value", *(_fmt(f.statistics.p_value, 2) for _, f in fits)])
+    rows.append(["alphas run", *(", ".join(f"{a:g}" for a in run_alphas(f)) for _, f in fits)])
+    names = [n for n in PARAMETER_SPECS if any(n in f.parameters for _, f in fits)]
+    for name in names:
+        cells = []
+        for _, f in fits:
+            p = f.parameters.get(name)
+            if p is None:
+                cells.append("")
+            elif not p.vary:
+                cells.append(f"{_fmt(p.value)} (fixed)")
+            elif not p.determined:
+                cells.append(f"{_fmt(p.value)} (not determined)")
+            else:
+                cells.append(_pm(p.value, p.stderr))
+        rows.append([f"{name} [{PARAMETER_SPECS[name].unit}]", *cells])
+    return rows
+
+
+def provenance_rows(fit: FitResult) -> list[list[str]]:
+    """Rows of the provenance table: software, time, settings in words, and each input."""
+    prov = fit.provenance
+    rows = [
+        ["software", f"sysid_jms {prov.get('software_version', 'n/a')}"],
+        ["fitted (UTC)", str(prov.get("created_utc", "n/a"))],
+    ]
+    settings = prov.get("settings") or {}
+    for key, value in settings.items():
+        if isinstance(value, (list, tuple)):
+            text = ", ".join(map(str, value)) or "none"
+        elif isinstance(value, dict):
+            text = ", ".join(f"{k} = {v}" for k, v in value.items()) or "none"
+        else:
+            text = str(value)
+        rows.append([f"setting: {key.replace('_', ' ')}", text])
+    for item in prov.get("inputs", []):
+        facts = [f"sha256 {item.get('sha256')}"]
+        for key, label in (
+            ("protocol_name", "protocol"),
+            ("rig_kind", "rig"),
+            ("specimen_name", "specimen"),
+            ("seed", "seed"),
+            ("alpha", "alpha"),
+            ("created_utc", "swept (UTC)"),
+        ):
+            if item.get(key) is not None:
+                facts.append(f"{label} {item[key]}")
+        rows.append([str(item.get("path")), ", ".join(facts)])
+    return rows

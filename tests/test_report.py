@@ -1,0 +1,248 @@
+"""The report as a user sees it: verdict box, figures and tables in a browser and on PDF pages.
+
+The HTML is opened in headless Chromium (Debian's package; ``.ci/run``
+installs it when missing), with a script that measures the laid-out page:
+the verdict box at the top, every figure loaded and shown, nothing wider
+than the window, no two pieces of text on top of each other. The PDF is
+the same HTML printed by WeasyPrint: every page A4, every table within the
+page's content box, headers repeated where a table spans pages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+from oracles import direct_solve
+
+from sysid_jms.exceptions import InputFileError
+from sysid_jms.fit import FitResult
+from sysid_jms.model import ideal_alpha
+from sysid_jms.model.bandwidth import control_metrics
+from sysid_jms.report import render, write_report
+from sysid_jms.report.document import build_document
+from sysid_jms.report.render import render_html
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "reports" / "example_FIT.json"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+_CHECK = r"""
+window.addEventListener("load", function () {
+  const out = {problems: [], figures: 0, boxes: 0};
+  const vw = document.documentElement.clientWidth;
+  if (document.documentElement.scrollWidth > vw + 1)
+    out.problems.push("the page scrolls sideways: " + document.documentElement.scrollWidth);
+  const shown = e => e.checkVisibility() && e.getBoundingClientRect().width > 0;
+  for (const el of document.body.querySelectorAll("*")) {
+    if (shown(el) && el.getBoundingClientRect().right > vw + 1)
+      out.problems.push("wider than the window: " + el.tagName + " " + el.textContent.slice(0, 30));
+  }
+  const box = document.querySelector("section.verdict");
+  out.boxes = document.querySelectorAll("section.verdict").length;
+  if (!box || !shown(box) || box.getBoundingClientRect().top > 400 || box.offsetHeight < 40)
+    out.problems.push("no verdict box at the top");
+  for (const img of document.images) {
+    out.figures += 1;
+    const r = img.getBoundingClientRect();
+    if (!(img.complete && img.naturalWidth > 0 && r.width > 100 && r.height > 100 && shown(img)))
+      out.problems.push("figure not shown: " + img.alt.slice(0, 40));
+  }
+  const tags = "h1,h2,h3,p,caption,figcaption,th,td,summary,img,pre,section";
+  const rects = Array.from(document.body.querySelectorAll(tags)).filter(shown)
+    .map(e => [e, e.getBoundingClientRect()]);
+  for (let i = 0; i < rects.length; i++) {
+    for (let j = i + 1; j < rects.length; j++) {
+      const [a, ra] = rects[i], [b, rb] = rects[j];
+      if (a.contains(b) || b.contains(a)) continue;
+      const ox = Math.min(ra.right, rb.right) - Math.max(ra.left, rb.left);
+      const oy = Math.min(ra.bottom, rb.bottom) - Math.max(ra.top, rb.top);
+      if (ox > 1 && oy > 1)
+        out.problems.push("overlap: " + a.tagName + " '" + a.textContent.slice(0, 30) +
+                          "' / " + b.tagName + " '" + b.textContent.slice(0, 30) + "'");
+    }
+  }
+  const pre = document.createElement("pre");
+  pre.id = "layout-check";
+  pre.textContent = JSON.stringify(out);
+  document.body.appendChild(pre);
+});
+"""
+
+
+def layout(page: str, tmp_path: Path, width: int = 1100) -> dict:
+    """Lay the page out in headless Chromium and return what the check script measured."""
+    path = tmp_path / "page.html"
+    path.write_text(page.replace("</body>", f"<script>{_CHECK}</script></body>"), "utf-8")
+    proc = subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            f"--window-size={width},900",
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            path.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    found = re.search(r'<pre id="layout-check">(.*?)</pre>', proc.stdout, re.S)
+    assert found, proc.stderr[-2000:]
+    return json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&"))
+
+
+@pytest.fixture(scope="module")
+def example():
+    return FitResult.read_json(EXAMPLE)
+
+
+@pytest.fixture(scope="module")
+def example_html(example):
+    return render_html(build_document([("example", example)]))
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium (.ci/run installs it)")
+def test_the_report_in_a_browser_shows_its_verdict_and_figures_with_nothing_overlapping(
+    example_html, tmp_path
+):
+    got = layout(example_html, tmp_path)
+    assert got["problems"] == []
+    assert got["boxes"] == 1 and got["figures"] == 5  # tension, position, residuals, family, SNR
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium (.ci/run installs it)")
+def test_the_layout_check_catches_overlap_and_overflow(tmp_path):
+    """The check can fail: a page built to break each rule is caught on each."""
+    page = (
+        "<html><body><h1>t</h1><p style='position:absolute;top:0'>on top</p>"
+        "<table style='width:3000px'><tr><td>wide</td></tr></table></body></html>"
+    )
+    problems = layout(page, tmp_path)["problems"]
+    assert any(p.startswith("overlap: H1") for p in problems)
+    assert any("scrolls sideways" in p for p in problems)
+    assert "no verdict box at the top" in problems
+
+
+def _small_figures(monkeypatch) -> None:
+    real = render.build_document
+
+    def small(fits, **kw):  # the captions and tables stay; figures are empty (quick to draw)
+        return [
+            dataclasses.replace(b, figure=Figure(figsize=(7.5, 3))) if b.figure else b
+            for b in real(fits, **kw)
+        ]
+
+    monkeypatch.setattr(render, "build_document", small)
+
+
+def test_the_pdf_is_the_html_on_a4_pages_with_every_table_inside(tmp_path, monkeypatch):
+    weasyprint = pytest.importorskip("weasyprint")
+    pdfium = pytest.importorskip("pypdfium2")
+    _small_figures(monkeypatch)
+    laid_out = []  # the document WeasyPrint laid out and wrote
+    write_pdf = weasyprint.document.Document.write_pdf
+
+    def spy(self, *args, **kw):
+        laid_out.append(self)
+        return write_pdf(self, *args, **kw)
+
+    monkeypatch.setattr(weasyprint.document.Document, "write_pdf", spy)
+    out = write_report([EXAMPLE], tmp_path / "r.pdf")
+    assert out.read_bytes().startswith(b"%PDF")
+    pdf = pdfium.PdfDocument(out)
+    assert len(pdf) >= 5
+    for i in range(len(pdf)):
+        page = pdf[i]
+        assert page.get_size() == pytest.approx((595.28, 841.89), abs=0.5)  # A4, every page
+        # nothing printed in the side margins (12 mm): nothing runs off the page
+        img = np.asarray(page.render(scale=0.5).to_pil().convert("L"))
+        margin = round(12 / 25.4 * 72 * 0.5) - 2
+        assert img[:, :margin].min() > 250 and img[:, -margin:].min() > 250, f"page {i + 1}"
+    # every table inside the page's content box; a table that spans pages repeats its header
+    (doc,) = laid_out
+    quality = []
+    for p in doc.pages:
+        html_box = p._page_box.children[0]
+        right = html_box.content_box_x() + html_box.width
+        for box in _boxes(p._page_box):
+            if type(box).__name__ == "TableBox":
+                assert box.position_x + box.margin_width() <= right + 0.5
+                text = " ".join(b.text for b in _boxes(box) if hasattr(b, "text"))
+                if "elbow_fe_de" in text and "sha256" not in text:  # a quality table part
+                    quality.append(text)
+    assert len(quality) >= 2  # the quality table spans pages
+    assert all("SNR [dB]" in text for text in quality)
+
+
+def _boxes(root):
+    stack = [root]
+    while stack:
+        box = stack.pop()
+        yield box
+        stack.extend(getattr(box, "children", []))
+
+
+def test_the_verdict_box_says_what_was_run_and_which_gain_to_set(example):
+    blocks = build_document([("example", example)])
+    box = next(b for b in blocks if b.kind == "box")
+    text = " ".join(box.lines)
+    gain = example.ideal_gain.value
+    assert box.tone == "ok" and text.startswith("Verdict: ok.")
+    assert "simulated rig (seed 1): elbow_fe_decoupled_example (alpha = 1.5, 2026-12-13" in text
+    assert f"set alpha = {gain:.4g}" in text
+    assert f"alpha = 1.5, {1.5 / gain:.2g}x the ideal" in text
+    assert "alpha = 0 (dedicated control)" in text
+    assert "Dial in the exact value" in text and "eq. 23" in text
+
+
+def test_several_fits_get_titled_sections_and_a_comparison(example):
+    blocks = build_document([("", example), ("", example)])
+    headings = [b.text for b in blocks if b.kind == "heading"]
+    assert headings[:2] == ["sysid_jms identification report", "Comparison of the fits"]
+    assert "Fit: fit 1" in headings and "Fit: fit 2" in headings and all(headings)
+    table = next(b for b in blocks if b.kind == "table" and b.text.startswith("The fits side"))
+    assert table.header == ["", "fit 1", "fit 2"]
+    assert table.rows[0] == ["verdict", "ok", "ok"]
+
+
+def test_a_report_name_that_is_neither_html_nor_pdf_is_refused(tmp_path):
+    with pytest.raises(InputFileError, match="must end in .html or .pdf"):
+        write_report([EXAMPLE], tmp_path / "r.txt")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bandwidth_and_coupling_match_an_independent_2x2_solve(example):
+    """The -3 dB band edge and the 1 Hz coupling, found on the oracle's responses."""
+    p = example.values
+    f = np.geomspace(1.0, 200.0, 4000)
+    for alpha in (0.0, 1.5, ideal_alpha(p)["exact"]):
+        h = direct_solve(p, np.concatenate([[1e-4], f]), alpha)
+        applied = np.abs(2j * np.pi * np.concatenate([[1e-4], f]) * h["applied"])
+        dev = 20 * np.log10(applied[1:] / applied[0])
+        outside = np.flatnonzero(np.abs(dev) > 3.0)
+        want = math.inf if outside.size == 0 else f[outside[0]]
+        got = control_metrics(p, alpha)
+        if math.isinf(want):
+            assert math.isinf(got.bandwidth_hz)
+        else:
+            assert got.bandwidth_hz == pytest.approx(want, rel=5e-3), alpha
+        x1 = direct_solve(p, [1.0], alpha)["position"][0]
+        assert got.coupling_1hz == pytest.approx(abs(2j * np.pi * x1), rel=1e-6)
+        assert got.max_deviation_db == pytest.approx(np.max(np.abs(dev[f <= 40])), abs=0.05)
