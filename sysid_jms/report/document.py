@@ -89,6 +89,14 @@ class Block:
     tone: Tone = ""
     code: str = ""
 
+    def __post_init__(self) -> None:
+        for row in self.rows:
+            if len(row) != len(self.header):
+                raise ValueError(
+                    f"table {self.text!r}: a row of {len(row)} cells under {len(self.header)} "
+                    "headers"
+                )
+
 
 def _figure(height: float, width: float = 7.5, rows: int = 1, cols: int = 1, **kw) -> tuple:
     fig = Figure(figsize=(width, height), layout="constrained")

@@ -59,7 +59,7 @@ caption { text-align: left; font-weight: bold; padding: .3rem 0; caption-side: t
 @media print {
   body { max-width: none; margin: 0; padding: 0; font-size: 9.5pt; }
   table { font-size: 7.5pt; width: 100%; }
-  th, td { padding: 1.5pt 3pt; overflow-wrap: anywhere; }
+  th, td { padding: 1.5pt 3pt; }
   h2 { break-before: auto; break-after: avoid; }
   caption { break-after: avoid; }
   details > summary { font-weight: bold; }

@@ -138,7 +138,16 @@ def bandwidth_rows(fit: FitResult) -> list[list[str]]:
             bw = "< 1 (outside at 1 Hz)"
         else:
             bw = _fmt(m.bandwidth_hz, 3)
-        rows.append([label, _fmt(a, 4), bw, _fmt(m.max_deviation_db, 3), _fmt(m.coupling_1hz, 3)])
+        rows.append(
+            [
+                label,
+                _fmt(a, 4),
+                _fmt(m.static_stiffness, 4),
+                bw,
+                _fmt(m.max_deviation_db, 3),
+                _fmt(m.coupling_1hz, 3),
+            ]
+        )
     return rows
 
 
