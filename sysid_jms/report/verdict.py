@@ -14,9 +14,10 @@ _RIGS = {"sim": "simulated rig", "lsl": "live rig over LSL"}
 
 
 def _fmt(x: float | None, digits: int = 4) -> str:
+    """Return a gain to ``digits`` significant figures, trailing zeros kept (0.7000)."""
     if x is None or not math.isfinite(x):
         return "n/a"
-    return f"{x:.{digits}g}"
+    return f"{x:#.{digits}g}".rstrip(".")
 
 
 def _when(utc: Any) -> str:
