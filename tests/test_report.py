@@ -124,7 +124,8 @@ def test_the_report_in_a_browser_shows_its_verdict_and_figures_with_nothing_over
 ):
     got = layout(example_html, tmp_path)
     assert got["problems"] == []
-    assert got["boxes"] == 1 and got["figures"] == 5  # tension, position, residuals, family, SNR
+    # tension, position, residuals, family, SNR, the worst steps' traces
+    assert got["boxes"] == 1 and got["figures"] == 6
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium (.ci/run installs it)")
@@ -177,18 +178,17 @@ def test_the_pdf_is_the_html_on_a4_pages_with_every_table_inside(tmp_path, monke
         assert img[:, :margin].min() > 250 and img[:, -margin:].min() > 250, f"page {i + 1}"
     # every table inside the page's content box; a table that spans pages repeats its header
     (doc,) = laid_out
-    quality = []
+    pages_of: dict[int, int] = {}
     for p in doc.pages:
         html_box = p._page_box.children[0]
         right = html_box.content_box_x() + html_box.width
         for box in _boxes(p._page_box):
             if type(box).__name__ == "TableBox":
                 assert box.position_x + box.margin_width() <= right + 0.5
-                text = " ".join(b.text for b in _boxes(box) if hasattr(b, "text"))
-                if "elbow_fe_de" in text and "sha256" not in text:  # a quality table part
-                    quality.append(text)
-    assert len(quality) >= 2  # the quality table spans pages
-    assert all("SNR [dB]" in text for text in quality)
+                groups = [c for c in box.children if type(c).__name__ == "TableRowGroupBox"]
+                assert any(g.is_header for g in groups)  # its header row, on every page
+                pages_of[id(box.element)] = pages_of.get(id(box.element), 0) + 1
+    assert len(pages_of) >= 6 and max(pages_of.values()) >= 2  # one spans pages
 
 
 def _boxes(root):

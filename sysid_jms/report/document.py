@@ -27,7 +27,9 @@ from .figures import (
     plot_residuals,
     plot_sigma,
     plot_snr,
+    plot_trace,
 )
+from .measurement import AMPLITUDE_HEADER, amplitude_rows, read_archives, trace_items, worst_points
 from .tables import (
     BANDWIDTH_HEADER,
     DYNAMICS_HEADER,
@@ -215,6 +217,7 @@ def _fit_blocks(title: str, fit: FitResult, *, db: bool) -> list[Block]:
             figure=fig,
         )
     )
+    out += _measurement_blocks(fit)
     out.append(Block("table", "Data quality per step", QUALITY_HEADER, quality_rows(fit)))
     out.append(Block("table", "Provenance", ["item", "value"], provenance_rows(fit)))
     for item in fit.provenance.get("inputs", []):
@@ -226,6 +229,50 @@ def _fit_blocks(title: str, fit: FitResult, *, db: bool) -> list[Block]:
                     code=item["protocol_text"],
                 )
             )
+    return out
+
+
+def _measurement_blocks(fit: FitResult) -> list[Block]:
+    """Per-step amplitudes with capping, and the worst steps' time traces, from the archives."""
+    worst = worst_points(fit)
+    keep: dict[str, set[int]] = {}
+    for name, step, _ in worst:
+        keep.setdefault(name, set()).add(step)
+    archives, missing = read_archives(fit, keep)
+    out = [Block("text", f"Archive not read: {line}.") for line in missing]
+    if not archives:
+        if not missing:
+            out.append(
+                Block(
+                    "text",
+                    "No archives among the inputs: amplitudes and time traces are not shown.",
+                )
+            )
+        return out
+    rows = amplitude_rows(archives)
+    n_capped = sum(1 for r in rows if r[5] == "CAPPED")
+    out.append(
+        Block(
+            "table",
+            "Command and response amplitudes per step"
+            + (f" ({n_capped} steps capped at the protocol's max_command_mps)" if n_capped else ""),
+            AMPLITUDE_HEADER,
+            rows,
+        )
+    )
+    items = trace_items(archives, worst)
+    if items:
+        fig, axes = _figure(2.3, width=10, rows=1, cols=len(items))
+        for ax, (name, step, why, channels, window) in zip(axes.flat, items, strict=True):
+            plot_trace(channels, window, title=f"{name} step {step}: {why}", ax=ax)
+        out.append(
+            Block(
+                "figure",
+                "Time traces of the worst steps (flagged first, then the lowest SNR): tension "
+                "(blue) and position (orange); shaded: the planned measurement window.",
+                figure=fig,
+            )
+        )
     return out
 
 

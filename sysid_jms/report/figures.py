@@ -26,6 +26,7 @@ __all__ = [
     "plot_residuals",
     "plot_sigma",
     "plot_snr",
+    "plot_trace",
 ]
 
 _Z95 = 1.959963984540054
@@ -290,6 +291,30 @@ def plot_family(
         ax.set_title("Joint motion per actuator motion (Fig. 7)", fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     _legend(ax)
+    return ax
+
+
+def plot_trace(
+    channels: dict[str, np.ndarray], window: tuple[int, int], *, title: str, ax: Axes
+) -> Axes:
+    """Plot a step's recorded tension (left axis) and position (right axis) against time.
+
+    The planned measurement window is shaded: what the estimate used, after
+    the ramp and settling.
+    """
+    t = channels["time_s"]
+    t = t - t[0]
+    ax.plot(t, channels["tension_n"], lw=0.6, color="tab:blue")
+    ax.set_ylabel("tension [N]", color="tab:blue", fontsize=8)
+    lo, hi = window
+    ax.axvspan(t[lo], t[min(hi, len(t)) - 1], color="grey", alpha=0.15, lw=0)
+    twin = ax.twinx()
+    twin.plot(t, 1e3 * channels["position_m"], lw=0.6, color="tab:orange")
+    twin.set_ylabel("position [mm]", color="tab:orange", fontsize=8)
+    ax.set_xlabel("time in step [s]", fontsize=8)
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=7)
+    twin.tick_params(labelsize=7)
     return ax
 
 
