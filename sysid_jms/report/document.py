@@ -263,13 +263,14 @@ def _measurement_blocks(fit: FitResult) -> list[Block]:
     items = trace_items(archives, worst)
     if items:
         fig, axes = _figure(2.3, width=10, rows=1, cols=len(items))
-        for ax, (name, step, why, channels, window) in zip(axes.flat, items, strict=True):
-            plot_trace(channels, window, title=f"{name} step {step}: {why}", ax=ax)
+        for ax, (name, step, why, channels, window, f) in zip(axes.flat, items, strict=True):
+            plot_trace(channels, window, f, title=f"{name}, step {step} ({f:g} Hz)\n{why}", ax=ax)
         out.append(
             Block(
                 "figure",
-                "Time traces of the worst steps (flagged first, then the lowest SNR): tension "
-                "(blue) and position (orange); shaded: the planned measurement window.",
+                "Time traces of the worst steps (flagged first, then the lowest SNR): six periods "
+                "from the middle of each step's measurement window, tension (blue) and position "
+                "(orange).",
                 figure=fig,
             )
         )

@@ -295,26 +295,33 @@ def plot_family(
 
 
 def plot_trace(
-    channels: dict[str, np.ndarray], window: tuple[int, int], *, title: str, ax: Axes
+    channels: dict[str, np.ndarray],
+    window: tuple[int, int],
+    frequency_hz: float,
+    *,
+    title: str,
+    ax: Axes,
 ) -> Axes:
-    """Plot a step's recorded tension (left axis) and position (right axis) against time.
+    """Plot six periods of a step's recorded tension and position, from mid-window.
 
-    The planned measurement window is shaded: what the estimate used, after
-    the ramp and settling.
+    Tension on the left axis, position on the right; what the estimate used
+    (the planned measurement window) is where the six periods are taken.
     """
-    t = channels["time_s"]
-    t = t - t[0]
-    ax.plot(t, channels["tension_n"], lw=0.6, color="tab:blue")
-    ax.set_ylabel("tension [N]", color="tab:blue", fontsize=8)
+    t = channels["time_s"] - channels["time_s"][0]
     lo, hi = window
-    ax.axvspan(t[lo], t[min(hi, len(t)) - 1], color="grey", alpha=0.15, lw=0)
+    fs = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    n = int(round(6 * fs / frequency_hz))
+    mid = (lo + hi) // 2
+    a, b = max(lo, mid - n // 2), min(hi, mid + n - n // 2)
+    ax.plot(t[a:b], channels["tension_n"][a:b], lw=0.8, color="tab:blue")
+    ax.set_ylabel("tension [N]", color="tab:blue", fontsize=7)
     twin = ax.twinx()
-    twin.plot(t, 1e3 * channels["position_m"], lw=0.6, color="tab:orange")
-    twin.set_ylabel("position [mm]", color="tab:orange", fontsize=8)
-    ax.set_xlabel("time in step [s]", fontsize=8)
-    ax.set_title(title, fontsize=8)
-    ax.tick_params(labelsize=7)
-    twin.tick_params(labelsize=7)
+    twin.plot(t[a:b], 1e3 * channels["position_m"][a:b], lw=0.8, color="tab:orange")
+    twin.set_ylabel("position [mm]", color="tab:orange", fontsize=7)
+    ax.set_xlabel("time in step [s]", fontsize=7)
+    ax.set_title(title, fontsize=7)
+    ax.tick_params(labelsize=6)
+    twin.tick_params(labelsize=6)
     return ax
 
 

@@ -190,12 +190,13 @@ AMPLITUDE_HEADER = [
 
 def trace_items(
     archives: Sequence[ArchiveSteps], worst: Sequence[tuple[str, int, str]]
-) -> list[tuple[str, int, str, Mapping[str, Any], tuple[int, int]]]:
-    """Return the worst steps whose samples were read: (dataset, step, why, samples, window)."""
+) -> list[tuple[str, int, str, Mapping[str, Any], tuple[int, int], float]]:
+    """Return the worst steps whose samples were read: (dataset, step, why, samples, window, f)."""
     by_name = {a.name: a for a in archives}
     out = []
     for name, step, why in worst:
         a = by_name.get(name)
         if a is not None and step in a.traces:
-            out.append((name, step, why, a.traces[step], a.windows[step]))
+            f = next(s.frequency_hz for s in a.steps if s.index == step)
+            out.append((name, step, why, a.traces[step], a.windows[step], f))
     return out
