@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import fcntl
 import json
 import os
@@ -113,25 +114,52 @@ def test_report_html_is_self_contained_and_complete(run_dir):
     assert page.startswith("<!DOCTYPE html>")
     assert not re.search(r"""(src|href)=["']https?://""", page)  # nothing from the network
     images = re.findall(r'<img alt="([^"]*)" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(images) == 4 + 1 + 1  # Bode per dataset, residuals, families
+    # a response per output, residuals, Figs. 6-7, SNR, the worst steps' traces
+    assert len(images) == 2 + 1 + 1 + 1 + 1
     assert all(len(data) > 10_000 for _, data in images)
-    for caption in ("Parameters", "Poles and zeros", "Data quality per step", "Provenance"):
+    for caption in (
+        "Parameters",
+        "Tension control at the fitted parameters",
+        "Poles and zeros",
+        "Command and response amplitudes per step",
+        "Data quality per step",
+        "Provenance",
+    ):
         assert f"<caption>{caption}" in page
-    assert "Recommended decoupling gain" in page
-    assert "fitted exact" in page and "nominal - measured" in page
+    assert '<section class="verdict ok"><h3>Verdict</h3>' in page
+    assert "Recommended decoupling gain: set alpha = " in page
+    assert "fitted exact f [Hz]" in page and "fitted − measured [% of measured]" in page
     assert "k_theta" in page and "sha256" in page and "sample_rate_hz = 5000.0" in page
-    # one row per step and output in the quality table
+    # one row per step and output in the quality table, one per step in the amplitudes
     quality = page.split("<caption>Data quality per step</caption>")[1].split("</table>")[0]
     assert quality.count("<tr>") == 1 + 4 * 24
+    amplitudes = page.split("<caption>Command and response amplitudes")[1].split("</table>")[0]
+    assert amplitudes.count("<tr>") == 1 + 2 * 24 and "CAPPED" in amplitudes
 
 
-def test_report_pdf_has_the_same_content(run_dir, tmp_path, capsys):
-    out = tmp_path / "report.pdf"
+def _small_figures(monkeypatch) -> None:
+    """Empty figures in reports (captions and tables stay): the PDF's pages, quickly."""
+    from matplotlib.figure import Figure
+
+    from sysid_jms.report import render
+
+    real = render.build_document
+
+    def small(fits, **kw):
+        return [
+            dataclasses.replace(b, figure=Figure(figsize=(7.5, 3))) if b.figure else b
+            for b in real(fits, **kw)
+        ]
+
+    monkeypatch.setattr(render, "build_document", small)
+
+
+def test_report_command_writes_once_and_needs_a_fit(run_dir, tmp_path, capsys, monkeypatch):
+    """The PDF itself is looked at in tests/test_report.py (and test_fit_json's odd fit)."""
+    _small_figures(monkeypatch)
+    out = tmp_path / "report.htm"
     assert main(["report", str(run_dir), "--out", str(out)]) == 0
-    data = out.read_bytes()
-    assert (
-        data.startswith(b"%PDF") and data.count(b"/Type /Page\n") + data.count(b"/Type /Page ") >= 8
-    )
+    assert out.read_text().startswith("<!DOCTYPE html>")
     assert main(["report", str(run_dir), "--out", str(out)]) == 2  # never overwrites
     assert "already exists" in capsys.readouterr().err
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "x.html")]) == 2
@@ -303,12 +331,13 @@ def test_dask_local_cluster_gives_the_local_results(shelf, tmp_path):
         assert len(dirs) == 3
 
 
-def test_write_report_from_fit_json_files(run_dir, tmp_path):
+def test_write_report_from_fit_json_files(run_dir, tmp_path, monkeypatch):
+    _small_figures(monkeypatch)
     out = write_report([run_dir / "FIT.json", run_dir / "FIT.json"], tmp_path / "two.html")
     page = out.read_text()
     assert page.count("<caption>Parameters</caption>") == 2
-    data = json.loads((run_dir / "FIT.json").read_text())
-    assert np.isfinite(data["statistics"]["redchi"])
+    assert "<caption>The fits side by side" in page  # and a comparison of the two
+    assert "<h2>Fit: elbow</h2>" in page and "<h2>Fit: elbow (2)</h2>" in page
 
 
 # -- refit never stops and never hangs ------------------------------------------------------
