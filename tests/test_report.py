@@ -205,7 +205,10 @@ def test_the_verdict_box_says_what_was_run_and_which_gain_to_set(example):
     text = " ".join(box.lines)
     gain = example.ideal_gain.value
     assert box.tone == "ok" and text.startswith("Verdict: ok.")
-    assert "simulated rig (seed 1): elbow_fe_decoupled_example (alpha = 1.5, 2026-12-13" in text
+    assert (
+        "simulated rig (specimen elbow_mech, seed 1): elbow_fe_decoupled_example (alpha = 1.5, "
+        "2026-12-13" in text
+    )
     assert f"set alpha = {gain:.4g}" in text
     assert f"alpha = 1.5, {1.5 / gain:.2g}x the ideal" in text
     assert "alpha = 0 (dedicated control)" in text

@@ -143,6 +143,9 @@ class ArchiveInfo:
     being_written : bool
         Another process held the archive's write lock when it was read: the
         steps listed are those complete at that moment.
+    specimen_name : str or None
+        The simulated specimen's name, from the rig's description (None for a
+        live rig or when the description does not say).
     """
 
     path: str
@@ -162,6 +165,7 @@ class ArchiveInfo:
     seed: int | None
     abort_kind: str | None = None
     being_written: bool = False
+    specimen_name: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Return a plain-JSON dict."""
@@ -184,6 +188,7 @@ class ArchiveInfo:
             "rig_kind": self.rig_kind,
             "imported": self.imported,
             "seed": self.seed,
+            "specimen_name": self.specimen_name,
         }
 
 
@@ -303,6 +308,7 @@ def _read(f: h5py.File, path: str | Path) -> _Contents:
         kind = "limit"
     seed = root.int("seed", -1, minimum=-1, maximum=2**64 - 1)
     info = ArchiveInfo(
+        specimen_name=_specimen_name(root, label),
         path=str(path),
         schema_version=root.int("schema_version", minimum=1, maximum=SCHEMA_VERSION),
         complete=root.bool("complete"),
@@ -321,6 +327,24 @@ def _read(f: h5py.File, path: str | Path) -> _Contents:
         abort_kind=kind,
     )
     return _Contents(info, groups, partial)
+
+
+def _specimen_name(root: Typed, label: str) -> str | None:
+    """Return the simulated specimen's name from the rig's description, or None.
+
+    The description is JSON text written by the rig; anything but an object
+    with a short string ``specimen_name`` (a live rig, an old or odd archive)
+    gives None rather than an error: it is shown, never used.
+    """
+    if "rig" not in root.obj:
+        return None
+    try:
+        rig = Typed(root.member("rig", h5py.Group, "a group"), f"{label}: /rig", ArchiveError)
+        description = rig.json("description", None)
+    except ArchiveError:
+        return None
+    name = description.get("specimen_name") if isinstance(description, dict) else None
+    return name if isinstance(name, str) and 0 < len(name) <= 64 and name.isprintable() else None
 
 
 def _step_info(step: Typed, name: str, fs: float) -> StepInfo:

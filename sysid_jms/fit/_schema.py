@@ -490,7 +490,7 @@ def _derived(v: Any, where: str) -> dict[str, Any]:
 def _input(v: Any, where: str) -> dict[str, Any]:
     out = dict(_obj(v, where))
     _req(out, "path", where, _str)
-    for key in ("sha256", "kind", "protocol_name"):
+    for key in ("sha256", "kind", "protocol_name", "specimen_name", "rig_kind", "created_utc"):
         _opt(out, key, where, lambda x, w: _str(x, w, null=True))
     _opt(
         out,

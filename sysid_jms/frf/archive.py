@@ -252,6 +252,7 @@ def describe_input(path: str | Path) -> dict[str, object]:
             protocol_text=read_protocol_text(path),
             alpha=info.alpha,
             seed=info.seed,
+            specimen_name=info.specimen_name,
             rig_kind=info.rig_kind,
             imported=info.imported,
             created_utc=info.created_utc,
