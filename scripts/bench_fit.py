@@ -79,8 +79,8 @@ def main() -> None:
             if res.parameters[n].vary
         )
         print(
-            f"{label:30s} {wall:7.3f} s  {st['nfev']:4d} evaluations  reduced chi2 "
-            f"{st['redchi']:.3f}  worst |error|/stderr {err:.2f}"
+            f"{label:30s} {wall:7.3f} s  {st.nfev:4d} evaluations  reduced chi2 "
+            f"{st.redchi:.3f}  worst |error|/stderr {err:.2f}"
         )
     print(f"speed ratio python-control / sysid_jms: {base[1] / ours[1]:.1f}")
     core = min(run(FitProblem, frfs, cross_validate=False)[1] for _ in range(3))
