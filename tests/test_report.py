@@ -249,3 +249,126 @@ def test_bandwidth_and_coupling_match_an_independent_2x2_solve(example):
         x1 = direct_solve(p, [1.0], alpha)["position"][0]
         assert got.coupling_1hz == pytest.approx(abs(2j * np.pi * x1), rel=1e-6)
         assert got.max_deviation_db == pytest.approx(np.max(np.abs(dev[f <= 40])), abs=0.05)
+
+
+def _doc() -> dict:
+    return json.loads(EXAMPLE.read_text(encoding="utf-8"))
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (lambda d: d["correlation"]["names"].__setitem__(-1, "zzz"), "correlation/names"),
+        (lambda d: d["correlation"]["names"].__setitem__(0, "k_ant"), "correlation/names"),
+        (lambda d: d["derived"]["ideal_alpha"]["exact"].update(value=0.0), "must be > 0"),
+        (lambda d: d["derived"]["ideal_alpha"]["exact"].update(value=-0.7), "must be > 0"),
+        (lambda d: d["derived"].__setitem__("alpha=1_5", d["derived"].pop("alpha=1.5")), "alpha="),
+        (lambda d: d["parameters"]["k_ag"].update(unit="lbf/in"), "parameters/k_ag/unit"),
+        (lambda d: d["statistics"]["whiteness"][0].update(p_value=2.0), "p-value"),
+    ],
+)
+def test_forged_fit_json_files_that_once_crashed_the_report_give_one_line(change, needle):
+    """Red team (review of 2026-12-17): each made `report` print a traceback."""
+    from sysid_jms.exceptions import FitError
+
+    doc = _doc()
+    change(doc)
+    with pytest.raises(FitError, match="not a valid FIT.json") as info:
+        FitResult.from_dict(doc)
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+def test_no_model_band_where_a_parameter_is_undetermined_or_the_sensitivity_unknown():
+    from sysid_jms.report.bands import model_band
+
+    doc = _doc()
+    fit = FitResult.from_dict(doc)
+    ds = fit.datasets[0]
+    assert model_band(fit, ds, ds.points.frequency_hz) is not None
+    doc["parameters"]["c_ant"].update(determined=False, at_bound=True, ci95=[None, None])
+    assert model_band(FitResult.from_dict(doc), ds, ds.points.frequency_hz) is None
+    old = _doc()
+    del old["identifiability"]["consider"]  # written before the sensitivity was recorded
+    blocks = build_document([("old", FitResult.from_dict(old))])
+    captions = [
+        b.text
+        for b in blocks
+        if b.kind == "figure" and b.text.endswith("relative uncertainty sigma/|H| below.")
+    ]
+    assert captions and all("no model band" in c for c in captions)
+
+
+def test_the_band_is_the_joint_propagation_of_the_covariance(example):
+    """Oracle: an independent 2x2 solve's log-magnitude gradient and the covariance built here.
+
+    Free block from the correlation and stderrs; fixed k_lc and c_lc with
+    their variance and cross-covariance ``S V`` from the recorded sensitivity.
+    Without the cross term the band near the data is several times too wide
+    (the review's refits at k_lc +-20 %), which this catches.
+    """
+    from sysid_jms.report.bands import model_band
+
+    doc = _doc()
+    names = doc["correlation"]["names"]
+    se = np.array([doc["parameters"][n]["stderr"] for n in names])
+    corr = np.array(doc["correlation"]["matrix"], dtype=float)
+    fixed = ["k_lc", "c_lc"]
+    var = np.array([doc["parameters"][n]["stderr"] ** 2 for n in fixed])
+    sens = np.array([[doc["identifiability"]["consider"][c][n] for c in fixed] for n in names])
+    cov = np.zeros((len(names) + 2,) * 2)
+    cov[: len(names), : len(names)] = corr * np.outer(se, se)
+    cov[: len(names), len(names) :] = sens * var
+    cov[len(names) :, : len(names)] = (sens * var).T
+    cov[len(names) :, len(names) :] = np.diag(var)
+    p = example.values
+    ds = next(d for d in example.datasets if d.output == "tension" and d.alpha == 1.5)
+    f = ds.points.frequency_hz
+    grads = []
+    for n in names + fixed:
+        x = getattr(p, n)
+        h = 1e-5 * abs(x)
+        up = np.log(np.abs(direct_solve(p.replace(**{n: x + h}), f, 1.5)["tension"]))
+        down = np.log(np.abs(direct_solve(p.replace(**{n: x - h}), f, 1.5)["tension"]))
+        grads.append((up - down) / (2 * h))
+    g = np.array(grads)
+    want = 1.959963984540054 * np.sqrt(np.einsum("if,ij,jf->f", g, cov, g))
+    band = model_band(example, ds, f)
+    got = np.log(band.high / band.low) / 2
+    assert got == pytest.approx(want, rel=0.02)
+
+
+def test_a_schema_1_fit_says_no_goodness_of_fit_test_was_run():
+    from sysid_jms.report.verdict import verdict_lines
+
+    v1 = FitResult.read_json(ROOT / "tests" / "data" / "fit_v1.json")
+    head = verdict_lines(v1)[0]
+    assert head.startswith("Verdict: ok as far as it was checked") and "no goodness-of-fit" in head
+
+
+def test_archives_are_found_beside_the_fit_and_capping_is_unknown_when_not_recorded(
+    example, tmp_path, monkeypatch
+):
+    from sysid_jms.report.measurement import amplitude_rows, read_archives
+
+    (tmp_path / "run" / "data").mkdir(parents=True)
+    for item in example.provenance["inputs"]:
+        shutil.copy(ROOT / item["path"], tmp_path / "run" / item["path"])
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    archives, missing = read_archives(example, folder=tmp_path / "run")
+    assert missing == [] and len(archives) == 2
+    rows = amplitude_rows(archives)
+    assert {r[5] for r in rows} == {"no", "CAPPED"}
+    # the achieved command amplitude is what was recorded: the planned one, within 0.1 %
+    assert all(abs(float(r[4]) / float(r[3]) - 1) < 1e-3 for r in rows)
+    _, gone = read_archives(example)  # from elsewhere, without the folder: not found
+    assert len(gone) == 2 and all(line.endswith("not found") for line in gone)
+    imported = dataclasses.replace(
+        example,
+        provenance={
+            **example.provenance,
+            "inputs": [{**i, "imported": True} for i in example.provenance["inputs"]],
+        },
+    )
+    archives, _ = read_archives(imported, folder=tmp_path / "run")
+    assert {r[5] for r in amplitude_rows(archives)} == {"unknown"}

@@ -81,9 +81,9 @@ class StepInfo:
         First sample of the planned measurement window.
     n_measure : int
     flags : tuple of str
-    capped : bool
+    capped : bool or None
         The command amplitude was capped at the protocol's ``max_command_mps``
-        (False in archives that do not say).
+        (None in archives that do not say).
     """
 
     index: int
@@ -94,7 +94,7 @@ class StepInfo:
     measure_start: int
     n_measure: int
     flags: tuple[str, ...]
-    capped: bool = False
+    capped: bool | None = None
 
     @property
     def planned_window(self) -> tuple[int, int]:
@@ -373,7 +373,7 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
         measure_start=start,
         n_measure=step.int("n_measure", minimum=0, maximum=n - start),
         flags=tuple(flags),
-        capped=step.bool("capped", False),
+        capped=step.bool("capped", None),
     )
 
 

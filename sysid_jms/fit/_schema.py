@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import re
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -62,6 +63,7 @@ _MAX_ITEMS = 1000  # any other list (names, advice, inputs)
 _MAX_FLAGS = 16
 _REQUIRED_PARAMETERS = ("k_ag", "k_ant", "k_lc", "k_theta", "m_el", "m_lc")  # no default
 _MISSING = object()
+_DECIMAL = re.compile(r"[0-9]+(\.[0-9]*)?([eE][-+]?[0-9]+)?")  # an alpha= key's gain
 
 
 class InvalidFitJson(ValueError):
@@ -222,8 +224,14 @@ def _parameter(name: str, v: Any, where: str) -> dict[str, Any]:
     _opt(out, "interval", where, lambda x, w: _choice(x, w, INTERVAL_KINDS, null=True))
     _opt(out, "tolerance_rel", where, lambda x, w: _num(x, w, minimum=0.0))
     _opt(out, "start", where, physical)
-    _opt(out, "unit", where, _str)
+    _opt(out, "unit", where, lambda x, w: _unit(x, w, spec.unit))
     return out
+
+
+def _unit(v: Any, where: str, unit: str) -> str:
+    if v != unit:
+        raise _bad(where, f"{unit!r} (SI)", v)
+    return v
 
 
 def _parameters(v: Any, where: str) -> dict[str, dict[str, Any]]:
@@ -291,6 +299,15 @@ def _identifiability(v: Any, where: str) -> dict[str, Any]:
         lambda x, w: {k: _list(y, _at(w, k), _str) for k, y in _obj(x, w).items()},
     )
     _opt(out, "advice", where, lambda x, w: _list(x, w, _str))
+    _opt(
+        out,
+        "consider",
+        where,
+        lambda x, w: {
+            k: {n: _num(y, _at(_at(w, k), n)) for n, y in _obj(v, _at(w, k)).items()}
+            for k, v in _obj(x, w).items()
+        },
+    )
     return out
 
 
@@ -470,10 +487,8 @@ def _derived(v: Any, where: str) -> dict[str, Any]:
     for key in out:
         if key.startswith("alpha="):
             w = _at(where, key)
-            try:
-                alpha = float(key[len("alpha=") :])
-            except ValueError:
-                alpha = math.nan
+            text = key[len("alpha=") :]
+            alpha = float(text) if _DECIMAL.fullmatch(text) else math.nan
             if not (math.isfinite(alpha) and alpha >= 0):
                 raise _bad(w, "a key alpha=<gain >= 0>", key)
             out[key] = _alpha_node(out[key], w)

@@ -364,6 +364,10 @@ def report(
         at_bound=tuple(n for n, b in zip(names, bound, strict=True) if b),
         combinations=tuple(c for c in combos if c is not None),
         advice=tuple(advice),
+        consider={
+            c: {n: float(info.consider[i, j]) for i, n in enumerate(names)}
+            for j, c in enumerate(info.consider_names)
+        },
     )
 
 

@@ -236,7 +236,11 @@ class IdealGain:
     approx: Quantity
 
     def __post_init__(self) -> None:
-        _check(self.exact.value is not None and self.approx.value is not None, "a gain has a value")
+        for q in (self.exact, self.approx):
+            _check(
+                q.value is not None and q.value > 0,
+                f"the ideal decoupling gain must be > 0, got {q.value}",
+            )
 
 
 @dataclass(frozen=True)
@@ -544,6 +548,10 @@ class DatasetFit:
         return out
 
 
+def _p_ok(p: float | None) -> None:
+    _check(p is None or 0.0 <= p <= 1.0, f"a p-value must be in [0, 1], got {p}")
+
+
 @dataclass(frozen=True)
 class Whiteness:
     """Ljung-Box test of one dataset's normalised residuals across frequency."""
@@ -554,6 +562,9 @@ class Whiteness:
     statistic: float | None
     dof: int | None
     p_value: float | None
+
+    def __post_init__(self) -> None:
+        _p_ok(self.p_value)
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> Whiteness:
@@ -591,6 +602,9 @@ class CrossValidation:
     dof: int | None
     normalised: float | None
     p_value: float | None
+
+    def __post_init__(self) -> None:
+        _p_ok(self.p_value)
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> CrossValidation:
@@ -721,6 +735,10 @@ class Identifiability:
     advice : tuple of str
     determined_only_given : mapping
         Free parameter -> the exactly fixed parameters it is determined only given.
+    consider : mapping
+        Fixed parameter with a tolerance -> {free parameter: ``d estimate / d
+        fixed value``}: how the estimates move with the fixed value, which the
+        model bands need for the cross-covariance (empty in older files).
     """
 
     rank: int | None = None
@@ -734,6 +752,7 @@ class Identifiability:
     combinations: tuple[Combination, ...] = ()
     advice: tuple[str, ...] = ()
     determined_only_given: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    consider: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> Identifiability:
@@ -754,6 +773,9 @@ class Identifiability:
             determined_only_given={
                 k: tuple(v) for k, v in d.get("determined_only_given", {}).items()
             },
+            consider={
+                k: {n: float(x) for n, x in v.items()} for k, v in d.get("consider", {}).items()
+            },
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -771,6 +793,8 @@ class Identifiability:
             "advice": list(self.advice),
             "determined_only_given": {k: list(v) for k, v in self.determined_only_given.items()},
         }
+        if self.consider:
+            out["consider"] = {k: dict(v) for k, v in self.consider.items()}
         return _without_none(out, ("rank", "n_free"))
 
 

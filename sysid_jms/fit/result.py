@@ -92,6 +92,13 @@ class FitResult:
         for name, p in self.parameters.items():
             if name != p.name:
                 raise ValueError(f"parameters: {name!r} holds the estimate of {p.name!r}")
+        names = list(self.correlation.names)
+        free = [n for n, p in self.parameters.items() if p.vary]
+        if len(set(names)) != len(names) or set(names) != set(free):
+            raise ValueError(
+                f"correlation/names: expected the free parameters ({', '.join(free)}) once "
+                f"each, got {', '.join(names) or 'none'}"
+            )
         object.__setattr__(self, "datasets", tuple(self.datasets))
         object.__setattr__(self, "warnings", tuple(self.warnings))
 
@@ -106,15 +113,27 @@ class FitResult:
         return None if self.derived.ideal_alpha is None else self.derived.ideal_alpha.exact
 
     def covariance(self) -> tuple[list[str], np.ndarray] | None:
-        """Return the parameters' covariance: the free ones', then fixed ones with a tolerance.
+        """Return the joint covariance of the free parameters and the fixed ones with a tolerance.
 
-        The free block is the correlation matrix scaled by the standard
-        errors; a fixed parameter with a tolerance adds its variance,
-        uncorrelated with the rest. None when a free parameter has no finite
-        standard error (the data do not determine it, so no band holds).
+        The free block is the correlation matrix scaled by the standard errors
+        (it holds the tolerances' effect on the estimates); a fixed parameter
+        with a tolerance adds its variance ``V``, and its cross-covariance with
+        the free ones ``S V``, ``S`` the recorded sensitivity of the estimates
+        to it (:attr:`Identifiability.consider`). None where no such covariance
+        holds: a free parameter the data do not determine (or at its bound), a
+        standard error that is not finite, or a tolerance whose sensitivity the
+        file does not record.
         """
         free = list(self.correlation.names)
-        se = np.array([self.parameters[n].stderr or math.nan for n in free], dtype=float)
+        if self.undetermined or any(self.parameters[n].at_bound for n in free):
+            return None
+        se = np.array(
+            [
+                math.nan if self.parameters[n].stderr is None else self.parameters[n].stderr
+                for n in free
+            ],
+            dtype=float,
+        )
         if not np.all(np.isfinite(se)) or not np.all(np.isfinite(self.correlation.matrix)):
             return None
         fixed = [
@@ -122,11 +141,17 @@ class FitResult:
             for n, p in self.parameters.items()
             if not p.vary and p.stderr is not None and p.stderr > 0 and math.isfinite(p.stderr)
         ]
+        sensitivity = self.identifiability.consider
+        if any(n not in sensitivity or set(sensitivity[n]) != set(free) for n in fixed):
+            return None
         n_free = len(free)
         cov = np.zeros((n_free + len(fixed),) * 2)
         cov[:n_free, :n_free] = self.correlation.matrix * np.outer(se, se)
         for i, n in enumerate(fixed):
-            cov[n_free + i, n_free + i] = float(self.parameters[n].stderr) ** 2  # type: ignore[arg-type]
+            var = float(self.parameters[n].stderr) ** 2  # type: ignore[arg-type]
+            s_col = np.array([sensitivity[n][m] for m in free]) * var
+            cov[n_free + i, n_free + i] = var
+            cov[:n_free, n_free + i] = cov[n_free + i, :n_free] = s_col
         return free + fixed, cov
 
     @classmethod

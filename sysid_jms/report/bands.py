@@ -2,11 +2,13 @@
 
 The band of ``log |H|`` and of the phase at each frequency is propagated
 linearly, ``var = g C g^T``, with ``g`` the central-difference gradient in
-the parameters and ``C`` the covariance :meth:`~sysid_jms.fit.FitResult.covariance`
-gives (the free parameters, and fixed ones with a stated tolerance taken as
-uncorrelated with them, which can only widen the band). Where a free
-parameter is not determined there is no band: the fit does not bound the model
-there, and a band would claim it did.
+the parameters and ``C`` the joint covariance that
+:meth:`~sysid_jms.fit.FitResult.covariance` gives: the free parameters', and
+the fixed ones with a stated tolerance with their cross-covariance through
+the recorded sensitivity of the estimates to them. Where a free parameter
+is not determined (or sits at its bound), or the file does not record that
+sensitivity, there is no band: the fit does not bound the model there, and
+a band would claim it did.
 """
 
 from __future__ import annotations

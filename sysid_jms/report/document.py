@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from matplotlib.figure import Figure
@@ -118,7 +119,12 @@ def _titles(fits: Sequence[tuple[str, FitResult]]) -> list[str]:
     return out
 
 
-def build_document(fits: list[tuple[str, FitResult]], *, db: bool = False) -> list[Block]:
+def build_document(
+    fits: list[tuple[str, FitResult]],
+    *,
+    db: bool = False,
+    folders: Sequence[Path | None] | None = None,
+) -> list[Block]:
     """Build every block of the report, for one or several fits.
 
     Parameters
@@ -126,6 +132,9 @@ def build_document(fits: list[tuple[str, FitResult]], *, db: bool = False) -> li
     fits : list of (title, FitResult)
     db : bool, optional
         Magnitudes in dB rather than on a log axis.
+    folders : sequence of Path or None, optional
+        Per fit, the folder its FIT.json was read from: an input archive named
+        by a relative path is also looked for there.
     """
     blocks: list[Block] = [Block("heading", "sysid_jms identification report", level=1)]
     titles = _titles(fits)
@@ -140,8 +149,9 @@ def build_document(fits: list[tuple[str, FitResult]], *, db: bool = False) -> li
                 comparison_rows(named),
             )
         )
-    for title, (_, fit) in zip(titles, fits, strict=True):
-        blocks += _fit_blocks(title, fit, db=db)
+    where = list(folders) if folders is not None else [None] * len(fits)
+    for title, (_, fit), folder in zip(titles, fits, where, strict=True):
+        blocks += _fit_blocks(title, fit, db=db, folder=folder)
     return blocks
 
 
@@ -152,7 +162,7 @@ def _by_output(fit: FitResult) -> dict[str, list[DatasetFit]]:
     return out
 
 
-def _fit_blocks(title: str, fit: FitResult, *, db: bool) -> list[Block]:
+def _fit_blocks(title: str, fit: FitResult, *, db: bool, folder: Path | None) -> list[Block]:
     fitted = fit.values
     st = fit.statistics
     out = [
@@ -217,7 +227,7 @@ def _fit_blocks(title: str, fit: FitResult, *, db: bool) -> list[Block]:
             figure=fig,
         )
     )
-    out += _measurement_blocks(fit)
+    out += _measurement_blocks(fit, folder)
     out.append(Block("table", "Data quality per step", QUALITY_HEADER, quality_rows(fit)))
     out.append(Block("table", "Provenance", ["item", "value"], provenance_rows(fit)))
     for item in fit.provenance.get("inputs", []):
@@ -232,13 +242,13 @@ def _fit_blocks(title: str, fit: FitResult, *, db: bool) -> list[Block]:
     return out
 
 
-def _measurement_blocks(fit: FitResult) -> list[Block]:
+def _measurement_blocks(fit: FitResult, folder: Path | None) -> list[Block]:
     """Per-step amplitudes with capping, and the worst steps' time traces, from the archives."""
     worst = worst_points(fit)
     keep: dict[str, set[int]] = {}
     for name, step, _ in worst:
         keep.setdefault(name, set()).add(step)
-    archives, missing = read_archives(fit, keep)
+    archives, missing = read_archives(fit, keep, folder=folder)
     out = [Block("text", f"Archive not read: {line}.") for line in missing]
     if not archives:
         if not missing:
@@ -294,7 +304,8 @@ def _control_blocks(fit: FitResult) -> list[Block]:
         Block(
             "table",
             "Tension control at the fitted parameters: bandwidth within ±3 dB of the ideal "
-            "stiffness response, and coupling to joint position (the paper's Figs. 6-7)",
+            "stiffness response (each gain's own static stiffness k_0), and coupling to joint "
+            "position (the paper's Figs. 6-7)",
             BANDWIDTH_HEADER,
             bandwidth_rows(fit),
         )
@@ -314,11 +325,7 @@ def _response_figures(fit: FitResult, *, db: bool) -> list[Block]:
         ax[0, 0].set_xlabel("")
         ax[1, 0].set_xlabel("")
         missing = [ds.alpha for ds, b in zip(group, bands, strict=True) if b is None]
-        band_note = (
-            "shaded: the fitted model's 95 % band"
-            if not missing
-            else "no model band: the data do not determine every free parameter"
-        )
+        band_note = "shaded: the fitted model's 95 % band" if not missing else _no_band(fit)
         names = ", ".join(sorted({ds.dataset for ds in group}))
         out.append(
             Block(
@@ -330,6 +337,18 @@ def _response_figures(fit: FitResult, *, db: bool) -> list[Block]:
             )
         )
     return out
+
+
+def _no_band(fit: FitResult) -> str:
+    """Say why the figure has no model band."""
+    if fit.undetermined:
+        return "no model band: the data do not determine " + ", ".join(fit.undetermined)
+    if any(p.at_bound for p in fit.parameters.values() if p.vary):
+        return "no model band: a parameter sits at its bound"
+    return (
+        "no model band: this FIT.json does not record how the fixed parameters' tolerances "
+        "move the estimates, or a standard error is not finite"
+    )
 
 
 def _family_blocks(fit: FitResult, fitted) -> list[Block]:

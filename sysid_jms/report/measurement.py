@@ -15,6 +15,8 @@ window: what the stepped sine actually played and recorded.
 from __future__ import annotations
 
 import math
+import os
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +32,8 @@ from ..fit import FitResult
 
 __all__ = [
     "AMPLITUDE_HEADER",
+    "MAX_ARCHIVES",
+    "MAX_ARCHIVE_BYTES",
     "ArchiveSteps",
     "StepAmplitudes",
     "amplitude_rows",
@@ -47,7 +51,7 @@ class StepAmplitudes:
     frequency_hz: float
     planned_mps: float
     command_mps: float
-    capped: bool
+    capped: bool | None  # None: the archive does not say
     tension_n: float
     position_m: float
 
@@ -70,8 +74,35 @@ def _amplitude(t: NDArray, y: NDArray, frequency_hz: float) -> float:
     return float(math.hypot(coef[2], coef[3]))
 
 
+#: Largest archive the report reads (and hashes) [bytes]; a larger file is named, not read.
+MAX_ARCHIVE_BYTES = 2 << 30
+#: Most archives one fit's report reads.
+MAX_ARCHIVES = 20
+
+
+def _locate(item: Mapping[str, Any], folder: Path | None) -> tuple[Path | None, str]:
+    """Find the archive an input names: as given, or relative to the FIT.json's folder."""
+    path = Path(str(item.get("path")))
+    candidates = [path]
+    if folder is not None and not path.is_absolute():
+        candidates += [folder / path, folder / path.name]
+    for candidate in candidates:
+        try:
+            st = os.stat(candidate)
+        except (OSError, ValueError):
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            return None, f"{path}: not a regular file"
+        if st.st_size > MAX_ARCHIVE_BYTES:
+            return None, f"{path}: larger than {MAX_ARCHIVE_BYTES >> 30} GiB, not read"
+        if sha256_file(candidate) == item.get("sha256"):
+            return candidate, ""
+        return None, f"{path}: changed since the fit (its SHA-256 differs)"
+    return None, f"{path}: not found"
+
+
 def read_archives(
-    fit: FitResult, keep: Mapping[str, set[int]] | None = None
+    fit: FitResult, keep: Mapping[str, set[int]] | None = None, *, folder: Path | None = None
 ) -> tuple[list[ArchiveSteps], list[str]]:
     """Read the fit's input archives that are still there and unchanged.
 
@@ -80,6 +111,8 @@ def read_archives(
     fit : FitResult
     keep : mapping, optional
         Protocol name -> the step indices whose samples to keep (for traces).
+    folder : Path, optional
+        The FIT.json's folder: a relative path is looked for there too.
 
     Returns
     -------
@@ -88,21 +121,25 @@ def read_archives(
         One line per archive that could not be read, saying why.
     """
     out, missing = [], []
-    for item in fit.provenance.get("inputs", []):
-        if item.get("kind") != "archive":
-            continue
+    items = [i for i in fit.provenance.get("inputs", []) if i.get("kind") == "archive"]
+    for n, item in enumerate(items):
         path = Path(str(item.get("path")))
+        if n >= MAX_ARCHIVES:
+            missing.append(f"{path}: more than {MAX_ARCHIVES} archives, not read")
+            continue
+        if not isinstance(item.get("sha256"), str):
+            missing.append(f"{path}: no SHA-256 recorded, so it cannot be checked")
+            continue
         name = str(item.get("protocol_name") or path.stem)
         try:
-            if not path.is_file():
-                missing.append(f"{path}: not found")
+            found, why = _locate(item, folder)
+            if found is None:
+                missing.append(why)
                 continue
-            if sha256_file(path) != item.get("sha256"):
-                missing.append(f"{path}: changed since the fit (its SHA-256 differs)")
-                continue
+            known = not item.get("imported")  # an imported recording cannot say
             wanted = (keep or {}).get(name, set())
             steps, traces, windows = [], {}, {}
-            for info, ch in iter_steps(path):
+            for info, ch in iter_steps(found):
                 lo, hi = info.planned_window
                 if hi - lo < 4:
                     continue
@@ -114,7 +151,7 @@ def read_archives(
                         frequency_hz=f,
                         planned_mps=info.amplitude_mps,
                         command_mps=_amplitude(t, ch["command_mps"][lo:hi], f),
-                        capped=info.capped,
+                        capped=info.capped if known else None,
                         tension_n=_amplitude(t, ch["tension_n"][lo:hi], f),
                         position_m=_amplitude(t, ch["position_m"][lo:hi], f),
                     )
@@ -122,7 +159,7 @@ def read_archives(
                 if info.index in wanted:
                     traces[info.index] = ch
                     windows[info.index] = (lo, hi)
-            out.append(ArchiveSteps(str(path), name, tuple(steps), traces, windows))
+            out.append(ArchiveSteps(str(found), name, tuple(steps), traces, windows))
         except (SysidError, OSError) as exc:
             missing.append(f"{path}: {' '.join(str(exc).split())}")
     return out, missing
@@ -168,7 +205,7 @@ def amplitude_rows(archives: Sequence[ArchiveSteps]) -> list[list[str]]:
                     f"{s.frequency_hz:.5g}",
                     f"{s.planned_mps:.4g}",
                     f"{s.command_mps:.4g}",
-                    "CAPPED" if s.capped else "no",
+                    "unknown" if s.capped is None else "CAPPED" if s.capped else "no",
                     f"{s.tension_n:.4g}",
                     f"{s.position_m:.4g}",
                 ]
@@ -180,7 +217,7 @@ AMPLITUDE_HEADER = [
     "dataset",
     "step",
     "f [Hz]",
-    "planned command [m/s]",
+    "commanded (after any cap) [m/s]",
     "achieved command [m/s]",
     "capped at max_command_mps",
     "tension amplitude [N]",

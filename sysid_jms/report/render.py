@@ -225,11 +225,12 @@ def write_report(
     # model or the plots: one line, rather than warnings or a traceback.
     try:
         with np.errstate(divide="raise", over="raise", invalid="raise"):
-            blocks = build_document(fits, db=db)
+            folders = [Path(src) if Path(src).is_dir() else Path(src).parent for src in sources]
+            blocks = build_document(fits, db=db, folders=folders)
             if fmt == "pdf":
                 return write_pdf(blocks, out)
             return write_text(out, render_html(blocks), error=InputFileError)
-    except (FloatingPointError, OverflowError, np.linalg.LinAlgError) as exc:
+    except (ArithmeticError, np.linalg.LinAlgError) as exc:
         names = ", ".join(repr(str(s)) for s in sources[:3]) + (", ..." if len(sources) > 3 else "")
         raise FitError(
             f"cannot report {names}: its values are beyond what the model and the plots "

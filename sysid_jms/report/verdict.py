@@ -76,9 +76,16 @@ def _ran(alphas: Sequence[float], ideal: float) -> str:
     for a in alphas:
         if a == 0:
             parts.append("alpha = 0 (dedicated control)")
-        else:
+        elif ideal > 0:
             parts.append(f"alpha = {a:g}, {a / ideal:.2g}x the ideal")
+        else:
+            parts.append(f"alpha = {a:g}")
     return "You ran " + " and ".join(parts) + "."
+
+
+def _tested(fit: FitResult) -> bool:
+    """Whether the goodness-of-fit tests ran (a schema-1 FIT.json has none)."""
+    return fit.statistics.p_value is not None
 
 
 def verdict_lines(fit: FitResult) -> list[str]:
@@ -90,16 +97,30 @@ def verdict_lines(fit: FitResult) -> list[str]:
         "warnings": "Verdict: warnings. The model does not fully explain the data (see below).",
         "undetermined": "Verdict: undetermined. These data leave part of the model open.",
     }[status]
+    if status == "ok" and not _tested(fit):
+        head = (
+            "Verdict: ok as far as it was checked. The data determine every free parameter, "
+            "but this FIT.json records no goodness-of-fit tests (an older version): whether "
+            "the model fits was not tested, and its intervals may not carry the fixed "
+            "parameters' tolerances."
+        )
     lines = [head, what_was_run(fit)]
     if undetermined:
         lines.append(f"Not determined: {', '.join(undetermined)} (see the notes).")
     gain = fit.derived.ideal_alpha
     interval = None if gain is None else gain.exact.interval95()
-    if gain is not None and interval is not None and gain.exact.value is not None:
+    recommend = fit.verdict.ideal_alpha is not None and interval is not None
+    if gain is not None and recommend and gain.exact.value is not None:
         exact = gain.exact.value
+        qualifier = (
+            " This interval holds only if the model is right, which the warnings put in doubt."
+            if status == "warnings"
+            else ""
+        )
         lines.append(
             f"Recommended decoupling gain: set alpha = {_fmt(exact)} (95 % interval "
             f"{_fmt(interval[0])} to {_fmt(interval[1])}). {_ran(run_alphas(fit), exact)}"
+            + qualifier
         )
         lines.append(_dial(exact, interval, gain.approx.value))
     elif gain is not None:
