@@ -99,13 +99,16 @@ def test_records_round_trip_and_old_files_without_exact_roots_read():
 
 
 def test_the_fit_builds_the_records_it_is_read_back_as():
-    """What fit() returns and what FIT.json gives back are the same records."""
-    back = FitResult.from_dict(EXAMPLE.to_dict())
-    for name, p in EXAMPLE.parameters.items():
+    """What fit() returns and what its FIT.json content gives back are the same records."""
+    from sysid_jms.fit import fit
+
+    res = fit([d.frf() for d in EXAMPLE.datasets], start=preset("damped"), cross_validate=False)
+    back = FitResult.from_dict(res.to_dict())
+    for name, p in res.parameters.items():
         assert isinstance(p, ParameterEstimate) and back.parameters[name] == p
-    assert isinstance(EXAMPLE.derived.at(1.5), AlphaDynamics) and EXAMPLE.derived.at(0.7) is None
-    assert all(isinstance(d, DatasetFit) for d in EXAMPLE.datasets)
-    assert back.statistics == EXAMPLE.statistics and back.verdict == EXAMPLE.verdict
-    assert back.identifiability == EXAMPLE.identifiability
-    assert EXAMPLE.undetermined == [] and EXAMPLE.ideal_gain.determined
-    assert EXAMPLE.nominal == preset("damped")  # the start of the example fit
+    assert isinstance(res.derived.at(1.5), AlphaDynamics) and res.derived.at(0.7) is None
+    assert all(isinstance(d, DatasetFit) for d in res.datasets)
+    assert back.statistics == res.statistics and back.verdict == res.verdict
+    assert back.identifiability == res.identifiability and back.derived == res.derived
+    assert res.undetermined == [] and res.ideal_gain.determined
+    assert res.nominal == preset("damped")  # the start it was compared with
