@@ -223,7 +223,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     function of the spectrum's length, :mod:`.depletion`), ``gram`` the
     fundamental's weights' spectral Gram (:func:`.noise.weights_gram`); or
     the number of finite samples when too few are; and the AR filters of
-    the noise's shape, fitted to the last third (:attr:`.noise.LocalNoise.ar`;
+    the noise's shape fitted to the last third, its AR filters and long
+    memory (:attr:`.noise.LocalNoise.ar`, :attr:`.noise.LocalNoise.memory`;
     None where none is fitted).
     """
     y = np.stack(step.rows)
@@ -256,7 +257,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
                 noise.dof,
             )
             settled &= ~ringing
-            ar = noise.ar
+            ar = noise.ar, noise.memory
             for name, ok in zip(step.names, settled, strict=True):
                 if not ok:
                     out_flags[name].add("unsettled")
@@ -264,7 +265,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             coef, inverse = coefs[first], p.inverse[first]
         else:
             first = start = 0
-            ar = None
+            ar = None, None
             inverse = p.inverse[0]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
@@ -297,7 +298,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     step.t, step.rows = tf, list(yf)
     kept = functools.partial(kept_exact, x, inverse)
     gram = _fundamental_gram(basis, inverse, x)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram, None
+    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram, (None, None)
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
@@ -323,7 +324,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
         s.noise_bins,
         quiet,
         fraction,
-        ar,
+        *ar,
     )
     spectrum = noises[0].spectrum
     cov = phasor_covariance(spectrum, gram)

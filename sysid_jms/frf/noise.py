@@ -16,9 +16,11 @@ Walden, 1993, ch. 9):
    by the basis's FFT otherwise). Each bin's power is divided by it
    (bins that keep less than half are left out), so a step of few periods,
    where the fit takes much of the band near f, is not judged too quiet.
-2. The spectrum's broad shape is an AR model (the Yule-Walker equations of
-   the corrected periodogram, gaps filled, order up to 20 by AIC per
-   channel; flat below 64 valid bins). Lines are not noise: a bin far above
+2. The spectrum's broad shape is an AR model times a long memory's factor
+   ``|2 sin(pi nu / fs)|^(-2 d)`` (ARFIMA: the Yule-Walker equations of the
+   corrected periodogram times ``|2 sin|^(2 d)``, gaps filled, order up to
+   20 by AIC per channel; ``d`` from 0 to 1 by AIC, 0.5 being 1/f noise;
+   flat below 64 valid bins). Lines are not noise: a bin far above
    the shape (a transient's ringing, hum, another tone) is dropped, and so
    are the skirts of a decaying tone (runs of bins that stay well above it);
    the shape is fitted again without them. A step's final window judges its
@@ -32,9 +34,12 @@ Walden, 1993, ch. 9):
    the 32 nearest bins only (their phase turns across a wide band when the
    channels' noise is lagged), their levels from all.
 4. The level's own uncertainty is carried: with ``nu`` degrees of freedom
-   (two per bin, less what the fit took; at most the residual's) a
-   variance estimate makes ``|e|^2 / sigma^2`` an F(2, nu) variate of mean
-   ``nu / (nu - 2)``, so the variance is multiplied by that.
+   (two per bin, less what the fit took; at f, fewer by the variance of
+   the log level that the long memory's uncertainty adds, and the spread
+   of the levels the other memories tried would give, weighted by their
+   Akaike weights; at most the residual's) a variance estimate makes
+   ``|e|^2 / sigma^2`` an F(2, nu) variate of mean ``nu / (nu - 2)``, so
+   the variance is multiplied by that.
 
 Channels are judged together (their cross-periodogram), so the correlation
 of the outputs' errors, and with a noisy command, is kept. Channels whose
@@ -68,13 +73,12 @@ CROSS_BINS = 32
 SKIRT_RUN, SKIRT_BOUND, SKIRT_GUARD = 4, 2.5, 8
 #: Bins either side of f whose shape :attr:`LocalNoise.colour` keeps.
 COLOUR_BINS = 16
-#: Intervals of the grid on which an AR shape is evaluated before it is interpolated onto the bins.
-SHAPE_GRID = 1024
-# the AR filter's transform on that grid: cos and sin of k theta, k = 0..MAX_ORDER (a
-# product with a 21-tap filter is quicker than its FFT)
-_GRID_KT = np.outer(np.arange(MAX_ORDER + 1), np.pi * np.arange(SHAPE_GRID + 1) / SHAPE_GRID)
-_GRID_COS, _GRID_SIN = np.cos(_GRID_KT), np.sin(_GRID_KT)
-del _GRID_KT
+#: Fewest bins at which a shape is read through the FFT of its filters, not their cosines.
+FEW_BINS = 512
+#: The long memory ``d`` tried for the shape's factor ``|2 sin(pi k / n)|^(-2 d)`` (the best
+#: refined by a parabola through its neighbours' AIC): 0 is a plain AR shape, 0.5 is 1/f noise
+#: (a grid of 5, steps of 0.25, gave the same calibration in scripts/mc_noise.py, 15 % slower).
+MEMORY_GRID = (0.0, 0.5, 1.0)
 _NO_AR = np.zeros((0, 0))
 _NO_AR.setflags(write=False)
 
@@ -98,6 +102,10 @@ class LocalNoise:
     ar : ndarray
         (live channels, taps): the AR filters ``A`` of the shape ``1 / |A|^2``
         (see :func:`local_noise`'s ``ar``); no taps where it is taken as flat.
+    memory : ndarray
+        (live channels,): the long memory ``d`` of the shape, which is
+        ``|2 sin(pi nu / fs)|^(-2 d) / |A|^2`` (0: a plain AR shape); empty
+        where it is taken as flat.
     """
 
     frequency_hz: float
@@ -106,6 +114,7 @@ class LocalNoise:
     colour_hz: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     colour: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
     ar: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
+    memory: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     def colour_at(self, f_hz: NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the spectrum at ``f_hz`` relative to its value at f, (channels, len).
@@ -131,6 +140,7 @@ def local_noise(
     quiet: NDArray[np.bool_],
     finite_fraction: float = 1.0,
     ar: NDArray[np.float64] | None = None,
+    memory: NDArray[np.float64] | None = None,
 ) -> list[LocalNoise]:
     """Judge the noise of a residual at each of ``frequencies_hz``.
 
@@ -158,6 +168,8 @@ def local_noise(
         to another window of the same noise (a step's last third, for its
         final window): the lines and skirts are judged against it, so the
         shape is fitted to this residual once, without them (not twice).
+    memory : ndarray, optional
+        That shape's long memory (:attr:`LocalNoise.memory`); 0 if not given.
 
     Returns
     -------
@@ -186,14 +198,16 @@ def local_noise(
     # steep spectrum is not taken for lines), then the shape without them; too
     # few bins to fit a shape to (a short step): flat
     order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
-    filters, fitted = _NO_AR, None
+    filters, fitted, d, models = _NO_AR, False, np.zeros(0), None
     reuse = order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1]
     if reuse:
-        shape = _ar_eval(ar, ok.size)  # another window's shape, to find this one's lines
+        # another window's shape, to find this one's lines
+        d = np.zeros(live.size) if memory is None or memory.size != live.size else memory
+        shape = _shape_eval(ar, d, ok.size)
     elif order_max:
-        fitted = _ar_fit(power, ok, order_max)
-        filters = fitted[0]
-        shape = _ar_eval(filters, ok.size)
+        filters, d, models = _shape_fit(power, ok, order_max)
+        fitted = True
+        shape = _shape_eval(filters, d, ok.size)
     else:
         shape = np.ones_like(power)
     ratio = power / shape
@@ -203,11 +217,11 @@ def local_noise(
     shape_of = functools.partial(_take, shape)
     fewer = np.count_nonzero(clean) < count
     ok = clean
-    if reuse or (fewer and fitted is not None):
+    if reuse or (fewer and fitted):
         # the shape without the lines, fitted to this residual; the levels read it
         # at a few hundred bins only (they take its colour, not its scale)
-        filters = _ar_fit(power, ok, order_max, fitted)[0]
-        shape_of = functools.partial(_on_bins, _ar_coarse(filters), power.shape[1])
+        filters, d, models = _shape_fit(power, ok, order_max)
+        shape_of = functools.partial(_shape_at, filters, d, power.shape[1])
     return _levels(
         spec,
         shape_of,
@@ -222,6 +236,8 @@ def local_noise(
         float(n - columns),
         finite_fraction,
         filters if order_max else None,
+        d,
+        models,
     )
 
 
@@ -244,13 +260,19 @@ def _levels(
     residual_dof,
     finite_fraction,
     filters,
+    memory,
+    models,
 ) -> list[LocalNoise]:
     """Give the level at each frequency from the nearest ``bins`` valid whitened bins.
 
     At the first frequency the full cross-spectral matrix and the colour near
     it; at the others only the diagonal. ``filters`` None: the spectrum is
     taken as flat (no colour kept). ``shape_of(at)``: the spectrum's shape
-    at the bins ``at`` (up to a scale).
+    at the bins ``at`` (up to a scale). ``memory``: the shape's long memory
+    per channel, whose uncertainty lowers the level's degrees of freedom at f
+    (:func:`_memory_variance`), and so does the spread of the levels that
+    ``models`` (the long memories tried, with their Akaike weights:
+    :func:`_shape_fit`) would give (:func:`_model_spread`).
     """
     valid = np.flatnonzero(ok)
     df = fs / m
@@ -275,10 +297,22 @@ def _levels(
     frac = np.clip(k - lo, 0.0, 1.0)
     logs = np.log(np.maximum(shape_of(np.concatenate([lo, lo + 1])), 1e-300))
     gain2 = np.exp(logs[:, : freqs.size] * (1.0 - frac) + logs[:, freqs.size :] * frac)
-    # each bin holds 2 dof, less what the fit took; at most the residual's
-    dofs = np.minimum(2.0 * keep[at].sum(axis=1), residual_dof)
+    # each bin holds 2 dof, less what the fit took; at f, the shape's own
+    # uncertainty and a long memory's spread the level too (the harmonics, for
+    # the distortion test, keep the bins' count); at most the residual's
+    var_log = np.repeat((1.0 / keep[at].sum(axis=1))[None, :], live.size, axis=0)
+    if models is not None:
+        f0 = slice(0, 1)
+        var_log[:, 0] += _model_spread(
+            models, power_at[:, f0], keep, at[f0], lo[f0], frac[f0], m, (gain2 * levels)[:, f0]
+        )[:, 0]
+        var_log[:, 0] += _memory_variance(keep, ok, at[f0], lo[f0], frac[f0])[0] * (memory > 0.0)
+    dof_c = np.minimum(2.0 / var_log, residual_dof)  # (live, frequencies)
+    infl = np.where(dof_c > 4.0, dof_c / np.maximum(dof_c - 2.0, 1e-12), 2.0)
+    dofs = dof_c.min(axis=0)
     scale = gain2 * levels / max(finite_fraction, 1e-12)  # (live, frequencies)
     out = []
+    memory_out = memory if memory is not None and filters is not None else np.zeros(0)
     for j, (f, dof) in enumerate(zip(frequencies_hz, dofs.tolist(), strict=True)):
         matrix = np.zeros((channels, channels), dtype=complex)
         if j == 0 and live.size > 1:
@@ -291,20 +325,65 @@ def _levels(
             d = np.sqrt(np.maximum(gram.diagonal().real, 1e-300))
             coherence = gram / np.outer(d, d)
             np.fill_diagonal(coherence, 1.0)
-            root = np.sqrt(scale[:, 0])
-            matrix[live[:, None], live] = coherence * np.outer(root, root) * _inflation(dof)
+            root = np.sqrt(scale[:, 0] * infl[:, 0])
+            matrix[live[:, None], live] = coherence * np.outer(root, root)
         else:
-            matrix[live, live] = scale[:, j] * _inflation(dof)
+            matrix[live, live] = scale[:, j] * infl[:, j]
         if j or filters is None:
-            out.append(LocalNoise(f, matrix, dof, ar=filters if filters is not None else _NO_AR))
+            ar_out = filters if filters is not None else _NO_AR
+            out.append(LocalNoise(f, matrix, dof, ar=ar_out, memory=memory_out))
             continue
         # the shape near f, relative to f (for tests of tones near f: transient.py)
         kk = int(round(f / df))
         near = np.arange(max(kk - COLOUR_BINS, 1), min(kk + COLOUR_BINS, bins_total - 1) + 1)
         colour = np.ones((channels, near.size))
         colour[live] = shape_of(near) / gain2[:, :1]
-        out.append(LocalNoise(f, matrix, dof, near * df, colour, filters))
+        out.append(LocalNoise(f, matrix, dof, near * df, colour, filters, memory_out))
     return out
+
+
+def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np.float64]:
+    """Give the Akaike-weighted mean square of the log of the shapes' levels about the chosen.
+
+    Which long memory is right is itself uncertain (Burnham and Anderson,
+    2002, sec. 4.3: the unconditional variance of a model-averaged
+    estimate): where the shapes with and without a long memory fit about
+    as well but read different levels at f (1/f noise at a low f on a short
+    step), the level is less certain than any one of them says.
+    ``chosen``: the chosen shape's levels (live, frequencies).
+    """
+    filters, memory, weights = models
+    grid, live, taps = filters.shape
+    nf, width = at.shape
+    points = np.concatenate([at.reshape(-1), lo, lo + 1])  # read every shape at once
+    shapes = _shape_at(filters.reshape(-1, taps), memory.reshape(-1), keep.size, points)
+    shapes = shapes.reshape(grid, live, -1)
+    whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep[at].reshape(-1))
+    level = whitened.reshape(grid, live, nf, width).sum(axis=3) / (m * width)
+    logs = np.log(np.maximum(shapes[:, :, nf * width :], 1e-300))
+    level = level * np.exp(logs[:, :, :nf] * (1.0 - frac) + logs[:, :, nf:] * frac)
+    return np.einsum("gc,gcf->cf", weights, np.log(level / chosen) ** 2)
+
+
+def _memory_variance(keep, ok, at, lo, frac) -> NDArray[np.float64]:
+    """Give the variance a long memory's estimate adds to the log of the level at each frequency.
+
+    The level is the shape at f times the whitened mean over the bins ``at``
+    (frequencies, width): an error ``e`` in ``d`` moves its log by ``2 e``
+    times the mean of ``log |2 sin|`` over those bins less its value at f
+    (bin ``lo + frac``). ``e``'s variance is the inverse of ``d``'s Fisher
+    information in the Whittle likelihood of the valid bins (each of weight
+    ``keep``): ``1 / sum keep (2 log |2 sin| - its mean)^2``.
+    """
+    lg = _log_sine(keep.size)
+    valid = np.flatnonzero(ok)
+    w = keep[valid]
+    x = 2.0 * lg[valid]
+    xm = float(w @ x) / float(w.sum())
+    info = float(w @ (x - xm) ** 2)
+    at_f = lg[lo] * (1.0 - frac) + lg[np.minimum(lo + 1, keep.size - 1)] * frac
+    lever = 2.0 * (lg[at].mean(axis=1) - at_f)
+    return lever**2 / max(info, 1e-300)
 
 
 def _white(
@@ -396,78 +475,158 @@ def _not_skirts(
 
 
 def _ar_fit(
-    power: NDArray[np.float64],
-    ok: NDArray[np.bool_],
-    order_max: int,
-    prior: tuple | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Fit the spectrum's broad shape ``1 / |A|^2`` per channel to the corrected periodogram.
+    power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Fit a broad shape ``1 / |A|^2`` per row to a corrected periodogram.
 
     The bins left out (the fit's notches, lines) are filled by interpolation
-    between their neighbours; the autocovariance of that spectrum is
-    solved for the AR filters, each channel taking AIC's order (at most
-    ``order_max``). ``prior``: this function's result on the same power with
-    more bins valid (before the lines were left out): only the bins whose
-    fill changed are summed again, not the whole spectrum.
-
-    Returns
-    -------
-    filters : ndarray
-        (channels, ``order_max + 1``): ``A``.
-    filled, acov : ndarray
-        The filled spectrum and its autocovariance (lags 0..``order_max``).
+    between their neighbours (:func:`_gap_fill`); the autocovariance of that
+    spectrum is solved for the AR filters, each row taking AIC's order (at
+    most ``order_max``): (rows, ``order_max + 1``), and that AIC (rows,).
     """
     bins = power.shape[1]
     valid = np.flatnonzero(ok)
+    gaps, lo, hi, w = _gap_fill(ok)
     filled = power.copy()
-    gaps = np.flatnonzero(~ok)
-    # each gap from the valid bins either side (held beyond the ends)
-    above = np.searchsorted(valid, gaps)
-    lo, hi = valid[np.maximum(above - 1, 0)], valid[np.minimum(above, valid.size - 1)]
-    w = (gaps - lo) / np.maximum(hi - lo, 1)
-    filled[:, gaps] = power[:, lo] + (power[:, hi] - power[:, lo]) * np.clip(w, 0.0, 1.0)
+    filled[:, gaps] = power[:, valid[lo]] * (1.0 - w) + power[:, valid[hi]] * w
     n = 2 * (bins - 1)
-    changed = None
-    if prior is not None:
-        changed = np.flatnonzero(np.any(filled != prior[1], axis=0))
-    if changed is not None and changed.size * 8 < bins:
-        # the inverse real FFT's sum, over the changed bins only (the ends count once)
-        lags = np.arange(order_max + 1)
-        cosines = np.cos(np.outer(changed * (math.pi / (bins - 1)), lags))
-        weights = np.where((changed == 0) | (changed == bins - 1), 1.0, 2.0) / n
-        delta = (filled[:, changed] - prior[1][:, changed]) * weights
-        acov = prior[2] + delta @ cosines
-    else:
-        acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
-    return _levinson_aic(acov, n), filled, acov
+    acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
+    return _levinson_aic(acov, n)
 
 
-def _ar_coarse(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``1 / |A|^2`` of AR filters ``a`` on a grid of :data:`SHAPE_GRID` intervals over the band."""
-    taps = a.shape[1]
-    re, im = a @ _GRID_COS[:taps], a @ _GRID_SIN[:taps]
-    return 1.0 / np.maximum(re * re + im * im, 1e-300)
+def _gap_fill(ok: NDArray[np.bool_]):
+    """Give the invalid bins and, for each, its valid neighbours (indices among the valid), weight.
 
-
-def _on_bins(coarse: NDArray[np.float64], bins: int, at: NDArray[np.intp]) -> NDArray[np.float64]:
-    """Read a coarse shape at bins ``at`` of ``bins`` (linear between the grid's points)."""
-    x = np.asarray(at).reshape(-1) * (SHAPE_GRID / (bins - 1))
-    grid = np.arange(SHAPE_GRID + 1)
-    out = np.stack([np.interp(x, grid, row) for row in coarse])
-    return out.reshape(coarse.shape[0], *np.shape(at))
-
-
-def _ar_eval(a: NDArray[np.float64], bins: int) -> NDArray[np.float64]:
-    """Give the shape ``1 / |A|^2`` of AR filters ``a`` on all ``bins`` bins.
-
-    Evaluated on a grid of :data:`SHAPE_GRID` intervals (an AR(20) shape is
-    smooth on it) and interpolated onto the bins. Its scale is arbitrary:
-    the tests and levels that use it take only its colour.
+    A gap is ``(1 - w)`` times the valid bin ``lo`` below plus ``w`` times
+    the valid bin ``hi`` above (held beyond the ends).
     """
-    return _on_bins(_ar_coarse(a), bins, np.arange(bins))
+    valid = np.flatnonzero(ok)
+    gaps = np.flatnonzero(~ok)
+    above = np.searchsorted(valid, gaps)
+    lo, hi = np.maximum(above - 1, 0), np.minimum(above, valid.size - 1)
+    w = np.clip((gaps - valid[lo]) / np.maximum(valid[hi] - valid[lo], 1), 0.0, 1.0)
+    return gaps, lo, hi, w
 
 
-def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+@functools.lru_cache(maxsize=64)
+def _log_sine(bins: int) -> NDArray[np.float64]:
+    """``log |2 sin(pi k / n)|`` at bins k = 0..``bins - 1`` of a spectrum of ``n = 2 (bins - 1)``.
+
+    The long memory's factor is ``exp(-2 d`` this ``)``; bin 0 (never a valid
+    bin) takes bin 1's value.
+    """
+    k = np.arange(bins)
+    out = np.log(np.maximum(2.0 * np.sin(np.pi * k / (2 * (bins - 1))), 1e-300))
+    out[0] = out[min(1, bins - 1)]
+    out.setflags(write=False)
+    return out
+
+
+def _memory_fits(power, d, ok, order_max):
+    """AR filters of ``power * |2 sin|^(2 d)`` per row, and the AIC of each row's whole shape.
+
+    ``d`` (rows,): each row's long memory. The AIC is Whittle's, from the AR
+    fit's prediction error (Whittle's likelihood of the shape ``e |2
+    sin|^(-2 d) / |A|^2`` is ``n log e`` less ``4 d`` times the sum of ``log
+    |2 sin|`` over the bins, ``log |A|^2`` summing to 0 for a minimum-phase
+    filter: the profile likelihood of ``d`` of Fox and Taqqu, 1986), plus two
+    per AR coefficient and two for a long memory.
+    """
+    lg = _log_sine(power.shape[1])
+    whitened = power * np.exp((2.0 * d)[:, None] * lg)  # the long memory taken out
+    filters, aic = _ar_fit(whitened, ok, order_max)
+    return filters, aic - 4.0 * d * float(lg[1:].sum()) + 2.0 * (d > 0.0)
+
+
+def _shape_fit(
+    power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Fit the spectrum's shape ``|2 sin(pi nu / fs)|^(-2 d) / |A|^2`` per channel.
+
+    An AR shape alone (the Yule-Walker fit, :func:`_ar_fit`) cannot follow
+    1/f noise into the few bins near DC a short step's fit leaves: its value
+    at a low f rests on the fill of a handful of bins (under 1/f noise at
+    3 Hz on 1.2 s steps it made the level's median 0.64 of the truth's, and
+    the variance's coefficient of variation 0.7). A fractionally integrated
+    factor (ARFIMA: Granger and Joyeux, 1980; Hosking, 1981) takes the power
+    law: the AR filters are fitted to the periodogram times ``|2 sin|^(2
+    d)``, for each ``d`` of :data:`MEMORY_GRID`, and each channel takes the
+    ``d`` of least AIC (Whittle's likelihood over the valid bins), refined
+    by a parabola through the best and its neighbours (and kept where its
+    fit is better). Returns the filters (channels, taps), ``d`` (channels,)
+    and the alternatives: the grid's filters (grid, channels, taps), their ``d`` and
+    their Akaike weights (grid, channels).
+    """
+    channels = power.shape[0]
+    grid = np.asarray(MEMORY_GRID)
+    filters, aic = _memory_fits(
+        np.tile(power, (grid.size, 1)), np.repeat(grid, channels), ok, order_max
+    )
+    aic = aic.reshape(grid.size, channels)
+    filters = filters.reshape(grid.size, channels, -1)
+    rows = np.arange(channels)
+    best = np.argmin(aic, axis=0)
+    mid = np.clip(best, 1, grid.size - 2)
+    y0, y1, y2 = aic[mid - 1, rows], aic[mid, rows], aic[mid + 1, rows]
+    curve = y0 - 2.0 * y1 + y2
+    step = grid[1] - grid[0]
+    shift = np.where(curve > 0.0, 0.5 * step * (y0 - y2) / np.where(curve > 0.0, curve, 1.0), 0.0)
+    vertex = np.clip(grid[mid] + shift, grid[0], grid[-1])
+    d, chosen = grid[best], filters[best, rows]
+    moved = np.abs(vertex - d) > 1e-3 * step
+    if moved.any():
+        refit, aic_v = _memory_fits(power[moved], vertex[moved], ok, order_max)
+        better = aic_v < aic[best[moved], rows[moved]]
+        idx = rows[moved][better]
+        d = d.copy()
+        d[idx], chosen[idx] = vertex[idx], refit[better]
+    akaike = np.exp(-0.5 * (aic - aic.min(axis=0)))
+    akaike /= akaike.sum(axis=0)
+    return chosen, d, (filters, np.repeat(grid[:, None], channels, axis=1), akaike)
+
+
+def _shape_eval(a: NDArray[np.float64], d: NDArray[np.float64], bins: int) -> NDArray[np.float64]:
+    """Give the shape ``|2 sin|^(-2 d) / |A|^2`` of filters ``a`` and memories ``d`` on all bins."""
+    return _shape_at(a, d, bins, None)
+
+
+def _shape_at(
+    a: NDArray[np.float64], d: NDArray[np.float64], bins: int, at: NDArray[np.intp] | None
+) -> NDArray[np.float64]:
+    """Give the shape of filters ``a`` (rows, taps) and memories ``d`` at bins ``at``.
+
+    ``|2 sin(pi k / n)|^(-2 d) / |A(pi k / (bins - 1))|^2``, (rows, *at.shape); all bins
+    where ``at`` is None; ``d`` (rows,), or empty for none. Its scale is
+    arbitrary: the tests and levels that use it take only its colour. ``A``
+    is read exactly at the bins: on all of them by the FFT of the filters
+    (``n = 2 (bins - 1)`` points), at a few hundred from their cosines and
+    sines (no matrix product large enough for BLAS to thread: on a loaded
+    machine a threaded product of this size is slower by orders of
+    magnitude).
+    """
+    lg = _log_sine(bins)
+    if at is None or np.size(at) > FEW_BINS:
+        spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
+        power = spectrum.real**2 + spectrum.imag**2
+        if at is not None:
+            power, lg = power[..., at], lg[at]
+    else:
+        at = np.asarray(at)
+        angle = np.multiply.outer(np.arange(a.shape[-1]), (np.pi / (bins - 1)) * at)
+        cos, sin = np.cos(angle), np.sin(angle)
+        re = np.einsum("...j,jk->...k", a, cos.reshape(cos.shape[0], -1))
+        im = np.einsum("...j,jk->...k", a, sin.reshape(sin.shape[0], -1))
+        power = (re * re + im * im).reshape(*a.shape[:-1], *at.shape)
+        lg = lg[at]
+    out = 1.0 / np.maximum(power, 1e-300)
+    if d.size and np.any(d):
+        out *= np.exp(-2.0 * d.reshape(d.shape + (1,) * lg.ndim) * lg)
+    return out
+
+
+def _levinson_aic(
+    r: NDArray[np.float64], n: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """AR filters (channels, order + 1) from autocovariances ``r``, each of AIC's order.
 
     The Cholesky factor ``L`` of the Toeplitz autocovariance matrix holds
@@ -475,7 +634,8 @@ def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
     order k, and row k of ``L^-1`` times ``L_kk`` is that order's filter,
     reversed (what Levinson-Durbin finds order by order; one batched call is
     quicker than its loop). A matrix that is not positive definite at
-    rounding level is left to :func:`_levinson`.
+    rounding level is left to :func:`_levinson`. The AIC is ``n log e_k + 2
+    k``, ``e_k`` the prediction error of the chosen order k (channels,).
     """
     channels, orders = r.shape
     lags = np.abs(np.arange(orders)[:, None] - np.arange(orders)[None, :])
@@ -494,13 +654,14 @@ def _levinson_aic(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
         if info:
             return _levinson(r, n)
         out[i, : k + 1] = inverse[k, ::-1] * pivot[i, k]
-    return out
+    return out, aic[np.arange(channels), best]
 
 
-def _levinson(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
+def _levinson(r: NDArray[np.float64], n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """:func:`_levinson_aic` by Levinson-Durbin in plain floats (reflections kept inside 1)."""
     channels, orders = r.shape
     best = np.zeros((channels, orders))
+    aics = np.zeros(channels)
     log, mul = math.log, operator.mul
     for i, row in enumerate(r.tolist()):
         err = max(row[0], 1e-300)
@@ -515,7 +676,8 @@ def _levinson(r: NDArray[np.float64], n: int) -> NDArray[np.float64]:
             if aic < best_aic:
                 best_aic, best_a = aic, a
         best[i, : len(best_a)] = best_a
-    return best
+        aics[i] = best_aic
+    return best, aics
 
 
 def _inflation(dof: float) -> float:
