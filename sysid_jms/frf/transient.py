@@ -66,7 +66,7 @@ GRID_OFFSETS: tuple[float, ...] = tuple(k / 2.0 for k in range(-24, 25))
 #: The best grid point is refined on a grid this much finer, over one step either way.
 REFINE = 4
 #: The inner grid, a lightly damped mode near f: s L and |d| L at most these.
-INNER_DECAY, INNER_OFFSET = 16.0, 8.0
+INNER_DECAY, INNER_OFFSET = 16.0, 10.0
 #: A shift above this fraction of sigma is material (a bias of b sigma adds b^2 to the calibration).
 MATERIAL = 0.5
 #: A shift above this fraction of sigma moves the window, if a later start is below it.
