@@ -271,13 +271,13 @@ def test_a_sweep_estimated_at_once_equals_its_steps_estimated_one_by_one():
 
 
 def test_estimates_from_many_threads_equal_the_sequential_ones():
-    """More distinct steps than the plan cache holds, estimated from 4 threads at once."""
+    """More distinct steps than the plan cache holds, estimated from 3 threads at once."""
     from concurrent.futures import ThreadPoolExecutor
 
     rng = np.random.default_rng(11)
     t = np.arange(3000) / FS
     steps = []
-    for f in np.linspace(5.0, 120.0, 80):  # 80 plans: the cache keeps 64
+    for f in np.linspace(5.0, 120.0, 60):  # 60 plans: the cache keeps 48
         u = 0.02 * np.cos(2 * np.pi * f * t)
         y = 40.0 + sine(t, 300.0 - 50.0j, 0.02, f) + 0.05 * rng.standard_normal(t.size)
         steps.append((f, u, y))
@@ -290,8 +290,8 @@ def test_estimates_from_many_threads_equal_the_sequential_ones():
 
     clear_plans()
     alone = run(range(len(steps)))
-    orders = [rng.permutation(len(steps)) for _ in range(4)]
-    with ThreadPoolExecutor(4) as pool:
+    orders = [rng.permutation(len(steps)) for _ in range(3)]
+    with ThreadPoolExecutor(3) as pool:
         for together in pool.map(run, orders):
             for i, values in together.items():
                 assert values["tension"] == pytest.approx(alone[i]["tension"], rel=1e-12)

@@ -20,6 +20,7 @@ import pytest
 import scipy.signal
 
 from sysid_jms.frf import EstimatorSettings, estimate_steps
+from sysid_jms.frf.noise import local_noise
 
 FS = 2000.0
 OUTPUTS = ("a", "b", "c", "d")
@@ -93,6 +94,37 @@ def test_sigma_is_calibrated_under_coloured_noise(label, noise, f, duration_s):
     r = ratios(est)
     assert r.size >= 480, (label, r.size)  # few points flagged
     assert 0.89 <= r.mean() <= 1.12, (label, f, duration_s, r.mean())
+
+
+def test_the_shape_takes_1_over_f_noise_as_a_long_memory():
+    """1/f noise is a long memory of d = 0.5; white and AR(0.95) noise have none.
+
+    The median ``d`` over 40 residuals of 1.2 s each (this file's generators,
+    independent of the estimator). An AR shape alone (``d`` always 0) fails
+    the 1/f case; one that took every coloured spectrum for a long memory
+    fails the AR(0.95) case (its shape is steep above 16 Hz).
+    """
+    rng = np.random.default_rng(3)
+    n = int(1.2 * FS)
+    generators = {
+        "pink": (pink, 0.4, 0.6),
+        "white": (lambda r, m: r.standard_normal(m), 0.0, 0.1),
+        "AR(0.95)": (lambda r, m: ar1(r, m, 0.95), 0.0, 0.1),
+    }
+    for label, (noise, lo, hi) in generators.items():
+        d = [
+            local_noise(
+                noise(rng, n)[None, :],
+                lambda m: np.ones(m // 2 + 1),
+                0,
+                [3.0],
+                FS,
+                256,
+                np.zeros(1, dtype=bool),
+            )[0].memory[0]
+            for _ in range(40)
+        ]
+        assert lo <= np.median(d) <= hi, (label, np.median(d))
 
 
 def test_coloured_noise_rarely_moves_the_window():

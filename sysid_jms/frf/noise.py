@@ -58,7 +58,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
-import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 __all__ = ["LocalNoise", "local_noise", "phasor_covariance", "weights_gram"]
@@ -648,13 +647,18 @@ def _levinson_aic(
     best = np.argmin(aic, axis=1)
     if not np.isfinite(aic).all():
         return _levinson(r, n)
+    # row k of L^-1 is the same in the inverse of L and of its leading block: one
+    # batched inverse serves every row's order
+    rows = np.arange(channels)
+    inverse = np.linalg.inv(factor)[rows, best]  # (channels, orders)
+    if not np.isfinite(inverse).all():
+        return _levinson(r, n)
+    upto = np.arange(orders)[None, :] <= best[:, None]
     out = np.zeros((channels, orders))
-    for i, k in enumerate(best.tolist()):
-        inverse, info = scipy.linalg.lapack.dtrtri(factor[i, : k + 1, : k + 1], lower=1)
-        if info:
-            return _levinson(r, n)
-        out[i, : k + 1] = inverse[k, ::-1] * pivot[i, k]
-    return out, aic[np.arange(channels), best]
+    # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
+    taps = np.where(upto, best[:, None] - np.arange(orders)[None, :], 0)
+    out[upto] = (inverse[rows[:, None], taps] * pivot[rows, best][:, None])[upto]
+    return out, aic[rows, best]
 
 
 def _levinson(r: NDArray[np.float64], n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
