@@ -2,57 +2,37 @@
 
 The package follows the data flow ``model -> excitation -> acquisition ->
 archive -> frf -> fit -> report``, with ``batch`` and ``cli`` on top. Only the
-stable public names are re-exported here.
+stable public names are re-exported here, and each is imported on first use
+(``import sysid_jms`` alone loads neither numpy nor the model), so that the
+command line answers at once.
 """
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
+from ._lazy import lazy_exports
 
-from .exceptions import InputFileError, ParameterError, SysidError
-from .model import (
-    OUTPUTS,
-    PARAMETER_NAMES,
-    PRESETS,
-    ModelResponse,
-    Parameters,
-    PoleZeroAnalysis,
-    Root,
-    analyse,
-    frequency_response,
-    ideal_alpha,
-    load_parameters,
-    poles,
-    preset,
-    state_space,
-    transfer_function,
-    zeros,
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        "._version": ("__version__",),
+        ".exceptions": ("InputFileError", "ParameterError", "SysidError"),
+        ".model": (
+            "OUTPUTS",
+            "PARAMETER_NAMES",
+            "PRESETS",
+            "ModelResponse",
+            "Parameters",
+            "PoleZeroAnalysis",
+            "Root",
+            "analyse",
+            "frequency_response",
+            "ideal_alpha",
+            "load_parameters",
+            "poles",
+            "preset",
+            "state_space",
+            "transfer_function",
+            "zeros",
+        ),
+    },
 )
-
-try:
-    __version__ = version("sysid_jms")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0+unknown"
-
-__all__ = [
-    "OUTPUTS",
-    "PARAMETER_NAMES",
-    "PRESETS",
-    "InputFileError",
-    "ModelResponse",
-    "ParameterError",
-    "Parameters",
-    "PoleZeroAnalysis",
-    "Root",
-    "SysidError",
-    "__version__",
-    "analyse",
-    "frequency_response",
-    "ideal_alpha",
-    "load_parameters",
-    "poles",
-    "preset",
-    "state_space",
-    "transfer_function",
-    "zeros",
-]

@@ -4,8 +4,13 @@ Exit codes: 0 success; 1 ``refit`` finished but some archives failed (summary.cs
 says which and why); 2 bad input (any :class:`~sysid_jms.exceptions.SysidError`
 or usage error, a numeric option out of its range included: one line
 ``error: <message>`` on stderr); 3 the rig stopped the sweep (a safety abort or
-a lost rig; the archive keeps every completed step). Nothing else is caught, so
-a real bug still shows its traceback.
+a lost rig; the archive keeps every completed step); 4 a live sweep completed,
+but with dropped or late samples (one ``timing:`` line says how many);
+130 interrupted (Ctrl-C): one line says what was kept and how to continue.
+Nothing else is caught, so a real bug still shows its traceback.
+
+It answers at once: only click is imported up front; rich, numpy and the
+library's stages are imported by the commands that use them.
 """
 
 from __future__ import annotations
@@ -14,15 +19,13 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Collection, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import click
-from rich.console import Console
-from rich.table import Table
 
-from . import __version__
 from .exceptions import (
     ArchiveError,
     InputFileError,
@@ -30,20 +33,20 @@ from .exceptions import (
     RigError,
     SysidError,
 )
-from .excitation.protocol import MAX_ALPHA
-from .model import (
-    PARAMETER_SPECS,
-    PoleZeroAnalysis,
-    analyse,
-    load_parameters,
-    parse_assignment,
-    preset,
-)
 
 if TYPE_CHECKING:
-    from .fit import FitResult
+    from rich.console import Console
 
-__all__ = ["cli", "console_main", "main"]
+    from .acquisition import Recording, TimingTally
+    from .fit import FitResult
+    from .model import PoleZeroAnalysis
+
+__all__ = ["EXIT_INTERRUPTED", "EXIT_TIMING", "cli", "console_main", "main"]
+
+#: Exit code of a live sweep that completed with dropped or late samples.
+EXIT_TIMING = 4
+#: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
+EXIT_INTERRUPTED = 130
 
 #: The largest seed: seeds are stored as int64 archive attributes (``run`` checks
 #: seed + i for its protocols too).
@@ -97,13 +100,52 @@ _tolerance_option = click.option(
     "(k_lc=30%); carried into every interval. Default k_lc 20 %, c_lc 100 %; repeatable.",
 )
 
-#: Decoupling gains the commands accept: those a protocol accepts (docs/protocols.md).
-_ALPHA = _Finite(min=0.0, max=MAX_ALPHA)
+
+class _Alpha(_Finite):
+    """A decoupling gain: 0 to the largest a protocol accepts (docs/protocols.md)."""
+
+    def __init__(self) -> None:
+        super().__init__(min=0.0, max=None)
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        """Return the gain as a float, or fail (exit 2) naming the range."""
+        from .excitation.protocol import MAX_ALPHA  # with numpy: not for --help
+
+        self.max = MAX_ALPHA
+        return super().convert(value, param, ctx)
+
+
+_ALPHA = _Alpha()
+
+
+class _ReportPath(click.Path):
+    """A report to write: its suffix, .html or .pdf, says which."""
+
+    name = "report.html|report.pdf"
+
+    def __init__(self) -> None:
+        super().__init__(dir_okay=False)
+
+    def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+        """Return the path, or fail (exit 2, nothing written) on any other suffix."""
+        suffix = Path(str(value)).suffix.lower()
+        if suffix not in (".html", ".pdf"):
+            self.fail(f"{value!r}: a report is .html or .pdf, not {suffix or 'no suffix'!r}")
+        return super().convert(value, param, ctx)
+
+
+class _Interrupted(click.ClickException):
+    """Ctrl-C: what was kept, and how to continue (exit 130)."""
+
+    exit_code = EXIT_INTERRUPTED
 
 
 def _console() -> Console:
-    """Return a console for tables: the terminal's width, or 120 columns into a pipe or file."""
-    return Console() if sys.stdout.isatty() else Console(width=120)
+    """Return a console for tables: the terminal's width, else $COLUMNS, else 120 columns."""
+    from rich.console import Console
+
+    wide = sys.stdout.isatty() or os.environ.get("COLUMNS", "").isdigit()
+    return Console() if wide else Console(width=120)
 
 
 def _progress_options() -> dict[str, Any]:
@@ -111,8 +153,23 @@ def _progress_options() -> dict[str, Any]:
 
     Never into a log or a pipe, where an error must stay the one line on stderr.
     """
+    from rich.console import Console
+
     console = Console(stderr=True)
     return {"console": console, "disable": not console.is_terminal}
+
+
+@contextmanager
+def _busy(text: str) -> Iterator[Any]:
+    """Show a spinner with ``text`` on stderr (a terminal only) while a phase runs."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    if not console.is_terminal:
+        yield None
+        return
+    with console.status(text) as status:
+        yield status
 
 
 def _out_option(help_text: str, *, folder: bool = False) -> Any:
@@ -122,7 +179,7 @@ def _out_option(help_text: str, *, folder: bool = False) -> Any:
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="sysid-jms")
+@click.version_option(package_name="sysid_jms", prog_name="sysid-jms")
 def cli() -> None:
     """Identify the dynamics of tendon-driven joint motion simulators."""
 
@@ -161,6 +218,8 @@ def model_command(
     as_json: bool,
 ) -> None:
     """Poles, zeros and the paper's approximations of the AA model."""
+    from .model import analyse, load_parameters, parse_assignment, preset
+
     if preset_name is not None and params_file is not None:
         raise ParameterError("give either --preset or --params, not both")
     params = load_parameters(params_file) if params_file else preset(preset_name or "table1")
@@ -216,24 +275,29 @@ def sweep_command(
     resume: bool,
     rig_name: str | None,
     speed: float | None,
-) -> None:
-    """Run an identification sweep and archive every step as it completes."""
+) -> int:
+    """Run an identification sweep and archive every step as it completes.
+
+    Exit 4 if a live sweep completed with dropped or late samples (a ``timing:`` line).
+    """
     from .acquisition import open_rig
     from .archive import read_info, record_sweep
     from .excitation import load_protocol
 
-    protocol = load_protocol(protocol_file)
-    if resume:
-        recorded = read_info(out).seed
-        if seed is not None and recorded is not None and seed != recorded:
-            raise ArchiveError(f"{out!r} was recorded with --seed {recorded}, not {seed}")
-        seed = recorded
-    seed = 0 if seed is None else seed
-    with (
-        _StepProgress(protocol.name) as progress,
-        open_rig(protocol.rig, override=rig_name, seed=seed, speed=speed) as rig,
-    ):
-        try:
+    with _StepProgress(Path(protocol_file).stem, out) as progress:
+        progress.phase("starting: reading the protocol, preparing the rig")
+        protocol = load_protocol(protocol_file)
+        progress.name = protocol.name
+        if resume:
+            recorded = read_info(out).seed
+            if seed is not None and recorded is not None and seed != recorded:
+                raise ArchiveError(f"{out!r} was recorded with --seed {recorded}, not {seed}")
+            seed = recorded
+        seed = 0 if seed is None else seed
+        with (
+            open_rig(protocol.rig, override=rig_name, seed=seed, speed=speed) as rig,
+            _resume_hint(ArchiveError, resume, "use --resume to continue an incomplete archive"),
+        ):
             record_sweep(
                 protocol,
                 out,
@@ -243,43 +307,87 @@ def sweep_command(
                 on_step=progress.step,
                 on_start=progress.start,
             )
-        except ArchiveError as exc:
-            if resume:
-                raise
-            raise _with_hint(exc, "use --resume to continue an incomplete archive") from None
     info = read_info(out)
     click.echo(f"{out}: complete, {len(info.steps)} steps, seed {info.seed}")
+    return progress.timing_code()
 
 
-def _with_hint(exc: SysidError, hint: str) -> SysidError:
-    """Add the CLI's hint to the library's refusal to use an output that exists."""
-    message = str(exc)
-    refused = "already exists" in message or "not empty" in message
-    if not refused or "--resume" in message:
-        return exc
-    return type(exc)(f"{message} ({hint})")
+@contextmanager
+def _resume_hint(error: type[SysidError], resume: bool, hint: str) -> Iterator[None]:
+    """Add the CLI's hint to the library's refusal (an ``error``) to use an output that exists."""
+    try:
+        yield
+    except error as exc:
+        message = str(exc)
+        refused = "already exists" in message or "not empty" in message
+        if resume or not refused or "--resume" in message:
+            raise
+        raise type(exc)(f"{message} ({hint})") from None
 
 
 class _StepProgress:
-    """A rich progress bar that appears once the sweep really starts."""
+    """What a sweep (or a run) is doing, on stderr: a spinner per phase, a bar per sweep.
 
-    def __init__(self, name: str) -> None:
+    It also counts the steps kept, for the line Ctrl-C prints (it turns the
+    KeyboardInterrupt into :class:`_Interrupted`, once the rig has ramped down
+    and the archive is closed), and the rig's timing problems
+    (:class:`~sysid_jms.acquisition.TimingTally`). ``out`` is the archive, or
+    with ``folder`` the run's folder.
+    """
+
+    def __init__(self, name: str, out: str, *, folder: bool = False) -> None:
+        from .acquisition.timing import TimingTally
+
         self.name = name
+        self.out = out
+        self.folder = folder
+        self.timing: TimingTally = TimingTally()
+        self.done: int | None = None
+        self.total = 0
+        self.doing = ""
         self._progress: Any = None
         self._task: Any = None
+        self._status: Any = None
 
     def __enter__(self) -> _StepProgress:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, kind: type[BaseException] | None, *exc: object) -> None:
+        self._stop()
+        if kind is not None and issubclass(kind, KeyboardInterrupt):
+            raise _Interrupted(self.interrupted()) from None
+
+    def timing_code(self) -> int:
+        """Print the timing line if any sample was dropped or late; return the exit code."""
+        if self.timing.clean:
+            return 0
+        click.echo(self.timing.summary())
+        return EXIT_TIMING
+
+    def _stop(self) -> None:
         if self._progress is not None:
             self._progress.stop()
+            self._progress = None
+        if self._status is not None:
+            self._status.stop()
+            self._status = None
+
+    def phase(self, text: str) -> None:
+        """Show a spinner with ``text`` until the next phase or sweep."""
+        self._stop()
+        self.doing = text
+        options = _progress_options()
+        if not options["disable"]:
+            self._status = options["console"].status(text)
+            self._status.start()
 
     def start(self, first: int, total: int) -> None:
+        """Show a new bar: a sweep starts at step ``first`` of ``total``."""
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-        if self._progress is not None:  # a new sweep: a new bar
-            self._progress.stop()
+        self._stop()
+        self.doing = ""
+        self.done, self.total = first, total
         self._progress = Progress(
             TextColumn("{task.description}"),
             BarColumn(),
@@ -290,9 +398,26 @@ class _StepProgress:
         self._progress.start()
         self._task = self._progress.add_task(self.name, total=total, completed=first)
 
-    def step(self, step: Any, recording: Any) -> None:
+    def step(self, step: Any, recording: Recording) -> None:
+        """Count a step that is on disk, and its timing."""
+        self.done = (self.done or 0) + 1
+        self.timing.add(recording)
         self._progress.update(
             self._task, advance=1, description=f"{self.name}: {step.frequency_hz:7.3f} Hz"
+        )
+
+    def interrupted(self) -> str:
+        """Return the line Ctrl-C prints: what was kept, and how to continue."""
+        again = "run the same command with --resume to continue"
+        if self.doing and not self.doing.startswith("starting"):
+            return f"interrupted while {self.doing}: every sweep is kept in {self.out}; {again}"
+        if self.done is None:
+            what = "the run" if self.folder else "the sweep"
+            return f"interrupted before {what} started its first step; {again}"
+        archive = str(Path(self.out) / f"{self.name}.h5") if self.folder else self.out
+        return (
+            f"interrupted: {archive} keeps {self.done} of {self.total} steps "
+            f"(the step under way was dropped); {again}"
         )
 
 
@@ -351,18 +476,13 @@ def info_command(archive: str, as_json: bool) -> None:
     if info.abort_reason:
         kind = {"limit": "safety limit", "fault": "rig fault"}.get(info.abort_kind or "", "stop")
         console.print(f"abort ({kind}): {info.abort_reason}")
-    table = Table()
-    for col in ("step", "frequency [Hz]", "amplitude [m/s]", "samples", "flags"):
-        table.add_column(col, justify="right" if col != "flags" else "left")
-    for s in info.steps:
-        table.add_row(
-            str(s.index),
-            f"{s.frequency_hz:.4f}",
-            f"{s.amplitude_mps:.4g}",
-            str(s.n_samples),
-            ", ".join(s.flags),
-        )
-    console.print(table)
+    rows = [
+        (str(s.index), f"{s.frequency_hz:.4f}", f"{s.amplitude_mps:.4g}", str(s.n_samples))
+        + (", ".join(s.flags),)
+        for s in info.steps
+    ]
+    columns = ("step", "frequency [Hz]", "amplitude [m/s]", "samples", "flags")
+    _show(console, columns, rows, left={"flags"})
 
 
 @cli.command("estimate")
@@ -374,11 +494,11 @@ def estimate_command(archive: str, out: str) -> None:
 
     if os.path.lexists(out):  # fails fast; the write itself never overwrites either
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
-    frfs = estimate_archive(archive)
-    write_frf(frfs, out)
+    with _busy(f"estimating the frequency responses of {archive}"):
+        frfs = estimate_archive(archive)
+        write_frf(frfs, out)
     tension, position = frfs
-    table = Table(title=f"{out}: {len(tension)} points per output", title_justify="left")
-    for col in (
+    columns = (
         "f [Hz]",
         "|F_M/U_F| [N s/m]",
         "phase [deg]",
@@ -387,10 +507,9 @@ def estimate_command(archive: str, out: str) -> None:
         "|X_EL/U_F| [s]",
         "SNR [dB]",
         "flags",
-    ):
-        table.add_column(col, justify="left" if col == "flags" else "right")
-    for i in range(len(tension)):
-        table.add_row(
+    )
+    rows = [
+        (
             f"{tension.frequency_hz[i]:.3f}",
             f"{tension.magnitude[i]:.5g}",
             f"{tension.phase_deg[i]:.2f}",
@@ -400,7 +519,10 @@ def estimate_command(archive: str, out: str) -> None:
             f"{position.snr_db[i]:.0f}",
             ", ".join(tension.flags[i]),
         )
-    _console().print(table)
+        for i in range(len(tension))
+    ]
+    title = f"{out}: {len(tension)} points per output"
+    _show(_console(), columns, rows, title=title, left={"flags"})
 
 
 @cli.command("import")
@@ -413,7 +535,8 @@ def import_command(recording: str, alpha: float, out: str) -> None:
     """Import a CSV or MAT recording made elsewhere as an archive."""
     from .archive import import_recording, read_info
 
-    import_recording(recording, alpha=alpha, out=out)
+    with _busy(f"importing {recording}"):
+        import_recording(recording, alpha=alpha, out=out)
     info = read_info(out)
     freqs = [s.frequency_hz for s in info.steps]
     click.echo(
@@ -466,21 +589,21 @@ def fit_command(
 ) -> None:
     """Fit the AA model jointly to FRFs (CSV/HDF5 from estimate, or archives)."""
     from .batch import fit_inputs
-    from .fit import FitSettings
 
     if os.path.lexists(out):  # fails fast; the write itself never overwrites either
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
-    settings = FitSettings.from_cli(
-        fixed=dict(parse_assignment(a) for a in fixes),
-        tolerance=dict(tolerances),
-        extra_free=frees,
+    settings = _fit_settings(
+        fixes,
+        tolerances,
+        frees,
         start=start_name,
         include_flagged=include_flagged,
         profile=profile,
     )
     settings.start_parameters()  # a bad --start fails before any work
-    result = fit_inputs(inputs, settings)
-    result.write_json(out)
+    with _busy(f"fitting the model to {len(inputs)} input(s)"):
+        result = fit_inputs(inputs, settings)
+        result.write_json(out)
     _print_fit(result, out)
 
 
@@ -512,56 +635,60 @@ def run_command(
     fixes: tuple[str, ...],
     frees: tuple[str, ...],
     tolerances: tuple[tuple[str, float], ...],
-) -> None:
+) -> int:
     """Sweep each protocol, estimate, fit jointly and report: the main job."""
-    from .batch import identify
-    from .fit import FitSettings
-
-    settings = FitSettings.from_cli(
-        fixed=dict(parse_assignment(a) for a in fixes),
-        tolerance=dict(tolerances),
-        extra_free=frees,
-    )
-    with _StepProgress("sweep") as progress:
+    with (
+        _StepProgress("sweep", out, folder=True) as progress,
+        _resume_hint(InputFileError, resume, "use --resume to continue a killed run in it"),
+    ):
+        progress.phase("starting: reading the protocols, preparing the rig")
+        from .batch import identify
 
         def started(name: str, first: int, total: int) -> None:
             progress.name = name
             progress.start(first, total)
 
-        try:
-            outputs = identify(
-                protocols,
-                out,
-                rig=rig_name,
-                seed=seed,
-                settings=settings,
-                resume=resume,
-                on_sweep=started,
-                on_step=progress.step,
-            )
-        except InputFileError as exc:
-            if resume:
-                raise
-            raise _with_hint(exc, "use --resume to continue a killed run in it") from None
+        outputs = identify(
+            protocols,
+            out,
+            rig=rig_name,
+            seed=seed,
+            settings=_fit_settings(fixes, tolerances, frees),
+            resume=resume,
+            on_sweep=started,
+            on_step=progress.step,
+            on_phase=progress.phase,
+        )
     click.echo(f"report: {outputs.report}")
     _print_fit(outputs.result, str(outputs.fit))
+    return progress.timing_code()
 
 
 @cli.command("report")
 @click.argument("sources", nargs=-1, required=True, type=click.Path())
-@_out_option("Report to write: .html (self-contained) or .pdf.")
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=_ReportPath(),
+    help="Report to write: .html (self-contained) or .pdf; refuses to overwrite.",
+)
 @click.option(
     "--format",
     "fmt",
     type=click.Choice(["html", "pdf"]),
     default=None,
-    help="Default: from the suffix of --out.",
+    help="Must agree with the suffix of --out (the default).",
 )
 def report_command(sources: tuple[str, ...], out: str, fmt: str | None) -> None:
     """Write a model-vs-experiment report from run folders or FIT.json files."""
-    from .report import write_report
+    suffix = Path(out).suffix.lower().lstrip(".")
+    if fmt is not None and fmt != suffix:
+        raise ParameterError(f"--format {fmt} but --out {out!r} is .{suffix}; give one of them")
+    with _busy(f"writing {out}: figures and tables"):
+        from .report import write_report
 
-    path = write_report(sources, out, fmt=fmt)
+        path = write_report(sources, out, fmt=fmt)
     click.echo(f"{path}: written")
 
 
@@ -620,16 +747,10 @@ def refit_command(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from .batch import find_archives, refit
-    from .fit import FitSettings
 
     if workers is not None and scheduler is not None:
         raise ParameterError("give either --workers or --scheduler, not both")
-    settings = FitSettings.from_cli(
-        fixed=dict(parse_assignment(a) for a in fixes),
-        tolerance=dict(tolerances),
-        extra_free=frees,
-        start=start_name,
-    )
+    settings = _fit_settings(fixes, tolerances, frees, start=start_name)
     settings.start_parameters()
     total = len(find_archives(paths, exclude=Path(out)))
     with Progress(
@@ -659,49 +780,106 @@ def refit_command(
     return 1 if counts["failed"] else 0
 
 
+def _fit_settings(
+    fixes: Sequence[str],
+    tolerances: Sequence[tuple[str, float]],
+    frees: Sequence[str],
+    **options: Any,
+) -> Any:
+    """Return the FitSettings of the --fix, --tolerance and --free options (and others)."""
+    from .fit import FitSettings
+    from .model import parse_assignment
+
+    return FitSettings.from_cli(
+        fixed=dict(parse_assignment(a) for a in fixes),
+        tolerance=dict(tolerances),
+        extra_free=frees,
+        **options,
+    )
+
+
+def _show(
+    console: Console,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    *,
+    title: str | None = None,
+    left: Collection[str] = (),
+) -> None:
+    """Print a table that fits the console, wrapped where it can be, else stacked.
+
+    Headers and cells with spaces wrap. When rich would still have to cut a
+    word (and mark it with an ellipsis), the columns are split over several
+    tables that each repeat the first column, so no number is ever cut.
+    ``left`` names the left-aligned columns.
+    """
+    from rich.table import Table
+    from rich.text import Text
+
+    def build(cols: Sequence[int], heading: str | None) -> Table:
+        # Text, not markup: "[deg]" or "[m/s]" in a header is a unit, not a style
+        table = Table(title=heading and Text(heading), title_justify="left")
+        for i in cols:
+            justify = "left" if columns[i] in left else "right"
+            table.add_column(Text(columns[i]), justify=justify)
+        for row in rows:
+            table.add_row(*(Text(row[i]) for i in cols))
+        return table
+
+    def fits(cols: Sequence[int]) -> bool:
+        with console.capture() as captured:
+            console.print(build(cols, None))
+        return "\N{HORIZONTAL ELLIPSIS}" not in captured.get()  # what rich cuts, it marks
+
+    if fits(range(len(columns))):
+        console.print(build(range(len(columns)), title))
+        return
+    groups = [[0]]
+    for i in range(1, len(columns)):
+        if len(groups[-1]) > 1 and not fits([*groups[-1], i]):
+            groups.append([0])
+        groups[-1].append(i)
+    for k, cols in enumerate(groups):
+        console.print(build(cols, title if k == 0 or title is None else f"{title} (continued)"))
+
+
 def _print_fit(result: FitResult, out: str) -> None:
     console = _console()
     st = result.statistics
-    table = Table(
-        title=f"{out}: chi2 {st.chi2:.1f}, reduced chi2 {st.redchi:.3f} "
-        f"({st.n_points} points, {st.n_free} free)",
-        title_justify="left",
+    title = (
+        f"{out}: chi2 {st.chi2:.1f}, reduced chi2 {st.redchi:.3f} "
+        f"({st.n_points} points, {st.n_free} free)"
     )
-    for col in ("parameter", "unit", "start", "value", "stderr", "95 % interval", "determined"):
-        table.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
+    columns = ("parameter", "unit", "start", "value", "stderr", "95 % interval", "determined")
+    rows = []
     for name, p in result.parameters.items():
         if p.vary:
             lo, hi = p.ci95
             det = "yes" if p.determined else ("NO, at bound" if p.at_bound else "NO")
             kind = " (profile)" if p.interval == "profile" else ""
-            table.add_row(
-                name,
-                p.unit,
-                f"{p.start:.5g}",
-                f"{p.value:.6g}",
-                _g(p.stderr, ".3g"),
-                f"[{_g(lo, '.5g')}, {_g(hi, '.5g')}]{kind}",
-                det,
+            rows.append(
+                (
+                    name,
+                    p.unit,
+                    f"{p.start:.5g}",
+                    f"{p.value:.6g}",
+                    _g(p.stderr, ".3g"),
+                    f"[{_g(lo, '.5g')}, {_g(hi, '.5g')}]{kind}",
+                    det,
+                )
             )
         else:
             tol = p.tolerance_rel or 0.0
             note = f"fixed +-{100 * tol:.0f} %" if tol else "fixed"
-            table.add_row(name, p.unit, "", f"{p.value:.6g}", note, "", "")
-    console.print(table)
-    ds = Table(title="Datasets", title_justify="left")
-    for col in ("dataset", "output", "alpha", "points", "excluded", "reduced chi2", "fit %"):
-        ds.add_column(col, justify="left" if col in ("dataset", "output") else "right")
-    for d in result.datasets:
-        ds.add_row(
-            d.dataset,
-            d.output,
-            f"{d.alpha:g}",
-            str(d.n_points),
-            str(d.n_excluded),
-            f"{d.redchi:.3f}",
-            _g(d.nrmse_fit_pct, ".3f"),
-        )
-    console.print(ds)
+            rows.append((name, p.unit, "", f"{p.value:.6g}", note, "", ""))
+    _show(console, columns, rows, title=title, left={"parameter", "unit"})
+    columns = ("dataset", "output", "alpha", "points", "excluded", "reduced chi2", "fit %")
+    rows = [
+        (d.dataset, d.output, f"{d.alpha:g}", str(d.n_points), str(d.n_excluded))
+        + (f"{d.redchi:.3f}", _g(d.nrmse_fit_pct, ".3f"))
+        for d in result.datasets
+    ]
+    _show(console, columns, rows, title="Datasets", left={"dataset", "output"})
     for line in result.identifiability.advice:
         console.print(f"[bold]note:[/bold] {line}", highlight=False)
     for combo in result.identifiability.combinations:
@@ -720,51 +898,62 @@ def _g(x: float | None, spec: str) -> str:
 
 
 def _print_analysis(analysis: PoleZeroAnalysis) -> None:
-    console = _console()
-    params = Table(title="Parameters", title_justify="left")
-    for col in ("name", "value", "unit", "meaning"):
-        params.add_column(col, justify="right" if col == "value" else "left")
-    for name, value in analysis.parameters.to_dict().items():
-        spec = PARAMETER_SPECS[name]
-        params.add_row(name, f"{value:.6g}", spec.unit, spec.description)
-    console.print(params)
+    from .model import PARAMETER_SPECS
 
-    roots = Table(title=f"Exact poles and zeros (alpha = {analysis.alpha:g})", title_justify="left")
-    for col in ("transfer function", "root", "frequency [Hz]", "damping ratio"):
-        roots.add_column(col, justify="left" if col in ("transfer function", "root") else "right")
-    rows = [("all (Delta, eq. 8)", "pole", r) for r in analysis.poles]
+    console = _console()
+    rows = [
+        (name, f"{value:.6g}", PARAMETER_SPECS[name].unit, PARAMETER_SPECS[name].description)
+        for name, value in analysis.parameters.to_dict().items()
+    ]
+    _show(
+        console,
+        ("name", "value", "unit", "meaning"),
+        rows,
+        title="Parameters",
+        left={"name", "unit", "meaning"},
+    )
+
     labels = {
         "tension": "U_F -> F_M (9)",
         "applied": "U_F -> F_A (10)",
         "position": "U_F -> X_EL (11)",
     }
+    rows = [
+        ("all (Delta, eq. 8)", f"pole ({r.kind if r.kind == 'pair' else 'real'})")
+        + (f"{r.frequency_hz:.4f}", f"{r.damping_ratio:.4g}")
+        for r in analysis.poles
+    ]
     for name, zs in analysis.zeros.items():
-        rows += [(labels[name], "zero", r) for r in zs]
-        if not zs:
-            roots.add_row(labels[name], "no zeros", "", "")
-    for label, what, r in rows:
-        kind = "pair" if r.kind == "pair" else "real"
-        roots.add_row(label, f"{what} ({kind})", f"{r.frequency_hz:.4f}", f"{r.damping_ratio:.4g}")
-    console.print(roots)
+        rows += [
+            (labels[name], f"zero ({r.kind if r.kind == 'pair' else 'real'})")
+            + (f"{r.frequency_hz:.4f}", f"{r.damping_ratio:.4g}")
+            for r in zs
+        ] or [(labels[name], "no zeros", "", "")]
+    _show(
+        console,
+        ("transfer function", "root", "frequency [Hz]", "damping ratio"),
+        rows,
+        title=f"Exact poles and zeros (alpha = {analysis.alpha:g})",
+        left={"transfer function", "root"},
+    )
 
-    approx = Table(title="The paper's approximations", title_justify="left")
-    for col in ("approximation", "of", "approx [Hz]", "exact [Hz]", "error [Hz]", "error [%]"):
-        approx.add_column(col, justify="left" if col in ("approximation", "of") else "right")
     names = {
         "lfp": "low-frequency pole (14)",
         "lfz": "low-frequency zero (15)",
         "mrz": "mid-range zero (21)",
     }
-    for e in analysis.approx_errors:
-        approx.add_row(
-            names[e["name"]],
-            e["of"],
-            f"{e['approx_hz']:.4f}",
-            f"{e['exact_hz']:.4f}",
-            f"{e['error_hz']:+.4f}",
-            f"{e['error_pct']:+.3f}",
-        )
-    console.print(approx)
+    rows = [
+        (names[e["name"]], e["of"], f"{e['approx_hz']:.4f}", f"{e['exact_hz']:.4f}")
+        + (f"{e['error_hz']:+.4f}", f"{e['error_pct']:+.3f}")
+        for e in analysis.approx_errors
+    ]
+    _show(
+        console,
+        ("approximation", "of", "approx [Hz]", "exact [Hz]", "error [Hz]", "error [%]"),
+        rows,
+        title="The paper's approximations",
+        left={"approximation", "of"},
+    )
     ia = analysis.ideal_alpha
     console.print(
         f"Ideal decoupling gain: exact {ia['exact']:.6f} (numerator of (11) zero at DC), "
@@ -779,29 +968,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     Parameters
     ----------
     argv : sequence of str, optional
-        Arguments without the program name; ``sys.argv[1:]`` when None.
+        Arguments without the program name; ``sys.argv[1:]`` when None. None
+        at all shows the help (exit 0).
 
     Returns
     -------
     int
-        0 on success, 2 on bad input, 3 when the rig stopped a sweep (one
-        ``error:`` line on stderr for both).
+        0 on success; 1 when ``refit`` finished with failed archives; 2 on bad
+        input, 3 when the rig stopped a sweep (one ``error:`` line on stderr
+        for both); 4 when a live sweep completed with dropped or late samples
+        (:data:`EXIT_TIMING`); 130 on Ctrl-C (:data:`EXIT_INTERRUPTED`: one
+        ``interrupted:`` line says what was kept and how to continue).
     """
     args = list(sys.argv[1:] if argv is None else argv)
     try:
-        result = cli.main(args=args, prog_name="sysid-jms", standalone_mode=False)
+        result = cli.main(args=args or ["--help"], prog_name="sysid-jms", standalone_mode=False)
     except RigError as exc:
         click.echo(f"error: {exc}", err=True)
         return 3
     except SysidError as exc:
         click.echo(f"error: {exc}", err=True)
         return 2
+    except _Interrupted as exc:
+        click.echo(exc.format_message(), err=True)
+        return EXIT_INTERRUPTED
     except click.ClickException as exc:
         click.echo(f"error: {exc.format_message()}", err=True)
         return exc.exit_code
-    except click.exceptions.Abort:
-        click.echo("error: aborted", err=True)
-        return 130
+    except click.exceptions.Abort:  # Ctrl-C in a command that keeps nothing half-done
+        click.echo("interrupted: nothing half-written is left; run the command again", err=True)
+        return EXIT_INTERRUPTED
     return result if isinstance(result, int) else 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -169,3 +170,44 @@ def test_measurements_are_placed_by_time_with_the_clock_error_taken_from_the_ech
     assert np.array_equal(rig._slots(stamps, true + 50.0, t0, fs)[0], true - 1)
     noise = rng.integers(-3, 4, n).astype(float)
     assert np.array_equal(rig._slots(stamps, true + noise, t0, fs)[0], true - 1)
+
+
+def test_liblsl_logs_nothing_to_the_terminal(tmp_path):
+    pytest.importorskip("pylsl")
+    opens = (
+        "from sysid_jms.acquisition.lsl import import_pylsl\n"
+        "lsl = import_pylsl()\n"
+        "info = lsl.StreamInfo('quiet', 'x', 1, 100.0, lsl.cf_double64, 'quiet-test')\n"
+        "outlet = lsl.StreamOutlet(info)\n"
+        "print(lsl.resolve_byprop('name', 'nothing_here', 1, 0.2))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"}
+    env["HOME"] = str(tmp_path)  # no ~/lsl_api/lsl_api.cfg of the lab's
+    proc = subprocess.run(
+        [sys.executable, "-c", opens], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stderr
+    assert proc.stderr == ""  # liblsl says "( INFO) Loaded default config" otherwise
+
+
+def test_a_labs_own_liblsl_configuration_is_left_alone(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from sysid_jms.acquisition.lsl import _quiet_liblsl
+
+    calls = []
+    fake = SimpleNamespace(
+        lib=SimpleNamespace(lib=SimpleNamespace(lsl_set_config_content=calls.append))
+    )
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("LSLAPICFG", raising=False)
+    _quiet_liblsl(fake)
+    assert calls == [b"[log]\nlevel = -3\n"]
+    (tmp_path / "lsl_api.cfg").write_text("[ports]\nMulticastPort = 16571\n")
+    _quiet_liblsl(fake)  # the lab's file rules, log level included
+    monkeypatch.setenv("LSLAPICFG", str(tmp_path / "lsl_api.cfg"))
+    (tmp_path / "lsl_api.cfg").unlink()
+    _quiet_liblsl(fake)
+    assert len(calls) == 1
+    _quiet_liblsl(SimpleNamespace())  # a stand-in without liblsl: nothing to do

@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sysid_jms.archive import read_info
-from sysid_jms.cli import main
+from sysid_jms.cli import EXIT_INTERRUPTED, EXIT_TIMING, main
 from sysid_jms.excitation import build_sequence, parse_protocol
 
 PROTOCOL = """
@@ -243,6 +243,44 @@ def test_ctrl_c_during_a_step_still_ramps_the_command_down(tmp_path, monkeypatch
     assert read_info(tmp_path / "x.h5").steps == ()  # the cut step is not kept
 
 
+def live_sweep(tmp_path, script, monkeypatch, capsys, *extra):
+    """Run ``sweep`` on a forged stream; return the exit code, stdout, stderr and the fake."""
+    fake = FakeLsl(script)
+    monkeypatch.setitem(sys.modules, "pylsl", fake)
+    protocol = tmp_path / "p.toml"
+    protocol.write_text(PROTOCOL)
+    with bounded(60):
+        code = main(["sweep", str(protocol), "--out", str(tmp_path / "run.h5"), *extra])
+    return (code, *capsys.readouterr(), fake)
+
+
+def test_ctrl_c_says_what_was_kept_and_resume_finishes(tmp_path, monkeypatch, capsys):
+    # Ctrl-C in the second step: the first is kept, the one under way dropped, the rig stopped
+    code, _, err, fake = live_sweep(
+        tmp_path, Script(interrupt_from=STEP0 + 300), monkeypatch, capsys
+    )
+    out = tmp_path / "run.h5"
+    assert code == EXIT_INTERRUPTED == 130
+    assert err.strip().splitlines() == [
+        f"interrupted: {out} keeps 1 of 2 steps (the step under way was dropped); "
+        "run the same command with --resume to continue"
+    ]
+    assert any(text.startswith("abort interrupted") for _, text in fake.markers)
+    assert len(read_info(out).steps) == 1 and not read_info(out).complete
+    code, _, err, _ = live_sweep(tmp_path, Script(), monkeypatch, capsys, "--resume")
+    assert code == 0 and read_info(out).complete and len(read_info(out).steps) == 2
+
+
+def test_a_sweep_complete_with_dropped_samples_says_so_and_exits_4(tmp_path, monkeypatch, capsys):
+    script = Script(drop={500, 501, 502})  # 3 of 1400: within the 1 % tolerance
+    code, stdout, err, _ = live_sweep(tmp_path, script, monkeypatch, capsys)
+    out = tmp_path / "run.h5"
+    assert code == EXIT_TIMING == 4 and "error" not in err
+    assert read_info(out).complete and read_info(out).steps[0].flags == ("dropped",)
+    last = stdout.strip().splitlines()[-1]
+    assert last.startswith("timing: 3 samples dropped and 0 late") and "in 1 of 2 steps" in last
+
+
 finite_tension = st.floats(-1e4, 1e4, allow_nan=False)
 bad_value = st.one_of(finite_tension, st.sampled_from([math.nan, math.inf, 1e300, 100.01, 4.99]))
 sample = st.integers(0, 1200)  # the fuzz sweep has about 1000 samples
@@ -295,7 +333,7 @@ def test_fuzz_forged_rig_streams_end_in_a_sound_archive_or_a_safe_stop(
 ):
     tmp = tmp_path_factory.mktemp("fuzz")
     code, lines, out, fake = sweep(tmp, script, monkeypatch, capsys, text=FUZZ_PROTOCOL)
-    assert code in (0, 3)
+    assert code in (0, 3, EXIT_TIMING)
     info = read_info(out)
     limits = SEQ.protocol.limits
     with h5py.File(out, "r") as f:
@@ -304,8 +342,11 @@ def test_fuzz_forged_rig_streams_end_in_a_sound_archive_or_a_safe_stop(
             got = tension[~np.isnan(tension)]
             assert np.all((got >= limits.min_tension_n) & (got <= limits.max_tension_n))
             assert np.isnan(tension).sum() <= 0.01 * tension.size
-    if code == 0:
+    if code in (0, EXIT_TIMING):
         assert not lines and info.complete
+        # a complete sweep exits 4 exactly when a step has dropped or late samples
+        flagged = any({"dropped", "late"} & set(s.flags) for s in info.steps)
+        assert flagged == (code == EXIT_TIMING)
     else:
         assert len(lines) == 1 and not info.complete and info.abort_reason
         ramp_after_stop(fake)

@@ -1,28 +1,21 @@
 """Acquisition: the Rig interface, the simulated elbow JMS, and rig selection.
 
-Third stage of the data flow; it uses the model and the excitation.
+Third stage of the data flow; it uses the model and the excitation. Its names
+are imported on first use (scipy with the streaming specimen).
 """
 
 from __future__ import annotations
 
-from .base import CHANNEL_UNITS, CHANNELS, Recording, Rig
-from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
-from .select import open_rig
-from .sim import SPECIMENS, SensorModel, SimulatedRig
-from .streaming import StreamingSpecimen
+from .._lazy import lazy_exports
 
-__all__ = [
-    "CHANNELS",
-    "CHANNEL_UNITS",
-    "SPECIMENS",
-    "Recording",
-    "Rig",
-    "SampleGuard",
-    "SensorModel",
-    "SimulatedRig",
-    "Stop",
-    "StreamTolerance",
-    "StreamingSpecimen",
-    "open_rig",
-    "stop_ramp",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        ".base": ("CHANNEL_UNITS", "CHANNELS", "Recording", "Rig"),
+        ".safety": ("SampleGuard", "Stop", "StreamTolerance", "stop_ramp"),
+        ".select": ("open_rig",),
+        ".sim": ("SPECIMENS", "SensorModel", "SimulatedRig"),
+        ".streaming": ("StreamingSpecimen",),
+        ".timing": ("TimingTally",),
+    },
+)

@@ -29,7 +29,9 @@ streams is :mod:`sysid_jms.acquisition.emulator`.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
+import os
 import time
 import uuid
 from typing import Any
@@ -63,7 +65,36 @@ def import_pylsl() -> Any:
             "the LSL rig needs pylsl: pip install 'sysid_jms[lsl]' "
             f"(its wheel bundles liblsl, which needs glibc 2.35 or newer) [{exc}]"
         ) from None
+    _quiet_liblsl(pylsl)
     return pylsl
+
+
+#: liblsl's configuration when the lab has none: its log (INFO and ERR lines on stderr,
+#: such as "Loaded default config" or "Stream transmission broke off") off; only a
+#: fatal error is printed. What the toolkit has to say about a stream, it says itself.
+_QUIET_CONFIG = b"[log]\nlevel = -3\n"
+
+#: Where liblsl looks for a configuration file (besides the file $LSLAPICFG names).
+_CONFIG_FILES = ("lsl_api.cfg", "~/lsl_api/lsl_api.cfg", "/etc/lsl_api/lsl_api.cfg")
+
+
+def _quiet_liblsl(pylsl: Any) -> None:
+    """Keep liblsl's log lines out of the terminal, unless the lab configures liblsl itself.
+
+    liblsl reads its configuration once, at its first use; this must come
+    before. A configuration file of the lab's own ($LSLAPICFG, or one of
+    :data:`_CONFIG_FILES`) is left to rule, network settings and log level
+    alike (add ``[log]`` ``level = -3`` to it to quiet liblsl).
+    """
+    if os.environ.get("LSLAPICFG") or any(
+        os.path.exists(os.path.expanduser(p)) for p in _CONFIG_FILES
+    ):
+        return
+    library = getattr(getattr(pylsl, "lib", None), "lib", None)  # the ctypes CDLL of liblsl
+    setter = getattr(library, "lsl_set_config_content", None)
+    if setter is not None:
+        with contextlib.suppress(OSError, ctypes.ArgumentError):  # then its log stays on
+            setter(_QUIET_CONFIG)
 
 
 def _channels(info: Any, labels: list[tuple[str, str]]) -> None:

@@ -69,6 +69,7 @@ def identify(
     resume: bool = False,
     on_sweep: Callable[[str, int, int], None] | None = None,
     on_step: Callable[[Step, object], None] | None = None,
+    on_phase: Callable[[str], None] | None = None,
 ) -> RunOutputs:
     """Run a whole identification into ``out_dir`` (new or empty, unless resuming).
 
@@ -91,6 +92,9 @@ def identify(
         ``frf.csv``, ``FIT.json`` and ``report.html`` is missing.
     on_sweep, on_step : callable, optional
         Progress callbacks: (protocol name, first step, steps) and (step, recording).
+    on_phase : callable, optional
+        Called with what comes next after the sweeps, as words: estimating,
+        fitting, writing the report (each takes seconds).
 
     Returns
     -------
@@ -148,23 +152,28 @@ def identify(
             if unreadable is not None and not _reads(path):
                 raise unreadable from None  # not a stub a new sweep may replace: say why
             raise exc from None
-    return _results(paths, out, settings or FitSettings())
+    return _results(paths, out, settings or FitSettings(), on_phase or (lambda _: None))
 
 
-def _results(archives: list[Path], out: Path, settings: FitSettings) -> RunOutputs:
+def _results(
+    archives: list[Path], out: Path, settings: FitSettings, on_phase: Callable[[str], None]
+) -> RunOutputs:
     """Write frf.csv, FIT.json and report.html, each only if it is missing."""
     frf_path, fit_path, report = out / "frf.csv", out / "FIT.json", out / "report.html"
     frfs: list[FrequencyResponse] | None = None
     if not os.path.lexists(frf_path) or not os.path.lexists(fit_path):
+        on_phase(f"estimating the frequency responses of {len(archives)} archive(s)")
         frfs = [frf for a in archives for frf in estimate_archive(a)]
     if not os.path.lexists(frf_path):
         write_frf(frfs or [], frf_path)
     if os.path.lexists(fit_path):
         result = FitResult.read_json(fit_path)
     else:
+        on_phase(f"fitting the model to {sum(len(f) for f in frfs or [])} FRF points")
         result = fit_inputs(archives, settings, frfs=frfs)
         result.write_json(fit_path)
     if not os.path.lexists(report):
+        on_phase(f"writing {report.name}")
         write_report([fit_path], report)
     return RunOutputs(tuple(archives), frf_path, fit_path, report, result)
 

@@ -1,52 +1,38 @@
 """Excitation: sweep protocols (parsing, validation) and the stepped-sine step sequence.
 
-Second stage of the data flow; it uses only the model.
+Second stage of the data flow; it uses only the model. Its names are imported
+on first use.
 """
 
 from __future__ import annotations
 
-from .protocol import (
-    HARMONICS,
-    MAX_ALPHA,
-    MIN_FREQUENCY_HZ,
-    NAME_PATTERN,
-    Amplitude,
-    FrequencyGrid,
-    Limits,
-    Protocol,
-    RigSpec,
-    Timing,
-    highest_frequency_hz,
-    load_protocol,
-    parse_protocol,
-)
-from .sequence import (
-    Segment,
-    Step,
-    StepSequence,
-    build_sequence,
-    ramp_down_from,
-    sample_segments,
-)
+from .._lazy import lazy_exports
 
-__all__ = [
-    "HARMONICS",
-    "MAX_ALPHA",
-    "MIN_FREQUENCY_HZ",
-    "NAME_PATTERN",
-    "Amplitude",
-    "FrequencyGrid",
-    "Limits",
-    "Protocol",
-    "RigSpec",
-    "Segment",
-    "Step",
-    "StepSequence",
-    "Timing",
-    "build_sequence",
-    "highest_frequency_hz",
-    "load_protocol",
-    "parse_protocol",
-    "ramp_down_from",
-    "sample_segments",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        ".protocol": (
+            "HARMONICS",
+            "MAX_ALPHA",
+            "MIN_FREQUENCY_HZ",
+            "NAME_PATTERN",
+            "Amplitude",
+            "FrequencyGrid",
+            "Limits",
+            "Protocol",
+            "RigSpec",
+            "Timing",
+            "highest_frequency_hz",
+            "load_protocol",
+            "parse_protocol",
+        ),
+        ".sequence": (
+            "Segment",
+            "Step",
+            "StepSequence",
+            "build_sequence",
+            "ramp_down_from",
+            "sample_segments",
+        ),
+    },
+)

@@ -1,65 +1,43 @@
 """The agonist/antagonist (AA) model: parameters, frequency responses, state space, poles/zeros.
 
 This is the first stage of the data flow; it imports nothing else of sysid_jms
-but the exceptions.
+but the exceptions. Its names are imported on first use (numpy with them).
 """
 
 from __future__ import annotations
 
-from .parameters import (
-    PARAMETER_NAMES,
-    PARAMETER_SPECS,
-    PRESETS,
-    Parameters,
-    ParameterSpec,
-    load_parameters,
-    parse_assignment,
-    preset,
-)
-from .polezero import (
-    PoleZeroAnalysis,
-    Root,
-    analyse,
-    approximations,
-    ideal_alpha,
-    poles,
-    zeros,
-)
-from .response import OUTPUTS, ModelResponse, Output, frequency_response, transfer_parts
-from .statespace import (
-    PHYSICAL_OUTPUTS,
-    STATE_NAMES,
-    balance,
-    physical_matrices,
-    state_space,
-    transfer_function,
-)
+from .._lazy import lazy_exports
 
-__all__ = [
-    "OUTPUTS",
-    "PARAMETER_NAMES",
-    "PARAMETER_SPECS",
-    "PHYSICAL_OUTPUTS",
-    "PRESETS",
-    "STATE_NAMES",
-    "ModelResponse",
-    "Output",
-    "ParameterSpec",
-    "Parameters",
-    "PoleZeroAnalysis",
-    "Root",
-    "analyse",
-    "approximations",
-    "balance",
-    "frequency_response",
-    "ideal_alpha",
-    "load_parameters",
-    "parse_assignment",
-    "physical_matrices",
-    "poles",
-    "preset",
-    "state_space",
-    "transfer_function",
-    "transfer_parts",
-    "zeros",
-]
+__getattr__, __dir__, __all__ = lazy_exports(
+    __name__,
+    {
+        ".parameters": (
+            "PARAMETER_NAMES",
+            "PARAMETER_SPECS",
+            "PRESETS",
+            "ParameterSpec",
+            "Parameters",
+            "load_parameters",
+            "parse_assignment",
+            "preset",
+        ),
+        ".polezero": (
+            "PoleZeroAnalysis",
+            "Root",
+            "analyse",
+            "approximations",
+            "ideal_alpha",
+            "poles",
+            "zeros",
+        ),
+        ".response": ("OUTPUTS", "ModelResponse", "Output", "frequency_response", "transfer_parts"),
+        ".statespace": (
+            "PHYSICAL_OUTPUTS",
+            "STATE_NAMES",
+            "balance",
+            "physical_matrices",
+            "state_space",
+            "transfer_function",
+        ),
+    },
+)
