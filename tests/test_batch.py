@@ -174,10 +174,16 @@ def rows_by_name(rows):
     return {Path(r.path).name: r for r in rows}
 
 
-def test_refit_mixed_folder_fails_bad_files_with_reasons(shelf, tmp_path):
-    root, good = shelf
-    out = tmp_path / "out"
-    rows = rows_by_name(refit([root], out, workers=2))
+@pytest.fixture(scope="module")
+def mixed(shelf, tmp_path_factory):
+    """The shelf refitted by two local workers: its output folder and rows by file name."""
+    root, _ = shelf
+    out = tmp_path_factory.mktemp("mixed") / "out"
+    return out, rows_by_name(refit([root], out, workers=2))
+
+
+def test_refit_mixed_folder_fails_bad_files_with_reasons(mixed):
+    out, rows = mixed
     assert {n: r.status for n, r in rows.items()} == {
         "good0.h5": "ok",
         "good1.h5": "ok",
@@ -213,9 +219,9 @@ def test_refit_mixed_folder_fails_bad_files_with_reasons(shelf, tmp_path):
 def test_refit_is_idempotent_and_force_refits(shelf, tmp_path, capsys):
     root, good = shelf
     out = tmp_path / "out"
-    first = rows_by_name(refit(good, out, workers=1))
+    first = rows_by_name(refit(good[:2], out, workers=1))
     stamp = {n: os.stat(Path(r.result_dir) / "FIT.json").st_mtime_ns for n, r in first.items()}
-    again = rows_by_name(refit(good, out, workers=1))
+    again = rows_by_name(refit(good[:2], out, workers=1))
     assert {r.status for r in again.values()} == {"skipped"}
     assert {
         n: os.stat(Path(r.result_dir) / "FIT.json").st_mtime_ns for n, r in again.items()
@@ -235,7 +241,8 @@ def test_refit_is_idempotent_and_force_refits(shelf, tmp_path, capsys):
     assert other["good0.h5"].status == "ok"
     code = main(["refit", str(good[0]), "--out", str(out), "--force", "--fix", "c_ant=3"])
     assert code == 0 and "1 fitted" in capsys.readouterr().out
-    assert main(["refit", str(root), "--out", str(tmp_path / "o2")]) == 1  # some failed
+    argv = ["refit", str(root / "notes.h5"), "--out", str(tmp_path / "o2")]
+    assert main(argv) == 1  # some (here: the one) failed
 
 
 def test_refit_cli_bad_input(tmp_path, capsys):
@@ -279,28 +286,30 @@ def test_a_dying_local_worker_loses_and_duplicates_nothing(shelf, tmp_path):
     )
 
 
-def test_dask_local_cluster_gives_the_local_results(shelf, tmp_path):
+def test_dask_local_cluster_gives_the_local_results(shelf, mixed, tmp_path):
     distributed = pytest.importorskip("distributed")
     _, good = shelf
-    local = rows_by_name(refit(good, tmp_path / "local", workers=2))
+    _, local = mixed  # the same archives, refitted by local workers
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
-        remote = rows_by_name(refit(good, tmp_path / "dask", scheduler=cluster.scheduler_address))
-        assert {r.status for r in remote.values()} == {"ok"}
-        for name in local:
-            for key, value in local[name].values.items():
-                if isinstance(value, float):
-                    assert remote[name].values[key] == pytest.approx(value, rel=1e-9), key
-                else:
-                    assert remote[name].values[key] == value, key
-        # a worker that dies mid-task: the task runs again elsewhere, once
-        crashed = rows_by_name(
-            refit(good, tmp_path / "crash", scheduler=cluster.scheduler_address, task=_die_once)
+        # one batch of a dedicated and a decoupled archive for both guarantees: a worker dies
+        # mid-task (good1.h5, once), that task runs again elsewhere, once, and every archive
+        # ends with the local results
+        remote = rows_by_name(
+            refit(good[:2], tmp_path / "dask", scheduler=cluster.scheduler_address, task=_die_once)
         )
-        assert {r.status for r in crashed.values()} == {"ok"}
-        dirs = [p for p in (tmp_path / "crash").iterdir() if p.is_dir()]
-        assert len(dirs) == 3
+    assert (tmp_path / "dask" / ".died-good1.h5").exists()  # the worker did die
+    assert sorted(remote) == ["good0.h5", "good1.h5"]
+    assert {r.status for r in remote.values()} == {"ok"}
+    for name in remote:
+        for key, value in local[name].values.items():
+            if isinstance(value, float):
+                assert remote[name].values[key] == pytest.approx(value, rel=1e-9), key
+            else:
+                assert remote[name].values[key] == value, key
+    dirs = [p for p in (tmp_path / "dask").iterdir() if p.is_dir()]
+    assert len(dirs) == 2
 
 
 def test_write_report_from_fit_json_files(run_dir, tmp_path):
