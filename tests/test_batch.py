@@ -629,14 +629,17 @@ def test_a_run_stopped_in_its_first_sweep_resumes_and_writes_what_is_missing(
     assert read_info(out / "resume_a.h5").complete  # resumed before the bad file was met
     assert (out / "resume_b.h5").read_text() == "not an archive"  # and that one is untouched
     (out / "resume_b.h5").write_bytes(b"")  # an empty stub, as a kill at its creation leaves
-    outputs = identify(protocols, out, resume=True)  # resumed, stub replaced, rest written
+    phases = []  # resumed, stub replaced, rest written, each phase said as it starts
+    outputs = identify(protocols, out, resume=True, on_phase=phases.append)
+    assert [p.split(" ")[0] for p in phases] == ["estimating", "fitting", "writing"]
+    assert phases[-1] == "writing report.html"
     _assert_same_as_uninterrupted(out, protocols, 3, tmp_path)
     assert quick_report == ["report.html"] and outputs.report.read_text().endswith("stub")
     # only what is missing is written again
     stamps = {p: (out / p).stat().st_mtime_ns for p in ("FIT.json", "frf.csv", "resume_b.h5")}
     (out / "report.html").unlink()
-    identify(protocols, out, resume=True)
-    assert quick_report == ["report.html", "report.html"]
+    identify(protocols, out, resume=True, on_phase=phases.append)
+    assert quick_report == ["report.html", "report.html"] and phases[3:] == ["writing report.html"]
     assert {p: (out / p).stat().st_mtime_ns for p in stamps} == stamps
     (out / "frf.csv").unlink()
     identify(protocols, out, resume=True)
