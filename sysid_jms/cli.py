@@ -240,8 +240,9 @@ def excitation_command(protocol_file: str, out: str) -> None:
     from ._files import write_with
     from .excitation import build_sequence, load_protocol
 
-    sequence = build_sequence(load_protocol(protocol_file))
-    write_with(out, sequence.write_csv, text=True)
+    with _busy(f"writing {out}"):
+        sequence = build_sequence(load_protocol(protocol_file))
+        write_with(out, sequence.write_csv, text=True)
     click.echo(
         f"{out}: {len(sequence.steps)} steps, {sequence.n_samples} samples, "
         f"{sequence.total_duration_s:.1f} s at {sequence.sample_rate_hz:g} Hz"
@@ -437,20 +438,23 @@ class _StepProgress:
 )
 @click.option("--once", is_flag=True, help="Exit after serving one sweep.")
 def rig_emulator_command(specimen: str, seed: int, name: str, once: bool) -> None:
-    """Serve the simulated elbow JMS over Lab Streaming Layer, in real time."""
+    """Serve the simulated elbow JMS over Lab Streaming Layer, in real time (Ctrl-C stops it)."""
     from .acquisition.emulator import serve_emulator
     from .acquisition.sim import SPECIMENS
 
     if specimen not in SPECIMENS:
         raise ParameterError(f"unknown specimen {specimen!r}; known: {', '.join(SPECIMENS)}")
     click.echo(f"rig emulator: streams {name}_measurements; waiting for {name}_command", err=True)
-    serve_emulator(
-        name=name,
-        specimen=specimen,
-        seed=seed,
-        once=once,
-        log=lambda msg: click.echo(msg, err=True),
-    )
+    try:
+        serve_emulator(
+            name=name,
+            specimen=specimen,
+            seed=seed,
+            once=once,
+            log=lambda msg: click.echo(msg, err=True),
+        )
+    except KeyboardInterrupt:  # how a server is stopped: not a failure
+        click.echo("rig emulator: stopped", err=True)
 
 
 @cli.command("info")

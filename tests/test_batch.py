@@ -605,6 +605,32 @@ def test_a_run_killed_mid_sweep_resumes_to_what_an_uninterrupted_run_records(
     assert FitResult.read_json(out / "FIT.json").statistics.n_points > 0
 
 
+def test_ctrl_c_in_a_run_says_which_archive_keeps_what(tmp_path, monkeypatch, capsys):
+    import sysid_jms.batch.pipeline as pipeline
+
+    protocols = _resume_protocols(tmp_path)
+    played = pipeline.record_sweep
+
+    def interrupted_in_b(protocol, path, *, on_step, **kwargs):
+        def step(step, recording):
+            on_step(step, recording)
+            if protocol.name == "resume_b" and step.index == 1:
+                raise KeyboardInterrupt  # as Ctrl-C does, once two steps of b are on disk
+
+        return played(protocol, path, on_step=step, **kwargs)
+
+    monkeypatch.setattr(pipeline, "record_sweep", interrupted_in_b)
+    out = tmp_path / "run"
+    assert main(["run", *map(str, protocols), "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"interrupted: {out / 'resume_b.h5'} keeps 2 of 4 steps (the step under way was "
+        "dropped); run the same command with --resume to continue"
+    ]
+    assert (
+        read_info(out / "resume_a.h5").complete and len(read_info(out / "resume_b.h5").steps) == 2
+    )
+
+
 class _Crash(Exception):
     """Stands for a crash in the middle of a sweep."""
 

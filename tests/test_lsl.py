@@ -211,3 +211,25 @@ def test_a_labs_own_liblsl_configuration_is_left_alone(tmp_path, monkeypatch):
     _quiet_liblsl(fake)
     assert len(calls) == 1
     _quiet_liblsl(SimpleNamespace())  # a stand-in without liblsl: nothing to do
+
+
+def test_ctrl_c_stops_the_emulator_at_once():
+    pytest.importorskip("pylsl")
+    import signal
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sysid_jms", "rig-emulator", "--name", f"t_{uuid.uuid4().hex[:8]}"],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's
+    )
+    try:
+        assert proc.stderr.readline().startswith("rig emulator: streams")  # waiting for a sweep
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)  # it used to wait in liblsl for an hour
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    assert proc.returncode == 0 and err == "rig emulator: stopped\n"

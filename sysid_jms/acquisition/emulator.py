@@ -48,7 +48,8 @@ def serve_emulator(
     outlet = None
     outlet_rate = None
     while True:
-        found = lsl.resolve_byprop("name", f"{name}_command", 1, 3600.0)
+        # a second at a time: liblsl blocks in C, where Ctrl-C waits for it to return
+        found = lsl.resolve_byprop("name", f"{name}_command", 1, 1.0)
         if not found:
             continue
         inlet = lsl.StreamInlet(found[0], max_buflen=360, recover=False)
