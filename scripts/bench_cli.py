@@ -2,13 +2,13 @@
 
 Goal: ``sysid-jms --help``, ``info``, ``model`` and an error path each answer in
 under 0.5 s. Each command is started as a fresh process, as a user starts it,
-``--repeat`` times (default 7); the median wall time is printed beside the
-same for a bare interpreter measured in the same run, with their ratio and
-the difference (the CLI's own start-up). For scale it also times importing
-the heavy libraries the commands above never import (python-control,
-matplotlib, lmfit, scipy.signal): what each of them cost before the imports
-were made lazy. On a loaded machine every number grows; the ratios and the
-differences are what to compare between runs.
+``--repeat`` times (default 7), in turns with a bare interpreter, so that both
+see the same load; the medians are printed with their ratio and difference
+(the CLI's own start-up). For scale it also times importing numpy and h5py
+(what ``info`` cannot do without) and the heavy libraries the commands above
+no longer import (python-control, matplotlib, lmfit, scipy.signal; the
+package imported them all before its imports were made lazy). On a loaded
+machine every number grows; the ratios are what to compare between runs.
 """
 
 from __future__ import annotations
@@ -35,14 +35,20 @@ def cli() -> list[str]:
     return [found] if found else [sys.executable, "-m", "sysid_jms"]
 
 
-def wall(argv: list[str], repeat: int) -> float:
-    """Return the median wall time [s] of running ``argv`` to its end, output discarded."""
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def once(argv: list[str]) -> float:
+    """Return the wall time [s] of running ``argv`` to its end, output discarded."""
+    t0 = time.perf_counter()
+    subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+    return time.perf_counter() - t0
+
+
+def paired(argv: list[str], bare: list[str], repeat: int) -> tuple[float, float]:
+    """Return the median wall times [s] of ``argv`` and of ``bare``, run in turns.
+
+    Taking turns puts both under the same load, whatever other processes do.
+    """
+    times: list[tuple[float, float]] = [(once(argv), once(bare)) for _ in range(repeat)]
+    return statistics.median(t for t, _ in times), statistics.median(b for _, b in times)
 
 
 def main() -> None:
@@ -57,17 +63,21 @@ def main() -> None:
         "sysid-jms model": [*run, "model"],
         "sysid-jms model --alpha nan (error)": [*run, "model", "--alpha", "nan"],
         "sysid-jms info missing.h5 (error)": [*run, "info", "missing.h5"],
+        "for scale: import numpy, h5py": [sys.executable, "-c", "import numpy, h5py"],
+        "for scale: import control, lmfit, matplotlib.pyplot, scipy.signal": [
+            sys.executable,
+            "-c",
+            "import control, lmfit, matplotlib.pyplot, scipy.signal",
+        ],
     }
-    heavy = "import control, lmfit, matplotlib.pyplot, scipy.signal"
-    bare = wall([sys.executable, "-c", "pass"], args.repeat)
-    print(f"baseline  python -c pass: {bare:.3f} s (median of {args.repeat})")
-    print(f"{'command':40s} {'wall [s]':>9s} {'x bare':>7s} {'+ [s]':>7s}  goal < {GOAL_S} s")
+    bare = [sys.executable, "-c", "pass"]
+    print(f"each command and a bare `python -c pass` in turns, median of {args.repeat}")
+    print(f"{'command':40s} {'wall [s]':>9s} {'bare [s]':>9s} {'x bare':>7s} {'+ [s]':>7s}")
     for label, argv in cases.items():
-        t = wall(argv, args.repeat)
-        verdict = "ok" if t < GOAL_S else "SLOW"
-        print(f"{label:40s} {t:9.3f} {t / bare:7.1f} {t - bare:7.3f}  {verdict}")
-    t = wall([sys.executable, "-c", heavy], args.repeat)
-    print(f"{'for scale: ' + heavy:40s} {t:9.3f} {t / bare:7.1f} {t - bare:7.3f}  (never paid now)")
+        t, b = paired(argv, bare, args.repeat)
+        verdict = "" if label.startswith("for scale") else f"  {'ok' if t < GOAL_S else 'SLOW'}"
+        print(f"{label[:40]:40s} {t:9.3f} {b:9.3f} {t / b:7.1f} {t - b:7.3f}{verdict}")
+    print(f"goal: each command under {GOAL_S} s on an idle machine; compare ratios between runs")
 
 
 if __name__ == "__main__":
