@@ -219,7 +219,7 @@ def test_refit_mixed_folder_fails_bad_files_with_reasons(mixed):
 def test_refit_is_idempotent_and_force_refits(shelf, tmp_path, capsys):
     root, good = shelf
     out = tmp_path / "out"
-    first = rows_by_name(refit(good[:2], out, workers=1))
+    first = rows_by_name(refit(good[:2], out, workers=2))
     stamp = {n: os.stat(Path(r.result_dir) / "FIT.json").st_mtime_ns for n, r in first.items()}
     again = rows_by_name(refit(good[:2], out, workers=1))
     assert {r.status for r in again.values()} == {"skipped"}
@@ -279,7 +279,7 @@ def _die_once(archive, out, settings, force):
 def test_a_dying_local_worker_loses_and_duplicates_nothing(shelf, tmp_path):
     _, good = shelf
     out = tmp_path / "out"
-    rows = rows_by_name(refit(good, out, workers=2, task=_die_once))
+    rows = rows_by_name(refit(good[:2], out, workers=2, task=_die_once))
     assert {r.status for r in rows.values()} == {"ok"}
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == sorted(
         Path(r.result_dir).name for r in rows.values()

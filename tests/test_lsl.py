@@ -172,24 +172,6 @@ def test_measurements_are_placed_by_time_with_the_clock_error_taken_from_the_ech
     assert np.array_equal(rig._slots(stamps, true + noise, t0, fs)[0], true - 1)
 
 
-def test_liblsl_logs_nothing_to_the_terminal(tmp_path):
-    pytest.importorskip("pylsl")
-    opens = (
-        "from sysid_jms.acquisition.lsl import import_pylsl\n"
-        "lsl = import_pylsl()\n"
-        "info = lsl.StreamInfo('quiet', 'x', 1, 100.0, lsl.cf_double64, 'quiet-test')\n"
-        "outlet = lsl.StreamOutlet(info)\n"
-        "print(lsl.resolve_byprop('name', 'nothing_here', 1, 0.2))\n"
-    )
-    env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"}
-    env["HOME"] = str(tmp_path)  # no ~/lsl_api/lsl_api.cfg of the lab's
-    proc = subprocess.run(
-        [sys.executable, "-c", opens], cwd=tmp_path, env=env, capture_output=True, text=True
-    )
-    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stderr
-    assert proc.stderr == ""  # liblsl says "( INFO) Loaded default config" otherwise
-
-
 def test_a_labs_own_liblsl_configuration_is_left_alone(tmp_path, monkeypatch):
     from types import SimpleNamespace
 
@@ -213,23 +195,28 @@ def test_a_labs_own_liblsl_configuration_is_left_alone(tmp_path, monkeypatch):
     _quiet_liblsl(SimpleNamespace())  # a stand-in without liblsl: nothing to do
 
 
-def test_ctrl_c_stops_the_emulator_at_once():
+def test_ctrl_c_stops_the_emulator_at_once_and_liblsl_logs_nothing(tmp_path):
     pytest.importorskip("pylsl")
     import signal
 
+    env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"}
+    env["HOME"] = str(tmp_path)  # no lsl_api.cfg of a lab's, here or in ~/lsl_api
     proc = subprocess.Popen(
         [sys.executable, "-m", "sysid_jms", "rig-emulator", "--name", f"t_{uuid.uuid4().hex[:8]}"],
-        cwd=ROOT,
+        cwd=tmp_path,
+        env=env,
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's
     )
     try:
-        assert proc.stderr.readline().startswith("rig emulator: streams")  # waiting for a sweep
+        first = proc.stderr.readline()
+        assert first.startswith("rig emulator: streams"), first  # waiting for a sweep
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)  # it used to wait in liblsl for an hour
     finally:
         proc.kill()
         proc.wait(timeout=10)
+    # only the emulator's own lines: liblsl says "( INFO) Loaded default config" otherwise
     assert proc.returncode == 0 and err == "rig emulator: stopped\n"

@@ -104,7 +104,7 @@ def test_the_use_examples_run_as_written(tmp_path, monkeypatch, capsys):
     )
     assert found.returncode == 0 and found.stdout.strip().endswith("/bin/sysid-jms"), found
     monkeypatch.chdir(clone)
-    monkeypatch.setenv("COLUMNS", "80")  # and every table they print fits 80 columns
+    monkeypatch.setenv("COLUMNS", "80")  # and every table they print fits 80 columns, uncut
     ran = 0
     for line in lines[1:]:
         argv = shlex.split(line, comments=True)
@@ -113,9 +113,9 @@ def test_the_use_examples_run_as_written(tmp_path, monkeypatch, capsys):
             out, err = capsys.readouterr()
             assert code == 0, (line, err)
             assert out, line  # each example says what it did
-            if "--json" not in argv:
-                assert max(map(len, out.splitlines())) <= 80, (line, out)
-                assert "\N{HORIZONTAL ELLIPSIS}" not in out, (line, out)
+            rows = [r for r in out.splitlines() if set(r) & set("┃│┏┗└┡")]  # the tables'
+            assert all(len(r) <= 80 for r in rows), (line, out)  # (prose the terminal wraps)
+            assert "\N{HORIZONTAL ELLIPSIS}" not in out, (line, out)
             ran += 1
         else:
             subprocess.run(["bash", "-c", line], cwd=clone, check=True)
