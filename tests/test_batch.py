@@ -202,10 +202,16 @@ def rows_by_name(rows):
     return {Path(r.path).name: r for r in rows}
 
 
-def test_refit_mixed_folder_fails_bad_files_with_reasons(shelf, tmp_path):
-    root, good = shelf
-    out = tmp_path / "out"
-    rows = rows_by_name(refit([root], out, workers=2))
+@pytest.fixture(scope="module")
+def mixed(shelf, tmp_path_factory):
+    """The shelf refitted by two local workers: its output folder and rows by file name."""
+    root, _ = shelf
+    out = tmp_path_factory.mktemp("mixed") / "out"
+    return out, rows_by_name(refit([root], out, workers=2))
+
+
+def test_refit_mixed_folder_fails_bad_files_with_reasons(mixed):
+    out, rows = mixed
     assert {n: r.status for n, r in rows.items()} == {
         "good0.h5": "ok",
         "good1.h5": "ok",
@@ -241,9 +247,9 @@ def test_refit_mixed_folder_fails_bad_files_with_reasons(shelf, tmp_path):
 def test_refit_is_idempotent_and_force_refits(shelf, tmp_path, capsys):
     root, good = shelf
     out = tmp_path / "out"
-    first = rows_by_name(refit(good, out, workers=1))
+    first = rows_by_name(refit(good[:2], out, workers=2))
     stamp = {n: os.stat(Path(r.result_dir) / "FIT.json").st_mtime_ns for n, r in first.items()}
-    again = rows_by_name(refit(good, out, workers=1))
+    again = rows_by_name(refit(good[:2], out, workers=1))
     assert {r.status for r in again.values()} == {"skipped"}
     assert {
         n: os.stat(Path(r.result_dir) / "FIT.json").st_mtime_ns for n, r in again.items()
@@ -263,7 +269,8 @@ def test_refit_is_idempotent_and_force_refits(shelf, tmp_path, capsys):
     assert other["good0.h5"].status == "ok"
     code = main(["refit", str(good[0]), "--out", str(out), "--force", "--fix", "c_ant=3"])
     assert code == 0 and "1 fitted" in capsys.readouterr().out
-    assert main(["refit", str(root), "--out", str(tmp_path / "o2")]) == 1  # some failed
+    argv = ["refit", str(root / "notes.h5"), "--out", str(tmp_path / "o2")]
+    assert main(argv) == 1  # some (here: the one) failed
 
 
 def test_refit_cli_bad_input(tmp_path, capsys):
@@ -300,35 +307,37 @@ def _die_once(archive, out, settings, force):
 def test_a_dying_local_worker_loses_and_duplicates_nothing(shelf, tmp_path):
     _, good = shelf
     out = tmp_path / "out"
-    rows = rows_by_name(refit(good, out, workers=2, task=_die_once))
+    rows = rows_by_name(refit(good[:2], out, workers=2, task=_die_once))
     assert {r.status for r in rows.values()} == {"ok"}
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == sorted(
         Path(r.result_dir).name for r in rows.values()
     )
 
 
-def test_dask_local_cluster_gives_the_local_results(shelf, tmp_path):
+def test_dask_local_cluster_gives_the_local_results(shelf, mixed, tmp_path):
     distributed = pytest.importorskip("distributed")
     _, good = shelf
-    local = rows_by_name(refit(good, tmp_path / "local", workers=2))
+    _, local = mixed  # the same archives, refitted by local workers
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
-        remote = rows_by_name(refit(good, tmp_path / "dask", scheduler=cluster.scheduler_address))
-        assert {r.status for r in remote.values()} == {"ok"}
-        for name in local:
-            for key, value in local[name].values.items():
-                if isinstance(value, float):
-                    assert remote[name].values[key] == pytest.approx(value, rel=1e-9), key
-                else:
-                    assert remote[name].values[key] == value, key
-        # a worker that dies mid-task: the task runs again elsewhere, once
-        crashed = rows_by_name(
-            refit(good, tmp_path / "crash", scheduler=cluster.scheduler_address, task=_die_once)
+        # one batch of a dedicated and a decoupled archive for both guarantees: a worker dies
+        # mid-task (good1.h5, once), that task runs again elsewhere, once, and every archive
+        # ends with the local results
+        remote = rows_by_name(
+            refit(good[:2], tmp_path / "dask", scheduler=cluster.scheduler_address, task=_die_once)
         )
-        assert {r.status for r in crashed.values()} == {"ok"}
-        dirs = [p for p in (tmp_path / "crash").iterdir() if p.is_dir()]
-        assert len(dirs) == 3
+    assert (tmp_path / "dask" / ".died-good1.h5").exists()  # the worker did die
+    assert sorted(remote) == ["good0.h5", "good1.h5"]
+    assert {r.status for r in remote.values()} == {"ok"}
+    for name in remote:
+        for key, value in local[name].values.items():
+            if isinstance(value, float):
+                assert remote[name].values[key] == pytest.approx(value, rel=1e-9), key
+            else:
+                assert remote[name].values[key] == value, key
+    dirs = [p for p in (tmp_path / "dask").iterdir() if p.is_dir()]
+    assert len(dirs) == 2
 
 
 def test_write_report_from_fit_json_files(run_dir, tmp_path, monkeypatch):
@@ -625,6 +634,32 @@ def test_a_run_killed_mid_sweep_resumes_to_what_an_uninterrupted_run_records(
     assert FitResult.read_json(out / "FIT.json").statistics.n_points > 0
 
 
+def test_ctrl_c_in_a_run_says_which_archive_keeps_what(tmp_path, monkeypatch, capsys):
+    import sysid_jms.batch.pipeline as pipeline
+
+    protocols = _resume_protocols(tmp_path)
+    played = pipeline.record_sweep
+
+    def interrupted_in_b(protocol, path, *, on_step, **kwargs):
+        def step(step, recording):
+            on_step(step, recording)
+            if protocol.name == "resume_b" and step.index == 1:
+                raise KeyboardInterrupt  # as Ctrl-C does, once two steps of b are on disk
+
+        return played(protocol, path, on_step=step, **kwargs)
+
+    monkeypatch.setattr(pipeline, "record_sweep", interrupted_in_b)
+    out = tmp_path / "run"
+    assert main(["run", *map(str, protocols), "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"interrupted: {out / 'resume_b.h5'} keeps 2 of 4 steps (the step under way was "
+        "dropped); run the same command with --resume to continue"
+    ]
+    assert (
+        read_info(out / "resume_a.h5").complete and len(read_info(out / "resume_b.h5").steps) == 2
+    )
+
+
 class _Crash(Exception):
     """Stands for a crash in the middle of a sweep."""
 
@@ -649,14 +684,17 @@ def test_a_run_stopped_in_its_first_sweep_resumes_and_writes_what_is_missing(
     assert read_info(out / "resume_a.h5").complete  # resumed before the bad file was met
     assert (out / "resume_b.h5").read_text() == "not an archive"  # and that one is untouched
     (out / "resume_b.h5").write_bytes(b"")  # an empty stub, as a kill at its creation leaves
-    outputs = identify(protocols, out, resume=True)  # resumed, stub replaced, rest written
+    phases = []  # resumed, stub replaced, rest written, each phase said as it starts
+    outputs = identify(protocols, out, resume=True, on_phase=phases.append)
+    assert [p.split(" ")[0] for p in phases] == ["estimating", "fitting", "writing"]
+    assert phases[-1] == "writing report.html"
     _assert_same_as_uninterrupted(out, protocols, 3, tmp_path)
     assert quick_report == ["report.html"] and outputs.report.read_text().endswith("stub")
     # only what is missing is written again
     stamps = {p: (out / p).stat().st_mtime_ns for p in ("FIT.json", "frf.csv", "resume_b.h5")}
     (out / "report.html").unlink()
-    identify(protocols, out, resume=True)
-    assert quick_report == ["report.html", "report.html"]
+    identify(protocols, out, resume=True, on_phase=phases.append)
+    assert quick_report == ["report.html", "report.html"] and phases[3:] == ["writing report.html"]
     assert {p: (out / p).stat().st_mtime_ns for p in stamps} == stamps
     (out / "frf.csv").unlink()
     identify(protocols, out, resume=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -169,3 +170,53 @@ def test_measurements_are_placed_by_time_with_the_clock_error_taken_from_the_ech
     assert np.array_equal(rig._slots(stamps, true + 50.0, t0, fs)[0], true - 1)
     noise = rng.integers(-3, 4, n).astype(float)
     assert np.array_equal(rig._slots(stamps, true + noise, t0, fs)[0], true - 1)
+
+
+def test_a_labs_own_liblsl_configuration_is_left_alone(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from sysid_jms.acquisition.lsl import _quiet_liblsl
+
+    calls = []
+    fake = SimpleNamespace(
+        lib=SimpleNamespace(lib=SimpleNamespace(lsl_set_config_content=calls.append))
+    )
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("LSLAPICFG", raising=False)
+    _quiet_liblsl(fake)
+    assert calls == [b"[log]\nlevel = -3\n"]
+    (tmp_path / "lsl_api.cfg").write_text("[ports]\nMulticastPort = 16571\n")
+    _quiet_liblsl(fake)  # the lab's file rules, log level included
+    monkeypatch.setenv("LSLAPICFG", str(tmp_path / "lsl_api.cfg"))
+    (tmp_path / "lsl_api.cfg").unlink()
+    _quiet_liblsl(fake)
+    assert len(calls) == 1
+    _quiet_liblsl(SimpleNamespace())  # a stand-in without liblsl: nothing to do
+
+
+def test_ctrl_c_stops_the_emulator_at_once_and_liblsl_logs_nothing(tmp_path):
+    pytest.importorskip("pylsl")
+    import signal
+
+    env = {k: v for k, v in os.environ.items() if k != "LSLAPICFG"}
+    env["HOME"] = str(tmp_path)  # no lsl_api.cfg of a lab's, here or in ~/lsl_api
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sysid_jms", "rig-emulator", "--name", f"t_{uuid.uuid4().hex[:8]}"],
+        cwd=tmp_path,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a terminal's
+    )
+    try:
+        first = proc.stderr.readline()
+        assert first.startswith("rig emulator: streams"), first  # waiting for a sweep
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)  # it used to wait in liblsl for an hour
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    # only the emulator's own lines: liblsl says "( INFO) Loaded default config" otherwise
+    assert proc.returncode == 0 and err == "rig emulator: stopped\n"
