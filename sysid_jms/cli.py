@@ -684,7 +684,8 @@ def run_command(
     default=None,
     help="Must agree with the suffix of --out (the default).",
 )
-def report_command(sources: tuple[str, ...], out: str, fmt: str | None) -> None:
+@click.option("--db", is_flag=True, help="Draw magnitudes in dB rather than on a log axis.")
+def report_command(sources: tuple[str, ...], out: str, fmt: str | None, db: bool) -> None:
     """Write a model-vs-experiment report from run folders or FIT.json files."""
     suffix = Path(out).suffix.lower().lstrip(".")
     if fmt is not None and fmt != suffix:
@@ -692,7 +693,7 @@ def report_command(sources: tuple[str, ...], out: str, fmt: str | None) -> None:
     with _busy(f"writing {out}: figures and tables"):
         from .report import write_report
 
-        path = write_report(sources, out, fmt=fmt)
+        path = write_report(sources, out, fmt=fmt, db=db)
     click.echo(f"{path}: written")
 
 

@@ -157,8 +157,8 @@ def _small_figures(monkeypatch) -> None:
 def test_report_command_writes_once_and_needs_a_fit(run_dir, tmp_path, capsys, monkeypatch):
     """The PDF itself is looked at in tests/test_report.py (and test_fit_json's odd fit)."""
     _small_figures(monkeypatch)
-    out = tmp_path / "report.htm"
-    assert main(["report", str(run_dir), "--out", str(out)]) == 0
+    out = tmp_path / "report.html"
+    assert main(["report", str(run_dir), "--out", str(out), "--db"]) == 0
     assert out.read_text().startswith("<!DOCTYPE html>")
     assert main(["report", str(run_dir), "--out", str(out)]) == 2  # never overwrites
     assert "already exists" in capsys.readouterr().err

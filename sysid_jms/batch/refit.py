@@ -142,7 +142,10 @@ def _values(result: FitResult) -> dict[str, Any]:
     }
     for name in PARAMETER_NAMES:
         unit = PARAMETER_SPECS[name].unit
-        p = result.parameters[name]
+        p = result.parameters.get(name)
+        if p is None:  # a FIT.json may leave out optional parameters (dampings, delay)
+            out[f"{name} [{unit}]"] = out[f"{name} stderr [{unit}]"] = ""
+            continue
         out[f"{name} [{unit}]"] = p.value
         # a parameter the data do not determine has an infinite standard error
         stderr = p.stderr if p.stderr is not None else float("inf")

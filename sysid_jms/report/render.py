@@ -26,7 +26,7 @@ from .document import Block, build_document
 __all__ = ["REPORT_SUFFIXES", "load_fits", "render_html", "write_pdf", "write_report"]
 
 #: What a report file may be called: its format follows from its suffix.
-REPORT_SUFFIXES = {".html": "html", ".htm": "html", ".pdf": "pdf"}
+REPORT_SUFFIXES = {".html": "html", ".pdf": "pdf"}
 
 _CSS = """
 body { font-family: "DejaVu Sans", system-ui, sans-serif; max-width: 72rem; margin: 2rem auto;
@@ -191,7 +191,7 @@ def write_report(
     out : path
         The report to write (never overwritten).
     fmt : {"html", "pdf"}, optional
-        Default: from the suffix of ``out`` (.html, .htm or .pdf; any other is refused).
+        Default: from the suffix of ``out`` (.html or .pdf; any other is refused).
     db : bool, optional
         Magnitudes in dB rather than on a log axis.
 
