@@ -357,11 +357,14 @@ def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np
     points = np.concatenate([at.reshape(-1), lo, lo + 1])  # read every shape at once
     shapes = _shape_at(filters.reshape(-1, taps), memory.reshape(-1), keep.size, points)
     shapes = shapes.reshape(grid, live, -1)
-    whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep[at].reshape(-1))
-    level = whitened.reshape(grid, live, nf, width).sum(axis=3) / (m * width)
-    logs = np.log(np.maximum(shapes[:, :, nf * width :], 1e-300))
-    level = level * np.exp(logs[:, :, :nf] * (1.0 - frac) + logs[:, :, nf:] * frac)
-    return np.einsum("gc,gcf->cf", weights, np.log(level / chosen) ** 2)
+    # a residual of exact zeros (a forged or constant recording) gives 0/0 here: no spread
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep[at].reshape(-1))
+        level = whitened.reshape(grid, live, nf, width).sum(axis=3) / (m * width)
+        logs = np.log(np.maximum(shapes[:, :, nf * width :], 1e-300))
+        level = level * np.exp(logs[:, :, :nf] * (1.0 - frac) + logs[:, :, nf:] * frac)
+        spread = np.einsum("gc,gcf->cf", weights, np.log(level / chosen) ** 2)
+    return np.where(np.isfinite(spread), spread, 0.0)
 
 
 def _memory_variance(keep, ok, at, lo, frac) -> NDArray[np.float64]:
