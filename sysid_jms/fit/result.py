@@ -108,6 +108,14 @@ class FitResult:
         return [n for n, p in self.parameters.items() if p.vary and not p.determined]
 
     @property
+    def recommended_gain(self) -> Quantity | None:
+        """The exact ideal gain when it may be recommended: determined, and named by the verdict."""
+        gain = self.ideal_gain
+        if gain is None or gain.value is None or gain.interval95() is None:
+            return None
+        return gain if self.verdict.ideal_alpha is not None else None
+
+    @property
     def ideal_gain(self) -> Quantity | None:
         """The exact ideal decoupling gain, or None when the fit has none."""
         return None if self.derived.ideal_alpha is None else self.derived.ideal_alpha.exact

@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 
 from ..fit import FitResult
 from ..fit.records import DatasetFit
-from ..model import ideal_alpha
+from ..model import Parameters, ideal_alpha
 from .bands import model_band
 from .figures import (
     dense_grid,
@@ -43,7 +43,7 @@ from .tables import (
     provenance_rows,
     quality_rows,
 )
-from .verdict import run_alphas, verdict_lines
+from .verdict import control_gains, verdict_lines
 
 __all__ = [
     "Block",
@@ -351,13 +351,9 @@ def _no_band(fit: FitResult) -> str:
     )
 
 
-def _family_blocks(fit: FitResult, fitted) -> list[Block]:
-    alphas: list[tuple[float, str]] = [(0.0, "dedicated (alpha = 0)")]
-    alphas += [(a, f"as run (alpha = {a:g})") for a in run_alphas(fit) if a != 0]
-    gain = fit.ideal_gain
-    if gain is not None and gain.interval95() is not None and gain.value is not None:
-        alphas.append((gain.value, f"recommended (alpha = {gain.value:.3g})"))
-    else:
+def _family_blocks(fit: FitResult, fitted: Parameters) -> list[Block]:
+    alphas = [(a, f"{label} (alpha = {a:.3g})") for label, a in control_gains(fit)]
+    if fit.recommended_gain is None:
         ideal = ideal_alpha(fitted)["exact"]
         alphas.append((ideal, f"ideal at the fitted values ({ideal:.3g}; not determined)"))
     fig, ax = _figure(3.4, rows=1, cols=2, width=10)

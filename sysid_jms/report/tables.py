@@ -10,7 +10,7 @@ from ..fit import FitResult, measured_dynamics
 from ..fit.records import MeasuredRoot, Root
 from ..model import PARAMETER_SPECS, analyse
 from ..model.bandwidth import control_metrics
-from .verdict import run_alphas
+from .verdict import control_gains, run_alphas
 
 __all__ = [
     "BANDWIDTH_HEADER",
@@ -124,13 +124,8 @@ def bandwidth_rows(fit: FitResult) -> list[list[str]]:
     recommended gain when the data determine it.
     """
     p = fit.values
-    cases: list[tuple[str, float]] = [("dedicated", 0.0)]
-    cases += [("as run", a) for a in run_alphas(fit) if a != 0]
-    gain = fit.ideal_gain
-    if gain is not None and gain.interval95() is not None and gain.value is not None:
-        cases.append(("recommended", gain.value))
     rows = []
-    for label, a in cases:
+    for label, a in control_gains(fit):
         m = control_metrics(p, a)
         if math.isinf(m.bandwidth_hz):
             bw = f"> {m.max_hz:g}"

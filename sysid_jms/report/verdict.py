@@ -8,7 +8,7 @@ from typing import Any
 
 from ..fit import FitResult
 
-__all__ = ["run_alphas", "verdict_lines", "what_was_run"]
+__all__ = ["control_gains", "run_alphas", "verdict_lines", "what_was_run"]
 
 _RIGS = {"sim": "simulated rig", "lsl": "live rig over LSL"}
 
@@ -71,6 +71,15 @@ def run_alphas(fit: FitResult) -> list[float]:
     return sorted({d.alpha for d in fit.datasets})
 
 
+def control_gains(fit: FitResult) -> list[tuple[str, float]]:
+    """Return the gains the report compares: dedicated, each other alpha run, the recommended."""
+    cases = [("dedicated", 0.0)] + [("as run", a) for a in run_alphas(fit) if a != 0]
+    gain = fit.recommended_gain
+    if gain is not None and gain.value is not None:
+        cases.append(("recommended", gain.value))
+    return cases
+
+
 def _ran(alphas: Sequence[float], ideal: float) -> str:
     parts = []
     for a in alphas:
@@ -108,10 +117,11 @@ def verdict_lines(fit: FitResult) -> list[str]:
     if undetermined:
         lines.append(f"Not determined: {', '.join(undetermined)} (see the notes).")
     gain = fit.derived.ideal_alpha
-    interval = None if gain is None else gain.exact.interval95()
-    recommend = fit.verdict.ideal_alpha is not None and interval is not None
-    if gain is not None and recommend and gain.exact.value is not None:
-        exact = gain.exact.value
+    recommended = fit.recommended_gain
+    if gain is not None and recommended is not None and recommended.value is not None:
+        exact = recommended.value
+        interval = recommended.interval95()
+        assert interval is not None  # recommended_gain says so
         qualifier = (
             " This interval holds only if the model is right, which the warnings put in doubt."
             if status == "warnings"
