@@ -406,6 +406,10 @@ def test_a_stub_that_changes_while_being_replaced_is_put_back(tmp_path, monkeypa
 FORKER = r"""
 import json, os, resource, sys
 from sysid_jms.cli import main
+# what a command imports lazily, imported once here so that each forked child runs the
+# command itself (and a kill at a random moment lands in the work, not in imports)
+import scipy.signal, scipy.io, pandas, sysid_jms.acquisition, sysid_jms.archive, sysid_jms.frf
+import sysid_jms.fit, sysid_jms.batch
 print("ready", flush=True)
 for line in sys.stdin:
     job = json.loads(line)

@@ -25,6 +25,17 @@ from sysid_jms.model import frequency_response
 SMOKE = PROTOCOLS / "smoke.toml"
 
 
+@pytest.fixture
+def short_smoke(tmp_path):
+    """The smoke protocol on 3 of its 5 frequencies (about 4 s of real time, not 14 s)."""
+    text = SMOKE.read_text()
+    old = "values_hz = [2.0, 5.0, 10.0, 20.0, 50.0]"
+    assert old in text
+    path = tmp_path / "short_smoke.toml"
+    path.write_text(text.replace(old, "values_hz = [5.0, 20.0, 50.0]"))
+    return path
+
+
 def start_emulator(name, seed=1):
     return subprocess.Popen(
         [sys.executable, "-m", "sysid_jms", "rig-emulator", "--name", name, "--seed", str(seed)],
@@ -65,10 +76,12 @@ def test_streaming_specimen_matches_the_exact_frequency_response():
         assert abs(h / truth - 1) < 2e-3, f  # cubic hold: (w dt)^4, not a staircase
 
 
-def test_smoke_sweep_over_lsl_agrees_with_the_simulated_rig(emulator, tmp_path, capsys):
+def test_smoke_sweep_over_lsl_agrees_with_the_simulated_rig(
+    emulator, short_smoke, tmp_path, capsys
+):
     name, _ = emulator
     live = tmp_path / "live.h5"
-    code = main(["sweep", str(SMOKE), "--rig", f"lsl:{name}", "--out", str(live)])
+    code = main(["sweep", str(short_smoke), "--rig", f"lsl:{name}", "--out", str(live)])
     err = capsys.readouterr().err
     info = read_info(live)
     import h5py
@@ -87,7 +100,7 @@ def test_smoke_sweep_over_lsl_agrees_with_the_simulated_rig(emulator, tmp_path, 
                 assert a["rig_samples_dropped"] <= 0.01 * a["rig_samples_expected"]
         pytest.skip(f"the machine could not keep real time: {info.abort_reason}")
     assert code == 0, err
-    assert info.complete and info.rig_kind == "lsl" and len(info.steps) == 5
+    assert info.complete and info.rig_kind == "lsl" and len(info.steps) == 3
     with h5py.File(live, "r") as f:
         for s in info.steps:
             attrs = f[f"steps/{s.index:04d}"].attrs
@@ -95,7 +108,7 @@ def test_smoke_sweep_over_lsl_agrees_with_the_simulated_rig(emulator, tmp_path, 
             assert attrs["rig_index_mismatch"] == 0
             assert abs(attrs["rig_clock_offset_s"]) < 0.01  # same machine
     sim = tmp_path / "sim.h5"
-    record_sweep(load_protocol(SMOKE), sim, rig=SimulatedRig(seed=7), seed=7)
+    record_sweep(load_protocol(short_smoke), sim, rig=SimulatedRig(seed=7), seed=7)
     for a, b in zip(estimate_archive(live), estimate_archive(sim), strict=True):
         ok = a.ok & b.ok
         assert ok.sum() >= len(ok) - 1, (a.flags, b.flags)  # a dropped sample may flag a step
