@@ -298,17 +298,8 @@ def test_no_model_band_where_a_parameter_is_undetermined_or_the_sensitivity_unkn
     assert captions and all("no model band" in c for c in captions)
 
 
-def test_the_band_is_the_joint_propagation_of_the_covariance(example):
-    """Oracle: an independent 2x2 solve's log-magnitude gradient and the covariance built here.
-
-    Free block from the correlation and stderrs; fixed k_lc and c_lc with
-    their variance and cross-covariance ``S V`` from the recorded sensitivity.
-    Without the cross term the band near the data is several times too wide
-    (the review's refits at k_lc +-20 %), which this catches.
-    """
-    from sysid_jms.report.bands import model_band
-
-    doc = _doc()
+def _oracle_covariance(doc: dict) -> tuple[list[str], list[str], np.ndarray]:
+    """The joint covariance built from the file's numbers: free names, fixed names, matrix."""
     names = doc["correlation"]["names"]
     se = np.array([doc["parameters"][n]["stderr"] for n in names])
     corr = np.array(doc["correlation"]["matrix"], dtype=float)
@@ -320,6 +311,93 @@ def test_the_band_is_the_joint_propagation_of_the_covariance(example):
     cov[: len(names), len(names) :] = sens * var
     cov[len(names) :, : len(names)] = (sens * var).T
     cov[len(names) :, len(names) :] = np.diag(var)
+    return names, fixed, cov
+
+
+def test_control_metric_intervals_match_a_linear_propagation_on_the_oracle():
+    """The bandwidth table's 95 % intervals against the delta method on an independent solve.
+
+    The oracle: the dedicated bandwidth (the -3 dB crossing, found by brentq on
+    the 2x2 solve's response) and the 1 Hz coupling at alpha = 1.5, their
+    central-difference gradients, and the covariance built here. With 200
+    draws the sampled half-width has a relative standard error of about 7 %;
+    the 25 % tolerance leaves a false failure far out in the tail (the draws
+    are seeded) and catches a covariance without its cross terms (several
+    times too wide) or a half-width taken as one sigma (0.51 of the truth).
+    The load cell's tolerances are narrowed to 2 % here, where the model is
+    linear in them: at the file's +-20 % the coupling is curved in k_lc (its
+    change at -2 and +2 sigma is +2.4e-4 and -1.0e-4), and the draws give an
+    interval 1.6 times the linear one, which is the point of drawing.
+    """
+    import scipy.optimize
+
+    from sysid_jms.report.bands import metric_intervals
+
+    doc = _doc()
+    for name in ("k_lc", "c_lc"):
+        q = doc["parameters"][name]
+        q.update(stderr=0.02 * q["value"], tolerance_rel=0.02)
+        q["ci95"] = [q["value"] * (1 - 0.02 * 1.959963984540054), q["value"] * (1 + 0.02 * 1.96)]
+    example = FitResult.from_dict(doc)
+    names, fixed, cov = _oracle_covariance(doc)
+    p = example.values
+
+    def bandwidth(q):
+        k0 = abs(2j * np.pi * 1e-4 * direct_solve(q, [1e-4], 0.0)["applied"][0])
+
+        def excess(f):
+            h = direct_solve(q, [f], 0.0)["applied"][0]
+            return abs(20 * np.log10(abs(2j * np.pi * f * h) / k0)) - 3.0
+
+        grid = np.geomspace(1.0, 200.0, 400)
+        i = next(i for i, f in enumerate(grid) if excess(f) > 0)
+        return scipy.optimize.brentq(excess, grid[i - 1], grid[i], xtol=1e-10)
+
+    def coupling(q):
+        return abs(2j * np.pi * direct_solve(q, [1.0], 1.5)["position"][0])
+
+    intervals = metric_intervals(example, [0.0, 1.5])
+    got = {
+        "bandwidth": intervals[0].bandwidth_hz,
+        "coupling": intervals[1].coupling_1hz,
+    }
+    for key, metric in (("bandwidth", bandwidth), ("coupling", coupling)):
+        grad = []
+        for n in names + fixed:
+            x = getattr(p, n)
+            h = 1e-4 * abs(x)
+            grad.append(
+                (metric(p.replace(**{n: x + h})) - metric(p.replace(**{n: x - h}))) / (2 * h)
+            )
+        g = np.array(grad)
+        want = 1.959963984540054 * math.sqrt(g @ cov @ g)
+        low, high = got[key]
+        assert low < metric(p) < high, key
+        assert (high - low) / 2 == pytest.approx(want, rel=0.25), key
+
+
+def test_the_bandwidth_table_gives_intervals_only_where_the_fit_bounds_the_parameters(example):
+    from sysid_jms.report.tables import bandwidth_rows
+
+    rows, note = bandwidth_rows(example)
+    assert "95 % intervals" in note and all("[" in row[3] for row in rows if row[3] != "> 200")
+    doc = _doc()
+    doc["parameters"]["c_ant"].update(at_bound=True)
+    rows, note = bandwidth_rows(FitResult.from_dict(doc))
+    assert note.startswith("No intervals") and not any("[" in cell for row in rows for cell in row)
+
+
+def test_the_band_is_the_joint_propagation_of_the_covariance(example):
+    """Oracle: an independent 2x2 solve's log-magnitude gradient and the covariance built here.
+
+    Free block from the correlation and stderrs; fixed k_lc and c_lc with
+    their variance and cross-covariance ``S V`` from the recorded sensitivity.
+    Without the cross term the band near the data is several times too wide
+    (the review's refits at k_lc +-20 %), which this catches.
+    """
+    from sysid_jms.report.bands import model_band
+
+    names, fixed, cov = _oracle_covariance(_doc())
     p = example.values
     ds = next(d for d in example.datasets if d.output == "tension" and d.alpha == 1.5)
     f = ds.points.frequency_hz

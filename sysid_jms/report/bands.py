@@ -9,6 +9,17 @@ the recorded sensitivity of the estimates to them. Where a free parameter
 is not determined (or sits at its bound), or the file does not record that
 sensitivity, there is no band: the fit does not bound the model there, and
 a band would claim it did.
+
+The control metrics (:func:`~sysid_jms.model.bandwidth.control_metrics`:
+bandwidth, largest deviation, coupling) take their 95 % intervals from
+draws of the parameters from the same covariance (a bandwidth is a
+threshold crossing, which a linear propagation would misjudge near a
+ripple's peak): the 2.5 and 97.5 % quantiles over :data:`DRAWS` seeded
+draws. A fixed parameter's draws stop at its physical bound, as its stated
+interval does (a damping of 27 +- 27 N s/m is not drawn below 0). Where
+more than :data:`MAX_INVALID` of the draws of the free parameters are not
+physical (a negative mass, say), the fit does not bound them away from
+that, and there is no interval either.
 """
 
 from __future__ import annotations
@@ -18,13 +29,86 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ..exceptions import ParameterError
 from ..fit import FitResult
 from ..fit.records import DatasetFit
 from ..model import PARAMETER_SPECS, frequency_response
+from ..model.bandwidth import control_metrics
 
-__all__ = ["Band", "model_band"]
+__all__ = ["DRAWS", "MAX_INVALID", "Band", "MetricIntervals", "metric_intervals", "model_band"]
 
 _Z95 = 1.959963984540054
+#: Draws of the parameters behind each control metric's interval.
+DRAWS = 200
+#: Largest fraction of draws that may be unphysical for an interval to be given.
+MAX_INVALID = 0.02
+
+
+@dataclass(frozen=True)
+class MetricIntervals:
+    """95 % intervals (low, high) of one gain's control metrics, from :data:`DRAWS` draws.
+
+    A bandwidth bound of ``inf`` means that the draw's bandwidth reached the
+    highest frequency examined.
+    """
+
+    alpha: float
+    bandwidth_hz: tuple[float, float]
+    max_deviation_db: tuple[float, float]
+    coupling_1hz: tuple[float, float]
+
+
+def metric_intervals(
+    fit: FitResult, alphas: list[float], *, draws: int = DRAWS, seed: int = 0
+) -> list[MetricIntervals] | None:
+    """Return the 95 % intervals of the control metrics at each gain, or None.
+
+    None where the fit gives no joint covariance (see the module docstring)
+    or too many draws are unphysical. The draws are seeded: a report is the
+    same each time it is made.
+    """
+    got = fit.covariance()
+    if got is None:
+        return None
+    names, cov = got
+    p = fit.values
+    centre = np.array([getattr(p, n) for n in names])
+    # a symmetric root (eigh): a covariance that is only positive semi-definite still draws
+    w, v = np.linalg.eigh(cov)
+    root = v * np.sqrt(np.maximum(w, 0.0))
+    z = np.random.default_rng(seed).standard_normal((draws, len(names)))
+    x_all = centre + z @ root.T
+    # a fixed parameter's tolerance may reach below its physical bound (c_lc +- 100 %): its
+    # draws stop at the bound, as its interval does; a free parameter's are not clipped
+    for j, name in enumerate(names):
+        if not fit.parameters[name].vary:
+            spec = PARAMETER_SPECS[name]
+            x_all[:, j] = np.maximum(x_all[:, j], spec.minimum if spec.strictly_positive else 0.0)
+    samples = []
+    for x in x_all:
+        try:
+            samples.append(p.replace(**dict(zip(names, x.tolist(), strict=True))))
+        except ParameterError:
+            continue
+    if len(samples) < (1.0 - MAX_INVALID) * draws:
+        return None
+    out = []
+    for a in alphas:
+        metrics = [control_metrics(q, a) for q in samples]
+
+        def bounds(values: list[float]) -> tuple[float, float]:
+            lo, hi = np.quantile(values, [0.025, 0.975], method="inverted_cdf")
+            return float(lo), float(hi)
+
+        out.append(
+            MetricIntervals(
+                alpha=float(a),
+                bandwidth_hz=bounds([m.bandwidth_hz for m in metrics]),
+                max_deviation_db=bounds([m.max_deviation_db for m in metrics]),
+                coupling_1hz=bounds([m.coupling_1hz for m in metrics]),
+            )
+        )
+    return out
 
 
 @dataclass(frozen=True, eq=False)

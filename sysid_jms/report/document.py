@@ -300,6 +300,7 @@ def _control_blocks(fit: FitResult) -> list[Block]:
                 f"these data ({', '.join(undetermined)} not determined; {advice.rstrip('.')}).",
             )
         ]
+    rows, note = bandwidth_rows(fit)
     return [
         Block(
             "table",
@@ -307,8 +308,9 @@ def _control_blocks(fit: FitResult) -> list[Block]:
             "stiffness response (each gain's own static stiffness k_0), and coupling to joint "
             "position (the paper's Figs. 6-7)",
             BANDWIDTH_HEADER,
-            bandwidth_rows(fit),
-        )
+            rows,
+        ),
+        Block("text", note),
     ]
 
 

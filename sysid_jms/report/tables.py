@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from ..fit import FitResult, measured_dynamics
 from ..fit.records import MeasuredRoot, Root
 from ..model import PARAMETER_SPECS, analyse
-from ..model.bandwidth import control_metrics
+from ..model.bandwidth import ControlMetrics, control_metrics
+from .bands import DRAWS, metric_intervals
 from .verdict import control_gains, run_alphas
 
 __all__ = [
@@ -117,33 +118,71 @@ def parameter_rows(fit: FitResult) -> list[list[str]]:
     return rows
 
 
-def bandwidth_rows(fit: FitResult) -> list[list[str]]:
+def _bandwidth(value: float, max_hz: float, digits: int = 3) -> str:
+    if math.isinf(value):
+        return f"> {max_hz:g}"
+    if value == 0:
+        return "< 1"
+    return _fmt(value, digits)
+
+
+def _within(
+    value: float, bounds: tuple[float, float] | None, fmt: Callable[[float, int], str]
+) -> str:
+    """``value`` and its 95 % interval ``[low, high]``, to as many digits as tell them apart.
+
+    Three significant digits, up to six where the bounds would read the same;
+    just the value when there is no interval.
+    """
+    if bounds is None:
+        return fmt(value, 3)
+    digits = next((d for d in range(3, 7) if fmt(bounds[0], d) != fmt(bounds[1], d)), 6)
+    text, low, high = fmt(value, digits), fmt(bounds[0], digits), fmt(bounds[1], digits)
+    return text if text == low == high else f"{text} [{low}, {high}]"
+
+
+def bandwidth_rows(fit: FitResult) -> tuple[list[list[str]], str]:
     """Tension-control bandwidth, largest deviation and coupling per gain, at the fitted values.
 
     Rows: dedicated control, every other alpha that was run, and the
-    recommended gain when the data determine it.
+    recommended gain when the data determine it; each metric with its 95 %
+    interval in brackets (:func:`.bands.metric_intervals`) where the fit
+    bounds every parameter. Returns the rows and a note that says how the
+    intervals were found, or why there are none.
     """
     p = fit.values
+    gains = control_gains(fit)
+    intervals = metric_intervals(fit, [a for _, a in gains])
     rows = []
-    for label, a in control_gains(fit):
+    for i, (label, a) in enumerate(gains):
         m = control_metrics(p, a)
-        if math.isinf(m.bandwidth_hz):
-            bw = f"> {m.max_hz:g}"
-        elif m.bandwidth_hz == 0:
-            bw = "< 1 (outside at 1 Hz)"
-        else:
-            bw = _fmt(m.bandwidth_hz, 3)
+        iv = intervals[i] if intervals is not None else None
+
+        def bandwidth(x: float, digits: int, m: ControlMetrics = m) -> str:
+            return _bandwidth(x, m.max_hz, digits)
+
         rows.append(
             [
                 label,
                 _fmt(a, 4),
                 _fmt(m.static_stiffness, 4),
-                bw,
-                _fmt(m.max_deviation_db, 3),
-                _fmt(m.coupling_1hz, 3),
+                _within(m.bandwidth_hz, iv and iv.bandwidth_hz, bandwidth),
+                _within(m.max_deviation_db, iv and iv.max_deviation_db, _fmt),
+                _within(m.coupling_1hz, iv and iv.coupling_1hz, _fmt),
             ]
         )
-    return rows
+    if intervals is None:
+        note = (
+            "No intervals: the fit does not bound every parameter (a parameter at its bound, "
+            "a tolerance without its recorded effect, or draws that are not physical), so "
+            "these are the values at the fit, not claims about the rig."
+        )
+    else:
+        note = (
+            f"In brackets: 95 % intervals, the 2.5-97.5 % quantiles over {DRAWS} draws of the "
+            "parameters from the fit's covariance (fixed parameters with their tolerance)."
+        )
+    return rows, note + " A bandwidth of < 1 Hz is outside ±3 dB already at 1 Hz."
 
 
 def _measured(root: MeasuredRoot | None) -> tuple[str, str]:
