@@ -462,6 +462,10 @@ def rig_emulator_command(specimen: str, seed: int, name: str, once: bool) -> Non
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 def info_command(archive: str, as_json: bool) -> None:
     """Say what an archive holds."""
+    from ._files import open_regular
+
+    # a missing or unreadable archive is told before h5py is imported: at once
+    open_regular(archive, error=ArchiveError, what="archive").close()
     from .archive import read_info
 
     info = read_info(archive)
