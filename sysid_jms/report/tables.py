@@ -118,12 +118,17 @@ def parameter_rows(fit: FitResult) -> list[list[str]]:
     return rows
 
 
+def _digits(x: float, digits: int) -> str:
+    """``x`` to ``digits`` significant digits, trailing zeros kept (8.800, not 8.8)."""
+    return _fmt(x, digits) if not math.isfinite(x) else f"{x:#.{digits}g}".rstrip(".")
+
+
 def _bandwidth(value: float, max_hz: float, digits: int = 3) -> str:
     if math.isinf(value):
         return f"> {max_hz:g}"
     if value == 0:
         return "< 1"
-    return _fmt(value, digits)
+    return _digits(value, digits)
 
 
 def _within(
@@ -167,8 +172,8 @@ def bandwidth_rows(fit: FitResult) -> tuple[list[list[str]], str]:
                 _fmt(a, 4),
                 _fmt(m.static_stiffness, 4),
                 _within(m.bandwidth_hz, iv and iv.bandwidth_hz, bandwidth),
-                _within(m.max_deviation_db, iv and iv.max_deviation_db, _fmt),
-                _within(m.coupling_1hz, iv and iv.coupling_1hz, _fmt),
+                _within(m.max_deviation_db, iv and iv.max_deviation_db, _digits),
+                _within(m.coupling_1hz, iv and iv.coupling_1hz, _digits),
             ]
         )
     if intervals is None:
