@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from . import steady
 from .depletion import kept_exact, kept_uniform
 from .flags import clipped_rows, distortion
-from .noise import local_noise, phasor_covariance, weights_gram
+from .noise import local_noise, noise_band_hz, phasor_covariance, weights_gram
 from .regression import fit, make_basis, phasors
 from .settings import EstimatorSettings
 from .transient import ringing_start
@@ -212,6 +212,11 @@ def _fundamental_gram(basis, inverse, x) -> NDArray[np.complex128]:
     return weights_gram(inverse[c : c + 2] @ x)
 
 
+def _band(step: _Step, s: EstimatorSettings, n: int) -> float:
+    """The band whose noise a step's windows are judged in (the shortest window ``n``'s)."""
+    return noise_band_hz([max(1, min(5, s.harmonics)) * step.f], n, step.fs, s.noise_bins)
+
+
 def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]]):
     """Fit the step's window.
 
@@ -225,7 +230,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     the number of finite samples when too few are; and the AR filters of
     the noise's shape fitted to the last third, its AR filters and long
     memory (:attr:`.noise.LocalNoise.ar`, :attr:`.noise.LocalNoise.memory`;
-    None where none is fitted).
+    None where none is fitted); and the band its noise is judged in
+    (:func:`.noise.noise_band_hz`, the same for every window of the step).
     """
     y = np.stack(step.rows)
     omega = 2.0 * math.pi * step.f
@@ -241,8 +247,9 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             power = 0.5 * abs(complex(phasors(p.basis, coefs[p.last])[0, 0])) ** 2
             quiet = _quiet(residual, power)
             kept = _uniform_kept(p, step, s, p.last)
+            band = _band(step, s, residual.shape[1])
             (noise,) = local_noise(
-                residual, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet
+                residual, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet, band_hz=band
             )
             first, settled = steady.steady_start(p, coefs, noise.spectrum, s, noise.dof)
             first, ringing = ringing_start(
@@ -266,13 +273,14 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
         else:
             first = start = 0
             ar = None, None
+            band = _band(step, s, t.size)
             inverse = p.inverse[0]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
         residual = y[:, start:] - coef.T @ x
         gram = _memo(p, ("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
         kept = _uniform_kept(p, step, s, first)
-        return p.basis, coef, inverse, start, x, residual, 1.0, kept, gram, ar
+        return p.basis, coef, inverse, start, x, residual, 1.0, kept, gram, ar, band
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -298,7 +306,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     step.t, step.rows = tf, list(yf)
     kept = functools.partial(kept_exact, x, inverse)
     gram = _fundamental_gram(basis, inverse, x)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram, (None, None)
+    band = _band(step, s, n_grid)
+    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram, (None, None), band
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
@@ -311,7 +320,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
     fitted = _fit_window(step, s, out_flags)
     if isinstance(fitted, int):
         return _short(step, fitted, step_flags | set().union(*out_flags.values()))
-    basis, coef, inverse, start, x, residual, fraction, kept, gram, ar = fitted
+    basis, coef, inverse, start, x, residual, fraction, kept, gram, ar, band = fitted
     ph = phasors(basis, coef)  # (harmonics, channels)
     quiet = _quiet(residual, 0.5 * abs(complex(ph[0, 0])) ** 2)
     top = min(5, s.harmonics)
@@ -325,6 +334,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
         quiet,
         fraction,
         *ar,
+        band_hz=band,
     )
     spectrum = noises[0].spectrum
     cov = phasor_covariance(spectrum, gram)

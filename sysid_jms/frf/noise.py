@@ -60,7 +60,7 @@ import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
 
-__all__ = ["LocalNoise", "local_noise", "phasor_covariance", "weights_gram"]
+__all__ = ["LocalNoise", "local_noise", "noise_band_hz", "phasor_covariance", "weights_gram"]
 
 #: Highest order of the AR shape.
 MAX_ORDER = 20
@@ -70,6 +70,8 @@ MIN_SHAPE_BINS = 64
 CROSS_BINS = 32
 #: Half-run and bound of the skirts' test (:func:`_not_skirts`).
 SKIRT_RUN, SKIRT_BOUND, SKIRT_GUARD = 4, 2.5, 8
+#: Fewest bins in the band whose shape is fitted (:func:`noise_band_hz`).
+MIN_BAND_BINS = 2048
 #: Bins either side of f whose shape :attr:`LocalNoise.colour` keeps.
 COLOUR_BINS = 16
 #: Fewest bins at which a shape is read through the FFT of its filters, not their cosines.
@@ -140,6 +142,7 @@ def local_noise(
     finite_fraction: float = 1.0,
     ar: NDArray[np.float64] | None = None,
     memory: NDArray[np.float64] | None = None,
+    band_hz: float | None = None,
 ) -> list[LocalNoise]:
     """Judge the noise of a residual at each of ``frequencies_hz``.
 
@@ -169,6 +172,12 @@ def local_noise(
         shape is fitted to this residual once, without them (not twice).
     memory : ndarray, optional
         That shape's long memory (:attr:`LocalNoise.memory`); 0 if not given.
+    band_hz : float, optional
+        The band [0, ``band_hz``] whose bins are judged (default: up to
+        ``fs / 2``): the shape is fitted to it as to a whole spectrum (the
+        spectrum of the noise low-passed and resampled at ``2 band_hz``).
+        Give every window of one step the same band (:func:`noise_band_hz`),
+        so that one window's shape can judge another's lines.
 
     Returns
     -------
@@ -189,6 +198,9 @@ def local_noise(
     ok = keep > 0.5
     ok[0] = False
     ok[m // 2 :] = False
+    if band_hz is not None:
+        top = _band_bins(band_hz * m / fs, ok.size)
+        spec, keep, ok = spec[:, :top], keep[:top], ok[:top]
     count = np.count_nonzero(ok)
     if count < 4:  # too few bins: the residual's variance (white)
         return _white(residual, live, columns, finite_fraction, frequencies_hz)
@@ -217,10 +229,10 @@ def local_noise(
     fewer = np.count_nonzero(clean) < count
     ok = clean
     if reuse or (fewer and fitted):
-        # the shape without the lines, fitted to this residual; the levels read it
-        # at a few hundred bins only (they take its colour, not its scale)
+        # the shape without the lines, fitted to this residual (on the band's bins: one
+        # FFT of the filters costs less than reading them at the levels' bins one by one)
         filters, d, models = _shape_fit(power, ok, order_max)
-        shape_of = functools.partial(_shape_at, filters, d, power.shape[1])
+        shape_of = functools.partial(_take, _shape_eval(filters, d, power.shape[1]))
     return _levels(
         spec,
         shape_of,
@@ -238,6 +250,28 @@ def local_noise(
         d,
         models,
     )
+
+
+def noise_band_hz(frequencies_hz: list[float], n: int, fs: float, bins: int) -> float:
+    """Give the band [Hz] that holds what :func:`local_noise` reads at ``frequencies_hz``.
+
+    The highest frequency, plus twice ``bins`` bins and a guard above it, of
+    a window of ``n`` samples (a step's shortest judged window: its bins are
+    the widest), and at least :data:`MIN_BAND_BINS` bins; ``fs / 2`` when
+    that is all. The spectrum's shape above it is not needed: the levels
+    read the bins nearest each frequency, and the shape only whitens them.
+    """
+    df = fs / max(n, 1)
+    need = max(frequencies_hz) / df + 2 * bins + 4 * SKIRT_GUARD
+    return min(max(need, MIN_BAND_BINS) * df, fs / 2.0)
+
+
+def _band_bins(top_bin: float, bins: int) -> int:
+    """Give the bins of a band up to ``top_bin``: a fast FFT length of ``2 (bins - 1)``, at most all."""
+    want = int(math.ceil(top_bin))
+    if want + 1 >= bins:
+        return bins
+    return min(scipy.fft.next_fast_len(max(want, 8), real=True) + 1, bins)
 
 
 def _take(shape: NDArray[np.float64], at: NDArray[np.intp]) -> NDArray[np.float64]:
