@@ -284,6 +284,7 @@ def sweep_command(
     from .acquisition import open_rig
     from .archive import read_info, record_sweep
     from .excitation import load_protocol
+    from .frf.dwell import dwell_rule_for
 
     with _StepProgress(Path(protocol_file).stem, out) as progress:
         progress.phase("starting: reading the protocol, preparing the rig")
@@ -307,10 +308,24 @@ def sweep_command(
                 resume=resume,
                 on_step=progress.step,
                 on_start=progress.start,
+                dwell_rule=dwell_rule_for(protocol),
             )
     info = read_info(out)
     click.echo(f"{out}: complete, {len(info.steps)} steps, seed {info.seed}")
+    if protocol.timing.adaptive:
+        click.echo(_dwell_line(info))
     return progress.timing_code()
+
+
+def _dwell_line(info: Any) -> str:
+    """Say how long an adaptive sweep measured against its plan, and why its steps stopped."""
+    planned = sum(s.dwell_planned_s for s in info.steps)
+    used = sum(s.dwell_s for s in info.steps)
+    stops = {k: sum(s.dwell_stop == k for s in info.steps) for k in ("target", "max_dwell")}
+    return (
+        f"adaptive dwell: measured {used:.1f} s against {planned:.1f} s planned; "
+        f"{stops['target']} step(s) reached the target, {stops['max_dwell']} the maximum dwell"
+    )
 
 
 @contextmanager
@@ -482,10 +497,20 @@ def info_command(archive: str, as_json: bool) -> None:
         console.print(f"abort ({kind}): {info.abort_reason}")
     rows = [
         (str(s.index), f"{s.frequency_hz:.4f}", f"{s.amplitude_mps:.4g}", str(s.n_samples))
+        + (f"{s.dwell_s:.3f}", f"{s.dwell_planned_s:.3f}", s.dwell_stop)
         + (", ".join(s.flags),)
         for s in info.steps
     ]
-    columns = ("step", "frequency [Hz]", "amplitude [m/s]", "samples", "flags")
+    columns = (
+        "step",
+        "frequency [Hz]",
+        "amplitude [m/s]",
+        "samples",
+        "dwell [s]",
+        "planned [s]",
+        "stop",
+        "flags",
+    )
     _show(console, columns, rows, left={"flags"})
 
 

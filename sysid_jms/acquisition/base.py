@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Literal
@@ -10,9 +11,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ..excitation import StepSequence
+from ..excitation import Step, StepSequence
 
-__all__ = ["CHANNELS", "CHANNEL_UNITS", "Recording", "Rig"]
+__all__ = ["CHANNELS", "CHANNEL_UNITS", "DwellCallback", "Recording", "Rig"]
 
 #: Recorded channels, in archive order, with their units.
 CHANNEL_UNITS: dict[str, str] = {
@@ -52,11 +53,15 @@ class Recording:
         samples up to the stop and the ramp to zero after it.
     abort_index : int or None
         Index of the first sample past the limit, or of the fault.
+    extra : dict
+        Rig statistics of the step (plain numbers), e.g. an LSL rig's timing.
     abort_kind : {"limit", "fault"} or None
         Why the step was stopped: a safety limit was reached, or the rig's
         stream misbehaved (see :class:`~sysid_jms.exceptions.RigFault`).
-    extra : dict
-        Rig statistics of the step (plain numbers), e.g. an LSL rig's timing.
+    extended_periods : int
+        Whole periods an adaptive dwell added to the step's measurement
+        (:func:`~sysid_jms.excitation.extend_step` of the sequence played gives
+        the step as it was played; 0: as planned).
     """
 
     step: int
@@ -71,10 +76,15 @@ class Recording:
     abort_index: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     abort_kind: Literal["limit", "fault"] | None = None
+    extended_periods: int = 0
 
     def __post_init__(self) -> None:
         if (self.abort_reason is None) != (self.abort_kind is None):
             raise ValueError("Recording.abort_reason and abort_kind are set together")
+        if not (isinstance(self.extended_periods, int) and self.extended_periods >= 0):
+            raise ValueError(
+                f"Recording.extended_periods must be >= 0, got {self.extended_periods}"
+            )
         n = self.time_s.shape
         if len(n) != 1:
             raise ValueError(f"Recording.time_s must be 1-D, got shape {n}")
@@ -94,6 +104,14 @@ class Recording:
         return {name: getattr(self, name) for name in CHANNELS}
 
 
+#: An adaptive dwell's question to the sweep, each time a step's measurement window has been
+#: measured to its (current) end: ``dwell(step, recording) -> periods``, with the step as it
+#: stands (its ``n_measure`` includes what was added so far) and its samples from the
+#: step's start to the end of the window. It returns the whole periods to measure on (0:
+#: ramp down now).
+DwellCallback = Callable[[Step, Recording], int]
+
+
 class Rig(ABC):
     """A rig that plays the steps of a sweep and records them.
 
@@ -103,6 +121,8 @@ class Rig(ABC):
 
     #: Short name of the rig kind, e.g. ``"sim"``.
     kind: str = "rig"
+    #: Whether :meth:`play` can extend a step's measurement (an adaptive dwell).
+    extends: bool = False
 
     def __enter__(self) -> Rig:
         return self
@@ -125,7 +145,9 @@ class Rig(ABC):
         """
 
     @abstractmethod
-    def play(self, sequence: StepSequence, index: int) -> Recording:
+    def play(
+        self, sequence: StepSequence, index: int, *, dwell: DwellCallback | None = None
+    ) -> Recording:
         """Play step ``index`` of ``sequence`` and return what was recorded.
 
         A rig checks every sample against the protocol's limits with a
@@ -133,6 +155,14 @@ class Rig(ABC):
         the step (a limit, or a fault of the rig's stream), the rig ramps the
         command to zero and returns a Recording with ``abort_reason`` and
         ``abort_kind``.
+
+        With ``dwell`` (a rig whose :attr:`extends` is true), each time the
+        measurement window has been measured to its end, before the ramp down,
+        the rig calls ``dwell(step, recording)`` and measures on for the
+        whole periods it returns (:func:`~sysid_jms.excitation.extend_step`,
+        phase-continuous), every sample checked by the guard as a planned one;
+        at 0 it ramps down as planned. The Recording's ``extended_periods``
+        says how many periods were added.
         """
 
     @abstractmethod

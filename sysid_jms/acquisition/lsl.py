@@ -40,7 +40,7 @@ import numpy as np
 
 from ..exceptions import MissingExtraError, RigError
 from ..excitation import StepSequence, sample_segments
-from .base import Recording, Rig
+from .base import DwellCallback, Recording, Rig
 from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
 
 __all__ = ["DEFAULT_RIG_NAME", "LslRig", "import_pylsl"]
@@ -258,13 +258,19 @@ class LslRig(Rig):
             self._correction_at = now
         return self._correction
 
-    def play(self, sequence: StepSequence, index: int) -> Recording:
+    def play(
+        self, sequence: StepSequence, index: int, *, dwell: DwellCallback | None = None
+    ) -> Recording:
         """Stream step ``index`` to the rig and record its measurements, aligned on the grid.
 
         Every chunk of measurements goes through the step's safety guard; when
         it stops the step (a limit or a fault), the rig is told to hold still,
         the command is ramped to zero, and the Recording carries the cause.
+        This rig does not extend a step (:attr:`extends` is false): ``dwell``
+        must be None.
         """
+        if dwell is not None:
+            raise RigError("the LSL rig cannot extend a step's measurement (an adaptive dwell)")
         self._open(sequence)
         lsl = self.pylsl
         step = sequence.steps[index]

@@ -23,8 +23,9 @@ from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
 from ..excitation import Segment, StepSequence, sample_segments
+from ..excitation.sequence import extend_step
 from ..model import PRESETS, Parameters, balance, physical_matrices
-from .base import Recording, Rig
+from .base import DwellCallback, Recording, Rig
 from .safety import SampleGuard, Stop, stop_ramp
 
 __all__ = ["SPECIMENS", "SensorModel", "SimulatedRig"]
@@ -256,6 +257,7 @@ class SimulatedRig(Rig):
     """
 
     kind = "sim"
+    extends = True
 
     def __init__(
         self,
@@ -303,11 +305,20 @@ class SimulatedRig(Rig):
         key = id(sequence)
         if key not in self._plans or self._plans[key][0] is not sequence:
             modal = _Modal(self.specimen, sequence.alpha)
+            while len(self._plans) >= 4:  # an adaptive dwell makes a new plan per extension
+                del self._plans[next(iter(self._plans))]
             self._plans[key] = (sequence, _Plan(modal, sequence.segments, sequence.sample_rate_hz))
         return self._plans[key][1]
 
     def _measure(
-        self, plan: _Plan, sequence: StepSequence, start: int, n: int, step_index: int
+        self,
+        plan: _Plan,
+        sequence: StepSequence,
+        start: int,
+        n: int,
+        step_index: int,
+        *,
+        rng: np.random.Generator | None = None,
     ) -> tuple[dict[str, np.ndarray], set[str]]:
         fs = sequence.sample_rate_hz
         t = (start + np.arange(n)) / fs
@@ -316,7 +327,7 @@ class SimulatedRig(Rig):
             t,
             outputs,
             pretension_n=sequence.protocol.pretension_n,
-            rng=np.random.default_rng([self.seed, step_index]),
+            rng=rng if rng is not None else np.random.default_rng([self.seed, step_index]),
             drift_phase=self._drift_phase,
         )
         u = sample_segments(plan.segments, start, n, fs)
@@ -331,41 +342,56 @@ class SimulatedRig(Rig):
             flags,
         )
 
-    def play(self, sequence: StepSequence, index: int) -> Recording:
+    def play(
+        self, sequence: StepSequence, index: int, *, dwell: DwellCallback | None = None
+    ) -> Recording:
         """Simulate step ``index`` (from the exact state at its start) and record it.
 
-        The whole step goes through the same safety guard as a live rig's
-        stream, as one chunk: a limit (or a non-finite reading) replays the
-        step up to that sample and ramps the command to zero from there.
+        The samples go through the same safety guard as a live rig's stream: a
+        limit (or a non-finite reading) replays the step up to that sample and
+        ramps the command to zero from there. Without ``dwell`` the step is one
+        chunk; with it, the step is played in parts: to the end of the planned
+        measurement window, then each extension ``dwell`` asks for (every
+        sample of it checked as a planned one), then the ramp down. The
+        noise is drawn part after part from the step's own stream, so a
+        resumed sweep records the same samples.
         """
         started = time.monotonic()
-        step = sequence.steps[index]
-        plan = self._plan(sequence)
-        n = step.n_samples
-        data, flags = self._measure(plan, sequence, step.start_sample, n, index)
-        guard = SampleGuard(
-            sequence.protocol.limits,
-            alpha=sequence.alpha,
-            command_mps=data["command_mps"],
-            displacement_m=sequence.displacement(step.start_sample, n),
-            sample_rate_hz=sequence.sample_rate_hz,
-        )
-        slots = np.arange(n)
-        rows = np.column_stack([data["tension_n"], data["position_m"], slots])
-        stop = (
-            guard.sent(n)
-            or guard.receive(rows, data["time_s"], now_slot=slots, locate=lambda t, i: slots)
-            or guard.finish()
-        )
+        if dwell is None:
+            step = sequence.steps[index]
+            parts = _Parts(self, sequence, index, np.random.default_rng([self.seed, index]))
+            stop = parts.measure(sequence, step.n_samples)
+            if stop is not None:
+                return self._abort(sequence, index, stop)
+            self._pace(step.n_samples, sequence.sample_rate_hz, started)
+            return parts.recording(0)
+        current = sequence
+        parts = _Parts(self, sequence, index, np.random.default_rng([self.seed, index]))
+        added = 0
+        while True:
+            step = current.steps[index]
+            stop = parts.measure(current, step.measure_start + step.n_measure)
+            if stop is not None:
+                return self._abort(current, index, stop, extended=added)
+            more = int(dwell(step, parts.recording(added)))
+            if more <= 0:
+                break
+            current = extend_step(current, index, more)
+            added += more
+        step = current.steps[index]
+        stop = parts.measure(current, step.n_samples)
         if stop is not None:
-            return self._abort(sequence, index, stop)
-        if self.speed is not None:
-            time.sleep(
-                max(0.0, n / sequence.sample_rate_hz / self.speed - (time.monotonic() - started))
-            )
-        return Recording(index, sequence.sample_rate_hz, flags=tuple(sorted(flags)), **data)
+            return self._abort(current, index, stop, extended=added)
+        self._pace(step.n_samples, sequence.sample_rate_hz, started)
+        return parts.recording(added)
 
-    def _abort(self, sequence: StepSequence, index: int, stop: Stop) -> Recording:
+    def _pace(self, n: int, fs: float, started: float) -> None:
+        if self.speed is not None:
+            time.sleep(max(0.0, n / fs / self.speed - (time.monotonic() - started)))
+
+    def _abort(
+        self, sequence: StepSequence, index: int, stop: Stop, *, extended: int = 0
+    ) -> Recording:
         """Replay the step up to the violation, then ramp the command to zero."""
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
@@ -382,5 +408,68 @@ class SimulatedRig(Rig):
             abort_reason=stop.reason,
             abort_index=stop.index,
             abort_kind=stop.kind,
+            extended_periods=extended,
+            **data,
+        )
+
+
+class _Parts:
+    """One step of the simulated rig, measured part by part, each part checked by a guard.
+
+    The parts share the step's noise stream: one part (a fixed dwell) draws
+    exactly what a whole step always drew.
+    """
+
+    def __init__(
+        self, rig: SimulatedRig, sequence: StepSequence, index: int, rng: np.random.Generator
+    ) -> None:
+        self.rig = rig
+        self.index = index
+        self.start = sequence.steps[index].start_sample
+        self.fs = sequence.sample_rate_hz
+        self.rng = rng
+        self.done = 0
+        self.data: dict[str, list[np.ndarray]] = {}
+        self.flags: set[str] = set()
+
+    def measure(self, sequence: StepSequence, upto: int) -> Stop | None:
+        """Measure the step's samples ``[done, upto)`` on ``sequence``'s plan; a Stop on a limit."""
+        n = upto - self.done
+        if n <= 0:
+            return None
+        rig = self.rig
+        plan = rig._plan(sequence)
+        first = self.start + self.done
+        data, flags = rig._measure(plan, sequence, first, n, self.index, rng=self.rng)
+        guard = SampleGuard(
+            sequence.protocol.limits,
+            alpha=sequence.alpha,
+            command_mps=data["command_mps"],
+            displacement_m=sequence.displacement(first, n),
+            sample_rate_hz=self.fs,
+        )
+        slots = np.arange(n)
+        rows = np.column_stack([data["tension_n"], data["position_m"], slots])
+        stop = (
+            guard.sent(n)
+            or guard.receive(rows, data["time_s"], now_slot=slots, locate=lambda t, i: slots)
+            or guard.finish()
+        )
+        if stop is not None:
+            return Stop(stop.kind, self.done + stop.index, stop.reason)
+        for name, values in data.items():
+            self.data.setdefault(name, []).append(values)
+        self.flags |= flags
+        self.done = upto
+        return None
+
+    def recording(self, extended: int) -> Recording:
+        """Return the samples measured so far as a Recording."""
+        data = {name: np.concatenate(parts) for name, parts in self.data.items()}
+        return Recording(
+            self.index,
+            self.fs,
+            flags=tuple(sorted(self.flags)),
+            extended_periods=extended,
             **data,
         )

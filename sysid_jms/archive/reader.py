@@ -34,6 +34,7 @@ from ..excitation.sequence import MAX_STEP_SAMPLES
 
 __all__ = [
     "ABORT_KINDS",
+    "DWELL_STOPS",
     "FORMAT_NAME",
     "MAX_ABS_SAMPLE",
     "MAX_SAMPLES",
@@ -50,7 +51,10 @@ __all__ = [
 ]
 
 FORMAT_NAME = "sysid_jms.archive"
-SCHEMA_VERSION = 1
+#: 2: each step records its planned and achieved dwell and why it stopped (adaptive dwell).
+SCHEMA_VERSION = 2
+#: Why a step's measurement ended: the target sigma, the maximum dwell, or a fixed dwell.
+DWELL_STOPS = ("target", "max_dwell", "fixed")
 #: Most samples a step may hold: the most any protocol's step has (an archive
 #: claiming more is refused before a sample is read; an import refuses a longer step).
 MAX_SAMPLES = MAX_STEP_SAMPLES
@@ -84,6 +88,13 @@ class StepInfo:
     capped : bool or None
         The command amplitude was capped at the protocol's ``max_command_mps``
         (None in archives that do not say).
+    dwell_planned_s, dwell_s : float
+        The measurement window as planned, and as measured [s]; the two are
+        equal but for an adaptive dwell (schema 1: ``n_measure`` / rate).
+    dwell_stop : {"target", "max_dwell", "fixed"}
+        Why the measurement ended (schema 1: ``fixed``).
+    extended_periods : int
+        Whole periods an adaptive dwell added (schema 1: 0).
     """
 
     index: int
@@ -95,6 +106,10 @@ class StepInfo:
     n_measure: int
     flags: tuple[str, ...]
     capped: bool | None = None
+    dwell_planned_s: float = 0.0
+    dwell_s: float = 0.0
+    dwell_stop: str = "fixed"
+    extended_periods: int = 0
 
     @property
     def planned_window(self) -> tuple[int, int]:
@@ -113,6 +128,10 @@ class StepInfo:
             "n_measure": self.n_measure,
             "flags": list(self.flags),
             "capped": self.capped,
+            "dwell_planned_s": self.dwell_planned_s,
+            "dwell_s": self.dwell_s,
+            "dwell_stop": self.dwell_stop,
+            "extended_periods": self.extended_periods,
         }
 
 
@@ -307,10 +326,11 @@ def _read(f: h5py.File, path: str | Path) -> _Contents:
     elif reason:
         kind = "limit"
     seed = root.int("seed", -1, minimum=-1, maximum=2**64 - 1)
+    schema = root.int("schema_version", minimum=1, maximum=SCHEMA_VERSION)
     info = ArchiveInfo(
         specimen_name=_specimen_name(root, label),
         path=str(path),
-        schema_version=root.int("schema_version", minimum=1, maximum=SCHEMA_VERSION),
+        schema_version=schema,
         complete=root.bool("complete"),
         abort_reason=reason or None,
         alpha=root.float("alpha"),
@@ -364,6 +384,28 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
         raise step.fail("attribute 'flags' must be a JSON list of strings")
     for channel in CHANNELS:
         step.vector(channel, n)
+    n_measure = step.int("n_measure", minimum=0, maximum=n - start)
+    # a step of schema 1 records no dwell: it was measured as planned
+    dwell: dict[str, Any] = {"dwell_planned_s": n_measure / fs, "dwell_s": n_measure / fs}
+    if "dwell_stop" in step.obj.attrs:  # schema 2
+        dwell = {
+            "dwell_stop": step.str("dwell_stop"),
+            "extended_periods": step.int("extended_periods", minimum=0, maximum=MAX_SAMPLES),
+            "dwell_planned_s": step.float("dwell_planned_s", minimum=0.0),
+            "dwell_s": step.float("dwell_s", minimum=0.0),
+        }
+        if dwell["dwell_stop"] not in DWELL_STOPS:
+            raise step.fail(
+                f"attribute 'dwell_stop' must be one of {', '.join(DWELL_STOPS)}, "
+                f"got {dwell['dwell_stop']!r}"
+            )
+        if abs(dwell["dwell_s"] - n_measure / fs) > 0.5 / fs:
+            raise step.fail(
+                f"attribute 'dwell_s' is {dwell['dwell_s']:g} s, but n_measure is {n_measure} "
+                f"samples ({n_measure / fs:g} s)"
+            )
+        if dwell["dwell_planned_s"] > dwell["dwell_s"] + 0.5 / fs:
+            raise step.fail("attribute 'dwell_planned_s' exceeds 'dwell_s'")
     return StepInfo(
         index=index,
         frequency_hz=frequency,
@@ -371,9 +413,10 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
         n_samples=n,
         n_ramp=step.int("n_ramp", 0, minimum=0, maximum=n),
         measure_start=start,
-        n_measure=step.int("n_measure", minimum=0, maximum=n - start),
+        n_measure=n_measure,
         flags=tuple(flags),
         capped=step.bool("capped", None),
+        **dwell,
     )
 
 

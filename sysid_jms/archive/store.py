@@ -1,6 +1,6 @@
 """The HDF5 archive: schema, crash-safe writing, validated reading and resuming.
 
-Layout (schema version 1, see docs/archive-format.md)::
+Layout (schema version 2, see docs/archive-format.md)::
 
     /                     attrs: format, schema_version, created_utc, software_version,
                           complete, abort_reason, imported, protocol_name, protocol_sha256,
@@ -9,9 +9,14 @@ Layout (schema version 1, see docs/archive-format.md)::
     /nominal_parameters   attrs: one float per model parameter; attr units (JSON)
     /rig                  attr description (JSON text of the rig's describe())
     /steps/NNNN           one group per completed step: attrs (index, frequency_hz, ...,
-                          flags, complete) and the channel datasets (float64, units attr)
+                          flags, dwell_planned_s, dwell_s, dwell_stop, extended_periods,
+                          complete) and the channel datasets (float64, units attr)
     /abort                present after a stop: the partial step and the ramp down;
                           attrs step, abort_index, reason, flags, kind ("limit" or "fault")
+
+Schema 2 added each step's dwell (planned, achieved, why it stopped); a
+schema 1 archive still reads (its steps were measured as planned), and one
+resumed is continued in schema 1.
 
 Every completed step is written and then flushed before the next begins; a
 step's ``complete`` attribute is written last, so a reader ignores a step that
@@ -49,6 +54,7 @@ from ..model import PARAMETER_SPECS
 from ._stub import exists_error, put_back, set_aside_stub
 from .reader import (
     ABORT_KINDS,
+    DWELL_STOPS,
     FORMAT_NAME,
     MAX_ABS_SAMPLE,
     MAX_SAMPLES,
@@ -68,6 +74,7 @@ from .reader import (
 
 __all__ = [
     "ABORT_KINDS",
+    "DWELL_STOPS",
     "FORMAT_NAME",
     "MAX_ABS_SAMPLE",
     "MAX_SAMPLES",
@@ -146,7 +153,13 @@ class ArchiveWriter:
     """
 
     def __init__(
-        self, handle: HDF5Writer, path: Path, done: int, *, name: Path | None = None
+        self,
+        handle: HDF5Writer,
+        path: Path,
+        done: int,
+        *,
+        name: Path | None = None,
+        recorded: tuple[StepInfo, ...] = (),
     ) -> None:
         self._h = handle
         self._f = handle.file
@@ -154,6 +167,9 @@ class ArchiveWriter:
         self._name = path if name is None else name  # what messages call the archive
         self._done = done
         self._failure: str | None = None
+        #: The steps completed before (a resumed archive's), as read.
+        self.recorded = recorded
+        self._schema = int(self._f.attrs.get("schema_version", SCHEMA_VERSION))
 
     @classmethod
     def _new(
@@ -342,7 +358,7 @@ class ArchiveWriter:
             handle = HDF5Writer(fd, create=False)
         except OSError as exc:
             raise ArchiveError(f"cannot open {label} to continue it: {exc}") from None
-        writer = cls(handle, path, done)
+        writer = cls(handle, path, done, recorded=contents.info.steps)
         try:
             for name in contents.partial:  # a step a crash cut short
                 del handle.file["steps"][name]
@@ -378,14 +394,27 @@ class ArchiveWriter:
         raw = 8 * recording.n_samples * len(CHANNELS)
         self._h.reserve(raw + raw // 64 + (256 << 10))
 
-    def write_step(self, step: Step, recording: Recording) -> None:
+    def write_step(self, step: Step, recording: Recording, *, dwell_stop: str = "fixed") -> None:
         """Write one completed step and flush it to disk.
+
+        Parameters
+        ----------
+        step : Step
+            The step as it was played (an adaptive dwell's extension included).
+        recording : Recording
+        dwell_stop : {"target", "max_dwell", "fixed"}, optional
+            Why its measurement ended (recorded from schema 2 on; an archive
+            of schema 1 being resumed stays schema 1).
 
         Raises
         ------
         ArchiveError
             If the file cannot be written (the steps completed before stay readable).
         """
+        if dwell_stop not in DWELL_STOPS:
+            raise ValueError(
+                f"dwell_stop must be one of {', '.join(DWELL_STOPS)}, not {dwell_stop!r}"
+            )
         self._usable()
         try:
             self._reserve(recording)
@@ -405,6 +434,12 @@ class ArchiveWriter:
             a["measure_start"] = step.measure_start
             a["n_measure"] = step.n_measure
             a["flags"] = json.dumps(list(recording.flags))
+            if self._schema >= 2:
+                fs = float(self._f.attrs["sample_rate_hz"])
+                a["dwell_planned_s"] = step.n_measure_planned / fs
+                a["dwell_s"] = step.n_measure / fs
+                a["dwell_stop"] = dwell_stop
+                a["extended_periods"] = int(recording.extended_periods)
             for key, value in recording.extra.items():  # e.g. an LSL rig's timing statistics
                 a[f"rig_{key}"] = value
             self._h.flush()

@@ -22,6 +22,7 @@ from ..exceptions import ArchiveError, InputFileError, ParameterError
 from ..excitation import Protocol, Step, load_protocol
 from ..fit import FitResult, FitSettings
 from ..frf import FrequencyResponse, estimate_archive, write_frf
+from ..frf.dwell import dwell_rule_for
 from ..report import write_report
 from .jobs import fit_inputs
 
@@ -144,6 +145,7 @@ def identify(
                     seed=seed + i,
                     resume=state == "resume",
                     on_step=on_step,
+                    dwell_rule=dwell_rule_for(protocol),
                     on_start=(lambda first, n, name=protocol.name: on_sweep(name, first, n))
                     if on_sweep
                     else None,

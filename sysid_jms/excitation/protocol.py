@@ -27,6 +27,8 @@ from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, preset
 
 __all__ = [
     "Amplitude",
+    "DWELL_OUTPUTS",
+    "MAX_DWELL_S",
     "FrequencyGrid",
     "HARMONICS",
     "Limits",
@@ -60,6 +62,12 @@ HARMONICS = 5
 #: Sample rates a protocol (and an imported recording) may have [Hz].
 MIN_SAMPLE_RATE_HZ = 100.0
 MAX_SAMPLE_RATE_HZ = 1e6
+#: The outputs an adaptive dwell's target may name (``[timing].target_sigma_rel``).
+DWELL_OUTPUTS = ("tension", "position")
+#: The longest maximum dwell [s] of one step (as long as the longest planned measurement).
+MAX_DWELL_S = 600.0
+#: The most periods in one chunk of an adaptive dwell.
+_MAX_CHUNK_PERIODS = 1000
 #: The largest protocol file read.
 MAX_PROTOCOL_BYTES = 1 << 20
 _MAX_COUNT = 10_000
@@ -243,6 +251,15 @@ class Timing:
     ramp_s, ramp_cycles : float
         Minimum duration of the amplitude ramps that start and end each step,
         in seconds and in cycles.
+    target_sigma_rel : tuple of (str, float), or None
+        Adaptive dwell: each step measures on, in chunks of whole periods,
+        until ``sigma / |H|`` of each named output (in :data:`DWELL_OUTPUTS`)
+        is at most its target; None (the default) is a fixed dwell.
+    max_dwell_s : float or None
+        Adaptive dwell: the longest measurement of a step [s] (at least the
+        planned one); None with a fixed dwell.
+    chunk_periods : int
+        Adaptive dwell: whole periods added to a step's measurement at a time.
     """
 
     settle_cycles: float
@@ -253,6 +270,23 @@ class Timing:
     measure_min_s: float
     ramp_s: float
     ramp_cycles: float
+    target_sigma_rel: tuple[tuple[str, float], ...] | None = None
+    max_dwell_s: float | None = None
+    chunk_periods: int = 10
+
+    def __post_init__(self) -> None:
+        if (self.target_sigma_rel is None) != (self.max_dwell_s is None):
+            raise ProtocolError("Timing: target_sigma_rel and max_dwell_s are set together")
+        for name, value in self.target_sigma_rel or ():
+            if name not in DWELL_OUTPUTS or not 0.0 < value < 1.0:
+                raise ProtocolError(f"Timing: bad target_sigma_rel {name!r} = {value!r}")
+        if not (isinstance(self.chunk_periods, int) and self.chunk_periods >= 1):
+            raise ProtocolError(f"Timing: chunk_periods must be >= 1, got {self.chunk_periods!r}")
+
+    @property
+    def adaptive(self) -> bool:
+        """True when each step's dwell adapts to its FRF's sigma (``target_sigma_rel`` set)."""
+        return self.target_sigma_rel is not None
 
 
 @dataclass(frozen=True)
@@ -433,6 +467,63 @@ def _nominal(sec: _Section) -> Parameters:
         raise ProtocolError(f"[{sec.name}]: {exc}") from None
 
 
+def _target(sec: _Section) -> tuple[tuple[str, float], ...] | None:
+    """Read ``target_sigma_rel``: one number for every output, or a table of some outputs."""
+    raw = sec.get("target_sigma_rel", None)
+    if raw is None:
+        return None
+    key = sec.key("target_sigma_rel")
+    if isinstance(raw, Mapping):
+        if not raw:
+            raise ProtocolError(f"{key} must name at least one of {', '.join(DWELL_OUTPUTS)}")
+        unknown = sorted(set(raw) - set(DWELL_OUTPUTS))
+        if unknown:
+            raise ProtocolError(
+                f"unknown output {_key_text(unknown[0])} in {key}; allowed: "
+                f"{', '.join(DWELL_OUTPUTS)}"
+            )
+        items = [(name, raw[name], f"{key}.{name}") for name in DWELL_OUTPUTS if name in raw]
+    else:
+        items = [(name, raw, key) for name in DWELL_OUTPUTS]
+    out = []
+    for name, value, where in items:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProtocolError(
+                f"{where} must be a number (or a table of outputs), got {_show(value)}"
+            )
+        if not (math.isfinite(value) and 0.0 < value < 1.0):
+            raise ProtocolError(f"{where} must be > 0 and < 1, got {_show(value)}")
+        out.append((name, float(value)))
+    return tuple(out)
+
+
+def _dwell(sec: _Section, grid: FrequencyGrid) -> dict[str, Any]:
+    """Read the adaptive dwell's keys of ``[timing]`` (after the measurement window's)."""
+    target = _target(sec)
+    if target is None:
+        for key in ("max_dwell_s", "chunk_periods"):
+            if key in sec.data:
+                raise ProtocolError(
+                    f"{sec.key(key)} applies to an adaptive dwell only: set "
+                    f"{sec.key('target_sigma_rel')} too, or remove it"
+                )
+        return {}
+    max_dwell = sec.get("max_dwell_s", None)
+    if max_dwell is None:
+        raise ProtocolError(f"{sec.key('target_sigma_rel')} needs {sec.key('max_dwell_s')}")
+    max_dwell = sec.number("max_dwell_s", above=0.0, maximum=MAX_DWELL_S)
+    chunk = sec.number("chunk_periods", 10, minimum=1, maximum=_MAX_CHUNK_PERIODS, integer=True)
+    cycles = sec.data.get("measure_cycles", 10.0)
+    lowest = float(np.min(grid.requested_hz()))
+    planned = max(float(cycles) / lowest, float(sec.data.get("measure_min_s", 1.0)))
+    if max_dwell < planned * (1.0 - 1e-9):
+        raise ProtocolError(
+            f"{sec.key('max_dwell_s')} must be >= the planned measuring time, {planned:.4g} s "
+            f"(at {lowest:.4g} Hz), got {_show(max_dwell)}"
+        )
+    return {"target_sigma_rel": target, "max_dwell_s": max_dwell, "chunk_periods": chunk}
+
+
 def parse_protocol(text: str, *, source: str = "<protocol>") -> Protocol:
     """Parse and validate a protocol from TOML text.
 
@@ -532,6 +623,7 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
         measure_min_s=sec.number("measure_min_s", 1.0, minimum=0.0, maximum=600.0),
         ramp_s=sec.number("ramp_s", 0.1, minimum=0.0, maximum=60.0),
         ramp_cycles=sec.number("ramp_cycles", 1.0, minimum=1.0, maximum=100.0),
+        **_dwell(sec, frequencies),
     )
     sec.done()
 

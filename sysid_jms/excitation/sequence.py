@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
+from dataclasses import replace as _replace
 from typing import IO, TYPE_CHECKING, Literal
 
 import numpy as np
@@ -42,6 +43,8 @@ __all__ = [
     "Step",
     "StepSequence",
     "build_sequence",
+    "dwell_periods",
+    "extend_step",
     "ramp_down_from",
     "sample_segments",
 ]
@@ -128,6 +131,9 @@ class Step:
         Measured-tension amplitude the nominal model predicts [N].
     capped : bool
         True when the tension schedule's command was capped at max_command_mps.
+    n_extended : int
+        Samples an adaptive dwell added to the measurement window (included in
+        ``n_measure``; 0 as planned), see :func:`extend_step`.
     """
 
     index: int
@@ -142,6 +148,12 @@ class Step:
     predicted_tension_n: float
     capped: bool
     n_ramp_down: int
+    n_extended: int = 0
+
+    @property
+    def n_measure_planned(self) -> int:
+        """Samples of the measurement window as planned (before any extension)."""
+        return self.n_measure - self.n_extended
 
     @property
     def n_samples(self) -> int:
@@ -312,6 +324,113 @@ def ramp_down_from(
     return (*kept[:-1], cut), ramp
 
 
+def dwell_periods(sequence: StepSequence, index: int) -> tuple[int, int]:
+    """Return a step's measurement in whole periods: now, and at most (``max_dwell_s``).
+
+    Parameters
+    ----------
+    sequence : StepSequence
+    index : int
+        The step.
+
+    Returns
+    -------
+    periods : int
+        Whole periods of the step's measurement window as it stands (to the
+        nearest period; the window ends within half a sample of one).
+    most : int
+        The most periods an adaptive dwell may reach: those of ``max_dwell_s``
+        (rounded down), and never fewer than planned; with a fixed dwell, the
+        planned periods.
+    """
+    step = sequence.steps[index]
+    fs = sequence.sample_rate_hz
+    f = step.frequency_hz
+    periods = int(round(step.n_measure * f / fs))
+    planned = int(round(step.n_measure_planned * f / fs))
+    cap = sequence.protocol.timing.max_dwell_s
+    if cap is None:
+        return periods, planned
+    return periods, max(planned, int(math.floor(cap * f + 1e-9)))
+
+
+def extend_step(sequence: StepSequence, index: int, periods: int) -> StepSequence:
+    """Lengthen a step's measurement window by whole periods, before its ramp down.
+
+    The steady segment runs on phase-continuously; the window's end is put
+    within half a sample of a whole period (the target is absolute, so
+    extending by 2 then 3 periods gives the same samples as by 5). The ramp
+    down follows as planned, and every later step starts that much later.
+
+    Parameters
+    ----------
+    sequence : StepSequence
+    index : int
+        The step to extend.
+    periods : int
+        Whole periods to add (>= 0; 0 returns ``sequence``).
+
+    Returns
+    -------
+    StepSequence
+        The extended plan (``sequence`` itself is left as it was).
+
+    Raises
+    ------
+    ProtocolError
+        If the extended step would last longer than :data:`MAX_STEP_S` or
+        hold more than :data:`MAX_STEP_SAMPLES`.
+    """
+    if periods < 0:
+        raise ValueError(f"extend_step: periods must be >= 0, got {periods}")
+    if periods == 0:
+        return sequence
+    fs = sequence.sample_rate_hz
+    step = sequence.steps[index]
+    ramp_seg, steady, down = sequence.segments[3 * index : 3 * index + 3]
+    omega = steady.omega
+    p_measure = steady.phase + omega * step.n_settle / fs  # phase where measuring starts
+    now, _ = dwell_periods(sequence, index)
+    n_measure = _samples_to_phase(now + periods, p_measure, omega, fs)
+    n_steady = step.n_settle + n_measure
+    p_end = steady.phase + omega * n_steady / fs
+    ramp_periods = int(round(step.n_ramp * step.frequency_hz / fs))  # the ramp up's, as planned
+    n_down = _samples_to_phase(ramp_periods, p_end, omega, fs)
+    added = n_measure - step.n_measure
+    grown = step.n_ramp + n_steady + n_down
+    if grown > MAX_STEP_SAMPLES or grown / fs > MAX_STEP_S:
+        raise ProtocolError(
+            f"step {index} ({step.frequency_hz:.4g} Hz): extended to {grown / fs:.4g} s, more "
+            f"than a step may last ({MAX_STEP_S:g} s, {MAX_STEP_SAMPLES:g} samples)"
+        )
+    d = step.displacement_m
+    new_step = _replace(
+        step,
+        n_measure=n_measure,
+        n_ramp_down=n_down,
+        n_extended=step.n_extended + added,
+    )
+    shift = grown - step.n_samples
+    new_segments = [
+        ramp_seg,
+        Segment(steady.start_sample, n_steady, omega, steady.phase, steady.d0, steady.d1),
+        Segment(
+            steady.start_sample + n_steady, n_down, omega, p_end % _TWO_PI, d, -d * fs / n_down
+        ),
+    ]
+    later_steps = tuple(
+        _replace(s, start_sample=s.start_sample + shift) for s in sequence.steps[index + 1 :]
+    )
+    later_segments = tuple(
+        _replace(g, start_sample=g.start_sample + shift) for g in sequence.segments[3 * index + 3 :]
+    )
+    return StepSequence(
+        sequence.protocol,
+        (*sequence.steps[:index], new_step, *later_steps),
+        (*sequence.segments[: 3 * index], *new_segments, *later_segments),
+    )
+
+
 def _settle_floor_s(protocol: Protocol) -> float:
     """Time for the nominal model's slowest mode to decay to ``settle_decay``."""
     rates = [
@@ -384,8 +503,10 @@ def build_sequence(protocol: Protocol) -> StepSequence:
         measure_s = max(t.measure_cycles / f, t.measure_min_s)
         ramp_s = max(t.ramp_s, t.ramp_cycles / f)
         settle_s = max(t.settle_cycles / f, t.settle_min_s, settle_floor)
-        # each window is rounded up to whole periods: at most one period more
-        step_s = 2 * ramp_s + settle_s + measure_s + 4 / f
+        # each window is rounded up to whole periods: at most one period more; an adaptive
+        # dwell's step is bounded at its longest
+        longest_s = max(measure_s, t.max_dwell_s or 0.0)
+        step_s = 2 * ramp_s + settle_s + longest_s + 4 / f
         if step_s > MAX_STEP_S:
             raise ProtocolError(
                 f"{where} would last about {step_s:.4g} s, more than {MAX_STEP_S:g} s per "

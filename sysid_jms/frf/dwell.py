@@ -1,0 +1,121 @@
+"""The FRF-backed stopping rule of an adaptive dwell: stop a step once its sigma is small enough.
+
+:func:`sigma_rule` builds the rule that :func:`sysid_jms.archive.record_sweep`
+asks after each chunk of a step's measurement: it estimates the step's FRF
+on the measurement window as it stands (:func:`~sysid_jms.frf.estimate_step`,
+the steady-state test included), and says ``"target"`` once
+``sigma / |H| <= target`` for every output the protocol's
+``[timing].target_sigma_rel`` names; sigma is the estimator's own per-point
+sigma (docs/frf.md), so the rule stops where a fixed dwell of that length
+would have measured as precisely. A flagged estimate (unsettled, distorted,
+clipped, slack, short) never reaches the target: the step measures on to its
+maximum dwell. :func:`dwell_rule_for` builds it from a protocol (None for a
+fixed dwell).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+
+from ..acquisition import Recording
+from ..excitation import Protocol, Step
+from .archive import MEASURED_OUTPUTS
+from .estimator import EstimatorSettings, StepEstimate, estimate_step
+
+__all__ = ["DwellRuleFn", "dwell_rule_for", "relative_sigma", "sigma_rule"]
+
+#: The rule's type: (step as it stands, its samples so far) -> "target" or None.
+DwellRuleFn = Callable[[Step, Recording], "str | None"]
+
+
+def relative_sigma(step: Step, recording: Recording, *, settings: EstimatorSettings | None = None):
+    """Estimate a step's FRF on its measurement window so far; return ``sigma / |H|`` per output.
+
+    Parameters
+    ----------
+    step : Step
+        The step as it stands (``measure_start`` and ``n_measure``).
+    recording : Recording
+        Its samples from the step's start, through the window's end at least.
+    settings : EstimatorSettings, optional
+
+    Returns
+    -------
+    relative : dict
+        Output name (``tension``, ``position``) -> ``sigma / |H|`` (inf where
+        the estimate is not usable).
+    estimate : StepEstimate
+    """
+    channels = recording.channels()
+    end = min(step.measure_start + step.n_measure, recording.n_samples)
+    estimate = estimate_step(
+        channels["time_s"],
+        channels["command_mps"],
+        {name: channels[ch] for name, ch in MEASURED_OUTPUTS.items()},
+        step.frequency_hz,
+        planned=(step.measure_start, end),
+        rig_flags=recording.flags,
+        settings=settings,
+    )
+    return {name: _relative(estimate, name) for name in MEASURED_OUTPUTS}, estimate
+
+
+def _relative(estimate: StepEstimate, name: str) -> float:
+    if estimate.flags.get(name):
+        return math.inf  # a flagged point is not one a fit takes: never on target
+    magnitude = abs(estimate.values[name])
+    sigma = estimate.sigma[name]
+    if not (math.isfinite(sigma) and magnitude > 0.0):
+        return math.inf
+    return sigma / magnitude
+
+
+def sigma_rule(
+    targets: Mapping[str, float], *, settings: EstimatorSettings | None = None
+) -> DwellRuleFn:
+    """Return the rule that stops a step once ``sigma / |H| <= targets[name]`` for every name.
+
+    Parameters
+    ----------
+    targets : mapping
+        Output name (``tension``, ``position``) -> the relative sigma to reach, in (0, 1).
+    settings : EstimatorSettings, optional
+        The estimator's settings (as the archive's estimate will use them).
+
+    Returns
+    -------
+    callable
+        ``rule(step, recording) -> "target" | None``.
+
+    Raises
+    ------
+    ValueError
+        If a target names an unknown output or is not in (0, 1).
+    """
+    goal = dict(targets)
+    if not goal:
+        raise ValueError("sigma_rule: name at least one output")
+    for name, value in goal.items():
+        if name not in MEASURED_OUTPUTS:
+            raise ValueError(
+                f"sigma_rule: unknown output {name!r}; known: {', '.join(MEASURED_OUTPUTS)}"
+            )
+        if not 0.0 < float(value) < 1.0:
+            raise ValueError(f"sigma_rule: the target of {name} must be in (0, 1), got {value!r}")
+
+    def rule(step: Step, recording: Recording) -> str | None:
+        relative, _ = relative_sigma(step, recording, settings=settings)
+        return "target" if all(relative[k] <= v for k, v in goal.items()) else None
+
+    return rule
+
+
+def dwell_rule_for(
+    protocol: Protocol, *, settings: EstimatorSettings | None = None
+) -> DwellRuleFn | None:
+    """Return the protocol's dwell rule (:func:`sigma_rule` of its targets); None if fixed."""
+    target = protocol.timing.target_sigma_rel
+    if target is None:
+        return None
+    return sigma_rule(dict(target), settings=settings)
