@@ -318,7 +318,7 @@ class SimulatedRig(Rig):
         n: int,
         step_index: int,
         *,
-        rng: np.random.Generator | None = None,
+        rng: Any = None,
     ) -> tuple[dict[str, np.ndarray], set[str]]:
         fs = sequence.sample_rate_hz
         t = (start + np.arange(n)) / fs
@@ -352,9 +352,9 @@ class SimulatedRig(Rig):
         ramps the command to zero from there. Without ``dwell`` the step is one
         chunk; with it, the step is played in parts: to the end of the planned
         measurement window, then each extension ``dwell`` asks for (every
-        sample of it checked as a planned one), then the ramp down. The
-        noise is drawn part after part from the step's own stream, so a
-        resumed sweep records the same samples.
+        sample of it checked as a planned one), then the ramp down. Its noise
+        comes from the step's own streams (one per sensor), so neither the
+        parts nor a resumed sweep change a sample.
         """
         started = time.monotonic()
         if dwell is None:
@@ -366,13 +366,13 @@ class SimulatedRig(Rig):
             self._pace(step.n_samples, sequence.sample_rate_hz, started)
             return parts.recording(0)
         current = sequence
-        parts = _Parts(self, sequence, index, np.random.default_rng([self.seed, index]))
+        parts = _Parts(self, sequence, index, _Streams(self.seed, index))
         added = 0
         while True:
             step = current.steps[index]
             stop = parts.measure(current, step.measure_start + step.n_measure)
             if stop is not None:
-                return self._abort(current, index, stop, extended=added)
+                return self._abort(current, index, stop, extended=added, parted=True)
             more = int(dwell(step, parts.recording(added)))
             if more <= 0:
                 break
@@ -381,7 +381,7 @@ class SimulatedRig(Rig):
         step = current.steps[index]
         stop = parts.measure(current, step.n_samples)
         if stop is not None:
-            return self._abort(current, index, stop, extended=added)
+            return self._abort(current, index, stop, extended=added, parted=True)
         self._pace(step.n_samples, sequence.sample_rate_hz, started)
         return parts.recording(added)
 
@@ -390,7 +390,13 @@ class SimulatedRig(Rig):
             time.sleep(max(0.0, n / fs / self.speed - (time.monotonic() - started)))
 
     def _abort(
-        self, sequence: StepSequence, index: int, stop: Stop, *, extended: int = 0
+        self,
+        sequence: StepSequence,
+        index: int,
+        stop: Stop,
+        *,
+        extended: int = 0,
+        parted: bool = False,
     ) -> Recording:
         """Replay the step up to the violation, then ramp the command to zero."""
         step = sequence.steps[index]
@@ -400,7 +406,8 @@ class SimulatedRig(Rig):
         n_down = down.n_samples
         plan = self._plan(sequence, (*kept, down))
         n = stop.index + n_down + int(np.ceil(self.specimen.tau * fs))
-        data, flags = self._measure(plan, sequence, step.start_sample, n, index)
+        rng = _Streams(self.seed, index) if parted else None  # the samples the guard saw
+        data, flags = self._measure(plan, sequence, step.start_sample, n, index, rng=rng)
         return Recording(
             index,
             fs,
@@ -413,16 +420,35 @@ class SimulatedRig(Rig):
         )
 
 
+class _Streams:
+    """The noise of a step played in parts: tension and position each from its own stream.
+
+    :meth:`SensorModel.read` draws the tension's noise, then the position's;
+    with one stream for each, the noise of a sample does not depend on how
+    the step was cut into parts (a replay in one part after a stop draws what
+    the parts drew).
+    """
+
+    def __init__(self, seed: int, index: int) -> None:
+        self._streams = [np.random.default_rng([seed, index, k]) for k in (1, 2)]
+        self._next = 0
+
+    def standard_normal(self, n: int) -> np.ndarray:
+        """Draw ``n`` values from the tension's stream, then (next call) the position's."""
+        out = self._streams[self._next].standard_normal(n)
+        self._next = 1 - self._next
+        return out
+
+
 class _Parts:
     """One step of the simulated rig, measured part by part, each part checked by a guard.
 
-    The parts share the step's noise stream: one part (a fixed dwell) draws
-    exactly what a whole step always drew.
+    The parts share the step's noise: a fixed dwell's one part draws exactly
+    what a whole step always drew; a step played in parts draws from
+    :class:`_Streams`, whatever the parts.
     """
 
-    def __init__(
-        self, rig: SimulatedRig, sequence: StepSequence, index: int, rng: np.random.Generator
-    ) -> None:
+    def __init__(self, rig: SimulatedRig, sequence: StepSequence, index: int, rng: Any) -> None:
         self.rig = rig
         self.index = index
         self.start = sequence.steps[index].start_sample

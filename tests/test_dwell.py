@@ -1,0 +1,448 @@
+"""Adaptive dwell: a step measures on, in chunks of whole periods, to a target sigma or a maximum.
+
+The oracle of the stopping point is the textbook precision of a sinusoid's
+least-squares phasor in white noise (written out here, sharing no code with the
+estimator): over N samples of noise sigma_n, the complex amplitude's error has
+``sqrt(E|dY|^2) = 2 sigma_n / sqrt(N)``, so ``sigma_H / |H| = 2 sigma_n / (sqrt(N) |Y|)``
+with the command known exactly and ``|Y|`` the true tension amplitude (from the
+specimen's model).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+from helpers import PROTOCOLS, ROOT, protocol_text
+
+from sysid_jms.acquisition import CHANNELS, Recording, Rig, SensorModel, SimulatedRig
+from sysid_jms.acquisition.sim import SPECIMENS
+from sysid_jms.archive import read_info, read_step, record_sweep
+from sysid_jms.cli import main
+from sysid_jms.exceptions import ArchiveError, ProtocolError, RigError, SafetyAbort
+from sysid_jms.excitation import build_sequence, load_protocol, parse_protocol
+from sysid_jms.excitation.sequence import dwell_periods, extend_step
+from sysid_jms.frf.dwell import dwell_rule_for
+from sysid_jms.model import frequency_response
+
+QUIET_DRIFT = SensorModel(drift_rate_n_per_s=0.0, drift_amplitude_n=0.0)
+
+
+def adaptive_text(target="0.01", max_dwell="4.0", chunk="2", freqs="[10.0, 25.0]", **more):
+    """A small protocol (2 kHz, planned windows of 0.5 s) with an adaptive dwell."""
+    keys = f"target_sigma_rel = {target}\nmax_dwell_s = {max_dwell}\nchunk_periods = {chunk}"
+    text = protocol_text(freqs=freqs, tension=10.0, **more)
+    return text.replace("ramp_s = 0.05", "ramp_s = 0.05\n" + keys)
+
+
+# -- old protocols are untouched ---------------------------------------------------------------
+
+STEP_FIELDS = (
+    "index",
+    "frequency_hz",
+    "requested_hz",
+    "amplitude_mps",
+    "displacement_m",
+    "start_sample",
+    "n_ramp",
+    "n_settle",
+    "n_measure",
+    "predicted_tension_n",
+    "capped",
+    "n_ramp_down",
+)
+SEGMENT_FIELDS = ("start_sample", "n_samples", "omega", "phase", "d0", "d1")
+#: Recorded with main at 630477a (before the adaptive dwell), by the same hashing.
+GOLDEN = {
+    "elbow_fe_decoupled.toml": "43b1cfcab310635a32d4916e574e29038257d31ec22549a3fc5f1b41329dee0b",
+    "elbow_fe_dedicated.toml": "267cf5f6f2bb119c3354e42b64d803ca7b593029f804afbe9f1f072241c70854",
+    "smoke.toml": "288368b5ccc8221335068419722ea81ccdee0a9aaafc92e4d061014140a48b4d",
+}
+GOLDEN_SMOKE_SEED_7 = "0087e56ecc0c51c5dc031a572820cce85756f7dc7cd12e098b8ba1e95f9913a9"
+
+
+def _canon(value):
+    return value.hex() if isinstance(value, float) else repr(value)
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_the_shipped_protocols_plan_bit_for_bit_as_before(name):
+    seq = build_sequence(load_protocol(PROTOCOLS / name))
+    h = hashlib.sha256()
+    for s in seq.steps:
+        h.update("|".join(_canon(getattr(s, k)) for k in STEP_FIELDS).encode())
+        assert s.n_extended == 0 and s.n_measure_planned == s.n_measure
+    for g in seq.segments:
+        h.update("|".join(_canon(getattr(g, k)) for k in SEGMENT_FIELDS).encode())
+    assert h.hexdigest() == GOLDEN[name]
+
+
+def test_a_seeded_simulated_sweep_records_bit_for_bit_as_before(tmp_path):
+    """The channels of smoke, seed 7, as main recorded them (hashed on this machine's numpy)."""
+    protocol = load_protocol(PROTOCOLS / "smoke.toml")
+    assert not protocol.timing.adaptive and dwell_rule_for(protocol) is None
+    path = tmp_path / "smoke.h5"
+    rule_calls = []
+    record_sweep(  # a rule given to a fixed protocol is not asked
+        protocol, path, rig=SimulatedRig(seed=7), seed=7, dwell_rule=lambda *a: rule_calls.append(a)
+    )
+    h = hashlib.sha256()
+    for step in read_info(path).steps:
+        data = read_step(path, step.index)
+        for ch in CHANNELS:
+            h.update(np.ascontiguousarray(data[ch]).tobytes())
+        assert step.dwell_stop == "fixed" and step.extended_periods == 0
+        assert step.dwell_s == step.dwell_planned_s == step.n_measure / 5000.0
+    assert h.hexdigest() == GOLDEN_SMOKE_SEED_7 and not rule_calls
+
+
+# -- the plan of an extension ----------------------------------------------------------------
+
+
+def test_an_extension_is_whole_periods_phase_continuous_and_moves_later_steps():
+    seq = build_sequence(parse_protocol(adaptive_text(freqs="[7.3, 25.0, 31.0]")))
+    fs = seq.sample_rate_hz
+    one = extend_step(extend_step(seq, 0, 2), 0, 3)
+    assert one == extend_step(seq, 0, 5)  # the target phase is absolute: no error adds up
+    planned, step = seq.steps[0], one.steps[0]
+    periods, most = dwell_periods(one, 0)
+    assert periods == round(planned.n_measure * planned.frequency_hz / fs) + 5
+    assert most == math.floor(4.0 * planned.frequency_hz + 1e-9)
+    # the window ends within half a sample of a whole period, measured from the step's start
+    end = step.n_ramp + step.n_settle + step.n_measure
+    cycles = end * step.frequency_hz / fs
+    assert abs(cycles - round(cycles)) * fs / step.frequency_hz <= 0.5
+    assert step.n_extended == step.n_measure - planned.n_measure > 0
+    shift = step.n_samples - planned.n_samples
+    for a, b in zip(seq.steps[1:], one.steps[1:], strict=True):
+        assert b.start_sample == a.start_sample + shift and b.n_samples == a.n_samples
+    # no jump in the command or the displacement across the whole extended step
+    u = one.command(0, one.steps[1].start_sample)
+    x = one.displacement(0, one.steps[1].start_sample)
+    w = 2 * math.pi * step.frequency_hz
+    assert np.max(np.abs(np.diff(u))) <= 1.2 * step.amplitude_mps * w / fs
+    assert np.max(np.abs(np.diff(x))) <= 1.2 * step.displacement_m * w / fs
+    # one sample before rest, as a planned step's end: |U_F| <= 2 U / n_ramp_down
+    assert abs(u[-1]) <= 2.5 * step.amplitude_mps / step.n_ramp_down
+    assert abs(x[-1]) < 1e-3 * step.displacement_m
+
+
+# -- stopping ----------------------------------------------------------------------------------
+
+
+def oracle_relative_sigma(step, n_samples, alpha=1.5, noise_n=0.05):
+    """sigma_H / |H| of the tension over ``n_samples`` of white noise (see the module docstring)."""
+    gain = abs(
+        frequency_response(SPECIMENS["elbow_mech"], [step.frequency_hz], alpha=alpha).tension
+    )
+    amplitude = float(gain[0]) * step.amplitude_mps
+    return 2.0 * noise_n / (math.sqrt(n_samples) * amplitude)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_step_stops_at_the_target_sigma(tmp_path, seed):
+    """Each step stops at the first chunk whose sigma meets the target, as the oracle predicts.
+
+    The target needs 2.3 and 4.2 times the planned windows (6 and 10 Hz); a
+    chunk (one period) adds 5-9 % of what is needed. The estimator's sigma scatters by a few percent about the oracle's,
+    so the stop is checked to within a factor 1.3 in sigma (1.7 in samples):
+    a rule that stopped at the planned window, or dwelled to the maximum,
+    fails by a factor 2 at least.
+    """
+    target = 1.6e-4
+    text = adaptive_text(target=f"{{ tension = {target} }}", chunk="1", freqs="[6.0, 10.0]")
+    protocol = parse_protocol(text)
+    path = tmp_path / "a.h5"
+    record_sweep(
+        protocol,
+        path,
+        rig=SimulatedRig(seed=seed, sensors=QUIET_DRIFT),
+        seed=seed,
+        dwell_rule=dwell_rule_for(protocol),
+    )
+    info = read_info(path)
+    planned = build_sequence(protocol)
+    for step in info.steps:
+        plan = planned.steps[step.index]
+        chunk = round(2000.0 / plan.frequency_hz)
+        assert step.dwell_stop == "target"
+        assert step.dwell_planned_s == plan.n_measure / 2000.0
+        assert step.dwell_s == step.n_measure / 2000.0 > step.dwell_planned_s
+        assert oracle_relative_sigma(plan, step.n_measure) <= 1.3 * target
+        assert oracle_relative_sigma(plan, step.n_measure - chunk) >= target / 1.3
+        assert step.extended_periods == round(
+            (step.n_measure - plan.n_measure) * plan.frequency_hz / 2000.0
+        )
+    # the archive's own estimate of the whole window meets the target too
+    from sysid_jms.frf import estimate_archive
+
+    tension = estimate_archive(path)[0]
+    assert np.all(tension.sigma / np.abs(tension.value) <= target)
+    assert main(["info", str(path)]) == 0
+
+
+def test_a_target_out_of_reach_stops_at_the_maximum_dwell(tmp_path, capsys):
+    protocol = parse_protocol(adaptive_text(target="1e-6", max_dwell="1.3"))
+    path = tmp_path / "a.h5"
+    asked = []
+    rule = dwell_rule_for(protocol)
+
+    def counting(step, recording):
+        asked.append((step.index, step.n_measure, recording.n_samples))
+        return rule(step, recording)
+
+    record_sweep(protocol, path, rig=SimulatedRig(seed=1), seed=1, dwell_rule=counting)
+    info = read_info(path)
+    assert info.complete and info.schema_version == 2
+    for step in info.steps:
+        f = step.frequency_hz
+        assert step.dwell_stop == "max_dwell"
+        most = math.floor(1.3 * f + 1e-9)  # whole periods within 1.3 s
+        assert abs(step.dwell_s - most / f) <= 0.5 / 2000.0
+        planned = round(step.dwell_planned_s * f)
+        assert step.extended_periods == most - planned
+        # asked at the planned end and after each chunk of 2 periods (the last one cut short)
+        mine = [a for a in asked if a[0] == step.index]
+        assert len(mine) == 1 + math.ceil((most - planned) / 2)
+        # each time with the samples from the step's start to the window's end as it stood
+        assert all(rec == step.measure_start + n for _, n, rec in mine)
+        assert [n for _, n, _ in mine] == sorted({n for _, n, _ in mine})
+    assert main(["info", str(path)]) == 0
+    assert "max_dwell" in capsys.readouterr().out
+
+
+# -- safety ------------------------------------------------------------------------------------
+
+
+def test_limits_hold_on_every_sample_of_an_extension(tmp_path):
+    """A load cell that creeps crosses max_tension_n only while step 1 dwells beyond its plan.
+
+    The sweep stops there: the command ramps down, step 0 is kept, and every
+    sample before the stop is within the limit.
+    """
+    text = adaptive_text(target="1e-6", max_dwell="2.0", max_tension=60.0)
+    protocol = parse_protocol(text)
+    fs = 2000.0
+    seq = build_sequence(protocol)
+    # where step 1's planned and longest measurements end, on the sweep's clock [s]
+    long0 = extend_step(seq, 0, dwell_periods(seq, 0)[1] - dwell_periods(seq, 0)[0])
+    s1 = long0.steps[1]
+    t_planned = (s1.start_sample + s1.measure_start + s1.n_measure) / fs
+    t_longest = t_planned + (dwell_periods(long0, 1)[1] - dwell_periods(long0, 1)[0]) / 25.0
+    # the tension's peak of step 1 without creep, and a creep that crosses the limit midway
+    rig = SimulatedRig(seed=2, sensors=QUIET_DRIFT)
+    peak = float(np.max(rig.play(long0, 1).tension_n))
+    crossing = (t_planned + t_longest) / 2
+    rate = (60.0 - peak) / crossing
+    assert rate > 0 and 40.0 + 10.5 + rate * long0.steps[1].start_sample / fs < 60.0
+    creeping = SensorModel(drift_rate_n_per_s=rate, drift_amplitude_n=0.0)
+    path = tmp_path / "a.h5"
+    with pytest.raises(SafetyAbort) as caught:
+        record_sweep(
+            protocol,
+            path,
+            rig=SimulatedRig(seed=2, sensors=creeping),
+            seed=2,
+            dwell_rule=dwell_rule_for(protocol),
+        )
+    assert caught.value.step == 1
+    info = read_info(path)
+    assert [s.index for s in info.steps] == [0] and info.abort_kind == "limit"
+    assert "max_tension_n" in info.abort_reason
+    with h5py.File(path, "r") as f:
+        abort = f["abort"]
+        at = int(abort.attrs["abort_index"])
+        tension = abort["tension_n"][()]
+        command = abort["command_mps"][()]
+    # it stopped in the extension, at the first sample past the limit
+    assert s1.measure_start + s1.n_measure < at < s1.n_samples + (t_longest - t_planned) * fs
+    assert np.all(tension[:at] <= 60.0) and tension[at] > 60.0
+    assert abs(command[-1]) < 1e-3 * s1.amplitude_mps  # ramped down to rest
+
+
+# -- refusals ----------------------------------------------------------------------------------
+
+BAD_KEYS = [
+    ("target_sigma_rel = 0.0\nmax_dwell_s = 2.0", "[timing].target_sigma_rel must be > 0 and < 1"),
+    ("target_sigma_rel = 1.0\nmax_dwell_s = 2.0", "[timing].target_sigma_rel must be > 0 and < 1"),
+    ('target_sigma_rel = "small"\nmax_dwell_s = 2.0', "[timing].target_sigma_rel must be a number"),
+    ("target_sigma_rel = { force = 0.1 }\nmax_dwell_s = 2.0", "unknown output force"),
+    ("target_sigma_rel = {}\nmax_dwell_s = 2.0", "must name at least one of tension, position"),
+    (
+        "target_sigma_rel = { position = 2.0 }\nmax_dwell_s = 2.0",
+        "[timing].target_sigma_rel.position must be > 0 and < 1",
+    ),
+    ("target_sigma_rel = 0.01", "[timing].target_sigma_rel needs [timing].max_dwell_s"),
+    ("target_sigma_rel = 0.01\nmax_dwell_s = 0.2", "[timing].max_dwell_s must be >= the planned"),
+    ("target_sigma_rel = 0.01\nmax_dwell_s = 1e4", "[timing].max_dwell_s must be <= 600"),
+    ("target_sigma_rel = 0.01\nmax_dwell_s = -1.0", "[timing].max_dwell_s must be > 0"),
+    ("target_sigma_rel = 0.01\nmax_dwell_s = 2.0\nchunk_periods = 0", "chunk_periods must be >= 1"),
+    (
+        "target_sigma_rel = 0.01\nmax_dwell_s = 2.0\nchunk_periods = 1.5",
+        "chunk_periods must be a whole number",
+    ),
+    ("max_dwell_s = 2.0", "[timing].max_dwell_s applies to an adaptive dwell only"),
+    ("chunk_periods = 3", "[timing].chunk_periods applies to an adaptive dwell only"),
+]
+
+
+@pytest.mark.parametrize(("keys", "message"), BAD_KEYS)
+def test_a_bad_dwell_key_is_one_line_and_exit_2(tmp_path, capsys, keys, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(
+        protocol_text(freqs="[10.0, 25.0]").replace("ramp_s = 0.05", "ramp_s = 0.05\n" + keys)
+    )
+    out = tmp_path / "a.h5"
+    code = main(["sweep", str(path), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: ")
+    assert message in err[0], err[0]
+    assert not out.exists()
+
+
+class FixedOnlyRig(Rig):
+    """A rig that cannot extend a step (as the LSL rig, for now)."""
+
+    kind = "fixed-only"
+
+    def play(self, sequence, index, *, dwell=None):
+        raise AssertionError("never played")
+
+    def describe(self):
+        return {"kind": self.kind}
+
+
+def test_an_adaptive_sweep_needs_a_rule_and_a_rig_that_extends(tmp_path):
+    protocol = parse_protocol(adaptive_text())
+    with pytest.raises(ProtocolError, match="needs a dwell rule"):
+        record_sweep(protocol, tmp_path / "a.h5", rig=SimulatedRig())
+    with pytest.raises(RigError, match="cannot extend"):
+        record_sweep(protocol, tmp_path / "a.h5", rig=FixedOnlyRig(), dwell_rule=lambda s, r: None)
+    assert not (tmp_path / "a.h5").exists()
+    with pytest.raises(ValueError, match="returns 'target'"):
+        record_sweep(
+            protocol, tmp_path / "b.h5", rig=SimulatedRig(), dwell_rule=lambda s, r: "bored"
+        )
+
+
+# -- old archives --------------------------------------------------------------------------
+
+
+def test_schema_1_archives_read_as_fixed_and_resume_in_schema_1(tmp_path):
+    """An archive main wrote (schema 1, no dwell attributes) reads, and resumes as schema 1."""
+    for old in sorted((ROOT / "data").glob("*.h5")):
+        for step in read_info(old).steps:
+            assert step.dwell_stop == "fixed" and step.extended_periods == 0
+            assert (
+                step.dwell_s
+                == step.dwell_planned_s
+                == step.n_measure / read_info(old).sample_rate_hz
+            )
+    protocol = parse_protocol(protocol_text(freqs="[10.0, 25.0, 31.0]"))
+    path = tmp_path / "old.h5"
+    whole = tmp_path / "whole.h5"
+    record_sweep(protocol, whole, rig=SimulatedRig(seed=4), seed=4)
+    record_sweep(protocol, path, rig=SimulatedRig(seed=4), seed=4)
+    with h5py.File(path, "r+") as f:  # what main wrote: schema 1, killed after step 1
+        f.attrs["schema_version"] = 1
+        f.attrs["complete"] = False
+        del f["steps/0002"]
+        for group in f["steps"].values():
+            for key in ("dwell_planned_s", "dwell_s", "dwell_stop", "extended_periods"):
+                del group.attrs[key]
+    assert [s.dwell_stop for s in read_info(path).steps] == ["fixed", "fixed"]
+    record_sweep(protocol, path, rig=SimulatedRig(seed=4), seed=4, resume=True)
+    info = read_info(path)
+    assert info.complete and info.schema_version == 1 and len(info.steps) == 3
+    with h5py.File(path, "r") as f:
+        assert "dwell_stop" not in f["steps/0002"].attrs
+    for step in info.steps:
+        for ch in CHANNELS:
+            assert np.array_equal(read_step(path, step.index)[ch], read_step(whole, step.index)[ch])
+
+
+# -- kill -9 and resume --------------------------------------------------------------------
+
+
+def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_archive(tmp_path):
+    """Killed while a later step dwells, resumed: every step as an uninterrupted sweep's.
+
+    The resumed sweep re-plans the extensions the archive recorded, so the
+    later steps start where they did (time stamps, specimen state, noise).
+    """
+    text = adaptive_text(target="{ tension = 1.6e-4 }", freqs="[6.0, 10.0, 8.0]")
+    protocol_file = tmp_path / "adaptive.toml"
+    protocol_file.write_text(text)
+    protocol = load_protocol(protocol_file)
+    reference = tmp_path / "reference.h5"
+    record_sweep(
+        protocol, reference, rig=SimulatedRig(seed=5), seed=5, dwell_rule=dwell_rule_for(protocol)
+    )
+    ref = read_info(reference)
+    assert sum(s.extended_periods > 0 for s in ref.steps) == 3
+    out = tmp_path / "run.h5"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "sysid_jms", "sweep", str(protocol_file), "--out", str(out)]
+    cmd += ["--seed", "5", "--speed", "1.5"]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # a step on disk, the next one dwelling
+            if out.exists() and len(read_info(out).steps) >= 1:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.05)
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+        proc.stderr.close()
+    killed = read_info(out)
+    assert not killed.complete and killed.abort_reason is None and 1 <= len(killed.steps) < 3
+    assert main(["sweep", str(protocol_file), "--out", str(out), "--resume"]) == 0
+    info = read_info(out)
+    assert info.complete and info.seed == 5
+    assert [s.to_dict() for s in info.steps] == [s.to_dict() for s in ref.steps]
+    for step in ref.steps:
+        mine, theirs = read_step(out, step.index), read_step(reference, step.index)
+        for ch in CHANNELS:
+            assert np.array_equal(mine[ch], theirs[ch]), (step.index, ch)
+
+
+def test_resume_refuses_an_archive_whose_extension_the_plan_cannot_give(tmp_path):
+    protocol = parse_protocol(adaptive_text(target="1e-6", max_dwell="1.3"))
+    path = tmp_path / "a.h5"
+    record_sweep(
+        protocol, path, rig=SimulatedRig(seed=1), seed=1, dwell_rule=dwell_rule_for(protocol)
+    )
+    with h5py.File(path, "r+") as f:
+        f.attrs["complete"] = False
+        del f["steps/0001"]
+        f["steps/0000"].attrs["extended_periods"] = 1
+    with pytest.raises(ArchiveError, match="step 0 measured"):
+        record_sweep(
+            protocol,
+            path,
+            rig=SimulatedRig(seed=1),
+            seed=1,
+            resume=True,
+            dwell_rule=dwell_rule_for(protocol),
+        )
+
+
+def test_a_recording_counts_whole_periods():
+    with pytest.raises(ValueError, match="extended_periods"):
+        Recording(0, 1.0, *(np.zeros(1) for _ in CHANNELS), extended_periods=-1)
