@@ -339,13 +339,11 @@ def test_an_adaptive_sweep_needs_a_rule_and_a_rig_that_extends(tmp_path):
 def test_schema_1_archives_read_as_fixed_and_resume_in_schema_1(tmp_path):
     """An archive main wrote (schema 1, no dwell attributes) reads, and resumes as schema 1."""
     for old in sorted((ROOT / "data").glob("*.h5")):
-        for step in read_info(old).steps:
+        info = read_info(old)
+        assert info.schema_version == 1
+        for step in info.steps:
             assert step.dwell_stop == "fixed" and step.extended_periods == 0
-            assert (
-                step.dwell_s
-                == step.dwell_planned_s
-                == step.n_measure / read_info(old).sample_rate_hz
-            )
+            assert step.dwell_s == step.dwell_planned_s == step.n_measure / info.sample_rate_hz
     protocol = parse_protocol(protocol_text(freqs="[10.0, 25.0, 31.0]"))
     path = tmp_path / "old.h5"
     whole = tmp_path / "whole.h5"
