@@ -152,10 +152,11 @@ def test_a_step_stops_at_the_target_sigma(tmp_path, seed):
     """Each step stops at the first chunk whose sigma meets the target, as the oracle predicts.
 
     The target needs 2.3 and 4.2 times the planned windows (6 and 10 Hz); a
-    chunk (one period) adds 5-9 % of what is needed. The estimator's sigma scatters by a few percent about the oracle's,
-    so the stop is checked to within a factor 1.3 in sigma (1.7 in samples):
-    a rule that stopped at the planned window, or dwelled to the maximum,
-    fails by a factor 2 at least.
+    chunk (one period) adds 5-9 % of what is needed. The estimator's sigma
+    scatters by a few percent about the oracle's (at most 12 % in 36 trials
+    tried), so the stop is checked to within a factor 1.3 in sigma (1.7 in
+    samples): a rule that stopped at the planned window (1.5 and 2 times the
+    target) or dwelled to the maximum (0.7 times it) fails.
     """
     target = 1.6e-4
     text = adaptive_text(target=f"{{ tension = {target} }}", chunk="1", freqs="[6.0, 10.0]")
@@ -444,3 +445,123 @@ def test_resume_refuses_an_archive_whose_extension_the_plan_cannot_give(tmp_path
 def test_a_recording_counts_whole_periods():
     with pytest.raises(ValueError, match="extended_periods"):
         Recording(0, 1.0, *(np.zeros(1) for _ in CHANNELS), extended_periods=-1)
+
+
+# -- the LSL rig -----------------------------------------------------------------------------
+
+LSL_PROTOCOL = """
+name = "fake"
+sample_rate_hz = 1000.0
+alpha = 1.5
+pretension_n = 40.0
+
+[frequencies]
+spacing = "list"
+values_hz = [5.0, 12.0]
+
+[timing]
+settle_cycles = 2
+settle_min_s = 0.1
+settle_auto = false
+measure_cycles = 3
+measure_min_s = 0.3
+ramp_s = 0.05
+target_sigma_rel = 0.01
+max_dwell_s = 1.6
+chunk_periods = 2
+
+[amplitude]
+mode = "command"
+command_mps = 0.05
+
+[limits]
+max_tension_n = 100.0
+min_tension_n = 5.0
+max_velocity_mps = 0.3
+max_displacement_m = 0.02
+
+[rig]
+kind = "lsl"
+name = "fake"
+"""
+
+
+def lsl_sweep(tmp_path, script, rule):
+    from fake_lsl import FakeLsl
+    from helpers import bounded
+
+    from sysid_jms.acquisition.lsl import LslRig
+
+    fake = FakeLsl(script)
+    protocol = parse_protocol(LSL_PROTOCOL)
+    path = tmp_path / "lsl.h5"
+    with bounded(60), LslRig("fake", pylsl=fake) as rig:  # virtual time: never hangs
+        try:
+            record_sweep(protocol, path, rig=rig, dwell_rule=rule)
+        except SafetyAbort as exc:
+            return fake, path, exc
+    return fake, path, None
+
+
+def test_the_lsl_rig_measures_on_without_a_break_and_records_what_it_sent(tmp_path):
+    """Step 0 stops at the target after two chunks, step 1 dwells to the maximum (1.6 s)."""
+    from fake_lsl import GAIN, Script
+
+    asked = []
+
+    def rule(step, recording):
+        asked.append((step.index, step.n_measure, recording.n_samples, step.measure_start))
+        enough = step.index == 0 and step.n_extended >= 4 * round(1000.0 / step.frequency_hz)
+        return "target" if enough else None
+
+    fake, path, stopped = lsl_sweep(tmp_path, Script(), rule)
+    assert stopped is None
+    info = read_info(path)
+    assert info.complete and [s.dwell_stop for s in info.steps] == ["target", "max_dwell"]
+    seq = build_sequence(parse_protocol(LSL_PROTOCOL))
+    now, most = dwell_periods(seq, 1)
+    assert [s.extended_periods for s in info.steps] == [4, most - now]
+    for step in info.steps:
+        seq = extend_step(seq, step.index, step.extended_periods)
+    sent = {}
+    for _, g, u in fake.commands:
+        sent.setdefault(g, u)
+    for step in info.steps:
+        plan = seq.steps[step.index]
+        assert step.n_samples == plan.n_samples and step.n_measure == plan.n_measure
+        g = np.arange(plan.start_sample, plan.start_sample + plan.n_samples)
+        assert [k for k in g if k not in sent] == []  # every sample sent, none twice or late
+        u = np.array([sent[k] for k in g])
+        assert np.allclose(u, seq.command(plan.start_sample, plan.n_samples), rtol=0, atol=1e-12)
+        data = read_step(path, step.index)
+        assert np.allclose(data["tension_n"], 40.0 + GAIN * u, rtol=0, atol=1e-9)
+    with h5py.File(path, "r") as f:  # (virtual time: the rule's own time is not tested here)
+        for name in ("0000", "0001"):
+            a = f[f"steps/{name}"].attrs
+            assert a["rig_samples_dropped"] == a["rig_samples_late"] == 0
+            assert a["rig_samples_expected"] == a["n_samples"]
+    # each question saw only what had arrived: at most the window, and short of its end
+    for _, n_measure, n_rec, measure_start in asked:
+        assert measure_start < n_rec < measure_start + n_measure
+
+
+def test_a_limit_reached_in_an_lsl_extension_stops_the_sweep_safely(tmp_path):
+    from fake_lsl import Script
+
+    seq = build_sequence(parse_protocol(LSL_PROTOCOL))
+    seq = extend_step(seq, 0, dwell_periods(seq, 0)[1] - dwell_periods(seq, 0)[0])  # to the max
+    s1 = seq.steps[1]
+    crossing = s1.start_sample + s1.measure_start + s1.n_measure + 30  # in step 1's extension
+    fake, path, stopped = lsl_sweep(tmp_path, Script(tension={crossing: 150.0}), lambda s, r: None)
+    assert stopped is not None and stopped.step == 1 and "max_tension_n" in stopped.reason
+    info = read_info(path)
+    assert [s.index for s in info.steps] == [0] and info.steps[0].dwell_stop == "max_dwell"
+    with h5py.File(path, "r") as f:
+        at = int(f["abort"].attrs["abort_index"])
+        tension = f["abort/tension_n"][()]
+    assert at == crossing - s1.start_sample
+    assert np.all(tension[:at][np.isfinite(tension[:at])] <= 100.0)
+    marker = next(i for i, e in enumerate(fake.events) if e[0] == "marker" and "abort" in e[1])
+    ramp = [e for e in fake.events[marker + 1 :] if e[0] == "command"]
+    assert ramp and abs(ramp[-1][2]) <= 2.5 * 0.05 / len(ramp)  # ramped down to rest
+    assert not any(e[0] == "command" and e[1] > ramp[-1][1] for e in fake.events[marker:])

@@ -40,6 +40,7 @@ import numpy as np
 
 from ..exceptions import MissingExtraError, RigError
 from ..excitation import StepSequence, sample_segments
+from ..excitation.sequence import extend_step
 from .base import DwellCallback, Recording, Rig
 from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
 
@@ -125,6 +126,7 @@ class LslRig(Rig):
     """
 
     kind = "lsl"
+    extends = True
 
     def __init__(
         self,
@@ -266,22 +268,25 @@ class LslRig(Rig):
         Every chunk of measurements goes through the step's safety guard; when
         it stops the step (a limit or a fault), the rig is told to hold still,
         the command is ramped to zero, and the Recording carries the cause.
-        This rig does not extend a step (:attr:`extends` is false): ``dwell``
-        must be None.
+
+        With ``dwell`` (an adaptive dwell), the step's commands are sent to the
+        end of its measurement window; when the last of them is out (``lead_s``
+        before it is due), ``dwell`` is asked with the measurements received so
+        far, and the window's extension, or the ramp down, is appended to the
+        guard and sent on without a break. One answer must come within
+        ``lead_s``, or the stream runs dry (a gap, a fault).
         """
-        if dwell is not None:
-            raise RigError("the LSL rig cannot extend a step's measurement (an adaptive dwell)")
         self._open(sequence)
         lsl = self.pylsl
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
-        n = step.n_samples
-        u = sequence.command(start, n)
+        n = step.n_samples if dwell is None else step.measure_start + step.n_measure
+        growing = _Growing(sequence, index, dwell)
         guard = SampleGuard(
             sequence.protocol.limits,
             alpha=sequence.alpha,
-            command_mps=u,
+            command_mps=sequence.command(start, n),
             displacement_m=sequence.displacement(start, n),
             sample_rate_hz=fs,
             tolerance=self.tolerance,
@@ -299,27 +304,24 @@ class LslRig(Rig):
             self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
         except (RuntimeError, OSError) as exc:  # nothing of this step was sent yet
             stop = guard.fault(f"the marker stream {self.name}_markers failed ({exc})")
-            return self._stopped(sequence, index, guard, stop, t0, shifted)
+            return self._stopped(growing, guard, stop, t0, shifted)
         try:
-            stop = self._run_step(sequence, guard, u, start, t0, locate)
+            stop = self._run_step(growing, guard, start, t0, locate)
         except BaseException as exc:  # Ctrl-C, or a bug: the rig still stops, then it goes on
             self._send_stop(
-                sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
+                growing.sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
             )
             raise
         if stop is not None:
-            return self._stopped(sequence, index, guard, stop, t0, shifted)
+            return self._stopped(growing, guard, stop, t0, shifted)
         with contextlib.suppress(RuntimeError, OSError):  # the step is recorded; the next start
             self._markers.push_sample([f"step_end {index}"])  # finds a failed marker stream
-        return self._recording(sequence, index, guard, u, t0, shifted)
+        return self._recording(growing, guard, t0, shifted)
 
-    def _run_step(
-        self, sequence, guard: SampleGuard, u, start: int, t0: float, locate
-    ) -> Stop | None:
+    def _run_step(self, growing: _Growing, guard: SampleGuard, start: int, t0: float, locate):
         """Send the step's commands and take its measurements until done or stopped."""
         lsl = self.pylsl
-        fs = sequence.sample_rate_hz
-        n = guard.n
+        fs = growing.sequence.sample_rate_hz
         stop: Stop | None = None
         while stop is None:
             # what arrived is checked before anything more is sent
@@ -337,17 +339,25 @@ class LslRig(Rig):
             if stop is not None:
                 break
             stop = guard.judge(now_slot)
-            if stop is not None or guard.complete or guard.judged >= n:
+            if stop is not None or (growing.final and (guard.complete or guard.judged >= guard.n)):
                 stop = stop or guard.finish()
                 break
-            upto = min(n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
+            if not growing.final and guard.pushed >= guard.n:
+                growing.grow(guard)  # the window's commands are out: measure on, or ramp down
+                now = lsl.local_clock()
+            upto = min(guard.n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
             if upto > guard.pushed:
                 lo = guard.pushed
                 stop = guard.allow(upto)
                 if stop is not None:
                     break
                 try:
-                    self._push(sequence, u[lo:upto], start + lo, t0 + np.arange(lo, upto) / fs)
+                    self._push(
+                        growing.sequence,
+                        guard.command_mps[lo:upto],
+                        start + lo,
+                        t0 + np.arange(lo, upto) / fs,
+                    )
                 except (RuntimeError, OSError) as exc:
                     stop = guard.fault(f"the command stream {self.name}_command failed ({exc})")
                     break
@@ -409,8 +419,9 @@ class LslRig(Rig):
             return down, False
         return down, True
 
-    def _stopped(self, sequence, index, guard, stop: Stop, t0: float, shifted: int) -> Recording:
+    def _stopped(self, growing: _Growing, guard, stop: Stop, t0: float, shifted: int) -> Recording:
         """Hold still, ramp the command to zero, record the ramp, and return the stopped step."""
+        sequence, index = growing.sequence, growing.index
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
@@ -452,6 +463,7 @@ class LslRig(Rig):
             stop.index,
             stats,
             stop.kind,
+            growing.added,
         )
 
     def _statistics(self, guard: SampleGuard, start: int, shifted: int) -> dict[str, Any]:
@@ -478,10 +490,12 @@ class LslRig(Rig):
             flags.add("late")
         return flags
 
-    def _recording(self, sequence, index, guard: SampleGuard, u, t0, shifted) -> Recording:
+    def _recording(self, growing: _Growing, guard: SampleGuard, t0, shifted) -> Recording:
+        sequence, index = growing.sequence, growing.index
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         stats = self._statistics(guard, step.start_sample, shifted)
+        u = guard.command_mps
         return Recording(
             index,
             fs,
@@ -492,6 +506,7 @@ class LslRig(Rig):
             guard.position_m,
             tuple(sorted(self._flags(stats))),
             extra=stats,
+            extended_periods=growing.added,
         )
 
     def close(self) -> None:
@@ -505,3 +520,48 @@ class LslRig(Rig):
                 self._inlet.close_stream()
         self._inlet = self._outlet = self._markers = None
         self._sequence_id = None
+
+
+class _Growing:
+    """A step whose measurement an adaptive dwell may extend: its plan as it stands.
+
+    Without a dwell the step is whole from the start (:attr:`final`). With
+    one, :meth:`grow` asks it, once the window's commands are all out, and
+    appends to the guard either the extension it asks for or the ramp down.
+    """
+
+    def __init__(self, sequence: StepSequence, index: int, dwell: DwellCallback | None) -> None:
+        self.sequence = sequence
+        self.index = index
+        self.dwell = dwell
+        self.final = dwell is None
+        self.added = 0
+
+    def grow(self, guard: SampleGuard) -> None:
+        """Ask the dwell with the measurements so far; append the extension or the ramp down."""
+        seq, index = self.sequence, self.index
+        step = seq.steps[index]
+        fs = seq.sample_rate_hz
+        got = np.flatnonzero(guard.received)
+        k = int(got[-1]) + 1 if got.size else 0  # through the last measurement received
+        u = guard.command_mps[:k]
+        so_far = Recording(
+            index,
+            fs,
+            step.start_sample / fs + np.arange(k) / fs,
+            u,
+            seq.alpha * u,
+            guard.tension_n[:k],
+            guard.position_m[:k],
+            extended_periods=self.added,
+        )
+        more = int(self.dwell(step, so_far))  # type: ignore[misc]
+        lo = step.measure_start + step.n_measure
+        if more > 0:
+            seq = self.sequence = extend_step(seq, index, more)
+            self.added += more
+            hi = lo + seq.steps[index].n_measure - step.n_measure
+        else:
+            hi, self.final = step.n_samples, True
+        first = step.start_sample + lo
+        guard.extend(seq.command(first, hi - lo), seq.displacement(first, hi - lo))
