@@ -540,6 +540,9 @@ def test_the_lsl_rig_measures_on_without_a_break_and_records_what_it_sent(tmp_pa
             a = f[f"steps/{name}"].attrs
             assert a["rig_samples_dropped"] == a["rig_samples_late"] == 0
             assert a["rig_samples_expected"] == a["n_samples"]
+    # one sweep, one set of streams: not reopened for the re-planned sequence of step 1
+    texts = [text for _, text in fake.markers]
+    assert texts.count("sweep_end") == 1 and texts[-1] == "sweep_end"
     # each question saw only what had arrived: at most the window, and short of its end
     for _, n_measure, n_rec, measure_start in asked:
         assert measure_start < n_rec < measure_start + n_measure

@@ -146,6 +146,7 @@ class LslRig(Rig):
         self._markers: Any = None
         self._inlet: Any = None
         self._sequence_id: int | None = None
+        self._protocol: Any = None
         self._correction = 0.0
         self._correction_at = -math.inf
 
@@ -171,8 +172,16 @@ class LslRig(Rig):
         """Open the streams and find the rig's measurement stream, checking its form."""
         self._open(sequence)
 
-    def _open(self, sequence: StepSequence) -> None:
+    def _open(self, sequence: StepSequence, *, playing: bool = False) -> None:
+        """Open the streams for ``sequence``, unless they are open for it already.
+
+        While ``playing``, a sequence of the same protocol object is the same
+        sweep (an adaptive dwell re-plans the sequence after each extended
+        step): its streams stay open.
+        """
         if self._sequence_id == id(sequence):
+            return
+        if playing and self._inlet is not None and self._protocol is sequence.protocol:
             return
         self.close()
         lsl = self.pylsl
@@ -225,6 +234,7 @@ class LslRig(Rig):
             ) from None
         self._time_correction(force=True)
         self._sequence_id = id(sequence)
+        self._protocol = sequence.protocol
 
     def _check_form(self, info: Any, fs: float) -> None:
         """Refuse, before anything is commanded, a measurement stream of the wrong form."""
@@ -276,7 +286,7 @@ class LslRig(Rig):
         guard and sent on without a break. One answer must come within
         ``lead_s``, or the stream runs dry (a gap, a fault).
         """
-        self._open(sequence)
+        self._open(sequence, playing=True)
         lsl = self.pylsl
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
@@ -520,6 +530,7 @@ class LslRig(Rig):
                 self._inlet.close_stream()
         self._inlet = self._outlet = self._markers = None
         self._sequence_id = None
+        self._protocol = None
 
 
 class _Growing:
