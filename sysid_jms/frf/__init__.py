@@ -12,6 +12,7 @@ from .archive import (
     frfs_from_estimates,
     load_frfs,
 )
+from .dwell import DwellRuleFn, dwell_rule_for, relative_sigma, sigma_rule
 from .estimator import (
     EstimatorSettings,
     StepEstimate,
@@ -26,6 +27,7 @@ from .synthetic import synthetic_frf
 
 __all__ = [
     "CSV_COLUMNS",
+    "DwellRuleFn",
     "FLAGS",
     "FRF_FORMAT",
     "FRF_SCHEMA_VERSION",
@@ -37,6 +39,7 @@ __all__ = [
     "StepEstimate",
     "clear_plans",
     "describe_input",
+    "dwell_rule_for",
     "estimate_archive",
     "estimate_step",
     "estimate_steps",
@@ -44,6 +47,8 @@ __all__ = [
     "load_frfs",
     "prepare_plans",
     "read_frf",
+    "relative_sigma",
+    "sigma_rule",
     "synthetic_frf",
     "write_frf",
 ]

@@ -29,7 +29,9 @@ __all__ = ["DwellRuleFn", "dwell_rule_for", "relative_sigma", "sigma_rule"]
 DwellRuleFn = Callable[[Step, Recording], "str | None"]
 
 
-def relative_sigma(step: Step, recording: Recording, *, settings: EstimatorSettings | None = None):
+def relative_sigma(
+    step: Step, recording: Recording, *, settings: EstimatorSettings | None = None
+) -> tuple[dict[str, float], StepEstimate]:
     """Estimate a step's FRF on its measurement window so far; return ``sigma / |H|`` per output.
 
     Parameters
