@@ -11,6 +11,7 @@ specimen's model).
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import os
 import signal
@@ -218,6 +219,10 @@ def test_a_target_out_of_reach_stops_at_the_maximum_dwell(tmp_path, capsys):
         assert [n for _, n, _ in mine] == sorted({n for _, n, _ in mine})
     assert main(["info", str(path)]) == 0
     assert "max_dwell" in capsys.readouterr().out
+    assert main(["info", str(path), "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)["steps"]
+    assert [s["dwell_stop"] for s in shown] == ["max_dwell", "max_dwell"]
+    assert [s["dwell_s"] for s in shown] == [s.dwell_s for s in info.steps]
 
 
 # -- safety ------------------------------------------------------------------------------------
@@ -371,7 +376,9 @@ def test_schema_1_archives_read_as_fixed_and_resume_in_schema_1(tmp_path):
 # -- kill -9 and resume --------------------------------------------------------------------
 
 
-def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_archive(tmp_path):
+def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_archive(
+    tmp_path, capsys
+):
     """Killed while a later step dwells, resumed: every step as an uninterrupted sweep's.
 
     The resumed sweep re-plans the extensions the archive recorded, so the
@@ -412,6 +419,8 @@ def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_arc
     killed = read_info(out)
     assert not killed.complete and killed.abort_reason is None and 1 <= len(killed.steps) < 3
     assert main(["sweep", str(protocol_file), "--out", str(out), "--resume"]) == 0
+    said = capsys.readouterr().out
+    assert "adaptive dwell: measured" in said and "3 step(s) reached the target" in said
     info = read_info(out)
     assert info.complete and info.seed == 5
     assert [s.to_dict() for s in info.steps] == [s.to_dict() for s in ref.steps]
