@@ -577,3 +577,19 @@ def test_a_limit_reached_in_an_lsl_extension_stops_the_sweep_safely(tmp_path):
     ramp = [e for e in fake.events[marker + 1 :] if e[0] == "command"]
     assert ramp and abs(ramp[-1][2]) <= 2.5 * 0.05 / len(ramp)  # ramped down to rest
     assert not any(e[0] == "command" and e[1] > ramp[-1][1] for e in fake.events[marker:])
+
+
+def test_only_flags_a_longer_dwell_may_clear_keep_a_point_off_target():
+    from sysid_jms.frf import StepEstimate
+    from sysid_jms.frf.dwell import _relative
+
+    def estimate(*flags):
+        return StepEstimate(
+            5.0, {"tension": 2.0 + 0j}, {"tension": 0.002}, {}, {}, 100, 0.0, 1.0,
+            {"tension": tuple(flags)},
+        )  # fmt: skip
+
+    assert _relative(estimate(), "tension") == pytest.approx(1e-3)
+    assert _relative(estimate("distorted", "clipped"), "tension") == pytest.approx(1e-3)
+    assert _relative(estimate("unsettled"), "tension") == math.inf
+    assert _relative(estimate("short"), "tension") == math.inf

@@ -7,9 +7,12 @@ the steady-state test included), and says ``"target"`` once
 ``sigma / |H| <= target`` for every output the protocol's
 ``[timing].target_sigma_rel`` names; sigma is the estimator's own per-point
 sigma (docs/frf.md), so the rule stops where a fixed dwell of that length
-would have measured as precisely. A flagged estimate (unsettled, distorted,
-clipped, slack, short) never reaches the target: the step measures on to its
-maximum dwell. :func:`dwell_rule_for` builds it from a protocol (None for a
+would have measured as precisely. An estimate flagged ``unsettled`` or
+``short`` never reaches the target (measuring on may cure those: the
+steady-state test then starts the window later); the other flags
+(``distorted``, ``clipped``, ``slack``, ``nan``) do not stop a step from
+reaching it, since no dwell cures them (the archive's estimate flags the point
+all the same). :func:`dwell_rule_for` builds it from a protocol (None for a
 fixed dwell).
 """
 
@@ -23,7 +26,7 @@ from ..excitation import Protocol, Step
 from .archive import MEASURED_OUTPUTS
 from .estimator import EstimatorSettings, StepEstimate, estimate_step
 
-__all__ = ["DwellRuleFn", "dwell_rule_for", "relative_sigma", "sigma_rule"]
+__all__ = ["CURABLE_FLAGS", "DwellRuleFn", "dwell_rule_for", "relative_sigma", "sigma_rule"]
 
 #: The rule's type: (step as it stands, its samples so far) -> "target" or None.
 DwellRuleFn = Callable[[Step, Recording], "str | None"]
@@ -46,7 +49,7 @@ def relative_sigma(
     -------
     relative : dict
         Output name (``tension``, ``position``) -> ``sigma / |H|`` (inf where
-        the estimate is not usable).
+        the estimate is not usable, or flagged with one of :data:`CURABLE_FLAGS`).
     estimate : StepEstimate
     """
     channels = recording.channels()
@@ -63,9 +66,13 @@ def relative_sigma(
     return {name: _relative(estimate, name) for name in MEASURED_OUTPUTS}, estimate
 
 
+#: Flags that a longer dwell may clear: a point flagged so is never on target.
+CURABLE_FLAGS = ("short", "unsettled")
+
+
 def _relative(estimate: StepEstimate, name: str) -> float:
-    if estimate.flags.get(name):
-        return math.inf  # a flagged point is not one a fit takes: never on target
+    if any(flag in CURABLE_FLAGS for flag in estimate.flags.get(name, ())):
+        return math.inf
     magnitude = abs(estimate.values[name])
     sigma = estimate.sigma[name]
     if not (math.isfinite(sigma) and magnitude > 0.0):
