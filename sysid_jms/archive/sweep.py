@@ -19,12 +19,11 @@ from ..excitation import Protocol, Step, StepSequence, build_sequence
 from ..excitation.sequence import dwell_periods, extend_step
 from .store import ArchiveWriter
 
-__all__ = ["DWELL_STOPS", "DwellRule", "DwellStop", "record_sweep"]
+__all__ = ["DwellRule", "DwellStop", "record_sweep"]
 
-#: Why a step's measurement ended: its FRF reached the target sigma, it reached the
-#: maximum dwell, or the protocol's dwell is fixed.
+#: Why a step's measurement ended (:data:`~sysid_jms.archive.reader.DWELL_STOPS`): its FRF
+#: reached the target sigma, it reached the maximum dwell, or the protocol's dwell is fixed.
 DwellStop = Literal["target", "max_dwell", "fixed"]
-DWELL_STOPS: tuple[str, ...] = ("target", "max_dwell", "fixed")
 #: An adaptive dwell's stopping rule: ``rule(step, recording)`` with the step as it stands
 #: and its samples from its start to the end of its measurement window so far; returns
 #: ``"target"`` (or ``"max_dwell"``) to stop, None to measure on.

@@ -507,6 +507,7 @@ def _dwell(sec: _Section, grid: FrequencyGrid) -> dict[str, Any]:
                     f"{sec.key(key)} applies to an adaptive dwell only: set "
                     f"{sec.key('target_sigma_rel')} too, or remove it"
                 )
+        sec.used.update(("max_dwell_s", "chunk_periods"))  # named among the allowed keys
         return {}
     max_dwell = sec.get("max_dwell_s", None)
     if max_dwell is None:
