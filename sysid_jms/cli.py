@@ -321,10 +321,13 @@ def _dwell_line(info: Any) -> str:
     """Say how long an adaptive sweep measured against its plan, and why its steps stopped."""
     planned = sum(s.dwell_planned_s for s in info.steps)
     used = sum(s.dwell_s for s in info.steps)
-    stops = {k: sum(s.dwell_stop == k for s in info.steps) for k in ("target", "max_dwell")}
+    stops = {
+        k: sum(s.dwell_stop == k for s in info.steps) for k in ("target", "flagged", "max_dwell")
+    }
     return (
         f"adaptive dwell: measured {used:.1f} s against {planned:.1f} s planned; "
-        f"{stops['target']} step(s) reached the target, {stops['max_dwell']} the maximum dwell"
+        f"{stops['target']} step(s) reached the target, {stops['max_dwell']} the maximum dwell, "
+        f"{stops['flagged']} stopped early as flagged"
     )
 
 

@@ -11,7 +11,7 @@ from .._lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
-        ".base": ("CHANNEL_UNITS", "CHANNELS", "Recording", "Rig"),
+        ".base": ("CHANNEL_UNITS", "CHANNELS", "DwellCallback", "Recording", "Rig"),
         ".safety": ("SampleGuard", "Stop", "StreamTolerance", "stop_ramp"),
         ".select": ("open_rig",),
         ".sim": ("SPECIMENS", "SensorModel", "SimulatedRig"),

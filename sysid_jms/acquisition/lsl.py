@@ -40,7 +40,6 @@ import numpy as np
 
 from ..exceptions import MissingExtraError, RigError
 from ..excitation import StepSequence, sample_segments
-from ..excitation.sequence import extend_step
 from .base import DwellCallback, Recording, Rig
 from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
 
@@ -126,7 +125,6 @@ class LslRig(Rig):
     """
 
     kind = "lsl"
-    extends = True
 
     def __init__(
         self,
@@ -146,7 +144,6 @@ class LslRig(Rig):
         self._markers: Any = None
         self._inlet: Any = None
         self._sequence_id: int | None = None
-        self._protocol: Any = None
         self._correction = 0.0
         self._correction_at = -math.inf
 
@@ -172,16 +169,8 @@ class LslRig(Rig):
         """Open the streams and find the rig's measurement stream, checking its form."""
         self._open(sequence)
 
-    def _open(self, sequence: StepSequence, *, playing: bool = False) -> None:
-        """Open the streams for ``sequence``, unless they are open for it already.
-
-        While ``playing``, a sequence of the same protocol object is the same
-        sweep (an adaptive dwell re-plans the sequence after each extended
-        step): its streams stay open.
-        """
+    def _open(self, sequence: StepSequence) -> None:
         if self._sequence_id == id(sequence):
-            return
-        if playing and self._inlet is not None and self._protocol is sequence.protocol:
             return
         self.close()
         lsl = self.pylsl
@@ -234,7 +223,6 @@ class LslRig(Rig):
             ) from None
         self._time_correction(force=True)
         self._sequence_id = id(sequence)
-        self._protocol = sequence.protocol
 
     def _check_form(self, info: Any, fs: float) -> None:
         """Refuse, before anything is commanded, a measurement stream of the wrong form."""
@@ -279,24 +267,25 @@ class LslRig(Rig):
         it stops the step (a limit or a fault), the rig is told to hold still,
         the command is ramped to zero, and the Recording carries the cause.
 
-        With ``dwell`` (an adaptive dwell), the step's commands are sent to the
-        end of its measurement window; when the last of them is out (``lead_s``
-        before it is due), ``dwell`` is asked with the measurements received so
-        far, and the window's extension, or the ramp down, is appended to the
-        guard and sent on without a break. One answer must come within
-        ``lead_s``, or the stream runs dry (a gap, a fault).
+        This rig does not extend a step (:attr:`extends` is false; docs/lsl.md):
+        a ``dwell`` is refused before anything is sent.
         """
-        self._open(sequence, playing=True)
+        if dwell is not None:
+            raise RigError(
+                "the lsl rig cannot extend a step's measurement (an adaptive dwell); "
+                "use a fixed dwell"
+            )
+        self._open(sequence)
         lsl = self.pylsl
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
-        n = step.n_samples if dwell is None else step.measure_start + step.n_measure
-        growing = _Growing(sequence, index, dwell)
+        n = step.n_samples
+        u = sequence.command(start, n)
         guard = SampleGuard(
             sequence.protocol.limits,
             alpha=sequence.alpha,
-            command_mps=sequence.command(start, n),
+            command_mps=u,
             displacement_m=sequence.displacement(start, n),
             sample_rate_hz=fs,
             tolerance=self.tolerance,
@@ -314,24 +303,27 @@ class LslRig(Rig):
             self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
         except (RuntimeError, OSError) as exc:  # nothing of this step was sent yet
             stop = guard.fault(f"the marker stream {self.name}_markers failed ({exc})")
-            return self._stopped(growing, guard, stop, t0, shifted)
+            return self._stopped(sequence, index, guard, stop, t0, shifted)
         try:
-            stop = self._run_step(growing, guard, start, t0, locate)
+            stop = self._run_step(sequence, guard, u, start, t0, locate)
         except BaseException as exc:  # Ctrl-C, or a bug: the rig still stops, then it goes on
             self._send_stop(
-                growing.sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
+                sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
             )
             raise
         if stop is not None:
-            return self._stopped(growing, guard, stop, t0, shifted)
+            return self._stopped(sequence, index, guard, stop, t0, shifted)
         with contextlib.suppress(RuntimeError, OSError):  # the step is recorded; the next start
             self._markers.push_sample([f"step_end {index}"])  # finds a failed marker stream
-        return self._recording(growing, guard, t0, shifted)
+        return self._recording(sequence, index, guard, u, t0, shifted)
 
-    def _run_step(self, growing: _Growing, guard: SampleGuard, start: int, t0: float, locate):
+    def _run_step(
+        self, sequence, guard: SampleGuard, u, start: int, t0: float, locate
+    ) -> Stop | None:
         """Send the step's commands and take its measurements until done or stopped."""
         lsl = self.pylsl
-        fs = growing.sequence.sample_rate_hz
+        fs = sequence.sample_rate_hz
+        n = guard.n
         stop: Stop | None = None
         while stop is None:
             # what arrived is checked before anything more is sent
@@ -349,25 +341,17 @@ class LslRig(Rig):
             if stop is not None:
                 break
             stop = guard.judge(now_slot)
-            if stop is not None or (growing.final and (guard.complete or guard.judged >= guard.n)):
+            if stop is not None or guard.complete or guard.judged >= n:
                 stop = stop or guard.finish()
                 break
-            if not growing.final and guard.pushed >= guard.n:
-                growing.grow(guard)  # the window's commands are out: measure on, or ramp down
-                now = lsl.local_clock()
-            upto = min(guard.n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
+            upto = min(n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
             if upto > guard.pushed:
                 lo = guard.pushed
                 stop = guard.allow(upto)
                 if stop is not None:
                     break
                 try:
-                    self._push(
-                        growing.sequence,
-                        guard.command_mps[lo:upto],
-                        start + lo,
-                        t0 + np.arange(lo, upto) / fs,
-                    )
+                    self._push(sequence, u[lo:upto], start + lo, t0 + np.arange(lo, upto) / fs)
                 except (RuntimeError, OSError) as exc:
                     stop = guard.fault(f"the command stream {self.name}_command failed ({exc})")
                     break
@@ -429,9 +413,8 @@ class LslRig(Rig):
             return down, False
         return down, True
 
-    def _stopped(self, growing: _Growing, guard, stop: Stop, t0: float, shifted: int) -> Recording:
+    def _stopped(self, sequence, index, guard, stop: Stop, t0: float, shifted: int) -> Recording:
         """Hold still, ramp the command to zero, record the ramp, and return the stopped step."""
-        sequence, index = growing.sequence, growing.index
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
@@ -473,7 +456,6 @@ class LslRig(Rig):
             stop.index,
             stats,
             stop.kind,
-            growing.added,
         )
 
     def _statistics(self, guard: SampleGuard, start: int, shifted: int) -> dict[str, Any]:
@@ -500,12 +482,10 @@ class LslRig(Rig):
             flags.add("late")
         return flags
 
-    def _recording(self, growing: _Growing, guard: SampleGuard, t0, shifted) -> Recording:
-        sequence, index = growing.sequence, growing.index
+    def _recording(self, sequence, index, guard: SampleGuard, u, t0, shifted) -> Recording:
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         stats = self._statistics(guard, step.start_sample, shifted)
-        u = guard.command_mps
         return Recording(
             index,
             fs,
@@ -516,7 +496,6 @@ class LslRig(Rig):
             guard.position_m,
             tuple(sorted(self._flags(stats))),
             extra=stats,
-            extended_periods=growing.added,
         )
 
     def close(self) -> None:
@@ -530,49 +509,3 @@ class LslRig(Rig):
                 self._inlet.close_stream()
         self._inlet = self._outlet = self._markers = None
         self._sequence_id = None
-        self._protocol = None
-
-
-class _Growing:
-    """A step whose measurement an adaptive dwell may extend: its plan as it stands.
-
-    Without a dwell the step is whole from the start (:attr:`final`). With
-    one, :meth:`grow` asks it, once the window's commands are all out, and
-    appends to the guard either the extension it asks for or the ramp down.
-    """
-
-    def __init__(self, sequence: StepSequence, index: int, dwell: DwellCallback | None) -> None:
-        self.sequence = sequence
-        self.index = index
-        self.dwell = dwell
-        self.final = dwell is None
-        self.added = 0
-
-    def grow(self, guard: SampleGuard) -> None:
-        """Ask the dwell with the measurements so far; append the extension or the ramp down."""
-        seq, index = self.sequence, self.index
-        step = seq.steps[index]
-        fs = seq.sample_rate_hz
-        got = np.flatnonzero(guard.received)
-        k = int(got[-1]) + 1 if got.size else 0  # through the last measurement received
-        u = guard.command_mps[:k]
-        so_far = Recording(
-            index,
-            fs,
-            step.start_sample / fs + np.arange(k) / fs,
-            u,
-            seq.alpha * u,
-            guard.tension_n[:k],
-            guard.position_m[:k],
-            extended_periods=self.added,
-        )
-        more = int(self.dwell(step, so_far))  # type: ignore[misc]
-        lo = step.measure_start + step.n_measure
-        if more > 0:
-            seq = self.sequence = extend_step(seq, index, more)
-            self.added += more
-            hi = lo + seq.steps[index].n_measure - step.n_measure
-        else:
-            hi, self.final = step.n_samples, True
-        first = step.start_sample + lo
-        guard.extend(seq.command(first, hi - lo), seq.displacement(first, hi - lo))

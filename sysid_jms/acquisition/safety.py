@@ -216,35 +216,6 @@ class SampleGuard:
                     return self._halt("limit", lo + k, what.format(float(values[k]), limit))
         return None
 
-    def extend(self, command_mps: NDArray[np.float64], displacement_m: NDArray[np.float64]) -> None:
-        """Append planned samples to the step: an adaptive dwell's extension, or the ramp after it.
-
-        The new samples are checked as the first ones were: by :meth:`allow`
-        before they are sent, by :meth:`receive` as they arrive, and by
-        :meth:`judge` (the dropped and late fractions count the whole step).
-        """
-        command_mps = np.asarray(command_mps, dtype=float)
-        displacement_m = np.asarray(displacement_m, dtype=float)
-        m = command_mps.shape[0]
-        if command_mps.shape != (m,) or displacement_m.shape != (m,):
-            raise ValueError(
-                "SampleGuard.extend: command and displacement must be 1-D of equal length"
-            )
-        self.command_mps = np.concatenate([self.command_mps, command_mps])
-        self.displacement_m = np.concatenate([self.displacement_m, displacement_m])
-        for name, fill in (
-            ("tension_n", np.nan),
-            ("position_m", np.nan),
-            ("echoed", -1.0),
-            ("arrival", np.nan),
-        ):
-            setattr(self, name, np.concatenate([getattr(self, name), np.full(m, fill)]))
-        self.received = np.concatenate([self.received, np.zeros(m, dtype=bool)])
-        self.late = np.concatenate([self.late, np.zeros(m, dtype=bool)])
-        self.n += m
-        self.max_missing = int(math.floor(self.tolerance.max_dropped_fraction * self.n + 1e-9))
-        self.max_late = int(math.floor(self.tolerance.max_late_fraction * self.n + 1e-9))
-
     def receive(
         self,
         rows: Any,

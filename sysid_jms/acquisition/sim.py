@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
 from ..excitation import Segment, StepSequence, sample_segments
-from ..excitation.sequence import extend_step
+from ..excitation.sequence import dwell_periods, extend_step
 from ..model import PRESETS, Parameters, balance, physical_matrices
 from .base import DwellCallback, Recording, Rig
 from .safety import SampleGuard, Stop, stop_ramp
@@ -352,7 +352,10 @@ class SimulatedRig(Rig):
         ramps the command to zero from there. Without ``dwell`` the step is one
         chunk; with it, the step is played in parts: to the end of the planned
         measurement window, then each extension ``dwell`` asks for (every
-        sample of it checked as a planned one), then the ramp down. Its noise
+        sample of it checked as a planned one; a request is cut to what
+        ``max_dwell_s`` allows, :func:`~sysid_jms.excitation.dwell_periods`),
+        then the ramp down. With a ``speed``, each part is paced as it is
+        measured. Its noise
         comes from the step's own streams (one per sensor), so neither the
         parts nor a resumed sweep change a sample.
         """
@@ -366,6 +369,7 @@ class SimulatedRig(Rig):
             self._pace(step.n_samples, sequence.sample_rate_hz, started)
             return parts.recording(0)
         current = sequence
+        fs = sequence.sample_rate_hz
         parts = _Parts(self, sequence, index, _Streams(self.seed, index))
         added = 0
         while True:
@@ -373,8 +377,10 @@ class SimulatedRig(Rig):
             stop = parts.measure(current, step.measure_start + step.n_measure)
             if stop is not None:
                 return self._abort(current, index, stop, extended=added, parted=True)
-            more = int(dwell(step, parts.recording(added)))
-            if more <= 0:
+            self._pace(parts.done, fs, started)  # each part takes its time, as on a live rig
+            periods, most = dwell_periods(current, index)
+            more = min(int(dwell(step, parts.recording(added))), most - periods)
+            if more <= 0:  # never past max_dwell_s, whatever the callback asks
                 break
             current = extend_step(current, index, more)
             added += more
@@ -382,7 +388,7 @@ class SimulatedRig(Rig):
         stop = parts.measure(current, step.n_samples)
         if stop is not None:
             return self._abort(current, index, stop, extended=added, parted=True)
-        self._pace(step.n_samples, sequence.sample_rate_hz, started)
+        self._pace(step.n_samples, fs, started)
         return parts.recording(added)
 
     def _pace(self, n: int, fs: float, started: float) -> None:

@@ -15,6 +15,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         ".reader": ("MAX_STEPS",),
         ".store": (
             "ABORT_KINDS",
+            "DWELL_STOPS",
             "FORMAT_NAME",
             "MAX_ABS_SAMPLE",
             "MAX_SAMPLES",
@@ -29,6 +30,6 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "read_protocol_text",
             "read_step",
         ),
-        ".sweep": ("record_sweep",),
+        ".sweep": ("DwellRule", "record_sweep"),
     },
 )

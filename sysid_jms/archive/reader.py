@@ -53,8 +53,9 @@ __all__ = [
 FORMAT_NAME = "sysid_jms.archive"
 #: 2: each step records its planned and achieved dwell and why it stopped (adaptive dwell).
 SCHEMA_VERSION = 2
-#: Why a step's measurement ended: the target sigma, the maximum dwell, or a fixed dwell.
-DWELL_STOPS = ("target", "max_dwell", "fixed")
+#: Why a step's measurement ended: the target sigma, a flag no dwell clears (stopped early),
+#: the maximum dwell, or a fixed dwell.
+DWELL_STOPS = ("target", "flagged", "max_dwell", "fixed")
 #: Most samples a step may hold: the most any protocol's step has (an archive
 #: claiming more is refused before a sample is read; an import refuses a longer step).
 MAX_SAMPLES = MAX_STEP_SAMPLES
@@ -91,7 +92,7 @@ class StepInfo:
     dwell_planned_s, dwell_s : float
         The measurement window as planned, and as measured [s]; the two are
         equal but for an adaptive dwell (schema 1: ``n_measure`` / rate).
-    dwell_stop : {"target", "max_dwell", "fixed"}
+    dwell_stop : {"target", "flagged", "max_dwell", "fixed"}
         Why the measurement ended (schema 1: ``fixed``).
     extended_periods : int
         Whole periods an adaptive dwell added (schema 1: 0).
@@ -406,6 +407,17 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
             )
         if dwell["dwell_planned_s"] > dwell["dwell_s"] + 0.5 / fs:
             raise step.fail("attribute 'dwell_planned_s' exceeds 'dwell_s'")
+        added = dwell["extended_periods"]
+        if dwell["dwell_stop"] == "fixed" and added:
+            raise step.fail(f"a fixed dwell records {added} periods added ('extended_periods')")
+        # each window ends within half a sample of a whole period: the extension is
+        # its periods to within a sample
+        extra_s = dwell["dwell_s"] - dwell["dwell_planned_s"]
+        if abs(added / frequency - extra_s) > 1.0 / fs + 1e-9 * dwell["dwell_s"]:
+            raise step.fail(
+                f"attribute 'extended_periods' is {added} ({added / frequency:g} s at "
+                f"{frequency:g} Hz), but 'dwell_s' - 'dwell_planned_s' is {extra_s:g} s"
+            )
     return StepInfo(
         index=index,
         frequency_hz=frequency,

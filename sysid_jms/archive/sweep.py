@@ -11,23 +11,25 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Literal
 
 from ..acquisition import Recording, Rig
 from ..exceptions import ArchiveError, ProtocolError, RigError, RigFault, SafetyAbort
 from ..excitation import Protocol, Step, StepSequence, build_sequence
 from ..excitation.sequence import dwell_periods, extend_step
+from .reader import DWELL_STOPS
 from .store import ArchiveWriter
 
-__all__ = ["DwellRule", "DwellStop", "record_sweep"]
+__all__ = ["DwellRule", "record_sweep"]
 
-#: Why a step's measurement ended (:data:`~sysid_jms.archive.reader.DWELL_STOPS`): its FRF
-#: reached the target sigma, it reached the maximum dwell, or the protocol's dwell is fixed.
-DwellStop = Literal["target", "max_dwell", "fixed"]
 #: An adaptive dwell's stopping rule: ``rule(step, recording)`` with the step as it stands
 #: and its samples from its start to the end of its measurement window so far; returns
-#: ``"target"`` (or ``"max_dwell"``) to stop, None to measure on.
+#: ``"target"`` (the point is precise enough), ``"flagged"`` (flagged so that a longer
+#: dwell cannot make it usable: stop early) or None to measure on. The stops are among
+#: :data:`~sysid_jms.archive.reader.DWELL_STOPS`.
 DwellRule = Callable[[Step, Recording], "str | None"]
+
+#: What a rule may answer to stop a step (the other stops are the sweep's own).
+_RULE_STOPS = tuple(k for k in DWELL_STOPS if k in ("target", "flagged"))
 
 
 class _Dwell:
@@ -39,16 +41,17 @@ class _Dwell:
         self.rule = rule
         self.chunk = sequence.protocol.timing.chunk_periods
         self.added = 0
-        self.reason: DwellStop | None = None
+        self.reason: str | None = None
 
     def __call__(self, step: Step, recording: Recording) -> int:
         reason = self.rule(step, recording)
         if reason is not None:
-            if reason not in ("target", "max_dwell"):
+            if reason not in _RULE_STOPS:
                 raise ValueError(
-                    f"a dwell rule returns 'target', 'max_dwell' or None, not {reason!r}"
+                    f"a dwell rule returns {' or '.join(map(repr, _RULE_STOPS))} or None, "
+                    f"not {reason!r}"
                 )
-            self.reason = reason  # type: ignore[assignment]
+            self.reason = reason
             return 0
         periods, most = dwell_periods(self.sequence, self.index)
         if periods >= most:
@@ -61,9 +64,20 @@ class _Dwell:
 
 
 def _replay_extensions(writer: ArchiveWriter, sequence: StepSequence, path: str | Path):
-    """Extend a resumed sweep's plan as its recorded steps were extended (later steps move)."""
+    """Extend a resumed sweep's plan as its recorded steps were extended (later steps move).
+
+    Each step's recorded extension is checked against what the protocol's
+    maximum dwell allows before the plan is extended by it.
+    """
     for info in writer.recorded:
         if info.extended_periods:
+            periods, most = dwell_periods(sequence, info.index)
+            if periods + info.extended_periods > most:
+                raise ArchiveError(
+                    f"{str(path)!r}: step {info.index} records {info.extended_periods} periods "
+                    f"added to its {periods}, more than the protocol's dwell allows ({most} "
+                    "periods); start a new archive"
+                )
             sequence = extend_step(sequence, info.index, info.extended_periods)
         if sequence.steps[info.index].n_measure != info.n_measure:
             raise ArchiveError(
@@ -107,8 +121,9 @@ def record_sweep(
     dwell_rule : callable, optional
         The stopping rule of an adaptive dwell (:data:`DwellRule`), asked
         after the planned measurement and after each chunk of
-        ``chunk_periods`` periods, until it says stop or the step reaches
-        ``max_dwell_s``. Needed by, and used only with, a protocol with
+        ``chunk_periods`` periods, until it says stop (``target`` or
+        ``flagged``) or the step reaches ``max_dwell_s`` (``max_dwell``).
+        Needed by, and used only with, a protocol with
         ``[timing].target_sigma_rel``.
 
     Returns
@@ -125,6 +140,9 @@ def record_sweep(
     RigError
         If the rig cannot play the sweep (an adaptive dwell on a rig that
         cannot extend a step included); raised before the archive is touched.
+        Also if a rig played an adaptive step without asking the rule, or
+        added other periods than it answered (after the completed steps are
+        flushed, and after an aborted step's cause is recorded).
     SafetyAbort
         If a limit was reached; the command was ramped down, the completed
         steps are kept and the archive records the cause.
@@ -165,17 +183,11 @@ def record_sweep(
         if on_start is not None:
             on_start(first, len(sequence.steps))
         for index in range(first, len(sequence.steps)):
-            reason: DwellStop = "fixed"
+            dwell: _Dwell | None = None
             if adaptive:
                 dwell = _Dwell(sequence, index, dwell_rule)  # type: ignore[arg-type]
                 recording = rig.play(sequence, index, dwell=dwell)
-                if recording.extended_periods != dwell.added:
-                    raise RigError(
-                        f"the {rig.kind} rig added {recording.extended_periods} periods to step "
-                        f"{index}, where {dwell.added} were asked for"
-                    )
                 sequence = dwell.sequence
-                reason = dwell.reason or "max_dwell"
             else:
                 recording = rig.play(sequence, index)
             step = sequence.steps[index]
@@ -194,8 +206,24 @@ def record_sweep(
                         f"{done}, but could not record the cause ({exc})",
                     ) from None
                 raise stopped(recording.abort_reason, step.index, f"{done} and records the cause")
+            reason = "fixed" if dwell is None else _checked(rig, index, dwell, recording)
             writer.write_step(step, recording, dwell_stop=reason)
             if on_step is not None:
                 on_step(step, recording)
         writer.finish()
     return Path(path)
+
+
+def _checked(rig: Rig, index: int, dwell: _Dwell, recording: Recording) -> str:
+    """Return why an adaptive step stopped; a RigError if the rig did not do as it was told."""
+    if recording.extended_periods != dwell.added:
+        raise RigError(
+            f"the {rig.kind} rig added {recording.extended_periods} periods to step "
+            f"{index}, where {dwell.added} were asked for"
+        )
+    if dwell.reason is None:
+        raise RigError(
+            f"the {rig.kind} rig played step {index} to its end without asking the "
+            "adaptive dwell whether to stop"
+        )
+    return dwell.reason

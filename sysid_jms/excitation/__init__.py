@@ -12,8 +12,10 @@ __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
         ".protocol": (
+            "DWELL_OUTPUTS",
             "HARMONICS",
             "MAX_ALPHA",
+            "MAX_DWELL_S",
             "MIN_FREQUENCY_HZ",
             "NAME_PATTERN",
             "Amplitude",
@@ -31,6 +33,8 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "Step",
             "StepSequence",
             "build_sequence",
+            "dwell_periods",
+            "extend_step",
             "ramp_down_from",
             "sample_segments",
         ),

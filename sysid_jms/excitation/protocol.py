@@ -28,11 +28,11 @@ from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, preset
 __all__ = [
     "Amplitude",
     "DWELL_OUTPUTS",
-    "MAX_DWELL_S",
     "FrequencyGrid",
     "HARMONICS",
     "Limits",
     "MAX_ALPHA",
+    "MAX_DWELL_S",
     "MAX_PROTOCOL_BYTES",
     "MAX_SAMPLE_RATE_HZ",
     "MIN_FREQUENCY_HZ",

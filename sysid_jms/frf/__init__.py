@@ -12,7 +12,7 @@ from .archive import (
     frfs_from_estimates,
     load_frfs,
 )
-from .dwell import DwellRuleFn, dwell_rule_for, relative_sigma, sigma_rule
+from .dwell import dwell_rule_for, relative_sigma, sigma_rule
 from .estimator import (
     EstimatorSettings,
     StepEstimate,
@@ -27,7 +27,6 @@ from .synthetic import synthetic_frf
 
 __all__ = [
     "CSV_COLUMNS",
-    "DwellRuleFn",
     "FLAGS",
     "FRF_FORMAT",
     "FRF_SCHEMA_VERSION",

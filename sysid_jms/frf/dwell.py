@@ -7,29 +7,34 @@ the steady-state test included), and says ``"target"`` once
 ``sigma / |H| <= target`` for every output the protocol's
 ``[timing].target_sigma_rel`` names; sigma is the estimator's own per-point
 sigma (docs/frf.md), so the rule stops where a fixed dwell of that length
-would have measured as precisely. An estimate flagged ``unsettled`` or
-``short`` never reaches the target (measuring on may cure those: the
-steady-state test then starts the window later); the other flags
-(``distorted``, ``clipped``, ``slack``, ``nan``) do not stop a step from
-reaching it, since no dwell cures them (the archive's estimate flags the point
-all the same). :func:`dwell_rule_for` builds it from a protocol (None for a
-fixed dwell).
+would have measured as precisely. A point flagged with one of
+:data:`HOPELESS_FLAGS` (``clipped``, ``distorted``, ``nan``, ``slack``) on a
+named output stops at once as ``"flagged"``: no dwell cures those, so
+measuring on only costs time, and a point flagged so never counts as on
+target (``nan``, missing samples, also means the estimator skipped its
+steady-state test, so the window could never be found unsettled). A point
+flagged ``unsettled`` or ``short`` (:data:`CURABLE_FLAGS`) measures on:
+the steady-state test then starts the window later. :func:`dwell_rule_for`
+builds the rule from a protocol (None for a fixed dwell).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 from ..acquisition import Recording
+from ..archive.sweep import DwellRule
 from ..excitation import Protocol, Step
 from .archive import MEASURED_OUTPUTS
 from .estimator import EstimatorSettings, StepEstimate, estimate_step
 
-__all__ = ["CURABLE_FLAGS", "DwellRuleFn", "dwell_rule_for", "relative_sigma", "sigma_rule"]
+__all__ = ["CURABLE_FLAGS", "HOPELESS_FLAGS", "dwell_rule_for", "relative_sigma", "sigma_rule"]
 
-#: The rule's type: (step as it stands, its samples so far) -> "target" or None.
-DwellRuleFn = Callable[[Step, Recording], "str | None"]
+#: Flags that a longer dwell may clear: a point flagged so measures on, never on target.
+CURABLE_FLAGS = ("short", "unsettled")
+#: Flags that no dwell clears: a point flagged so stops at once (``"flagged"``), never on target.
+HOPELESS_FLAGS = ("clipped", "distorted", "nan", "slack")
 
 
 def relative_sigma(
@@ -49,7 +54,8 @@ def relative_sigma(
     -------
     relative : dict
         Output name (``tension``, ``position``) -> ``sigma / |H|`` (inf where
-        the estimate is not usable, or flagged with one of :data:`CURABLE_FLAGS`).
+        the estimate is not usable, or flagged with one of :data:`CURABLE_FLAGS`
+        or :data:`HOPELESS_FLAGS`).
     estimate : StepEstimate
     """
     channels = recording.channels()
@@ -66,12 +72,8 @@ def relative_sigma(
     return {name: _relative(estimate, name) for name in MEASURED_OUTPUTS}, estimate
 
 
-#: Flags that a longer dwell may clear: a point flagged so is never on target.
-CURABLE_FLAGS = ("short", "unsettled")
-
-
 def _relative(estimate: StepEstimate, name: str) -> float:
-    if any(flag in CURABLE_FLAGS for flag in estimate.flags.get(name, ())):
+    if any(flag in CURABLE_FLAGS + HOPELESS_FLAGS for flag in estimate.flags.get(name, ())):
         return math.inf
     magnitude = abs(estimate.values[name])
     sigma = estimate.sigma[name]
@@ -82,8 +84,11 @@ def _relative(estimate: StepEstimate, name: str) -> float:
 
 def sigma_rule(
     targets: Mapping[str, float], *, settings: EstimatorSettings | None = None
-) -> DwellRuleFn:
+) -> DwellRule:
     """Return the rule that stops a step once ``sigma / |H| <= targets[name]`` for every name.
+
+    A step whose estimate flags a named output with one of
+    :data:`HOPELESS_FLAGS` stops at once as ``"flagged"``.
 
     Parameters
     ----------
@@ -95,7 +100,7 @@ def sigma_rule(
     Returns
     -------
     callable
-        ``rule(step, recording) -> "target" | None``.
+        ``rule(step, recording) -> "target" | "flagged" | None``.
 
     Raises
     ------
@@ -114,7 +119,10 @@ def sigma_rule(
             raise ValueError(f"sigma_rule: the target of {name} must be in (0, 1), got {value!r}")
 
     def rule(step: Step, recording: Recording) -> str | None:
-        relative, _ = relative_sigma(step, recording, settings=settings)
+        relative, estimate = relative_sigma(step, recording, settings=settings)
+        flags = {flag for name in goal for flag in estimate.flags.get(name, ())}
+        if flags & set(HOPELESS_FLAGS):
+            return "flagged"
         return "target" if all(relative[k] <= v for k, v in goal.items()) else None
 
     return rule
@@ -122,7 +130,7 @@ def sigma_rule(
 
 def dwell_rule_for(
     protocol: Protocol, *, settings: EstimatorSettings | None = None
-) -> DwellRuleFn | None:
+) -> DwellRule | None:
     """Return the protocol's dwell rule (:func:`sigma_rule` of its targets); None if fixed."""
     target = protocol.timing.target_sigma_rel
     if target is None:
