@@ -10,6 +10,7 @@ specimen's model).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -430,8 +431,10 @@ def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_arc
             assert np.array_equal(mine[ch], theirs[ch]), (step.index, ch)
 
 
-def test_resume_refuses_an_archive_whose_extension_the_plan_cannot_give(tmp_path):
+def _killed_after_step_0(tmp_path, **attrs):
+    """A max-dwell sweep, cut back to step 0 as a kill leaves it, its attributes forged."""
     protocol = parse_protocol(adaptive_text(target="1e-6", max_dwell="1.3"))
+    tmp_path.mkdir(exist_ok=True)
     path = tmp_path / "a.h5"
     record_sweep(
         protocol, path, rig=SimulatedRig(seed=1), seed=1, dwell_rule=dwell_rule_for(protocol)
@@ -439,16 +442,58 @@ def test_resume_refuses_an_archive_whose_extension_the_plan_cannot_give(tmp_path
     with h5py.File(path, "r+") as f:
         f.attrs["complete"] = False
         del f["steps/0001"]
-        f["steps/0000"].attrs["extended_periods"] = 1
-    with pytest.raises(ArchiveError, match="step 0 measured"):
-        record_sweep(
-            protocol,
-            path,
-            rig=SimulatedRig(seed=1),
-            seed=1,
-            resume=True,
-            dwell_rule=dwell_rule_for(protocol),
-        )
+        for key, value in attrs.items():
+            f["steps/0000"].attrs[key] = value(f["steps/0000"].attrs)
+    return protocol, path
+
+
+def _resume(protocol, path):
+    record_sweep(
+        protocol,
+        path,
+        rig=SimulatedRig(seed=1),
+        seed=1,
+        resume=True,
+        dwell_rule=dwell_rule_for(protocol),
+    )
+
+
+def test_the_reader_cross_checks_extended_periods_with_the_dwell(tmp_path):
+    """extended_periods must be dwell_s - dwell_planned_s to within a sample; 0 when fixed."""
+    protocol, path = _killed_after_step_0(tmp_path, extended_periods=lambda a: 10**6)
+    with pytest.raises(ArchiveError, match=r"a\.h5.*steps/0000.*'extended_periods' is 1000000"):
+        read_info(path)
+    with pytest.raises(ArchiveError, match="'extended_periods' is 1000000"):
+        _resume(protocol, path)
+    protocol, path = _killed_after_step_0(
+        tmp_path / "b", extended_periods=lambda a: int(a["extended_periods"]) - 1
+    )
+    with pytest.raises(ArchiveError, match="'extended_periods'"):
+        read_info(path)
+    protocol, path = _killed_after_step_0(tmp_path / "c", dwell_stop=lambda a: "fixed")
+    with pytest.raises(ArchiveError, match="a fixed dwell records"):
+        read_info(path)
+
+
+def test_resume_refuses_an_extension_beyond_the_maximum_dwell(tmp_path):
+    """A forgery the reader cannot see (consistent attributes, one period past the maximum)."""
+    f0 = build_sequence(parse_protocol(adaptive_text(max_dwell="1.3"))).steps[0].frequency_hz
+    protocol, path = _killed_after_step_0(
+        tmp_path,
+        extended_periods=lambda a: int(a["extended_periods"]) + 1,
+        dwell_planned_s=lambda a: float(a["dwell_planned_s"]) - 1.0 / f0,
+    )
+    assert read_info(path).steps[0].extended_periods > 0  # reads
+    with pytest.raises(ArchiveError, match=r"a\.h5.*step 0 records \d+ periods added.*allows"):
+        _resume(protocol, path)
+    # a forged 10**6 with the plan's own check only: refused the same way, before any extension
+    from sysid_jms.archive.sweep import _replay_extensions
+
+    class Forged:
+        recorded = (dataclasses.replace(read_info(path).steps[0], extended_periods=10**6),)
+
+    with pytest.raises(ArchiveError, match="step 0 records 1000000 periods"):
+        _replay_extensions(Forged(), build_sequence(protocol), path)
 
 
 def test_a_recording_counts_whole_periods():
@@ -456,7 +501,7 @@ def test_a_recording_counts_whole_periods():
         Recording(0, 1.0, *(np.zeros(1) for _ in CHANNELS), extended_periods=-1)
 
 
-# -- the LSL rig -----------------------------------------------------------------------------
+# -- the LSL rig refuses an adaptive dwell ------------------------------------------------
 
 LSL_PROTOCOL = """
 name = "fake"
@@ -495,93 +540,83 @@ name = "fake"
 """
 
 
-def lsl_sweep(tmp_path, script, rule):
-    from fake_lsl import FakeLsl
-    from helpers import bounded
+def test_the_lsl_rig_refuses_an_adaptive_dwell_before_anything_is_commanded(
+    tmp_path, monkeypatch, capsys
+):
+    """`sweep --rig lsl` of an adaptive protocol: one line, exit 3, no command, no archive."""
+    from fake_lsl import FakeLsl, Script
 
-    from sysid_jms.acquisition.lsl import LslRig
+    import sysid_jms.acquisition.lsl as lsl
 
-    fake = FakeLsl(script)
-    protocol = parse_protocol(LSL_PROTOCOL)
-    path = tmp_path / "lsl.h5"
-    with bounded(60), LslRig("fake", pylsl=fake) as rig:  # virtual time: never hangs
-        try:
-            record_sweep(protocol, path, rig=rig, dwell_rule=rule)
-        except SafetyAbort as exc:
-            return fake, path, exc
-    return fake, path, None
-
-
-def test_the_lsl_rig_measures_on_without_a_break_and_records_what_it_sent(tmp_path):
-    """Step 0 stops at the target after two chunks, step 1 dwells to the maximum (1.6 s)."""
-    from fake_lsl import GAIN, Script
-
-    asked = []
-
-    def rule(step, recording):
-        asked.append((step.index, step.n_measure, recording.n_samples, step.measure_start))
-        enough = step.index == 0 and step.n_extended >= 4 * round(1000.0 / step.frequency_hz)
-        return "target" if enough else None
-
-    fake, path, stopped = lsl_sweep(tmp_path, Script(), rule)
-    assert stopped is None
-    info = read_info(path)
-    assert info.complete and [s.dwell_stop for s in info.steps] == ["target", "max_dwell"]
-    seq = build_sequence(parse_protocol(LSL_PROTOCOL))
-    now, most = dwell_periods(seq, 1)
-    assert [s.extended_periods for s in info.steps] == [4, most - now]
-    for step in info.steps:
-        seq = extend_step(seq, step.index, step.extended_periods)
-    sent = {}
-    for _, g, u in fake.commands:
-        sent.setdefault(g, u)
-    for step in info.steps:
-        plan = seq.steps[step.index]
-        assert step.n_samples == plan.n_samples and step.n_measure == plan.n_measure
-        g = np.arange(plan.start_sample, plan.start_sample + plan.n_samples)
-        assert [k for k in g if k not in sent] == []  # every sample sent, none twice or late
-        u = np.array([sent[k] for k in g])
-        assert np.allclose(u, seq.command(plan.start_sample, plan.n_samples), rtol=0, atol=1e-12)
-        data = read_step(path, step.index)
-        assert np.allclose(data["tension_n"], 40.0 + GAIN * u, rtol=0, atol=1e-9)
-    with h5py.File(path, "r") as f:  # (virtual time: the rule's own time is not tested here)
-        for name in ("0000", "0001"):
-            a = f[f"steps/{name}"].attrs
-            assert a["rig_samples_dropped"] == a["rig_samples_late"] == 0
-            assert a["rig_samples_expected"] == a["n_samples"]
-    # one sweep, one set of streams: not reopened for the re-planned sequence of step 1
-    texts = [text for _, text in fake.markers]
-    assert texts.count("sweep_end") == 1 and texts[-1] == "sweep_end"
-    # each question saw only what had arrived: at most the window, and short of its end
-    for _, n_measure, n_rec, measure_start in asked:
-        assert measure_start < n_rec < measure_start + n_measure
+    fakes = []
+    monkeypatch.setattr(lsl, "import_pylsl", lambda: fakes.append(FakeLsl(Script())) or fakes[-1])
+    protocol_file = tmp_path / "fake.toml"
+    protocol_file.write_text(LSL_PROTOCOL)
+    out = tmp_path / "lsl.h5"
+    code = main(["sweep", str(protocol_file), "--rig", "lsl:fake", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 3 and len(err) == 1 and err[0].startswith("error: "), err
+    assert "cannot extend" in err[0] and "Traceback" not in err[0]
+    assert not out.exists() and sorted(tmp_path.iterdir()) == [protocol_file]
+    assert len(fakes) == 1 and fakes[0].commands == [] and fakes[0].events == []
+    # and the rig itself refuses a dwell callback before it sends anything
+    rig = lsl.LslRig("fake", pylsl=fakes[0])
+    assert rig.extends is False
+    with pytest.raises(RigError, match="cannot extend"):
+        rig.play(build_sequence(parse_protocol(LSL_PROTOCOL)), 0, dwell=lambda s, r: 0)
+    assert fakes[0].events == []
 
 
-def test_a_limit_reached_in_an_lsl_extension_stops_the_sweep_safely(tmp_path):
-    from fake_lsl import Script
-
-    seq = build_sequence(parse_protocol(LSL_PROTOCOL))
-    seq = extend_step(seq, 0, dwell_periods(seq, 0)[1] - dwell_periods(seq, 0)[0])  # to the max
-    s1 = seq.steps[1]
-    crossing = s1.start_sample + s1.measure_start + s1.n_measure + 30  # in step 1's extension
-    fake, path, stopped = lsl_sweep(tmp_path, Script(tension={crossing: 150.0}), lambda s, r: None)
-    assert stopped is not None and stopped.step == 1 and "max_tension_n" in stopped.reason
-    info = read_info(path)
-    assert [s.index for s in info.steps] == [0] and info.steps[0].dwell_stop == "max_dwell"
-    with h5py.File(path, "r") as f:
-        at = int(f["abort"].attrs["abort_index"])
-        tension = f["abort/tension_n"][()]
-    assert at == crossing - s1.start_sample
-    assert np.all(tension[:at][np.isfinite(tension[:at])] <= 100.0)
-    marker = next(i for i, e in enumerate(fake.events) if e[0] == "marker" and "abort" in e[1])
-    ramp = [e for e in fake.events[marker + 1 :] if e[0] == "command"]
-    assert ramp and abs(ramp[-1][2]) <= 2.5 * 0.05 / len(ramp)  # ramped down to rest
-    assert not any(e[0] == "command" and e[1] > ramp[-1][1] for e in fake.events[marker:])
+# -- what a stop claims ----------------------------------------------------------------------
 
 
-def test_only_flags_a_longer_dwell_may_clear_keep_a_point_off_target():
+class Tampered:
+    """A dwell rule that sees the recording changed by ``change``, then asks the real rule."""
+
+    def __init__(self, protocol, change):
+        self.rule = dwell_rule_for(protocol)
+        self.change = change
+        self.asked = 0
+
+    def __call__(self, step, recording):
+        self.asked += 1
+        return self.rule(step, self.change(step, recording))
+
+
+def _with_nan(step, recording):
+    """Two tension samples of the window missing (as a dropped LSL packet leaves them)."""
+    tension = recording.tension_n.copy()
+    tension[step.measure_start + 10 : step.measure_start + 12] = np.nan
+    return dataclasses.replace(recording, tension_n=tension)
+
+
+def _clipped(step, recording):
+    return dataclasses.replace(recording, flags=("clipped",))
+
+
+@pytest.mark.parametrize("change", [_with_nan, _clipped], ids=["nan", "clipped"])
+def test_a_flagged_point_stops_at_once_as_flagged_never_as_target(tmp_path, change):
+    """A lax target (50 %) that every clean window meets; the point is flagged: 'flagged'.
+
+    A window with missing samples skips the steady-state test (it is never
+    found unsettled), and a clipped one cannot be cured: both stop at the
+    first question, with no extension, and are never recorded as on target.
+    The clean control meets the lax target at the first question.
+    """
+    protocol = parse_protocol(adaptive_text(target="0.5"))
+    clean, bad = tmp_path / "clean.h5", tmp_path / "bad.h5"
+    record_sweep(protocol, clean, rig=SimulatedRig(seed=3), dwell_rule=dwell_rule_for(protocol))
+    assert [s.dwell_stop for s in read_info(clean).steps] == ["target", "target"]
+    rule = Tampered(protocol, change)
+    record_sweep(protocol, bad, rig=SimulatedRig(seed=3), dwell_rule=rule)
+    info = read_info(bad)
+    assert [s.dwell_stop for s in info.steps] == ["flagged", "flagged"] and rule.asked == 2
+    assert all(s.extended_periods == 0 and s.dwell_s == s.dwell_planned_s for s in info.steps)
+
+
+def test_relative_sigma_is_never_finite_for_a_flagged_point():
     from sysid_jms.frf import StepEstimate
-    from sysid_jms.frf.dwell import _relative
+    from sysid_jms.frf.dwell import CURABLE_FLAGS, HOPELESS_FLAGS, _relative
 
     def estimate(*flags):
         return StepEstimate(
@@ -590,6 +625,41 @@ def test_only_flags_a_longer_dwell_may_clear_keep_a_point_off_target():
         )  # fmt: skip
 
     assert _relative(estimate(), "tension") == pytest.approx(1e-3)
-    assert _relative(estimate("distorted", "clipped"), "tension") == pytest.approx(1e-3)
-    assert _relative(estimate("unsettled"), "tension") == math.inf
-    assert _relative(estimate("short"), "tension") == math.inf
+    assert sorted(CURABLE_FLAGS + HOPELESS_FLAGS) == [
+        "clipped", "distorted", "nan", "short", "slack", "unsettled"
+    ]  # fmt: skip
+    for flag in CURABLE_FLAGS + HOPELESS_FLAGS:
+        assert _relative(estimate(flag), "tension") == math.inf, flag
+
+
+class DeafRig(SimulatedRig):
+    """A rig that plays an adaptive step as planned, without asking the rule."""
+
+    def play(self, sequence, index, *, dwell=None):
+        return super().play(sequence, index)
+
+
+def test_a_rig_that_never_asks_the_rule_is_an_error_not_max_dwell(tmp_path):
+    protocol = parse_protocol(adaptive_text())
+    path = tmp_path / "a.h5"
+    with pytest.raises(RigError, match="without asking"):
+        record_sweep(protocol, path, rig=DeafRig(seed=1), dwell_rule=dwell_rule_for(protocol))
+    info = read_info(path)
+    assert not info.complete and len(info.steps) == 0
+
+
+def test_the_simulated_rig_never_dwells_past_max_dwell_whatever_it_is_asked():
+    """A callback asking 10**6 periods gets the periods max_dwell_s allows (1.3 s), no more."""
+    protocol = parse_protocol(adaptive_text(max_dwell="1.3"))
+    seq = build_sequence(protocol)
+    rig = SimulatedRig(seed=1)
+    rig.start(seq)
+    for index in range(len(seq.steps)):
+        f = seq.steps[index].frequency_hz
+        now, most = dwell_periods(seq, index)
+        assert most == math.floor(1.3 * f + 1e-9) > now
+        recording = rig.play(seq, index, dwell=lambda s, r: 10**6)
+        assert recording.extended_periods == most - now
+        grown = extend_step(seq, index, most - now).steps[index]
+        assert recording.n_samples == grown.n_samples
+        assert grown.n_measure / 2000.0 <= 1.3 + 0.5 / 2000.0
