@@ -229,11 +229,24 @@ def test_a_target_out_of_reach_stops_at_the_maximum_dwell(tmp_path, capsys):
 # -- safety ------------------------------------------------------------------------------------
 
 
-def test_limits_hold_on_every_sample_of_an_extension(tmp_path):
+class MisreportingRig(SimulatedRig):
+    """A simulated rig whose aborted step claims one period more than it was asked for."""
+
+    def play(self, sequence, index, *, dwell=None):
+        recording = super().play(sequence, index, dwell=dwell)
+        if recording.abort_reason is None:
+            return recording
+        return dataclasses.replace(recording, extended_periods=recording.extended_periods + 1)
+
+
+@pytest.mark.parametrize("rig_class", [SimulatedRig, MisreportingRig])
+def test_limits_hold_on_every_sample_of_an_extension(tmp_path, rig_class):
     """A load cell that creeps crosses max_tension_n only while step 1 dwells beyond its plan.
 
     The sweep stops there: the command ramps down, step 0 is kept, and every
-    sample before the stop is within the limit.
+    sample before the stop is within the limit. A rig that misreports the
+    aborted step's extension still has the step's cause recorded first (the
+    sweep's check of the rig comes after it).
     """
     text = adaptive_text(target="1e-6", max_dwell="2.0", max_tension=60.0)
     protocol = parse_protocol(text)
@@ -256,7 +269,7 @@ def test_limits_hold_on_every_sample_of_an_extension(tmp_path):
         record_sweep(
             protocol,
             path,
-            rig=SimulatedRig(seed=2, sensors=creeping),
+            rig=rig_class(seed=2, sensors=creeping),
             seed=2,
             dwell_rule=dwell_rule_for(protocol),
         )
@@ -380,10 +393,16 @@ def test_schema_1_archives_read_as_fixed_and_resume_in_schema_1(tmp_path):
 def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_archive(
     tmp_path, capsys
 ):
-    """Killed while a later step dwells, resumed: every step as an uninterrupted sweep's.
+    """Killed while step 1 dwells beyond its plan, resumed: every step as an uninterrupted sweep's.
 
-    The resumed sweep re-plans the extensions the archive recorded, so the
-    later steps start where they did (time stamps, specimen state, noise).
+    The simulated rig paces each part of a step (the planned window, each
+    chunk, the ramp down) at ``--speed``, so a step takes its time part by
+    part, as on a live rig. The kill lands after step 1's planned window
+    has ended (it is sent that long after step 0 is on disk, when step 1 has
+    already started) and before step 1 is on disk: in its extension (or, on a
+    very slow machine, its ramp down). The resumed sweep re-plans the
+    extensions the archive recorded, so the later steps start where they did
+    (time stamps, specimen state, noise).
     """
     text = adaptive_text(target="{ tension = 1.6e-4 }", freqs="[6.0, 10.0, 8.0]")
     protocol_file = tmp_path / "adaptive.toml"
@@ -395,21 +414,28 @@ def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_arc
     )
     ref = read_info(reference)
     assert sum(s.extended_periods > 0 for s in ref.steps) == 3
+    speed, fs = 1.5, 2000.0
+    s1 = ref.steps[1]
+    planned_end = (s1.measure_start + round(s1.dwell_planned_s * fs)) / fs / speed  # wall [s]
+    extension = (s1.dwell_s - s1.dwell_planned_s) / speed
+    assert extension > 0.6  # room for a late poll on a loaded machine
     out = tmp_path / "run.h5"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "sysid_jms", "sweep", str(protocol_file), "--out", str(out)]
-    cmd += ["--seed", "5", "--speed", "1.5"]
+    cmd += ["--seed", "5", "--speed", str(speed)]
     proc = subprocess.Popen(
         cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # a step on disk, the next one dwelling
+        while time.monotonic() < deadline:  # step 0 on disk: step 1 has started
             if out.exists() and len(read_info(out).steps) >= 1:
                 break
             assert proc.poll() is None, proc.stderr.read().decode()
-            time.sleep(0.05)
-        time.sleep(0.3)
+            time.sleep(0.02)
+        seen = time.monotonic()
+        time.sleep(planned_end + 0.2 * extension)
+        killed_at = time.monotonic() - seen
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
@@ -417,8 +443,9 @@ def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_arc
             proc.kill()
         proc.wait(timeout=30)
         proc.stderr.close()
+    assert killed_at > planned_end  # into step 1, past its planned window's end
     killed = read_info(out)
-    assert not killed.complete and killed.abort_reason is None and 1 <= len(killed.steps) < 3
+    assert not killed.complete and killed.abort_reason is None and len(killed.steps) == 1
     assert main(["sweep", str(protocol_file), "--out", str(out), "--resume"]) == 0
     said = capsys.readouterr().out
     assert "adaptive dwell: measured" in said and "3 step(s) reached the target" in said
