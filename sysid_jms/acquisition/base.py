@@ -161,8 +161,12 @@ class Rig(ABC):
         the rig calls ``dwell(step, recording)`` and measures on for the
         whole periods it returns (:func:`~sysid_jms.excitation.extend_step`,
         phase-continuous), every sample checked by the guard as a planned one;
-        at 0 it ramps down as planned. The Recording's ``extended_periods``
-        says how many periods were added.
+        at 0 it ramps down as planned. A rig cuts each request to what the
+        protocol's ``max_dwell_s`` allows (:func:`~sysid_jms.excitation.dwell_periods`),
+        whatever ``dwell`` returns. The Recording's ``extended_periods`` says
+        how many periods were added. A rig whose :attr:`extends` is false
+        raises :class:`~sysid_jms.exceptions.RigError` for a ``dwell``, before
+        it sends anything.
         """
 
     @abstractmethod
