@@ -23,8 +23,9 @@ from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
 from ..excitation import Segment, StepSequence, sample_segments
+from ..excitation.sequence import dwell_periods, extend_step
 from ..model import PRESETS, Parameters, balance, physical_matrices
-from .base import Recording, Rig
+from .base import DwellCallback, Recording, Rig
 from .safety import SampleGuard, Stop, stop_ramp
 
 __all__ = ["SPECIMENS", "SensorModel", "SimulatedRig"]
@@ -256,6 +257,7 @@ class SimulatedRig(Rig):
     """
 
     kind = "sim"
+    extends = True
 
     def __init__(
         self,
@@ -303,11 +305,20 @@ class SimulatedRig(Rig):
         key = id(sequence)
         if key not in self._plans or self._plans[key][0] is not sequence:
             modal = _Modal(self.specimen, sequence.alpha)
+            while len(self._plans) >= 4:  # an adaptive dwell makes a new plan per extension
+                del self._plans[next(iter(self._plans))]
             self._plans[key] = (sequence, _Plan(modal, sequence.segments, sequence.sample_rate_hz))
         return self._plans[key][1]
 
     def _measure(
-        self, plan: _Plan, sequence: StepSequence, start: int, n: int, step_index: int
+        self,
+        plan: _Plan,
+        sequence: StepSequence,
+        start: int,
+        n: int,
+        step_index: int,
+        *,
+        rng: Any = None,
     ) -> tuple[dict[str, np.ndarray], set[str]]:
         fs = sequence.sample_rate_hz
         t = (start + np.arange(n)) / fs
@@ -316,7 +327,7 @@ class SimulatedRig(Rig):
             t,
             outputs,
             pretension_n=sequence.protocol.pretension_n,
-            rng=np.random.default_rng([self.seed, step_index]),
+            rng=rng if rng is not None else np.random.default_rng([self.seed, step_index]),
             drift_phase=self._drift_phase,
         )
         u = sample_segments(plan.segments, start, n, fs)
@@ -331,24 +342,143 @@ class SimulatedRig(Rig):
             flags,
         )
 
-    def play(self, sequence: StepSequence, index: int) -> Recording:
+    def play(
+        self, sequence: StepSequence, index: int, *, dwell: DwellCallback | None = None
+    ) -> Recording:
         """Simulate step ``index`` (from the exact state at its start) and record it.
 
-        The whole step goes through the same safety guard as a live rig's
-        stream, as one chunk: a limit (or a non-finite reading) replays the
-        step up to that sample and ramps the command to zero from there.
+        The samples go through the same safety guard as a live rig's stream: a
+        limit (or a non-finite reading) replays the step up to that sample and
+        ramps the command to zero from there. Without ``dwell`` the step is one
+        chunk; with it, the step is played in parts: to the end of the planned
+        measurement window, then each extension ``dwell`` asks for (every
+        sample of it checked as a planned one; a request is cut to what
+        ``max_dwell_s`` allows, :func:`~sysid_jms.excitation.dwell_periods`),
+        then the ramp down. With a ``speed``, each part is paced as it is
+        measured. Its noise
+        comes from the step's own streams (one per sensor), so neither the
+        parts nor a resumed sweep change a sample.
         """
         started = time.monotonic()
+        if dwell is None:
+            step = sequence.steps[index]
+            parts = _Parts(self, sequence, index, np.random.default_rng([self.seed, index]))
+            stop = parts.measure(sequence, step.n_samples)
+            if stop is not None:
+                return self._abort(sequence, index, stop)
+            self._pace(step.n_samples, sequence.sample_rate_hz, started)
+            return parts.recording(0)
+        current = sequence
+        fs = sequence.sample_rate_hz
+        parts = _Parts(self, sequence, index, _Streams(self.seed, index))
+        added = 0
+        while True:
+            step = current.steps[index]
+            stop = parts.measure(current, step.measure_start + step.n_measure)
+            if stop is not None:
+                return self._abort(current, index, stop, extended=added, parted=True)
+            self._pace(parts.done, fs, started)  # each part takes its time, as on a live rig
+            periods, most = dwell_periods(current, index)
+            more = min(int(dwell(step, parts.recording(added))), most - periods)
+            if more <= 0:  # never past max_dwell_s, whatever the callback asks
+                break
+            current = extend_step(current, index, more)
+            added += more
+        step = current.steps[index]
+        stop = parts.measure(current, step.n_samples)
+        if stop is not None:
+            return self._abort(current, index, stop, extended=added, parted=True)
+        self._pace(step.n_samples, fs, started)
+        return parts.recording(added)
+
+    def _pace(self, n: int, fs: float, started: float) -> None:
+        if self.speed is not None:
+            time.sleep(max(0.0, n / fs / self.speed - (time.monotonic() - started)))
+
+    def _abort(
+        self,
+        sequence: StepSequence,
+        index: int,
+        stop: Stop,
+        *,
+        extended: int = 0,
+        parted: bool = False,
+    ) -> Recording:
+        """Replay the step up to the violation, then ramp the command to zero."""
         step = sequence.steps[index]
-        plan = self._plan(sequence)
-        n = step.n_samples
-        data, flags = self._measure(plan, sequence, step.start_sample, n, index)
+        fs = sequence.sample_rate_hz
+        at = step.start_sample + stop.index
+        kept, down = stop_ramp(sequence.segments, at, step.n_ramp_down, fs)
+        n_down = down.n_samples
+        plan = self._plan(sequence, (*kept, down))
+        n = stop.index + n_down + int(np.ceil(self.specimen.tau * fs))
+        rng = _Streams(self.seed, index) if parted else None  # the samples the guard saw
+        data, flags = self._measure(plan, sequence, step.start_sample, n, index, rng=rng)
+        return Recording(
+            index,
+            fs,
+            flags=tuple(sorted(flags | {"aborted"})),
+            abort_reason=stop.reason,
+            abort_index=stop.index,
+            abort_kind=stop.kind,
+            extended_periods=extended,
+            **data,
+        )
+
+
+class _Streams:
+    """The noise of a step played in parts: tension and position each from its own stream.
+
+    :meth:`SensorModel.read` draws the tension's noise, then the position's;
+    with one stream for each, the noise of a sample does not depend on how
+    the step was cut into parts (a replay in one part after a stop draws what
+    the parts drew).
+    """
+
+    def __init__(self, seed: int, index: int) -> None:
+        self._streams = [np.random.default_rng([seed, index, k]) for k in (1, 2)]
+        self._next = 0
+
+    def standard_normal(self, n: int) -> np.ndarray:
+        """Draw ``n`` values from the tension's stream, then (next call) the position's."""
+        out = self._streams[self._next].standard_normal(n)
+        self._next = 1 - self._next
+        return out
+
+
+class _Parts:
+    """One step of the simulated rig, measured part by part, each part checked by a guard.
+
+    The parts share the step's noise: a fixed dwell's one part draws exactly
+    what a whole step always drew; a step played in parts draws from
+    :class:`_Streams`, whatever the parts.
+    """
+
+    def __init__(self, rig: SimulatedRig, sequence: StepSequence, index: int, rng: Any) -> None:
+        self.rig = rig
+        self.index = index
+        self.start = sequence.steps[index].start_sample
+        self.fs = sequence.sample_rate_hz
+        self.rng = rng
+        self.done = 0
+        self.data: dict[str, list[np.ndarray]] = {}
+        self.flags: set[str] = set()
+
+    def measure(self, sequence: StepSequence, upto: int) -> Stop | None:
+        """Measure the step's samples ``[done, upto)`` on ``sequence``'s plan; a Stop on a limit."""
+        n = upto - self.done
+        if n <= 0:
+            return None
+        rig = self.rig
+        plan = rig._plan(sequence)
+        first = self.start + self.done
+        data, flags = rig._measure(plan, sequence, first, n, self.index, rng=self.rng)
         guard = SampleGuard(
             sequence.protocol.limits,
             alpha=sequence.alpha,
             command_mps=data["command_mps"],
-            displacement_m=sequence.displacement(step.start_sample, n),
-            sample_rate_hz=sequence.sample_rate_hz,
+            displacement_m=sequence.displacement(first, n),
+            sample_rate_hz=self.fs,
         )
         slots = np.arange(n)
         rows = np.column_stack([data["tension_n"], data["position_m"], slots])
@@ -358,29 +488,20 @@ class SimulatedRig(Rig):
             or guard.finish()
         )
         if stop is not None:
-            return self._abort(sequence, index, stop)
-        if self.speed is not None:
-            time.sleep(
-                max(0.0, n / sequence.sample_rate_hz / self.speed - (time.monotonic() - started))
-            )
-        return Recording(index, sequence.sample_rate_hz, flags=tuple(sorted(flags)), **data)
+            return Stop(stop.kind, self.done + stop.index, stop.reason)
+        for name, values in data.items():
+            self.data.setdefault(name, []).append(values)
+        self.flags |= flags
+        self.done = upto
+        return None
 
-    def _abort(self, sequence: StepSequence, index: int, stop: Stop) -> Recording:
-        """Replay the step up to the violation, then ramp the command to zero."""
-        step = sequence.steps[index]
-        fs = sequence.sample_rate_hz
-        at = step.start_sample + stop.index
-        kept, down = stop_ramp(sequence.segments, at, step.n_ramp_down, fs)
-        n_down = down.n_samples
-        plan = self._plan(sequence, (*kept, down))
-        n = stop.index + n_down + int(np.ceil(self.specimen.tau * fs))
-        data, flags = self._measure(plan, sequence, step.start_sample, n, index)
+    def recording(self, extended: int) -> Recording:
+        """Return the samples measured so far as a Recording."""
+        data = {name: np.concatenate(parts) for name, parts in self.data.items()}
         return Recording(
-            index,
-            fs,
-            flags=tuple(sorted(flags | {"aborted"})),
-            abort_reason=stop.reason,
-            abort_index=stop.index,
-            abort_kind=stop.kind,
+            self.index,
+            self.fs,
+            flags=tuple(sorted(self.flags)),
+            extended_periods=extended,
             **data,
         )

@@ -1,4 +1,11 @@
-"""Recording a sweep into an archive: plan, play each step, flush it, resume after a crash."""
+"""Recording a sweep into an archive: plan, play each step, flush it, resume after a crash.
+
+An adaptive dwell (a protocol with ``[timing].target_sigma_rel``) asks a
+*dwell rule* after each chunk of a step's measurement whether to stop: the
+rule is injected (the FRF estimator is a later stage than the archive; the
+one built on it is :func:`sysid_jms.frf.dwell.sigma_rule`), the maximum dwell
+and the chunks are the protocol's.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +13,79 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..acquisition import Recording, Rig
-from ..exceptions import ArchiveError, RigFault, SafetyAbort
-from ..excitation import Protocol, Step, build_sequence
+from ..exceptions import ArchiveError, ProtocolError, RigError, RigFault, SafetyAbort
+from ..excitation import Protocol, Step, StepSequence, build_sequence
+from ..excitation.sequence import dwell_periods, extend_step
+from .reader import DWELL_STOPS
 from .store import ArchiveWriter
 
-__all__ = ["record_sweep"]
+__all__ = ["DwellRule", "record_sweep"]
+
+#: An adaptive dwell's stopping rule: ``rule(step, recording)`` with the step as it stands
+#: and its samples from its start to the end of its measurement window so far; returns
+#: ``"target"`` (the point is precise enough), ``"flagged"`` (flagged so that a longer
+#: dwell cannot make it usable: stop early) or None to measure on. The stops are among
+#: :data:`~sysid_jms.archive.reader.DWELL_STOPS`.
+DwellRule = Callable[[Step, Recording], "str | None"]
+
+#: What a rule may answer to stop a step (the other stops are the sweep's own).
+_RULE_STOPS = tuple(k for k in DWELL_STOPS if k in ("target", "flagged"))
+
+
+class _Dwell:
+    """The sweep's answer to a rig's question during one adaptive step: stop, or how much more."""
+
+    def __init__(self, sequence: StepSequence, index: int, rule: DwellRule) -> None:
+        self.sequence = sequence
+        self.index = index
+        self.rule = rule
+        self.chunk = sequence.protocol.timing.chunk_periods
+        self.added = 0
+        self.reason: str | None = None
+
+    def __call__(self, step: Step, recording: Recording) -> int:
+        reason = self.rule(step, recording)
+        if reason is not None:
+            if reason not in _RULE_STOPS:
+                raise ValueError(
+                    f"a dwell rule returns {' or '.join(map(repr, _RULE_STOPS))} or None, "
+                    f"not {reason!r}"
+                )
+            self.reason = reason
+            return 0
+        periods, most = dwell_periods(self.sequence, self.index)
+        if periods >= most:
+            self.reason = "max_dwell"
+            return 0
+        more = min(self.chunk, most - periods)
+        self.sequence = extend_step(self.sequence, self.index, more)
+        self.added += more
+        return more
+
+
+def _replay_extensions(writer: ArchiveWriter, sequence: StepSequence, path: str | Path):
+    """Extend a resumed sweep's plan as its recorded steps were extended (later steps move).
+
+    Each step's recorded extension is checked against what the protocol's
+    maximum dwell allows before the plan is extended by it.
+    """
+    for info in writer.recorded:
+        if info.extended_periods:
+            periods, most = dwell_periods(sequence, info.index)
+            if periods + info.extended_periods > most:
+                raise ArchiveError(
+                    f"{str(path)!r}: step {info.index} records {info.extended_periods} periods "
+                    f"added to its {periods}, more than the protocol's dwell allows ({most} "
+                    "periods); start a new archive"
+                )
+            sequence = extend_step(sequence, info.index, info.extended_periods)
+        if sequence.steps[info.index].n_measure != info.n_measure:
+            raise ArchiveError(
+                f"{str(path)!r}: step {info.index} measured {info.n_measure} samples, but its "
+                f"plan with {info.extended_periods} periods added has "
+                f"{sequence.steps[info.index].n_measure}; start a new archive"
+            )
+    return sequence
 
 
 def record_sweep(
@@ -22,6 +97,7 @@ def record_sweep(
     resume: bool = False,
     on_step: Callable[[Step, Recording], None] | None = None,
     on_start: Callable[[int, int], None] | None = None,
+    dwell_rule: DwellRule | None = None,
 ) -> Path:
     """Play a protocol on a rig and archive every step as it completes.
 
@@ -38,9 +114,17 @@ def record_sweep(
     resume : bool, optional
         Continue an incomplete archive from its first missing step.
     on_step : callable, optional
-        Called with (step, recording) after each step is flushed.
+        Called with (step, recording) after each step is flushed (the step as
+        it was played, an adaptive dwell's extension included).
     on_start : callable, optional
         Called with (first step index, number of steps) before playing.
+    dwell_rule : callable, optional
+        The stopping rule of an adaptive dwell (:data:`DwellRule`), asked
+        after the planned measurement and after each chunk of
+        ``chunk_periods`` periods, until it says stop (``target`` or
+        ``flagged``) or the step reaches ``max_dwell_s`` (``max_dwell``).
+        Needed by, and used only with, a protocol with
+        ``[timing].target_sigma_rel``.
 
     Returns
     -------
@@ -49,10 +133,16 @@ def record_sweep(
 
     Raises
     ------
+    ProtocolError
+        If the protocol's dwell is adaptive and no dwell rule is given.
     ArchiveError
         If the archive exists (without resume) or cannot be resumed.
     RigError
-        If the rig cannot play the sweep; raised before the archive is touched.
+        If the rig cannot play the sweep (an adaptive dwell on a rig that
+        cannot extend a step included); raised before the archive is touched.
+        Also if a rig played an adaptive step without asking the rule, or
+        added other periods than it answered (after the completed steps are
+        flushed, and after an aborted step's cause is recorded).
     SafetyAbort
         If a limit was reached; the command was ramped down, the completed
         steps are kept and the archive records the cause.
@@ -61,9 +151,25 @@ def record_sweep(
         backwards, flood, silence, timing beyond tolerance); handled likewise.
     """
     sequence = build_sequence(protocol)
+    adaptive = protocol.timing.adaptive
+    if adaptive and dwell_rule is None:
+        raise ProtocolError(
+            f"protocol {protocol.name!r} has an adaptive dwell ([timing].target_sigma_rel), "
+            "which needs a dwell rule"
+        )
+    if adaptive and not rig.extends:
+        raise RigError(
+            f"the {rig.kind} rig cannot extend a step's measurement, which the protocol's "
+            "adaptive dwell ([timing].target_sigma_rel) needs"
+        )
     rig.start(sequence)  # a rig that cannot play refuses before any archive is made
     if resume:
         writer, first = ArchiveWriter.resume(path, protocol=protocol)
+        try:
+            sequence = _replay_extensions(writer, sequence, path)
+        except BaseException:
+            writer.close()
+            raise
     else:
         writer = ArchiveWriter.create(
             path,
@@ -76,8 +182,15 @@ def record_sweep(
     with writer:
         if on_start is not None:
             on_start(first, len(sequence.steps))
-        for step in sequence.steps[first:]:
-            recording = rig.play(sequence, step.index)
+        for index in range(first, len(sequence.steps)):
+            dwell: _Dwell | None = None
+            if adaptive:
+                dwell = _Dwell(sequence, index, dwell_rule)  # type: ignore[arg-type]
+                recording = rig.play(sequence, index, dwell=dwell)
+                sequence = dwell.sequence
+            else:
+                recording = rig.play(sequence, index)
+            step = sequence.steps[index]
             if recording.abort_reason is not None:
                 stopped = RigFault if recording.abort_kind == "fault" else SafetyAbort
                 done = (
@@ -93,8 +206,24 @@ def record_sweep(
                         f"{done}, but could not record the cause ({exc})",
                     ) from None
                 raise stopped(recording.abort_reason, step.index, f"{done} and records the cause")
-            writer.write_step(step, recording)
+            reason = "fixed" if dwell is None else _checked(rig, index, dwell, recording)
+            writer.write_step(step, recording, dwell_stop=reason)
             if on_step is not None:
                 on_step(step, recording)
         writer.finish()
     return Path(path)
+
+
+def _checked(rig: Rig, index: int, dwell: _Dwell, recording: Recording) -> str:
+    """Return why an adaptive step stopped; a RigError if the rig did not do as it was told."""
+    if recording.extended_periods != dwell.added:
+        raise RigError(
+            f"the {rig.kind} rig added {recording.extended_periods} periods to step "
+            f"{index}, where {dwell.added} were asked for"
+        )
+    if dwell.reason is None:
+        raise RigError(
+            f"the {rig.kind} rig played step {index} to its end without asking the "
+            "adaptive dwell whether to stop"
+        )
+    return dwell.reason
