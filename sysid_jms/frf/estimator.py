@@ -213,7 +213,7 @@ def _fundamental_gram(basis, inverse, x) -> NDArray[np.complex128]:
 
 
 def _band(step: _Step, s: EstimatorSettings, n: int) -> float:
-    """The band whose noise a step's windows are judged in (the shortest window ``n``'s)."""
+    """Give the band a step's windows judge their noise in (the shortest window ``n``'s)."""
     return noise_band_hz([max(1, min(5, s.harmonics)) * step.f], n, step.fs, s.noise_bins)
 
 

@@ -267,7 +267,7 @@ def noise_band_hz(frequencies_hz: list[float], n: int, fs: float, bins: int) -> 
 
 
 def _band_bins(top_bin: float, bins: int) -> int:
-    """Give the bins of a band up to ``top_bin``: a fast FFT length of ``2 (bins - 1)``, at most all."""
+    """Give the bins of a band up to ``top_bin``, ``2 (bins - 1)`` a fast FFT length."""
     want = int(math.ceil(top_bin))
     if want + 1 >= bins:
         return bins
