@@ -835,13 +835,19 @@ def _show(
             table.add_row(*(Text(row[i]) for i in cols))
         return table
 
-    def fits(cols: Sequence[int]) -> bool:
+    def rendered(cols: Sequence[int], heading: str | None) -> str | None:
+        """Render the table as the console would print it; None where rich would cut a word."""
         with console.capture() as captured:
-            console.print(build(cols, None))
-        return "\N{HORIZONTAL ELLIPSIS}" not in captured.get()  # what rich cuts, it marks
+            console.print(build(cols, heading))
+        text = captured.get()
+        return None if "\N{HORIZONTAL ELLIPSIS}" in text else text  # what rich cuts, it marks
 
-    if fits(range(len(columns))):
-        console.print(build(range(len(columns)), title))
+    def fits(cols: Sequence[int]) -> bool:
+        return rendered(cols, None) is not None
+
+    whole = rendered(range(len(columns)), title)
+    if whole is not None:  # printed as rendered: one layout, not two
+        console.print(Text.from_ansi(whole), end="", soft_wrap=True)
         return
     groups = [[0]]
     for i in range(1, len(columns)):
