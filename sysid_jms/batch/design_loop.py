@@ -1,0 +1,354 @@
+"""The sequential experiment on a rig: a coarse sweep, then fit, design, play, until told to stop.
+
+Each step is planned as a one-step sweep of the protocol being run
+(:func:`~sysid_jms.fit.design.plan_step`: its timing, limits and amplitude
+schedule), checked before it is played, played on a rig from ``rigs(k)``
+(the simulated rig by default: a fresh stream per step), estimated
+(:func:`~sysid_jms.frf.estimate_step`) and added to the dataset of its
+alpha; then everything is refitted, the stopping rule is asked, and the
+design proposes the next step. Nothing is archived yet: the loop returns the
+FRFs, the fit and the log of what it chose and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ..acquisition import Rig, SimulatedRig
+from ..acquisition.sim import DEFAULT_SPECIMEN, SensorModel
+from ..exceptions import ProtocolError, RigFault, SafetyAbort
+from ..excitation import Protocol
+from ..fit import FitResult, FitSettings, fit
+from ..fit.design import (
+    CandidateSet,
+    NoiseModel,
+    Prior,
+    StopDecision,
+    StopRule,
+    Target,
+    design,
+    plan_candidate,
+    plan_step,
+    should_stop,
+    target_quantity,
+    target_width,
+)
+from ..fit.design.candidates import settle_floor_s
+from ..frf import FrequencyResponse, StepEstimate, estimate_step, frfs_from_estimates
+from ..model import Parameters
+
+__all__ = ["LoopResult", "LoopStep", "run_design_loop", "simulated_rigs"]
+
+#: Seeds of the simulated rigs of one loop: ``seed * SEED_STRIDE + step``.
+SEED_STRIDE = 100_000
+
+
+@dataclass(frozen=True)
+class LoopStep:
+    """One step of the loop, as played, and the fit after it.
+
+    Attributes
+    ----------
+    index : int
+    phase : {"coarse", "design"}
+    frequency_hz, alpha, dwell_s : float
+        As played [Hz, -, s].
+    step_s : float
+        Its rig time [s].
+    command_mps : float
+    elapsed_s : float
+        Rig time used up to the end of this step [s].
+    why : str
+        Why it was chosen.
+    value, width : float or None
+        The target's value and 95 % interval width in the fit after the step
+        (None while not determined; value None for ``parameters``).
+    expected_width : float or None
+        The width the design expected after it (design steps of a scalar target).
+    """
+
+    index: int
+    phase: Literal["coarse", "design"]
+    frequency_hz: float
+    alpha: float
+    dwell_s: float
+    step_s: float
+    command_mps: float
+    elapsed_s: float
+    why: str
+    value: float | None = None
+    width: float | None = None
+    expected_width: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class LoopResult:
+    """What the loop did and found.
+
+    Attributes
+    ----------
+    steps : tuple of LoopStep
+    result : FitResult
+        The fit of every step.
+    decision : StopDecision
+        Why it stopped.
+    frfs : tuple of FrequencyResponse
+        One per output and alpha.
+    elapsed_s : float
+        Rig time used [s].
+    """
+
+    steps: tuple[LoopStep, ...]
+    result: FitResult
+    decision: StopDecision
+    frfs: tuple[FrequencyResponse, ...]
+    elapsed_s: float
+
+
+def simulated_rigs(
+    specimen: str | Parameters = DEFAULT_SPECIMEN,
+    *,
+    seed: int = 0,
+    sensors: SensorModel | None = None,
+) -> Callable[[int], Rig]:
+    """Return a factory of simulated rigs, one per step, each on its own noise stream.
+
+    Step ``k`` plays on ``SimulatedRig(seed=seed * SEED_STRIDE + k)``.
+    """
+    return lambda k: SimulatedRig(specimen=specimen, sensors=sensors, seed=seed * SEED_STRIDE + k)
+
+
+def _dataset(alpha: float) -> str:
+    return f"design_alpha={alpha:g}"
+
+
+class _Experiment:
+    """The steps played so far: their estimates by alpha, amplitudes, rig time."""
+
+    def __init__(self, protocol: Protocol, rigs: Callable[[int], Rig]) -> None:
+        self.protocol = protocol
+        self.rigs = rigs
+        self.settle = settle_floor_s(protocol)
+        self.estimates: dict[float, list[tuple[int, StepEstimate]]] = {}
+        self.commands: dict[tuple[str, int], float] = {}
+        self.elapsed = 0.0
+        self.count = 0
+
+    def play(self, model: Parameters, f: float, dwell: float, alpha: float) -> tuple:
+        """Check, plan and play one step; return (step, its rig time)."""
+        _, why = plan_candidate(self.protocol, model, f, dwell, alpha, settle_s=self.settle)
+        if why is not None:
+            raise ProtocolError(why)
+        seq = plan_step(self.protocol, model, f, dwell, alpha, settle_floor_s=self.settle)
+        step = seq.steps[0]
+        k = self.count
+        with self.rigs(k) as rig:
+            rig.start(seq)
+            rec = rig.play(seq, 0)
+        if rec.abort_reason is not None:
+            stopped = RigFault if rec.abort_kind == "fault" else SafetyAbort
+            raise stopped(rec.abort_reason, k, "the command was ramped down to zero")
+        window = (step.measure_start, step.measure_start + step.n_measure)
+        est = estimate_step(
+            rec.time_s,
+            rec.command_mps,
+            {"tension": rec.tension_n, "position": rec.position_m},
+            step.frequency_hz,
+            planned=window,
+            rig_flags=rec.flags,
+        )
+        self.estimates.setdefault(alpha, []).append((k, est))
+        self.commands[(_dataset(alpha), k)] = step.amplitude_mps
+        self.count += 1
+        self.elapsed += seq.total_duration_s
+        return step, seq.total_duration_s
+
+    def frfs(self) -> list[FrequencyResponse]:
+        out = []
+        for alpha in sorted(self.estimates):
+            got = self.estimates[alpha]
+            out += frfs_from_estimates(
+                _dataset(alpha), alpha, [k for k, _ in got], [e for _, e in got]
+            )
+        return out
+
+
+def _fit(frfs: list[FrequencyResponse], settings: FitSettings, checks: bool) -> FitResult:
+    # a dataset of one point (the first step at a new alpha) has no spread for the fit's NRMSE
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _fit_all(frfs, settings, checks)
+
+
+def _fit_all(frfs: list[FrequencyResponse], settings: FitSettings, checks: bool) -> FitResult:
+    return fit(
+        frfs,
+        start=settings.start_parameters(),
+        free=settings.free,
+        fixed=dict(settings.fixed),
+        tolerance=dict(settings.tolerance),
+        include_flagged=settings.include_flagged,
+        cross_validate=checks,
+    )
+
+
+def _coarse_plan(
+    protocol: Protocol, alphas: Sequence[float], count: int
+) -> list[tuple[float, float]]:
+    band = protocol.frequencies
+    f = np.geomspace(band.start_hz, band.stop_hz, count)
+    return [(float(x), float(alphas[i % len(alphas)])) for i, x in enumerate(f)]
+
+
+def run_design_loop(
+    protocol: Protocol,
+    *,
+    target: Target,
+    rule: StopRule,
+    rigs: Callable[[int], Rig] | None = None,
+    candidates: CandidateSet | None = None,
+    coarse: Sequence[tuple[float, float]] | None = None,
+    coarse_count: int = 6,
+    coarse_dwell_s: float | None = None,
+    target_alpha: float | None = None,
+    settings: FitSettings | None = None,
+    max_steps: int = 200,
+    final_checks: bool = True,
+    on_step: Callable[[LoopStep], None] | None = None,
+) -> LoopResult:
+    """Run the sequential experiment until the stopping rule says stop.
+
+    Parameters
+    ----------
+    protocol : Protocol
+        Its band, timing, amplitude schedule, limits and nominal model.
+    target : {"ideal_alpha", "lfp", "lfz", "mrz", "parameters"}
+    rule : StopRule
+        The requested 95 % interval width and/or the time budget.
+    rigs : callable, optional
+        ``rigs(k)`` gives the rig (a context manager) that plays step ``k``;
+        default :func:`simulated_rigs` of the default specimen, seed 0.
+    candidates : CandidateSet, optional
+        Default: :meth:`CandidateSet.for_protocol` (32 frequencies over the
+        band, dwells 1-8 s, the protocol's alpha only).
+    coarse : sequence of (frequency_hz, alpha), optional
+        The coarse sweep; default ``coarse_count`` log-spaced frequencies over
+        the band, cycling through the candidates' alphas.
+    coarse_dwell_s : float, optional
+        Dwell of the coarse steps; default the protocol's ``measure_min_s`` (at least 0.5 s).
+    target_alpha : float, optional
+        Where ``lfz`` and ``mrz`` are taken; default the protocol's alpha.
+    settings : FitSettings, optional
+    max_steps : int, optional
+        A bound on the number of steps (coarse included): reaching it stops as the budget does.
+    final_checks : bool, optional
+        Refit at the end with cross-validation (between alphas), so the
+        result's warnings are those of ``sysid-jms fit``; the loop's own fits
+        skip it (it does not change an interval).
+    on_step : callable, optional
+        Called with each :class:`LoopStep` once it is fitted.
+
+    Returns
+    -------
+    LoopResult
+
+    Raises
+    ------
+    ProtocolError
+        If a coarse step would break a limit.
+    SafetyAbort, RigFault
+        If the rig stopped a step (the command was ramped down).
+    FitError
+        If the coarse sweep cannot be fitted.
+    """
+    settings = settings or FitSettings()
+    rigs = rigs or simulated_rigs()
+    candidates = candidates or CandidateSet.for_protocol(protocol)
+    alpha_t = float(protocol.alpha if target_alpha is None else target_alpha)
+    dwell0 = coarse_dwell_s or max(protocol.timing.measure_min_s, 0.5)
+    plan = list(coarse or _coarse_plan(protocol, sorted(candidates.alpha), coarse_count))
+    exp = _Experiment(protocol, rigs)
+    log: list[LoopStep] = []
+
+    def record(step, alpha, seconds, phase, why, result, expected=None) -> None:
+        q = None if target == "parameters" else target_quantity(result, target, alpha_t)
+        entry = LoopStep(
+            index=len(log),
+            phase=phase,
+            frequency_hz=step.frequency_hz,
+            alpha=alpha,
+            dwell_s=step.n_measure / protocol.sample_rate_hz,
+            step_s=seconds,
+            command_mps=step.amplitude_mps,
+            elapsed_s=exp.elapsed,
+            why=why,
+            value=None if q is None else q.value,
+            width=target_width(result, target, alpha_t),
+            expected_width=expected,
+        )
+        log.append(entry)
+        if on_step is not None:
+            on_step(entry)
+
+    coarse_steps = []
+    for f, alpha in plan:
+        coarse_steps.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
+    result = _fit(exp.frfs(), settings, False)
+    for (step, seconds), alpha in coarse_steps:
+        record(step, alpha, seconds, "coarse", "coarse sweep", result)
+
+    width = rule.width if target != "parameters" else None
+    while True:
+        remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
+        chosen = None
+        if exp.count < max_steps and (remaining is None or remaining > 0):
+            d = design(
+                Prior.from_fit(result),
+                NoiseModel.from_fit(result, protocol, exp.commands),
+                protocol,
+                candidates,
+                target=target,
+                target_alpha=alpha_t,
+                width=width,
+                max_step_s=remaining,
+            )
+            chosen = d.proposal
+        decision = should_stop(
+            rule,
+            result,
+            target=target,
+            target_alpha=alpha_t,
+            elapsed_s=exp.elapsed,
+            next_step_s=None if chosen is None else chosen.candidate.step_s,  # type: ignore[union-attr]
+        )
+        if not decision.stop and chosen is None:
+            why = (
+                f"the loop's bound of {max_steps} steps is reached"
+                if exp.count >= max_steps
+                else "every candidate step was refused"
+            )
+            reason = "budget" if exp.count >= max_steps else "refused"
+            decision = dataclasses.replace(
+                decision, stop=True, reason=reason, message=f"{why}; {decision.message}"
+            )
+        if decision.stop:
+            break
+        assert chosen is not None and chosen.candidate is not None
+        c = chosen.candidate
+        alpha = c.alpha
+        step, seconds = exp.play(result.values, c.requested_hz, chosen.dwell_s, alpha)
+        result = _fit(exp.frfs(), settings, False)
+        expected = None
+        if target != "parameters" and np.isfinite(chosen.criterion):
+            expected = 2 * 1.959963984540054 * float(np.sqrt(chosen.criterion))
+        skipped = f"; {len(d.refused)} refused" if d.refused else ""
+        why = f"best expected rate {chosen.rate:.3g}/s of {len(d.ranking)} admissible{skipped}"
+        record(step, alpha, seconds, "design", why, result, expected)
+    if final_checks:
+        result = _fit(exp.frfs(), settings, True)
+        decision = dataclasses.replace(decision, width=target_width(result, target, alpha_t))
+    return LoopResult(tuple(log), result, decision, tuple(exp.frfs()), exp.elapsed)
