@@ -141,7 +141,7 @@ class _Experiment:
 
     def play(self, model: Parameters, f: float, dwell: float, alpha: float) -> tuple:
         """Check, plan and play one step; return (step, its rig time)."""
-        _, why = plan_candidate(self.protocol, model, f, dwell, alpha, settle_s=self.settle)
+        _, why, _ = plan_candidate(self.protocol, model, f, dwell, alpha, settle_s=self.settle)
         if why is not None:
             raise ProtocolError(why)
         seq = plan_step(self.protocol, model, f, dwell, alpha, settle_floor_s=self.settle)
@@ -304,7 +304,7 @@ def run_design_loop(
     width = rule.width if target != "parameters" else None
     while True:
         remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
-        chosen = None
+        chosen, d = None, None
         if exp.count < max_steps and (remaining is None or remaining > 0):
             d = design(
                 Prior.from_fit(result),
@@ -326,12 +326,14 @@ def run_design_loop(
             next_step_s=None if chosen is None else chosen.candidate.step_s,  # type: ignore[union-attr]
         )
         if not decision.stop and chosen is None:
-            why = (
-                f"the loop's bound of {max_steps} steps is reached"
-                if exp.count >= max_steps
-                else "every candidate step was refused"
-            )
-            reason = "budget" if exp.count >= max_steps else "refused"
+            by_budget = d is None or any(s.kind == "budget" for s in d.refused)
+            if exp.count >= max_steps:
+                why = f"the loop's bound of {max_steps} steps is reached"
+            elif by_budget:
+                why = "no candidate step fits in the time budget left"
+            else:
+                why = "every candidate step was refused"
+            reason = "budget" if exp.count >= max_steps or by_budget else "refused"
             decision = dataclasses.replace(
                 decision, stop=True, reason=reason, message=f"{why}; {decision.message}"
             )

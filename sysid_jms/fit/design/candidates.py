@@ -20,6 +20,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -30,8 +31,17 @@ from ...excitation.sequence import _settle_floor_s
 from ...model import Parameters, frequency_response
 from .noise import scheduled_command
 
-__all__ = ["Candidate", "CandidateSet", "plan_candidate", "plan_step", "settle_floor_s"]
+__all__ = [
+    "Candidate",
+    "CandidateSet",
+    "RefusalKind",
+    "plan_candidate",
+    "plan_step",
+    "settle_floor_s",
+]
 
+#: What refused a candidate: the protocol's band, a limit, or the time budget left.
+RefusalKind = Literal["band", "limit", "budget"]
 #: Longest dwell a candidate may ask for [s] (the protocol's bound of a measurement window).
 MAX_DWELL_S = 600.0
 _RELAXED = Limits(1e300, 1e-300, 1e300, 1e300)
@@ -194,8 +204,8 @@ def plan_candidate(
     alpha: float,
     *,
     settle_s: float | None = None,
-) -> tuple[Candidate | None, str | None]:
-    """Plan a candidate and check it: (candidate, None), or (candidate or None, why refused).
+) -> tuple[Candidate | None, str | None, RefusalKind | None]:
+    """Plan a candidate and check it: (candidate, None, None), or with why and what refused it.
 
     A refused candidate is still planned without limits where it can be (so
     its value can be shown beside the step proposed instead).
@@ -203,29 +213,33 @@ def plan_candidate(
     f, a = float(frequency_hz), float(alpha)
     band = protocol.frequencies
     where = f"{f:.4g} Hz, alpha {a:g}, dwell {dwell_s:g} s"
-    reason = None
+    reason, kind = None, None
     if not band.start_hz * (1 - 1e-9) <= f <= band.stop_hz * (1 + 1e-9):
         reason = f"{where}: outside the protocol's band {band.start_hz:g}-{band.stop_hz:g} Hz"
+        kind = "band"
     try:
         seq = plan_step(protocol, model, f, dwell_s, a, settle_floor_s=settle_s)
     except ProtocolError as exc:
-        reason = reason or f"{where}: {exc}"
+        if reason is None:
+            reason, kind = f"{where}: {exc}", "limit"
         try:
             seq = plan_step(
                 protocol, model, f, dwell_s, a, limits=_RELAXED, settle_floor_s=settle_s
             )
         except ProtocolError:
-            return None, reason
+            return None, reason, kind
     step = seq.steps[0]
     gain = abs(frequency_response(model, [step.frequency_hz], alpha=a).tension[0])
     tension = step.amplitude_mps * gain
     lim = protocol.limits
     if reason is None and protocol.pretension_n + tension > lim.max_tension_n:
+        kind = "limit"
         reason = (
             f"{where}: the current fit predicts tension {protocol.pretension_n + tension:.4g} N, "
             f"above [limits].max_tension_n {lim.max_tension_n:g} N"
         )
     if reason is None and protocol.pretension_n - tension < lim.min_tension_n:
+        kind = "limit"
         reason = (
             f"{where}: the current fit predicts tension {protocol.pretension_n - tension:.4g} N, "
             f"below the slack margin [limits].min_tension_n {lim.min_tension_n:g} N"
@@ -240,4 +254,4 @@ def plan_candidate(
         step_s=seq.total_duration_s,
         capped=_capped(protocol, model, f, a),
     )
-    return cand, reason
+    return cand, reason, kind  # type: ignore[return-value]

@@ -25,12 +25,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from ...excitation import Protocol
-from .candidates import Candidate, CandidateSet, plan_candidate, settle_floor_s
+from .candidates import Candidate, CandidateSet, RefusalKind, plan_candidate, settle_floor_s
 from .information import Prior, criterion, frf_jacobian, posterior, target_gradient, whitened_rows
 from .noise import NoiseModel
 
@@ -57,6 +57,8 @@ class Scored:
         Expected decrease of the log criterion per second of rig time [1/s]; NaN if not planned.
     refused : str or None
         Why it may not be played (a limit, the band, the time budget), or None.
+    kind : {"band", "limit", "budget"} or None
+        What refused it.
     """
 
     requested_hz: float
@@ -66,6 +68,13 @@ class Scored:
     criterion: float
     rate: float
     refused: str | None = None
+    kind: RefusalKind | None = None
+
+    def __post_init__(self) -> None:
+        if (self.refused is None) != (self.kind is None):
+            raise ValueError("Scored: a refused candidate says why and what refused it")
+        if self.kind is not None and self.kind not in get_args(RefusalKind):
+            raise ValueError(f"Scored: unknown refusal {self.kind!r}")
 
 
 @dataclass(frozen=True)
@@ -202,17 +211,18 @@ def design(
     before = now if target == "parameters" else min(now, value**2 if value else math.inf)
 
     settle = settle_floor_s(protocol)
-    planned: list[tuple[float, float, float, Candidate | None, str | None]] = []
+    planned: list[tuple[float, float, float, Candidate | None, str | None, Any]] = []
     for a in candidates.alpha:
         for f in candidates.frequency_hz:
             for t in candidates.dwell_s:
-                cand, why = plan_candidate(protocol, prior.values, f, t, a, settle_s=settle)
+                cand, why, kind = plan_candidate(protocol, prior.values, f, t, a, settle_s=settle)
                 if why is None and max_step_s is not None and cand.step_s > max_step_s:  # type: ignore[union-attr]
                     why = (
                         f"{f:.4g} Hz, alpha {a:g}, dwell {t:g} s: its {cand.step_s:.3g} s "  # type: ignore[union-attr]
                         f"would pass the time budget ({max_step_s:.3g} s left)"
                     )
-                planned.append((f, t, a, cand, why))
+                    kind = "budget"
+                planned.append((f, t, a, cand, why, kind))
 
     scored = []
     for a in candidates.alpha:
@@ -221,7 +231,7 @@ def design(
             continue
         freqs = np.array([p[3].frequency_hz for p in mine])  # type: ignore[union-attr]
         jac = frf_jacobian(prior.values, prior.columns, freqs, a, measured, prior.reference)
-        for i, (f, t, _, cand, why) in enumerate(mine):
+        for i, (f, t, _, cand, why, kind) in enumerate(mine):
             assert cand is not None
             sigma = {
                 o: noise.sigma(o, [cand.frequency_hz], [cand.command_mps], [cand.dwell_s])
@@ -230,9 +240,11 @@ def design(
             rows = whitened_rows({o: jac[o][i : i + 1] for o in measured}, sigma)
             after = criterion(posterior(prior, rows), target, grad)
             rate = _rate(target, before, after, goal, cand.step_s)
-            scored.append(Scored(f, t, a, cand, after, rate, why))
+            scored.append(Scored(f, t, a, cand, after, rate, why, kind))
     scored += [
-        Scored(f, t, a, None, math.nan, math.nan, why) for f, t, a, c, why in planned if c is None
+        Scored(f, t, a, None, math.nan, math.nan, why, kind)
+        for f, t, a, c, why, kind in planned
+        if c is None
     ]
 
     def key(s: Scored) -> float:

@@ -1,0 +1,283 @@
+"""Sequential design: the information of a candidate, safety refusals, stopping, the loop.
+
+Oracles are written here: a Monte Carlo of least squares on a linear model
+(the convention that a complex point's sigma is sqrt(E|e|^2)), a hand-made
+Fisher information of one complex point with the ideal gain's gradient in
+closed form, limits checked by hand, and the truth of the simulated rig.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sysid_jms.acquisition.sim import SPECIMENS
+from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
+from sysid_jms.excitation import load_protocol
+from sysid_jms.fit import DEFAULT_FREE
+from sysid_jms.fit.design import (
+    CandidateSet,
+    NoiseModel,
+    Prior,
+    StopRule,
+    design,
+    should_stop,
+)
+from sysid_jms.fit.design.information import (
+    criterion,
+    frf_jacobian,
+    posterior,
+    target_gradient,
+    whitened_rows,
+)
+from sysid_jms.model import frequency_response, preset
+
+ROOT = Path(__file__).resolve().parents[1]
+Z95 = 1.959963984540054
+PROTOCOL = load_protocol(ROOT / "protocols" / "elbow_fe_decoupled.toml")
+#: Output noise levels (flat), about the simulated rig's: N sqrt(s) and m sqrt(s).
+LEVEL = {"tension": 1.4e-3, "position": 5.5e-8}
+
+
+def flat_noise() -> NoiseModel:
+    return NoiseModel({o: (np.array([1.0, 100.0]), np.array([v, v])) for o, v in LEVEL.items()})
+
+
+def nominal_prior(rel: float = 0.01) -> Prior:
+    """Every default free parameter known to ``rel`` (relative), independently."""
+    p = preset("damped")
+    names = list(DEFAULT_FREE)
+    scale = np.array([max(abs(getattr(p, n)), 1e-3) for n in names])
+    scale[names.index("c_ant")] = 2.0  # dampings and the delay: absolute, plausible spreads
+    return Prior.from_covariance(p, names, np.diag((rel * scale) ** 2))
+
+
+def test_complex_point_information_is_the_least_squares_covariance():
+    """The whitened rows' inverse information is the covariance of least squares (Monte Carlo).
+
+    A 2-parameter model linear in its parameters, H = J theta, 5 complex
+    points with sigma^2 = E|e|^2 (Re and Im each sigma^2 / 2). 4000 draws:
+    each variance is estimated to about 2.2 % (1 sd); a convention off by a
+    factor 2 in the information would show as 100 %, so the 10 % bound
+    fails for it with certainty and holds for the right one but for a
+    4.5-sd excursion.
+    """
+    rng = np.random.default_rng(7)
+    jac = rng.normal(size=(5, 2)) + 1j * rng.normal(size=(5, 2))
+    sigma = np.array([0.3, 0.5, 0.2, 1.0, 0.4])
+    theta = np.array([1.5, -0.7])
+    rows = whitened_rows({"tension": jac}, {"tension": sigma})
+    predicted = np.linalg.inv(rows.T @ rows)
+    draws = []
+    w = 1.0 / sigma**2  # weighted least squares, by hand
+    a = np.vstack([jac.real * np.sqrt(w)[:, None], jac.imag * np.sqrt(w)[:, None]])
+    for _ in range(4000):
+        e = (rng.normal(size=5) + 1j * rng.normal(size=5)) * sigma / math.sqrt(2)
+        h = jac @ theta + e
+        b = np.concatenate([h.real * np.sqrt(w), h.imag * np.sqrt(w)])
+        draws.append(np.linalg.lstsq(a, b, rcond=None)[0])
+    observed = np.cov(np.array(draws).T)
+    assert np.allclose(np.diag(observed), np.diag(predicted), rtol=0.1)
+    corr = observed[0, 1] / math.sqrt(observed[0, 0] * observed[1, 1])
+    assert corr == pytest.approx(predicted[0, 1] / math.sqrt(np.prod(np.diag(predicted))), abs=0.05)
+
+
+def _hand_jacobian(p, name, f, alpha, output):
+    """D H / d parameter by a five-point stencil (the code uses central differences)."""
+    x = getattr(p, name)
+    h = 1e-4 * abs(x)
+
+    def at(v):
+        return frequency_response(p.replace(**{name: v}), [f], alpha=alpha).output(output)[0]
+
+    return (-at(x + 2 * h) + 8 * at(x + h) - 8 * at(x - h) + at(x - 2 * h)) / (12 * h)
+
+
+def test_expected_variance_of_the_ideal_gain_after_one_point_matches_a_hand_computation():
+    """Prior + the Fisher information of one step (tension and position), ideal gain by hand.
+
+    Two free parameters (k_ag, k_ant) known to 1 %; the candidate's sigma
+    from the stated noise model; the information of a complex point with
+    E|e|^2 = sigma^2 is (2 / sigma^2) Re(J^H J); the exact ideal gain
+    k_lc k_ant / (k_ag (k_lc + k_ant)) differentiated by hand.
+    """
+    p = preset("damped")
+    names = ["k_ag", "k_ant"]
+    c0 = np.diag([(0.01 * p.k_ag) ** 2, (0.01 * p.k_ant) ** 2])
+    prior = Prior.from_covariance(p, names, c0)
+    cands = CandidateSet((10.0,), (2.0,), (0.7,))
+    d = design(prior, flat_noise(), PROTOCOL, cands, target="ideal_alpha")
+    got = d.proposal
+    assert got is not None and got.candidate is not None
+    c = got.candidate
+    info = np.linalg.inv(c0)
+    for output, level in LEVEL.items():
+        sigma = level / (c.command_mps * math.sqrt(c.dwell_s))
+        j = np.array([_hand_jacobian(p, n, c.frequency_hz, 0.7, output) for n in names])
+        info = info + (2 / sigma**2) * np.real(np.outer(j.conj(), j))
+    a = p.k_lc * p.k_ant / (p.k_ag * (p.k_lc + p.k_ant))
+    g = np.array([-a / p.k_ag, a * p.k_lc / (p.k_ant * (p.k_lc + p.k_ant))])
+    expected = g @ np.linalg.solve(info, g)
+    assert d.value == pytest.approx(a, rel=1e-12)
+    assert got.criterion == pytest.approx(expected, rel=1e-5)
+    assert d.criterion_now == pytest.approx(g @ c0 @ g, rel=1e-5)
+    assert got.criterion < d.criterion_now
+
+
+def test_an_undetermined_direction_is_not_conditioned_on():
+    """Dedicated data (alpha = 0) see k_ag and k_theta only as a sum: the ideal gain stays open.
+
+    Its expected variance is infinite after more dedicated points, and finite
+    once a decoupled point joins them.
+    """
+    p = preset("damped")
+    names = ("k_ag", "k_ant", "k_theta", "m_el", "m_lc")
+    f = np.geomspace(2, 60, 8)
+    jac = frf_jacobian(p, names, f, 0.0, ["tension", "position"])
+    rows = whitened_rows(jac, {o: np.full(f.size, 1e-3 * np.abs(jac[o]).max()) for o in jac})
+    prior = Prior(p, names, (), np.zeros(0), rows, 1.0, p.to_dict())
+    value, g, gx = target_gradient(prior, "ideal_alpha", 0.0)
+    assert criterion(posterior(prior), "ideal_alpha", (g, gx)) == math.inf
+    d = design(
+        prior,
+        flat_noise(),
+        PROTOCOL,
+        CandidateSet((10.0,), (2.0,), (0.0, 1.5)),
+        target="ideal_alpha",
+    )
+    by_alpha = {s.alpha: s for s in d.ranking}
+    assert by_alpha[0.0].criterion == math.inf and by_alpha[0.0].rate == -math.inf
+    assert math.isfinite(by_alpha[1.5].criterion) and d.proposal.alpha == 1.5
+
+
+def test_a_candidate_that_would_break_a_limit_is_refused_and_the_next_best_proposed():
+    """Lower max_displacement_m just below the best candidate's: it is refused, the next fits.
+
+    The limit is checked here by hand: antagonist displacement = command /
+    (2 pi f), the agonist's alpha times that.
+    """
+    prior = nominal_prior()
+    cands = CandidateSet(tuple(np.geomspace(1, 80, 10).tolist()), (1.0, 4.0), (0.0, 1.5))
+    free = design(prior, flat_noise(), PROTOCOL, cands, target="lfp")
+    best = free.proposal.candidate
+
+    def displacement(c):
+        return c.command_mps / (2 * math.pi * c.frequency_hz) * max(1.0, c.alpha)
+
+    limit = 0.99 * displacement(best)
+    tight = dataclasses.replace(
+        PROTOCOL, limits=dataclasses.replace(PROTOCOL.limits, max_displacement_m=limit)
+    )
+    d = design(prior, flat_noise(), tight, cands, target="lfp")
+    refused = d.best_refused
+    assert refused is not None and refused.candidate == best
+    assert "max_displacement_m" in refused.refused
+    assert d.proposal.candidate != best and displacement(d.proposal.candidate) <= limit
+    fitting = [s for s in free.ranking if displacement(s.candidate) <= limit]
+    assert d.proposal.candidate == fitting[0].candidate  # the next best that keeps the limit
+    assert {s.candidate for s in d.refused} == {
+        s.candidate for s in free.ranking if displacement(s.candidate) > limit
+    }
+
+
+def test_out_of_band_and_over_budget_candidates_are_refused():
+    prior = nominal_prior()
+    d = design(
+        prior,
+        flat_noise(),
+        PROTOCOL,
+        CandidateSet((0.5, 10.0, 120.0), (1.0, 8.0), (1.5,)),
+        target="ideal_alpha",
+        max_step_s=5.0,
+    )
+    assert all(s.candidate.step_s <= 5.0 for s in d.ranking) and d.ranking
+    reasons = [s.refused for s in d.refused]
+    assert sum("outside the protocol's band" in r for r in reasons) == 4
+    assert any("time budget" in r for r in reasons)
+
+
+def test_noise_model_scales_with_dwell_and_amplitude_and_interpolates_in_log():
+    noise = NoiseModel.from_points(
+        ["tension", "tension", "tension"],
+        [1.0, 100.0, 100.0],
+        [4.0, 1.0, 1.0],
+        [1.0, 2.0, 2.0],
+        [1.0, 0.25, 0.25],
+    )  # levels: 4 at 1 Hz, 1 at 100 Hz (pooled)
+    assert noise.level("tension", [10.0])[0] == pytest.approx(2.0)  # halfway in log-log
+    assert noise.sigma("tension", [1.0], [2.0], [4.0])[0] == pytest.approx(4.0 / (2.0 * 2.0))
+    assert noise.level("tension", [1000.0])[0] == pytest.approx(1.0)  # held beyond the band
+
+
+@pytest.fixture(scope="module")
+def loop():
+    """The loop on the simulated rig (elbow_mech, not the nominal preset), seed 3."""
+    rule = StopRule(width=6e-5, budget_s=200.0)
+    cands = CandidateSet.for_protocol(
+        PROTOCOL, count=12, dwell_s=(1.0, 2.0, 4.0), alpha=(0.0, 0.7, 1.5)
+    )
+    return rule, run_design_loop(
+        PROTOCOL,
+        target="ideal_alpha",
+        rule=rule,
+        candidates=cands,
+        rigs=simulated_rigs("elbow_mech", seed=3),
+        final_checks=False,
+    )
+
+
+def test_the_loop_reaches_the_requested_width_and_covers_the_truth(loop):
+    """The ideal gain's interval reaches 6e-5 (the fixed protocols' 222 s give 3.2e-5).
+
+    Coverage: the estimate lies within 3 standard errors of the truth, which
+    a calibrated interval misses with probability 0.27 % (the seed is fixed,
+    so the test is deterministic; an interval half as wide as it should be
+    would miss it with probability 13 %).
+    """
+    rule, out = loop
+    assert out.decision.reason == "width" and out.decision.width <= rule.width
+    assert [s.phase for s in out.steps[:6]] == ["coarse"] * 6 and len(out.steps) > 6
+    gain = out.result.ideal_gain
+    truth = SPECIMENS["elbow_mech"]
+    exact = truth.k_lc * truth.k_ant / (truth.k_ag * (truth.k_lc + truth.k_ant))
+    assert abs(gain.value - exact) < 3 * gain.stderr
+    assert 2 * Z95 * gain.stderr == pytest.approx(out.decision.width)
+    assert out.elapsed_s == pytest.approx(sum(s.step_s for s in out.steps))
+    assert out.elapsed_s < 111.0  # half the fixed protocols' 222 s of rig time
+
+
+def test_stopping_rule_at_width_and_at_budget(loop):
+    _, out = loop
+    result = out.result
+    width = 2 * Z95 * result.ideal_gain.stderr  # by hand
+    kw = {"target": "ideal_alpha", "target_alpha": 1.5}
+    stop = should_stop(StopRule(width=1.01 * width), result, elapsed_s=10.0, **kw)
+    assert stop.stop and stop.reason == "width"
+    go = should_stop(StopRule(width=0.99 * width, budget_s=60.0), result, elapsed_s=10.0, **kw)
+    assert not go.stop and go.reason == "continue"
+    spent = should_stop(StopRule(width=0.99 * width, budget_s=60.0), result, elapsed_s=60.0, **kw)
+    assert spent.stop and spent.reason == "budget"
+    nxt = should_stop(StopRule(budget_s=60.0), result, elapsed_s=55.0, next_step_s=6.0, **kw)
+    assert nxt.stop and nxt.reason == "budget" and "would pass" in nxt.message
+    with pytest.raises(ValueError):
+        StopRule()
+
+
+def test_the_loop_stops_at_its_budget_without_passing_it():
+    budget = 30.0
+    cands = CandidateSet.for_protocol(PROTOCOL, count=8, dwell_s=(1.0, 4.0), alpha=(0.0, 1.5))
+    out = run_design_loop(
+        PROTOCOL,
+        target="lfp",
+        rule=StopRule(width=1e-9, budget_s=budget),
+        candidates=cands,
+        coarse_count=4,
+        rigs=simulated_rigs("elbow_mech", seed=5),
+        final_checks=False,
+    )
+    assert out.decision.reason == "budget" and out.elapsed_s <= budget
+    assert any(s.phase == "design" for s in out.steps)
