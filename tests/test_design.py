@@ -24,7 +24,7 @@ from sysid_jms.fit.design import (
     NoiseModel,
     Prior,
     StopRule,
-    design,
+    design_next_step,
     should_stop,
 )
 from sysid_jms.fit.design.information import (
@@ -110,7 +110,7 @@ def test_expected_variance_of_the_ideal_gain_after_one_point_matches_a_hand_comp
     c0 = np.diag([(0.01 * p.k_ag) ** 2, (0.01 * p.k_ant) ** 2])
     prior = Prior.from_covariance(p, names, c0)
     cands = CandidateSet((10.0,), (2.0,), (0.7,))
-    d = design(prior, flat_noise(), PROTOCOL, cands, target="ideal_alpha")
+    d = design_next_step(prior, flat_noise(), PROTOCOL, cands, target="ideal_alpha")
     got = d.proposal
     assert got is not None and got.candidate is not None
     c = got.candidate
@@ -142,7 +142,7 @@ def test_an_undetermined_direction_is_not_conditioned_on():
     prior = Prior(p, names, (), np.zeros(0), rows, 1.0, p.to_dict())
     value, g, gx = target_gradient(prior, "ideal_alpha", 0.0)
     assert criterion(posterior(prior), "ideal_alpha", (g, gx)) == math.inf
-    d = design(
+    d = design_next_step(
         prior,
         flat_noise(),
         PROTOCOL,
@@ -162,7 +162,7 @@ def test_a_candidate_that_would_break_a_limit_is_refused_and_the_next_best_propo
     """
     prior = nominal_prior()
     cands = CandidateSet(tuple(np.geomspace(1, 80, 10).tolist()), (1.0, 4.0), (0.0, 1.5))
-    free = design(prior, flat_noise(), PROTOCOL, cands, target="lfp")
+    free = design_next_step(prior, flat_noise(), PROTOCOL, cands, target="lfp")
     best = free.proposal.candidate
 
     def displacement(c):
@@ -172,7 +172,7 @@ def test_a_candidate_that_would_break_a_limit_is_refused_and_the_next_best_propo
     tight = dataclasses.replace(
         PROTOCOL, limits=dataclasses.replace(PROTOCOL.limits, max_displacement_m=limit)
     )
-    d = design(prior, flat_noise(), tight, cands, target="lfp")
+    d = design_next_step(prior, flat_noise(), tight, cands, target="lfp")
     refused = d.best_refused
     assert refused is not None and refused.candidate == best
     assert "max_displacement_m" in refused.refused
@@ -186,7 +186,7 @@ def test_a_candidate_that_would_break_a_limit_is_refused_and_the_next_best_propo
 
 def test_out_of_band_and_over_budget_candidates_are_refused():
     prior = nominal_prior()
-    d = design(
+    d = design_next_step(
         prior,
         flat_noise(),
         PROTOCOL,

@@ -31,7 +31,7 @@ from ..fit.design import (
     StopDecision,
     StopRule,
     Target,
-    design,
+    design_next_step,
     plan_candidate,
     plan_step,
     should_stop,
@@ -306,7 +306,7 @@ def run_design_loop(
         remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
         chosen, d = None, None
         if exp.count < max_steps and (remaining is None or remaining > 0):
-            d = design(
+            d = design_next_step(
                 Prior.from_fit(result),
                 NoiseModel.from_fit(result, protocol, exp.commands),
                 protocol,

@@ -12,7 +12,7 @@ to stop). The loop that plays the steps is
 from __future__ import annotations
 
 from .candidates import Candidate, CandidateSet, plan_candidate, plan_step
-from .choose import TARGETS, Design, Scored, Target, design
+from .choose import TARGETS, Design, Scored, Target, design_next_step
 from .information import Prior
 from .noise import NoiseModel, scheduled_command
 from .stopping import StopDecision, StopReason, StopRule, should_stop, target_quantity, target_width
@@ -29,7 +29,7 @@ __all__ = [
     "StopReason",
     "StopRule",
     "Target",
-    "design",
+    "design_next_step",
     "plan_candidate",
     "plan_step",
     "scheduled_command",

@@ -34,7 +34,7 @@ from .candidates import Candidate, CandidateSet, RefusalKind, plan_candidate, se
 from .information import Prior, criterion, frf_jacobian, posterior, target_gradient, whitened_rows
 from .noise import NoiseModel
 
-__all__ = ["TARGETS", "Design", "Scored", "Target", "design"]
+__all__ = ["TARGETS", "Design", "Scored", "Target", "design_next_step"]
 
 Target = Literal["ideal_alpha", "lfp", "lfz", "mrz", "parameters"]
 TARGETS: tuple[str, ...] = get_args(Target)
@@ -143,7 +143,7 @@ def _rate(target: str, before: float, after: float, goal: float | None, step_s: 
     return (math.log(before) - math.log(floor)) / step_s
 
 
-def design(
+def design_next_step(
     prior: Prior,
     noise: NoiseModel,
     protocol: Protocol,
