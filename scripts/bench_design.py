@@ -1,0 +1,157 @@
+"""Benchmark: sequential experiment design against the shipped fixed protocols, same run.
+
+On the simulated rig with a specimen that is not the default one (the
+mechanical elbow with k_ag +10 %, k_ant -10 %, m_el +8 %, more joint damping
+and a longer delay: ideal gain about 0.57, not 0.70) and several seeds:
+
+- fixed: the dedicated and the decoupled elbow protocols played in full
+  (their rig time), estimated and fitted jointly;
+- design: :func:`~sysid_jms.batch.design_loop.run_design_loop` from the
+  decoupled protocol (a 6-step coarse sweep, then one designed step per fit;
+  alpha allowed among 0, 0.5, 1, 1.5), until the target's 95 % interval is
+  as narrow as the fixed protocols' median, or their rig time is spent.
+
+For the ideal gain and the low-frequency pole it prints each strategy's rig
+time, the ratio design / fixed, the widths and the coverage of the 95 %
+intervals over the seeds (goal: design <= 50 % of the fixed time, coverage
+90-99 %). With 10 seeds a coverage estimate has a standard error of about
+7 points: the coverage line says whether the intervals are grossly off,
+not whether they are at 95 % exactly.
+
+Usage: ``python scripts/bench_design.py [--seeds N] [--first S]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sysid_jms.acquisition import SimulatedRig
+from sysid_jms.acquisition.sim import SPECIMENS
+from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
+from sysid_jms.excitation import build_sequence, load_protocol
+from sysid_jms.fit import fit
+from sysid_jms.fit.derived import derived_values
+from sysid_jms.fit.design import CandidateSet, StopRule, target_quantity
+from sysid_jms.frf import estimate_steps, frfs_from_estimates
+from sysid_jms.model import preset
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = SPECIMENS["elbow_mech"]
+SPECIMEN = BASE.replace(
+    k_ag=BASE.k_ag * 1.10, k_ant=BASE.k_ant * 0.90, m_el=BASE.m_el * 1.08, c_el=70.0, tau=2.0e-3
+)
+DEDICATED = load_protocol(ROOT / "protocols" / "elbow_fe_dedicated.toml")
+DECOUPLED = load_protocol(ROOT / "protocols" / "elbow_fe_decoupled.toml")
+TARGETS = ("ideal_alpha", "lfp")
+TARGET_ALPHA = DECOUPLED.alpha
+TRUTH = derived_values(SPECIMEN, [TARGET_ALPHA])
+TRUE = {
+    "ideal_alpha": TRUTH[("ideal_alpha", "exact")],
+    "lfp": TRUTH[(TARGET_ALPHA, "exact_roots", "lfp", "frequency_hz")],
+}
+
+
+def fixed(seed: int):
+    """Play both shipped protocols in full; return (rig time, fit)."""
+    frfs, seconds = [], 0.0
+    for i, protocol in enumerate((DEDICATED, DECOUPLED)):
+        seq = build_sequence(protocol)
+        rig = SimulatedRig(specimen=SPECIMEN, seed=1000 + 2 * seed + i)
+        rig.start(seq)
+        recs = [rig.play(seq, k) for k in range(len(seq.steps))]
+        est = estimate_steps(
+            [r.time_s for r in recs],
+            [r.command_mps for r in recs],
+            [{"tension": r.tension_n, "position": r.position_m} for r in recs],
+            [s.frequency_hz for s in seq.steps],
+            planned=[(s.measure_start, s.measure_start + s.n_measure) for s in seq.steps],
+            rig_flags=[r.flags for r in recs],
+        )
+        frfs += frfs_from_estimates(protocol.name, protocol.alpha, list(range(len(est))), est)
+        seconds += seq.total_duration_s
+    return seconds, fit(frfs, start=preset("damped"), cross_validate=False)
+
+
+def interval(result, target):
+    q = target_quantity(result, target, TARGET_ALPHA)
+    return None if q is None else q.interval95()
+
+
+def covers(ci, target) -> bool:
+    return ci is not None and ci[0] <= TRUE[target] <= ci[1]
+
+
+def main() -> None:
+    """Run both strategies on every seed and print the comparison."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--first", type=int, default=0)
+    args = parser.parse_args()
+    seeds = range(args.first, args.first + args.seeds)
+    started = time.perf_counter()
+    base = {}
+    for seed in seeds:
+        seconds, result = fixed(seed)
+        base[seed] = (seconds, {t: interval(result, t) for t in TARGETS})
+        print(
+            f"fixed  seed {seed}: {seconds:.1f} s, "
+            + ", ".join(f"{t} width {_w(base[seed][1][t]):.3g}" for t in TARGETS),
+            flush=True,
+        )
+    fixed_s = float(np.median([b[0] for b in base.values()]))
+    candidates = CandidateSet.for_protocol(
+        DECOUPLED, count=24, dwell_s=(1.0, 2.0, 4.0, 8.0), alpha=(0.0, 0.5, 1.0, 1.5)
+    )
+    rows = []
+    for target in TARGETS:
+        widths = [_w(base[s][1][target]) for s in seeds]
+        goal = float(np.median(widths))
+        runs = []
+        for seed in seeds:
+            out = run_design_loop(
+                DECOUPLED,
+                target=target,  # type: ignore[arg-type]
+                rule=StopRule(width=goal, budget_s=fixed_s),
+                candidates=candidates,
+                rigs=simulated_rigs(SPECIMEN, seed=seed),
+                target_alpha=TARGET_ALPHA,
+                final_checks=False,
+            )
+            ci = interval(out.result, target)
+            runs.append((out.elapsed_s, out.decision.reason, ci, len(out.steps)))
+            print(
+                f"design {target} seed {seed}: {out.elapsed_s:.1f} s, {len(out.steps)} steps, "
+                f"stopped at {out.decision.reason}, width {_w(ci):.3g} (goal {goal:.3g})",
+                flush=True,
+            )
+        rows.append((target, goal, widths, runs))
+    print()
+    print(f"specimen: {SPECIMEN.to_dict()}")
+    print(f"{len(seeds)} seeds; fixed protocols: {fixed_s:.1f} s of rig time each")
+    header = "target        goal width  fixed cover  design time (median, max)  ratio   reached  "
+    print(header + "design cover")
+    for target, goal, _, runs in rows:
+        t = np.array([r[0] for r in runs])
+        reached = sum(r[1] == "width" for r in runs)
+        cover_f = np.mean([covers(base[s][1][target], target) for s in seeds])
+        cover_d = np.mean([covers(r[2], target) for r in runs])
+        print(
+            f"{target:12s}  {goal:10.3g}  {100 * cover_f:9.0f} %  "
+            f"{np.median(t):8.1f} s, {t.max():6.1f} s        "
+            f"{np.median(t) / fixed_s:5.2f}   {reached:3d}/{len(runs)}  {100 * cover_d:9.0f} %"
+        )
+    wall = time.perf_counter() - started
+    print(f"(goal: ratio <= 0.50 and coverage 90-99 %; wall time {wall:.0f} s)")
+
+
+def _w(ci) -> float:
+    return math.nan if ci is None else ci[1] - ci[0]
+
+
+if __name__ == "__main__":
+    main()
