@@ -1009,3 +1009,108 @@ def main(argv: Sequence[str] | None = None) -> int:
 def console_main() -> None:
     """Entry point of the ``sysid-jms`` console script."""
     sys.exit(main())
+
+
+@cli.command("design")
+@click.argument("fit_json", type=click.Path(dir_okay=False))
+@click.option(
+    "--protocol",
+    "protocol_file",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The protocol being run: its band, timing, amplitude schedule and limits.",
+)
+@click.option(
+    "--target",
+    type=click.Choice(["ideal_alpha", "lfp", "lfz", "mrz", "parameters"]),
+    default="ideal_alpha",
+    show_default=True,
+    help="What to measure more precisely (parameters: all free ones, D-optimal).",
+)
+@click.option(
+    "--alpha",
+    "alphas",
+    multiple=True,
+    type=_Finite(min=0.0, max=5.0),
+    help="An alpha the next step may use; repeatable (default: the protocol's).",
+)
+@click.option(
+    "--target-alpha",
+    type=_Finite(min=0.0, max=5.0),
+    default=None,
+    help="The alpha of lfz and mrz (default: the protocol's).",
+)
+@click.option(
+    "--width",
+    type=_Finite(min=0.0, min_open=True, max=1e6),
+    default=None,
+    help="The 95 % interval width wanted (the target's unit): a step is worth no more.",
+)
+@click.option(
+    "--time-left",
+    "time_left",
+    type=_Finite(min=0.1, max=43200.0),
+    default=None,
+    metavar="SECONDS",
+    help="Refuse steps longer than this (rig time, ramps and settling included).",
+)
+@click.option(
+    "--top", type=click.IntRange(min=1, max=1000), default=5, show_default=True, help="Rows."
+)
+def design_command(
+    fit_json: str,
+    protocol_file: str,
+    target: str,
+    alphas: tuple[float, ...],
+    target_alpha: float | None,
+    width: float | None,
+    time_left: float | None,
+    top: int,
+) -> None:
+    """Propose the next step that shrinks a target's uncertainty fastest (see docs/design.md).
+
+    The noise of the fit's points is taken as played with the protocol's
+    amplitude schedule through its nominal model.
+    """
+    from .exceptions import ProtocolError
+    from .excitation import load_protocol
+    from .fit import FitResult
+    from .fit.design import CandidateSet, NoiseModel, Prior, design_next_step, target_width
+
+    protocol = load_protocol(protocol_file)
+    result = FitResult.read_json(fit_json)
+    cands = CandidateSet.for_protocol(protocol, alpha=alphas or None)
+    at = protocol.alpha if target_alpha is None else target_alpha
+    with _busy(f"scoring {len(cands)} candidate steps"):
+        d = design_next_step(
+            Prior.from_fit(result),
+            NoiseModel.from_fit(result, protocol),
+            protocol,
+            cands,
+            target=target,  # type: ignore[arg-type]
+            target_alpha=at,
+            width=width if target != "parameters" else None,
+            max_step_s=time_left,
+        )
+    now = target_width(result, target, at)
+    shown = "not determined" if now is None else f"{now:.4g}"
+    value = "" if d.value is None else f" = {d.value:.6g}"
+    click.echo(f"{target}{value}; its 95 % interval width in the fit: {shown}")
+    if target != "parameters" and math.isfinite(d.criterion_now):
+        lin = 2 * 1.959963984540054 * math.sqrt(d.criterion_now)
+        click.echo(f"linearised from the fit's points (as the expected widths below): {lin:.4g}")
+    if width is not None and now is not None and now <= width:
+        click.echo(f"the requested width {width:.4g} is reached: no further step is needed")
+    click.echo("frequency_hz  alpha  dwell_s  step_s  expected_width  rate_per_s")
+    for s in d.ranking[:top]:
+        c = s.candidate
+        assert c is not None
+        exp = 2 * 1.959963984540054 * math.sqrt(s.criterion) if target != "parameters" else math.nan
+        click.echo(
+            f"{c.frequency_hz:12.4f}  {c.alpha:5.3g}  {c.dwell_s:7.3f}  {c.step_s:6.2f}  "
+            f"{exp:14.4g}  {s.rate:10.4g}"
+        )
+    if d.best_refused is not None:
+        click.echo(f"refused, though it ranked higher: {d.best_refused.refused}")
+    if d.proposal is None:
+        raise ProtocolError("every candidate step was refused; see the protocol's [limits]")

@@ -17,6 +17,7 @@ import pytest
 
 from sysid_jms.acquisition.sim import SPECIMENS
 from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
+from sysid_jms.exceptions import FitError
 from sysid_jms.excitation import load_protocol
 from sysid_jms.fit import DEFAULT_FREE
 from sysid_jms.fit.design import (
@@ -263,7 +264,7 @@ def test_stopping_rule_at_width_and_at_budget(loop):
     assert spent.stop and spent.reason == "budget"
     nxt = should_stop(StopRule(budget_s=60.0), result, elapsed_s=55.0, next_step_s=6.0, **kw)
     assert nxt.stop and nxt.reason == "budget" and "would pass" in nxt.message
-    with pytest.raises(ValueError):
+    with pytest.raises(FitError):
         StopRule()
 
 
@@ -281,3 +282,24 @@ def test_the_loop_stops_at_its_budget_without_passing_it():
     )
     assert out.decision.reason == "budget" and out.elapsed_s <= budget
     assert any(s.phase == "design" for s in out.steps)
+
+
+def test_design_command_proposes_steps_and_refuses_bad_input(loop, tmp_path, capsys):
+    from sysid_jms.cli import main
+
+    _, out = loop
+    fit_json = out.result.write_json(tmp_path / "FIT.json")
+    protocol = str(ROOT / "protocols" / "elbow_fe_decoupled.toml")
+    code = main(["design", str(fit_json), "--protocol", protocol, "--alpha", "0", "--top", "3"])
+    text = capsys.readouterr().out
+    assert code == 0 and "frequency_hz  alpha  dwell_s" in text
+    assert len([line for line in text.splitlines() if line[:1] == " "]) == 3
+    tight = tmp_path / "tight.toml"
+    source = Path(protocol).read_text(encoding="utf-8")
+    tight.write_text(source.replace("max_displacement_m = 0.01", "max_displacement_m = 1e-9"))
+    assert main(["design", str(fit_json), "--protocol", str(tight)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: every candidate step was refused") and err.count("\n") == 1
+    assert main(["design", str(tmp_path / "none.json"), "--protocol", protocol]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+    assert main(["design", str(fit_json), "--protocol", protocol, "--target", "x"]) == 2

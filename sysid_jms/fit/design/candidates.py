@@ -1,7 +1,8 @@
 """Candidate steps: the set to choose from, each planned as the rig would play it, and checked.
 
 A candidate is a frequency (in the protocol's band), a dwell (the
-measurement window, rounded up to whole periods) and an alpha. It is planned
+measurement window: at least the protocol's ``measure_cycles`` periods,
+rounded up to whole periods) and an alpha. It is planned
 as a one-step protocol derived from the protocol being run: its timing
 (ramps, settling, including the automatic settling of the nominal model),
 its ``[limits]``, and a command amplitude from its ``[amplitude]`` schedule
@@ -24,7 +25,7 @@ from typing import Literal
 
 import numpy as np
 
-from ...exceptions import ProtocolError
+from ...exceptions import FitError, ProtocolError
 from ...excitation import Protocol, StepSequence, build_sequence
 from ...excitation.protocol import MAX_ALPHA, Amplitude, FrequencyGrid, Limits
 from ...excitation.sequence import _settle_floor_s
@@ -74,10 +75,10 @@ class CandidateSet:
             raw = getattr(self, name)
             values = tuple(float(v) for v in raw)
             if not values:
-                raise ValueError(f"CandidateSet.{name}: at least one value")
+                raise FitError(f"CandidateSet.{name}: at least one value")
             bad = [v for v in values if not (math.isfinite(v) and lo < v <= hi)]
             if bad:
-                raise ValueError(f"CandidateSet.{name}: {bad[0]!r} is outside ({lo:g}, {hi:g}]")
+                raise FitError(f"CandidateSet.{name}: {bad[0]!r} is outside ({lo:g}, {hi:g}]")
             object.__setattr__(self, name, tuple(dict.fromkeys(values)))
 
     @classmethod
@@ -149,9 +150,10 @@ def plan_step(
     """Plan one step as a one-step sweep of ``protocol`` (its timing, limits, nominal model).
 
     The amplitude follows the protocol's schedule through ``model`` (the
-    current fit); the measurement window is ``dwell_s`` rounded up to whole
-    periods. ``settle_floor_s`` (from :func:`settle_floor_s`) saves finding
-    the nominal model's slowest decay again for every candidate.
+    current fit); the measurement window is ``dwell_s``, at least the
+    protocol's ``measure_cycles`` periods, rounded up to whole periods.
+    ``settle_floor_s`` (from :func:`settle_floor_s`) saves finding the
+    nominal model's slowest decay again for every candidate.
 
     Raises
     ------
@@ -160,7 +162,10 @@ def plan_step(
         :func:`~sysid_jms.excitation.build_sequence` does.
     """
     f = float(frequency_hz)
-    window = max(1, math.ceil(dwell_s * f - 1e-9)) / f
+    # at least the protocol's measure_cycles: a window of one or two periods can come out of
+    # the estimator's steady-state test too short to estimate from
+    periods = max(dwell_s * f, protocol.timing.measure_cycles)
+    window = max(1, math.ceil(periods - 1e-9)) / f
     command = float(scheduled_command(protocol, [f], alpha, model)[0])
     timing = dataclasses.replace(protocol.timing, measure_cycles=1.0, measure_min_s=window)
     if settle_floor_s is not None and timing.settle_auto:

@@ -29,6 +29,7 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 
+from ...exceptions import FitError
 from ...excitation import Protocol
 from .candidates import Candidate, CandidateSet, RefusalKind, plan_candidate, settle_floor_s
 from .information import Prior, criterion, frf_jacobian, posterior, target_gradient, whitened_rows
@@ -187,18 +188,18 @@ def design_next_step(
 
     Raises
     ------
-    ValueError
+    FitError
         If the target is unknown, or the model has no such root at the estimate.
     ProtocolError
         If the protocol's automatic settling cannot be planned (an undamped
         nominal model).
     """
     if target not in TARGETS:
-        raise ValueError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
+        raise FitError(f"unknown target {target!r}; known: {', '.join(TARGETS)}")
     alpha_t = float(protocol.alpha if target_alpha is None else target_alpha)
     measured = [o for o in outputs if o in noise.outputs]
     if not measured:
-        raise ValueError(f"the noise model has none of the outputs {', '.join(outputs)}")
+        raise FitError(f"the noise model has none of the outputs {', '.join(outputs)}")
     grad = None
     value = None
     goal = None

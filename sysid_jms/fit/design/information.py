@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ...exceptions import FitError
 from ...model import PARAMETER_SPECS, Parameters, frequency_response
 from ..derived import _gradients, derived_values
 from ..identifiability import Information, analyse, reference_scales
@@ -170,7 +171,7 @@ class Prior:
             )
             blocks.append(whitened_rows(jac, {d.output: p.sigma[use]}))
         if not blocks:
-            raise ValueError("Prior.from_fit: the fit used no point")
+            raise FitError("Prior.from_fit: the fit used no point")
         root = np.linalg.qr(np.vstack(blocks), mode="r")
         return cls(
             values,
@@ -194,7 +195,7 @@ class Prior:
         """
         cov = np.asarray(covariance, dtype=float)
         if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(cov)):
-            raise ValueError(f"covariance must be a finite {len(names)} x {len(names)} matrix")
+            raise FitError(f"covariance must be a finite {len(names)} x {len(names)} matrix")
         lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
         keep = lam > _NULL_EIG * max(float(lam.max()), 1e-300)
         root = (vec[:, keep] / np.sqrt(lam[keep])).T
@@ -234,7 +235,7 @@ def target_gradient(prior: Prior, target: str, alpha: float) -> tuple[float, NDA
 
     Raises
     ------
-    ValueError
+    FitError
         If the model has no such root at the estimate, or it moves out of
         existence under a step.
     """
@@ -242,7 +243,7 @@ def target_gradient(prior: Prior, target: str, alpha: float) -> tuple[float, NDA
     p = prior.values
     base = derived_values(p, [alpha])
     if key not in base:
-        raise ValueError(f"the model has no {target} at alpha = {alpha:g} at the current estimate")
+        raise FitError(f"the model has no {target} at alpha = {alpha:g} at the current estimate")
     names = list(prior.columns)
     values = p.to_dict()
     scale = list(reference_scales(values, prior.names, prior.reference)) + [
@@ -250,7 +251,7 @@ def target_gradient(prior: Prior, target: str, alpha: float) -> tuple[float, NDA
     ]
     grad = _gradients(p, names, [alpha], {key: base[key]}, scale)[key]
     if not np.all(np.isfinite(grad)):
-        raise ValueError(f"{target} at alpha = {alpha:g} has no gradient at the current estimate")
+        raise FitError(f"{target} at alpha = {alpha:g} has no gradient at the current estimate")
     n = len(prior.names)
     return float(base[key]), grad[:n], grad[n:]
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ...exceptions import FitError
 from ...excitation import Protocol
 from ...model import frequency_response
 from ..result import FitResult
@@ -97,7 +98,7 @@ class NoiseModel:
 
         Raises
         ------
-        ValueError
+        FitError
             If no point is usable.
         """
         names = np.asarray(output, dtype=str)
@@ -117,7 +118,7 @@ class NoiseModel:
             freq = np.exp(np.bincount(inverse, np.log(f[sel])) / np.bincount(inverse))
             levels[name] = (freq, np.sqrt(power))
         if not levels:
-            raise ValueError("NoiseModel: no measured point has a finite, positive sigma")
+            raise FitError("NoiseModel: no measured point has a finite, positive sigma")
         return cls(levels)
 
     @classmethod
@@ -158,7 +159,7 @@ class NoiseModel:
             amp.append(a)
             dwell.append(p.n_used[use] / protocol.sample_rate_hz)
         if not f:
-            raise ValueError("NoiseModel: the fit used no point")
+            raise FitError("NoiseModel: the fit used no point")
         return cls.from_points(
             out, np.concatenate(f), np.concatenate(sig), np.concatenate(amp), np.concatenate(dwell)
         )

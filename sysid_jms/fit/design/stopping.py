@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal, get_args
 
+from ...exceptions import FitError
 from ..records import Quantity
 from ..result import FitResult
 
@@ -46,11 +47,11 @@ class StopRule:
 
     def __post_init__(self) -> None:
         if self.width is None and self.budget_s is None:
-            raise ValueError("StopRule: give a width, a time budget, or both")
+            raise FitError("StopRule: give a width, a time budget, or both")
         for name in ("width", "budget_s"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
-                raise ValueError(f"StopRule.{name} must be finite and > 0, got {v!r}")
+                raise FitError(f"StopRule.{name} must be finite and > 0, got {v!r}")
 
 
 @dataclass(frozen=True)
