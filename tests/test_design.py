@@ -234,6 +234,9 @@ def loop():
 def test_the_loop_reaches_the_requested_width_and_covers_the_truth(loop):
     """The ideal gain's interval reaches 6e-5 (the fixed protocols' 222 s give 3.2e-5).
 
+    After each designed step the refit's width is within 15 % of the width
+    the design expected (linearised, from the points' sigma).
+
     Coverage: the estimate lies within 3 standard errors of the truth, which
     a calibrated interval misses with probability 0.27 % (the seed is fixed,
     so the test is deterministic; an interval half as wide as it should be
@@ -249,6 +252,8 @@ def test_the_loop_reaches_the_requested_width_and_covers_the_truth(loop):
     assert 2 * Z95 * gain.stderr == pytest.approx(out.decision.width)
     assert out.elapsed_s == pytest.approx(sum(s.step_s for s in out.steps))
     assert out.elapsed_s < 111.0  # half the fixed protocols' 222 s of rig time
+    for s in out.steps[6:]:  # the design's expected width against the refit's
+        assert s.width == pytest.approx(s.expected_width, rel=0.15), s
 
 
 def test_stopping_rule_at_width_and_at_budget(loop):
@@ -270,7 +275,7 @@ def test_stopping_rule_at_width_and_at_budget(loop):
 
 def test_the_loop_stops_at_its_budget_without_passing_it():
     budget = 30.0
-    cands = CandidateSet.for_protocol(PROTOCOL, count=8, dwell_s=(1.0, 4.0), alpha=(0.0, 1.5))
+    cands = CandidateSet.for_protocol(PROTOCOL, count=6, dwell_s=(1.0, 4.0), alpha=(0.0, 1.5))
     out = run_design_loop(
         PROTOCOL,
         target="lfp",
@@ -303,3 +308,31 @@ def test_design_command_proposes_steps_and_refuses_bad_input(loop, tmp_path, cap
     assert main(["design", str(tmp_path / "none.json"), "--protocol", protocol]) == 2
     assert capsys.readouterr().err.startswith("error: ")
     assert main(["design", str(fit_json), "--protocol", protocol, "--target", "x"]) == 2
+
+
+def test_information_from_a_fits_points_gives_the_fits_own_standard_error(loop):
+    """The design's variance now (from the points' sigma) is the fit's (its block weighting).
+
+    They differ only by the fit's joint covariance of a step's tension and
+    position, which the simulated rig leaves uncorrelated: within 10 %.
+    """
+    _, out = loop
+    prior = Prior.from_fit(out.result)
+    value, g, gx = target_gradient(prior, "ideal_alpha", 1.5)
+    err = math.sqrt(criterion(posterior(prior), "ideal_alpha", (g, gx)))
+    assert value == pytest.approx(out.result.ideal_gain.value, rel=1e-12)
+    assert err == pytest.approx(out.result.ideal_gain.stderr, rel=0.1)
+
+
+def test_a_coarse_sweep_longer_than_the_budget_is_refused_before_any_step():
+    from sysid_jms.exceptions import ProtocolError
+
+    played = []
+    with pytest.raises(ProtocolError, match="coarse sweep alone"):
+        run_design_loop(
+            PROTOCOL,
+            target="lfp",
+            rule=StopRule(budget_s=10.0),
+            rigs=lambda k: played.append(k),  # never called
+        )
+    assert played == []

@@ -259,7 +259,8 @@ def run_design_loop(
     Raises
     ------
     ProtocolError
-        If a coarse step would break a limit.
+        If a coarse step would break a limit, or the coarse sweep alone would
+        pass the time budget.
     SafetyAbort, RigFault
         If the rig stopped a step (the command was ramped down).
     FitError
@@ -294,6 +295,16 @@ def run_design_loop(
         if on_step is not None:
             on_step(entry)
 
+    planned = [
+        plan_candidate(protocol, protocol.nominal, f, dwell0, a, settle_s=exp.settle)[0]
+        for f, a in plan
+    ]
+    coarse_s = sum(c.step_s for c in planned if c is not None)
+    if rule.budget_s is not None and coarse_s > rule.budget_s:
+        raise ProtocolError(
+            f"the coarse sweep alone takes {coarse_s:.1f} s of rig time, more than the time "
+            f"budget of {rule.budget_s:.1f} s"
+        )
     coarse_steps = []
     for f, alpha in plan:
         coarse_steps.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
