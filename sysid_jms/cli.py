@@ -1095,7 +1095,10 @@ def design_command(
     now = target_width(result, target, at)
     shown = "not determined" if now is None else f"{now:.4g}"
     value = "" if d.value is None else f" = {d.value:.6g}"
-    click.echo(f"{target}{value}; its 95 % interval width in the fit: {shown}")
+    what = (
+        "largest relative 95 % interval width" if target == "parameters" else "95 % interval width"
+    )
+    click.echo(f"{target}{value}; its {what} in the fit: {shown}")
     if target != "parameters" and math.isfinite(d.criterion_now):
         lin = 2 * 1.959963984540054 * math.sqrt(d.criterion_now)
         click.echo(f"linearised from the fit's points (as the expected widths below): {lin:.4g}")
