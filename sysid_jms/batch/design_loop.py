@@ -21,11 +21,12 @@ import numpy as np
 
 from ..acquisition import Rig, SimulatedRig
 from ..acquisition.sim import DEFAULT_SPECIMEN, SensorModel
-from ..exceptions import ProtocolError, RigFault, SafetyAbort
+from ..exceptions import ProtocolError, RigFault, SafetyAbort, SysidError
 from ..excitation import Protocol
 from ..fit import FitResult, FitSettings, fit
 from ..fit.design import (
     CandidateSet,
+    Design,
     NoiseModel,
     Prior,
     StopDecision,
@@ -39,6 +40,7 @@ from ..fit.design import (
     target_width,
 )
 from ..fit.design.candidates import settle_floor_s
+from ..fit.solve import Z95
 from ..frf import FrequencyResponse, StepEstimate, estimate_step, frfs_from_estimates
 from ..model import Parameters
 
@@ -93,21 +95,25 @@ class LoopResult:
     Attributes
     ----------
     steps : tuple of LoopStep
-    result : FitResult
-        The fit of every step.
+    result : FitResult or None
+        The fit of every step (after an error, the last fit; None when the
+        coarse sweep was not fitted).
     decision : StopDecision
         Why it stopped.
     frfs : tuple of FrequencyResponse
-        One per output and alpha.
+        One per output and alpha (every step played, also after an error).
     elapsed_s : float
         Rig time used [s].
+    error : SysidError or None
+        What stopped the loop early (the rig stopped a step, a fit failed).
     """
 
     steps: tuple[LoopStep, ...]
-    result: FitResult
+    result: FitResult | None
     decision: StopDecision
     frfs: tuple[FrequencyResponse, ...]
     elapsed_s: float
+    error: SysidError | None = None
 
 
 def simulated_rigs(
@@ -179,12 +185,6 @@ class _Experiment:
 
 
 def _fit(frfs: list[FrequencyResponse], settings: FitSettings, checks: bool) -> FitResult:
-    # a dataset of one point (the first step at a new alpha) has no spread for the fit's NRMSE
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return _fit_all(frfs, settings, checks)
-
-
-def _fit_all(frfs: list[FrequencyResponse], settings: FitSettings, checks: bool) -> FitResult:
     return fit(
         frfs,
         start=settings.start_parameters(),
@@ -193,6 +193,21 @@ def _fit_all(frfs: list[FrequencyResponse], settings: FitSettings, checks: bool)
         tolerance=dict(settings.tolerance),
         include_flagged=settings.include_flagged,
         cross_validate=checks,
+    )
+
+
+def _stopped(decision: StopDecision, reason: str, why: str) -> StopDecision:
+    return dataclasses.replace(
+        decision, stop=True, reason=reason, message=f"{why}; {decision.message}"
+    )
+
+
+def _uninformative(d: Design, candidates: CandidateSet) -> str:
+    alphas = ", ".join(f"{a:g}" for a in candidates.alpha)
+    lo, hi = min(candidates.frequency_hz), max(candidates.frequency_hz)
+    return (
+        f"no allowed step (alpha {alphas}, {lo:.4g}-{hi:.4g} Hz) is expected to determine "
+        f"{d.target} better: each leaves its variance as it is"
     )
 
 
@@ -260,11 +275,12 @@ def run_design_loop(
     ------
     ProtocolError
         If a coarse step would break a limit, or the coarse sweep alone would
-        pass the time budget.
-    SafetyAbort, RigFault
-        If the rig stopped a step (the command was ramped down).
-    FitError
-        If the coarse sweep cannot be fitted.
+        pass the time budget (before any step is played).
+    SysidError
+        If the first step cannot be played (nothing is lost). Once a step has
+        been played, an error (the rig stopped a step, a fit failed) ends the
+        loop instead: the result holds every step played, their FRFs and the
+        last fit, with the reason ``error`` and the error itself.
     """
     settings = settings or FitSettings()
     rigs = rigs or simulated_rigs()
@@ -276,7 +292,9 @@ def run_design_loop(
     log: list[LoopStep] = []
 
     def record(step, alpha, seconds, phase, why, result, expected=None) -> None:
-        q = None if target == "parameters" else target_quantity(result, target, alpha_t)
+        q = None
+        if result is not None and target != "parameters":
+            q = target_quantity(result, target, alpha_t)
         entry = LoopStep(
             index=len(log),
             phase=phase,
@@ -288,7 +306,7 @@ def run_design_loop(
             elapsed_s=exp.elapsed,
             why=why,
             value=None if q is None else q.value,
-            width=target_width(result, target, alpha_t),
+            width=None if result is None else target_width(result, target, alpha_t),
             expected_width=expected,
         )
         log.append(entry)
@@ -305,18 +323,29 @@ def run_design_loop(
             f"the coarse sweep alone takes {coarse_s:.1f} s of rig time, more than the time "
             f"budget of {rule.budget_s:.1f} s"
         )
-    coarse_steps = []
-    for f, alpha in plan:
-        coarse_steps.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
-    result = _fit(exp.frfs(), settings, False)
-    for (step, seconds), alpha in coarse_steps:
-        record(step, alpha, seconds, "coarse", "coarse sweep", result)
-
     width = rule.width if target != "parameters" else None
-    while True:
-        remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
-        chosen, d = None, None
-        if exp.count < max_steps and (remaining is None or remaining > 0):
+    result: FitResult | None = None
+    decision: StopDecision | None = None
+    try:
+        coarse_steps = []
+        for f, alpha in plan:
+            coarse_steps.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
+        result = _fit(exp.frfs(), settings, False)
+        for (step, seconds), alpha in coarse_steps:
+            record(step, alpha, seconds, "coarse", "coarse sweep", result)
+        coarse_steps = []
+        while True:
+            remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
+            decision = should_stop(
+                rule, result, target=target, target_alpha=alpha_t, elapsed_s=exp.elapsed
+            )
+            if decision.stop:
+                break
+            if exp.count >= max_steps or (remaining is not None and remaining <= 0):
+                decision = _stopped(
+                    decision, "budget", f"the loop's bound of {max_steps} steps is reached"
+                )
+                break
             d = design_next_step(
                 Prior.from_fit(result),
                 NoiseModel.from_fit(result, protocol, exp.commands),
@@ -328,40 +357,45 @@ def run_design_loop(
                 max_step_s=remaining,
             )
             chosen = d.proposal
-        decision = should_stop(
-            rule,
-            result,
-            target=target,
-            target_alpha=alpha_t,
-            elapsed_s=exp.elapsed,
-            next_step_s=None if chosen is None else chosen.candidate.step_s,  # type: ignore[union-attr]
+            if chosen is None:
+                if any(s.kind == "budget" for s in d.refused):
+                    decision = _stopped(
+                        decision, "budget", "no candidate step fits in the time budget left"
+                    )
+                else:
+                    decision = _stopped(decision, "refused", "every candidate step was refused")
+                break
+            if not d.informative:
+                decision = _stopped(decision, "uninformative", _uninformative(d, candidates))
+                break
+            assert chosen.candidate is not None
+            c = chosen.candidate
+            alpha = c.alpha
+            step, seconds = exp.play(result.values, c.requested_hz, chosen.dwell_s, alpha)
+            coarse_steps = [((step, seconds), alpha)]  # played, not yet recorded
+            result = _fit(exp.frfs(), settings, False)
+            coarse_steps = []
+            expected = None
+            if target != "parameters" and np.isfinite(chosen.criterion):
+                expected = 2 * Z95 * float(np.sqrt(chosen.criterion))
+            skipped = f"; {len(d.refused)} refused" if d.refused else ""
+            why = f"best expected rate {chosen.rate:.3g}/s of {len(d.ranking)} admissible{skipped}"
+            record(step, alpha, seconds, "design", why, result, expected)
+        if final_checks:
+            result = _fit(exp.frfs(), settings, True)
+            decision = dataclasses.replace(decision, width=target_width(result, target, alpha_t))
+    except SysidError as exc:
+        if exp.count == 0:
+            raise  # nothing was played: nothing to keep
+        for (step, seconds), alpha in coarse_steps:  # played but not yet fitted
+            record(step, alpha, seconds, "coarse" if result is None else "design", "played", None)
+        width_now = None if result is None else target_width(result, target, alpha_t)
+        decision = StopDecision(
+            True,
+            "error",
+            width_now,
+            exp.elapsed,
+            f"stopped after {exp.count} steps ({exp.elapsed:.1f} s): {exc}",
         )
-        if not decision.stop and chosen is None:
-            by_budget = d is None or any(s.kind == "budget" for s in d.refused)
-            if exp.count >= max_steps:
-                why = f"the loop's bound of {max_steps} steps is reached"
-            elif by_budget:
-                why = "no candidate step fits in the time budget left"
-            else:
-                why = "every candidate step was refused"
-            reason = "budget" if exp.count >= max_steps or by_budget else "refused"
-            decision = dataclasses.replace(
-                decision, stop=True, reason=reason, message=f"{why}; {decision.message}"
-            )
-        if decision.stop:
-            break
-        assert chosen is not None and chosen.candidate is not None
-        c = chosen.candidate
-        alpha = c.alpha
-        step, seconds = exp.play(result.values, c.requested_hz, chosen.dwell_s, alpha)
-        result = _fit(exp.frfs(), settings, False)
-        expected = None
-        if target != "parameters" and np.isfinite(chosen.criterion):
-            expected = 2 * 1.959963984540054 * float(np.sqrt(chosen.criterion))
-        skipped = f"; {len(d.refused)} refused" if d.refused else ""
-        why = f"best expected rate {chosen.rate:.3g}/s of {len(d.ranking)} admissible{skipped}"
-        record(step, alpha, seconds, "design", why, result, expected)
-    if final_checks:
-        result = _fit(exp.frfs(), settings, True)
-        decision = dataclasses.replace(decision, width=target_width(result, target, alpha_t))
+        return LoopResult(tuple(log), result, decision, tuple(exp.frfs()), exp.elapsed, exc)
     return LoopResult(tuple(log), result, decision, tuple(exp.frfs()), exp.elapsed)

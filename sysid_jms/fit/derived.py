@@ -22,7 +22,7 @@ from ..model import OUTPUTS, PARAMETER_SPECS, Parameters, analyse, ideal_alpha
 from .identifiability import UNDETERMINED_REL, Information
 from .records import AlphaDynamics, Derived, IdealGain, Quantity, Root
 
-__all__ = ["derived", "derived_values", "what_to_measure"]
+__all__ = ["derived", "derived_values", "gradients", "what_to_measure"]
 
 
 #: Where a quantity sits: (alpha, "poles", i, "frequency_hz"), ("ideal_alpha", "exact"), ...
@@ -75,13 +75,37 @@ def what_to_measure(alphas: Sequence[float], outputs: Sequence[str]) -> str:
     return "dwell longer, or add frequencies near where it acts"
 
 
-def _gradients(
+def gradients(
     p: Parameters,
     names: Sequence[str],
     alphas: Sequence[float],
     base: dict[Key, float],
     scale: Sequence[float],
 ) -> dict[Key, np.ndarray]:
+    """Return the gradient of each derived quantity in ``base`` by the named parameters.
+
+    Central differences, each parameter stepped by 1e-6 of its ``scale``
+    (the downward step stopped at the parameter's lower bound); a quantity
+    that does not exist on both sides of a step gets NaN there.
+
+    Parameters
+    ----------
+    p : Parameters
+        Where to differentiate.
+    names : sequence of str
+        The parameters, in the gradients' order.
+    alphas : sequence of float
+        The alphas of the quantities (as for :func:`derived_values`).
+    base : dict
+        The quantities to differentiate, keyed as :func:`derived_values` keys them.
+    scale : sequence of float
+        Each parameter's reference scale.
+
+    Returns
+    -------
+    dict
+        Key -> ndarray of ``len(names)``.
+    """
     grads = {k: np.zeros(len(names)) for k in base}
     for j, name in enumerate(names):
         x = getattr(p, name)
@@ -109,7 +133,7 @@ def derived(
     base = derived_values(p, alphas)
     names = list(info.names) + list(info.consider_names)
     fixed_scale = [max(abs(getattr(p, n)), 1e-300) for n in info.consider_names]
-    grads = _gradients(p, names, alphas, base, list(info.scale) + fixed_scale)
+    grads = gradients(p, names, alphas, base, list(info.scale) + fixed_scale)
     probed = []
     for probe in probes:
         try:

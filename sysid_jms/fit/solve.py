@@ -59,9 +59,10 @@ from .result import FitResult
 from .start import initial_guess, lmfit_parameters
 from .validation import fitted_noise, ljung_box, p_value, prediction_test, verdict, warnings_for
 
-__all__ = ["DEFAULT_TOLERANCE", "fit"]
+__all__ = ["DEFAULT_TOLERANCE", "Z95", "fit", "lower_bound"]
 
-_Z95 = 1.959963984540054
+#: The two-sided 95 % quantile of the standard normal distribution.
+Z95 = 1.959963984540054
 #: Relative standard uncertainty of the fixed load-cell parameters when none is stated:
 #: a load cell's stiffness from its data sheet is known to about 20 %, its damping hardly at all.
 DEFAULT_TOLERANCE: dict[str, float] = {"k_lc": 0.2, "c_lc": 1.0}
@@ -70,7 +71,8 @@ _PROFILE_MAX_REL = 2.0
 _RESTART_P = 0.01  # beyond this relative stderr a profile is not attempted
 
 
-def _lower(name: str) -> float:
+def lower_bound(name: str) -> float:
+    """Return the lowest value a parameter may take: its minimum if strictly positive, else 0."""
     spec = PARAMETER_SPECS[name]
     return spec.minimum if spec.strictly_positive else 0.0
 
@@ -132,7 +134,7 @@ def _jacobian(
         x = values[name]
         h = 1e-6 * sc
         up = dict(values, **{name: x + h})
-        down = dict(values, **{name: max(x - h, _lower(name))})
+        down = dict(values, **{name: max(x - h, lower_bound(name))})
         cols.append((problem.residual(up) - problem.residual(down)) / (up[name] - down[name]))
     return np.column_stack(cols) if cols else np.zeros((2 * problem.n_points, 0))
 
@@ -269,7 +271,7 @@ def fit(
     exact_fixed = [n for n in PARAMETER_NAMES if n not in free_names and n not in stated]
     jac = _jacobian(problem, values, free_names + considered + exact_fixed, reference)
     info = _information(problem, values, free_names, tol, redchi, reference, jac)
-    lower = np.array([_lower(n) for n in free_names])
+    lower = np.array([lower_bound(n) for n in free_names])
     bound = at_bound(info, lower)
     stderr = info.stderr
     rel = stderr / info.scale
@@ -397,7 +399,7 @@ def _estimate(
     return ParameterEstimate(
         **common,
         stderr=t * v,
-        ci95=(max(v * (1.0 - _Z95 * t), _lower(name)), v * (1.0 + _Z95 * t)),
+        ci95=(max(v * (1.0 - Z95 * t), lower_bound(name)), v * (1.0 + Z95 * t)),
         interval="tolerance" if t > 0 else None,
         at_bound=False,
         determined=None,
@@ -501,7 +503,7 @@ def _intervals(
     out = {}
     for i, name in enumerate(free):
         v, se = values[name], float(stderr[i])
-        lo_b = _lower(name)
+        lo_b = lower_bound(name)
         if not math.isfinite(se) or se <= 0:
             out[name] = (
                 (None, None, bool(bound[i]), "none")
@@ -520,7 +522,7 @@ def _intervals(
             prof = profile_interval(rise, v, se, lower=lo_b, inflate=info.inflate)
             out[name] = (prof.low, prof.high, prof.hit_bound, "profile")
         elif rel < UNDETERMINED_REL or not untrusted:
-            out[name] = (max(v - _Z95 * se, lo_b), v + _Z95 * se, False, "wald")
+            out[name] = (max(v - Z95 * se, lo_b), v + Z95 * se, False, "wald")
         else:
             out[name] = (None, None, bool(bound[i]), "none")
     return out
@@ -543,7 +545,11 @@ def _datasets(
         c2 = float(np.sum(r**2))
         model = problem.model(values, i)
         data = d.frf.value
-        fit_pct = 100.0 * (1.0 - np.linalg.norm(data - model) / np.linalg.norm(data - data.mean()))
+        spread = float(np.linalg.norm(data - data.mean())) if len(data) >= 2 else 0.0
+        # one point, or points all alike, have no spread to normalise by
+        fit_pct = (
+            100.0 * (1.0 - float(np.linalg.norm(data - model)) / spread) if spread > 0 else None
+        )
         order = np.argsort(d.frf.frequency_hz, kind="stable")
         rows = np.concatenate([order, n + order])
         q, q_dof, q_p = ljung_box(r[:n][order], r[n:][order], drawn[:, rows])
@@ -567,7 +573,7 @@ def _datasets(
                 n_excluded=d.n_excluded,
                 chi2=c2,
                 redchi=c2 / (2 * n),
-                nrmse_fit_pct=float(fit_pct),
+                nrmse_fit_pct=fit_pct,
                 points=_points(values, d),
             )
         )

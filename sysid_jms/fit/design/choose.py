@@ -31,6 +31,7 @@ import numpy as np
 
 from ...exceptions import FitError
 from ...excitation import Protocol
+from ..solve import Z95
 from .candidates import Candidate, CandidateSet, RefusalKind, plan_candidate, settle_floor_s
 from .information import Prior, criterion, frf_jacobian, posterior, target_gradient, whitened_rows
 from .noise import NoiseModel
@@ -39,7 +40,6 @@ __all__ = ["TARGETS", "Design", "Scored", "Target", "design_next_step"]
 
 Target = Literal["ideal_alpha", "lfp", "lfz", "mrz", "parameters"]
 TARGETS: tuple[str, ...] = get_args(Target)
-_Z95 = 1.959963984540054
 
 
 @dataclass(frozen=True)
@@ -122,6 +122,12 @@ class Design:
     def proposal(self) -> Scored | None:
         """The best admissible candidate, or None when every one was refused."""
         return self.ranking[0] if self.ranking else None
+
+    @property
+    def informative(self) -> bool:
+        """True when the proposal is expected to shrink the target: its rate finite and > 0."""
+        best = self.proposal
+        return best is not None and math.isfinite(best.rate) and best.rate > 0
 
     @property
     def best_refused(self) -> Scored | None:
@@ -207,7 +213,7 @@ def design_next_step(
         value, g_free, g_fixed = target_gradient(prior, target, alpha_t)
         grad = (g_free, g_fixed)
         if width is not None:
-            goal = (width / (2 * _Z95)) ** 2
+            goal = (width / (2 * Z95)) ** 2
     now = criterion(posterior(prior), target, grad)
     before = now if target == "parameters" else min(now, value**2 if value else math.inf)
 

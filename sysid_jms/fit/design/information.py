@@ -32,9 +32,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from ...exceptions import FitError
 from ...model import PARAMETER_SPECS, Parameters, frequency_response
-from ..derived import _gradients, derived_values
+from ..derived import derived_values, gradients
 from ..identifiability import Information, analyse, reference_scales
 from ..result import FitResult
+from ..solve import lower_bound
 
 __all__ = [
     "Prior",
@@ -48,13 +49,8 @@ __all__ = [
 
 #: Relative step of the central differences, in units of each parameter's reference scale.
 STEP_REL = 1e-6
-#: Eigenvalues of a covariance below this fraction of the largest are a null direction.
+#: Eigenvalues of a scaled covariance below this fraction of the largest are a null direction.
 _NULL_EIG = 1e-12
-
-
-def _lower(name: str) -> float:
-    spec = PARAMETER_SPECS[name]
-    return spec.minimum if spec.strictly_positive else 0.0
 
 
 def frf_jacobian(
@@ -72,7 +68,8 @@ def frf_jacobian(
     out = {o: np.zeros((f.size, len(names)), dtype=complex) for o in outputs}
     for j, (name, sc) in enumerate(zip(names, scale, strict=True)):
         x = base[name]
-        up, down = x + STEP_REL * sc, max(x - STEP_REL * sc, _lower(name))
+        up = min(x + STEP_REL * sc, PARAMETER_SPECS[name].maximum)
+        down = max(x - STEP_REL * sc, lower_bound(name))
         r_up = frequency_response(values.replace(**{name: up}), f, alpha=alpha)
         r_down = frequency_response(values.replace(**{name: down}), f, alpha=alpha)
         for o in outputs:
@@ -189,17 +186,24 @@ class Prior:
     ) -> Prior:
         """Return the information ``covariance^+`` of the named free parameters (no consider part).
 
-        Directions of zero variance are taken as known exactly only through
-        the pseudo-inverse: a direction with an infinite or NaN variance is
-        refused (give the information instead).
+        The pseudo-inverse is taken in units of each parameter's reference
+        scale (:func:`~sysid_jms.fit.identifiability.reference_scales`, as the
+        fit does): an eigenvalue below 1e-12 of the largest there is a null
+        direction, left out of the information. A covariance with an
+        infinite or NaN entry is refused (give the information instead).
         """
         cov = np.asarray(covariance, dtype=float)
         if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(cov)):
             raise FitError(f"covariance must be a finite {len(names)} x {len(names)} matrix")
-        lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+        reference = values.to_dict()
+        scale = reference_scales(reference, names, reference)
+        # in units of the reference scales, so a small parameter's direction (tau's ~1e-10 s^2
+        # beside a stiffness's ~1e4 (N/m)^2) is not taken for a null one
+        scaled = cov / np.outer(scale, scale)
+        lam, vec = np.linalg.eigh(0.5 * (scaled + scaled.T))
         keep = lam > _NULL_EIG * max(float(lam.max()), 1e-300)
-        root = (vec[:, keep] / np.sqrt(lam[keep])).T
-        return cls(values, tuple(names), (), np.zeros(0), root, 1.0, values.to_dict())
+        root = (vec[:, keep] / np.sqrt(lam[keep])).T / scale[None, :]
+        return cls(values, tuple(names), (), np.zeros(0), root, 1.0, reference)
 
 
 def posterior(prior: Prior, rows: NDArray[np.float64] | None = None) -> Information:
@@ -249,7 +253,7 @@ def target_gradient(prior: Prior, target: str, alpha: float) -> tuple[float, NDA
     scale = list(reference_scales(values, prior.names, prior.reference)) + [
         max(abs(values[n]), 1e-300) for n in prior.consider_names
     ]
-    grad = _gradients(p, names, [alpha], {key: base[key]}, scale)[key]
+    grad = gradients(p, names, [alpha], {key: base[key]}, scale)[key]
     if not np.all(np.isfinite(grad)):
         raise FitError(f"{target} at alpha = {alpha:g} has no gradient at the current estimate")
     n = len(prior.names)
@@ -278,4 +282,4 @@ def criterion(info: Information, target: str, gradient: tuple[NDArray, NDArray] 
         c = info.consider / info.scale[:, None]
         cov = cov + (c * info.consider_var) @ c.T
     sign, logdet = np.linalg.slogdet(cov)
-    return float(logdet) if sign > 0 else -math.inf
+    return float(logdet) if sign > 0 else math.nan  # not positive definite: never ranked

@@ -25,7 +25,7 @@ __all__ = [
     "target_width",
 ]
 
-StopReason = Literal["width", "budget", "refused", "continue"]
+StopReason = Literal["width", "budget", "refused", "uninformative", "error", "continue"]
 
 
 @dataclass(frozen=True)
@@ -61,8 +61,11 @@ class StopDecision:
     Attributes
     ----------
     stop : bool
-    reason : {"width", "budget", "refused", "continue"}
-        ``refused``: every candidate step was refused (set by the loop).
+    reason : {"width", "budget", "refused", "uninformative", "error", "continue"}
+        Set by the loop: ``refused``, every candidate step was refused;
+        ``uninformative``, no admissible step is expected to shrink the
+        target's variance; ``error``, a step or a fit failed (the rig stopped
+        it, or the data could not be fitted).
     width : float or None
         The target's current 95 % interval width (None: not determined).
     elapsed_s : float
