@@ -1006,11 +1006,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     return result if isinstance(result, int) else 0
 
 
-def console_main() -> None:
-    """Entry point of the ``sysid-jms`` console script."""
-    sys.exit(main())
-
-
 @cli.command("design")
 @click.argument("fit_json", type=click.Path(dir_okay=False))
 @click.option(
@@ -1055,6 +1050,11 @@ def console_main() -> None:
     help="Refuse steps longer than this (rig time, ramps and settling included).",
 )
 @click.option(
+    "--allow-alpha-change",
+    is_flag=True,
+    help="Let the next step use an --alpha other than the protocol's (its limits still hold).",
+)
+@click.option(
     "--top", type=click.IntRange(min=1, max=1000), default=5, show_default=True, help="Rows."
 )
 def design_command(
@@ -1065,6 +1065,7 @@ def design_command(
     target_alpha: float | None,
     width: float | None,
     time_left: float | None,
+    allow_alpha_change: bool,
     top: int,
 ) -> None:
     """Propose the next step that shrinks a target's uncertainty fastest (see docs/design.md).
@@ -1076,8 +1077,15 @@ def design_command(
     from .excitation import load_protocol
     from .fit import FitResult
     from .fit.design import CandidateSet, NoiseModel, Prior, design_next_step, target_width
+    from .fit.solve import Z95
 
     protocol = load_protocol(protocol_file)
+    other = [a for a in alphas if a != protocol.alpha]
+    if other and not allow_alpha_change:
+        raise click.UsageError(
+            f"--alpha {other[0]:g} is not the protocol's alpha ({protocol.alpha:g}, "
+            f"{protocol.mode} control): add --allow-alpha-change to let the next step change it"
+        )
     result = FitResult.read_json(fit_json)
     cands = CandidateSet.for_protocol(protocol, alpha=alphas or None)
     at = protocol.alpha if target_alpha is None else target_alpha
@@ -1100,7 +1108,7 @@ def design_command(
     )
     click.echo(f"{target}{value}; its {what} in the fit: {shown}")
     if target != "parameters" and math.isfinite(d.criterion_now):
-        lin = 2 * 1.959963984540054 * math.sqrt(d.criterion_now)
+        lin = 2 * Z95 * math.sqrt(d.criterion_now)
         click.echo(f"linearised from the fit's points (as the expected widths below): {lin:.4g}")
     if width is not None and now is not None and now <= width:
         click.echo(f"the requested width {width:.4g} is reached: no further step is needed")
@@ -1108,7 +1116,7 @@ def design_command(
     for s in d.ranking[:top]:
         c = s.candidate
         assert c is not None
-        exp = 2 * 1.959963984540054 * math.sqrt(s.criterion) if target != "parameters" else math.nan
+        exp = 2 * Z95 * math.sqrt(s.criterion) if target != "parameters" else math.nan
         click.echo(
             f"{c.frequency_hz:12.4f}  {c.alpha:5.3g}  {c.dwell_s:7.3f}  {c.step_s:6.2f}  "
             f"{exp:14.4g}  {s.rate:10.4g}"
@@ -1116,4 +1124,22 @@ def design_command(
     if d.best_refused is not None:
         click.echo(f"refused, though it ranked higher: {d.best_refused.refused}")
     if d.proposal is None:
-        raise ProtocolError("every candidate step was refused; see the protocol's [limits]")
+        kinds = {s.kind for s in d.refused}
+        where = {
+            "limit": "see the protocol's [limits]",
+            "band": "the candidates are outside the protocol's band",
+            "budget": "none fits in --time-left",
+        }
+        why = "; ".join(where[k] for k in ("limit", "band", "budget") if k in kinds)
+        raise ProtocolError(f"every candidate step was refused: {why}")
+    if not d.informative:
+        raise ProtocolError(
+            f"no allowed step (alpha {', '.join(f'{a:g}' for a in cands.alpha)}, "
+            f"{protocol.frequencies.start_hz:g}-{protocol.frequencies.stop_hz:g} Hz) is expected "
+            f"to determine {target} better"
+        )
+
+
+def console_main() -> None:
+    """Entry point of the ``sysid-jms`` console script."""
+    sys.exit(main())

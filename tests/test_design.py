@@ -295,7 +295,12 @@ def test_design_command_proposes_steps_and_refuses_bad_input(loop, tmp_path, cap
     _, out = loop
     fit_json = out.result.write_json(tmp_path / "FIT.json")
     protocol = str(ROOT / "protocols" / "elbow_fe_decoupled.toml")
-    code = main(["design", str(fit_json), "--protocol", protocol, "--alpha", "0", "--top", "3"])
+    alpha0 = ["--alpha", "0"]
+    assert main(["design", str(fit_json), "--protocol", protocol, *alpha0]) == 2
+    err = capsys.readouterr().err
+    assert "--allow-alpha-change" in err and err.count("\n") == 1
+    allow = [*alpha0, "--allow-alpha-change"]
+    code = main(["design", str(fit_json), "--protocol", protocol, *allow, "--top", "3"])
     text = capsys.readouterr().out
     assert code == 0 and "frequency_hz  alpha  dwell_s" in text
     assert len([line for line in text.splitlines() if line[:1] == " "]) == 3
@@ -305,6 +310,10 @@ def test_design_command_proposes_steps_and_refuses_bad_input(loop, tmp_path, cap
     assert main(["design", str(fit_json), "--protocol", str(tight)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: every candidate step was refused") and err.count("\n") == 1
+    assert "[limits]" in err
+    assert main(["design", str(fit_json), "--protocol", protocol, "--time-left", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "--time-left" in err and "[limits]" not in err and err.count("\n") == 1
     assert main(["design", str(tmp_path / "none.json"), "--protocol", protocol]) == 2
     assert capsys.readouterr().err.startswith("error: ")
     assert main(["design", str(fit_json), "--protocol", protocol, "--target", "x"]) == 2
@@ -336,3 +345,118 @@ def test_a_coarse_sweep_longer_than_the_budget_is_refused_before_any_step():
             rigs=lambda k: played.append(k),  # never called
         )
     assert played == []
+
+
+def test_a_dedicated_loop_for_the_ideal_gain_stops_as_uninformative():
+    """Dedicated steps (alpha = 0) see k_ag and k_theta only as their sum: no step can help.
+
+    The loop stops after the coarse sweep instead of replaying steps until its budget.
+    """
+    dedicated = load_protocol(ROOT / "protocols" / "elbow_fe_dedicated.toml")
+    out = run_design_loop(
+        dedicated,
+        target="ideal_alpha",
+        rule=StopRule(width=1e-4, budget_s=50.0),
+        candidates=CandidateSet.for_protocol(dedicated, count=6, dwell_s=(1.0,)),
+        coarse_count=4,
+        rigs=simulated_rigs("elbow_mech", seed=1),
+        final_checks=False,
+    )
+    assert out.decision.reason == "uninformative" and out.decision.stop
+    assert [s.phase for s in out.steps] == ["coarse"] * 4
+    assert "alpha 0" in out.decision.message and "1-80 Hz" in out.decision.message
+
+
+def test_prior_from_a_covariance_keeps_every_direction_whatever_its_units():
+    """A diagonal covariance's inverse is its reciprocal: every stderr comes back, tau's too.
+
+    tau's variance (~1e-10 s^2) sits 14 orders of magnitude below k_ag's.
+    """
+    p = preset("damped")
+    names = list(DEFAULT_FREE)
+    sd = np.array([0.01 * max(abs(getattr(p, n)), 1e-3) for n in names])
+    sd[names.index("tau")] = 1e-5
+    info = posterior(Prior.from_covariance(p, names, np.diag(sd**2)))
+    np.testing.assert_allclose(info.stderr, sd, rtol=1e-6)
+
+
+class _AbortingRig:
+    """Plays as the simulated rig, but step ``at`` ends as a limit abort does (ramped down)."""
+
+    def __init__(self, k, at):
+        from sysid_jms.acquisition import SimulatedRig
+
+        self.rig, self.abort = SimulatedRig(specimen="elbow_mech", seed=k), k == at
+
+    def __enter__(self):
+        self.rig.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.rig.__exit__(*exc)
+
+    def start(self, seq):
+        self.rig.start(seq)
+
+    def play(self, seq, index):
+        rec = self.rig.play(seq, index)
+        if not self.abort:
+            return rec
+        why = "tension 101 N above [limits].max_tension_n 100 N"
+        return dataclasses.replace(rec, abort_reason=why, abort_kind="limit")
+
+
+def test_a_step_that_hits_a_limit_ends_the_loop_keeping_every_step_played():
+    from sysid_jms.exceptions import SafetyAbort
+
+    cands = CandidateSet.for_protocol(PROTOCOL, count=6, dwell_s=(1.0,), alpha=(0.0, 1.5))
+    out = run_design_loop(
+        PROTOCOL,
+        target="lfp",
+        rule=StopRule(width=1e-9, budget_s=100.0),
+        candidates=cands,
+        coarse_count=4,
+        rigs=lambda k: _AbortingRig(k, 5),
+        final_checks=False,
+    )
+    assert out.decision.reason == "error" and isinstance(out.error, SafetyAbort)
+    assert "max_tension_n" in out.decision.message
+    assert len(out.steps) == 5 and [s.phase for s in out.steps[4:]] == ["design"]
+    assert sum(len(r.frequency_hz) for r in out.frfs if r.output == "tension") == 5
+    assert out.result is not None and out.elapsed_s == pytest.approx(
+        sum(s.step_s for s in out.steps)
+    )
+
+
+def test_the_current_fits_tension_refuses_a_step_the_nominal_model_allows():
+    """A fixed command: the fit (a softer joint) predicts more tension than the nominal.
+
+    max_tension_n is set between the two predictions, computed here as
+    pretension + command x |tension gain|; the measurement window keeps the
+    protocol's measure_min_s for a shorter dwell.
+    """
+    from sysid_jms.excitation.protocol import Amplitude
+    from sysid_jms.fit.design import plan_candidate
+
+    f, command = 10.0, 0.02
+    stiff = PROTOCOL.nominal.replace(k_theta=PROTOCOL.nominal.k_theta / 3)
+
+    def tension(model):
+        gain = abs(frequency_response(model, [f], alpha=PROTOCOL.alpha).tension[0])
+        return command * gain
+
+    t_nom, t_fit = tension(PROTOCOL.nominal), tension(stiff)
+    assert t_fit > 1.2 * t_nom
+    limits = dataclasses.replace(
+        PROTOCOL.limits,
+        max_tension_n=PROTOCOL.pretension_n + 0.5 * (t_nom + t_fit),
+        min_tension_n=1e-3,
+    )
+    proto = dataclasses.replace(
+        PROTOCOL, amplitude=Amplitude("command", command, None, None), limits=limits
+    )
+    ok, why, _ = plan_candidate(proto, PROTOCOL.nominal, f, 0.2, PROTOCOL.alpha)
+    assert why is None and ok.dwell_s >= PROTOCOL.timing.measure_min_s - 1e-9
+    cand, why, kind = plan_candidate(proto, stiff, f, 0.2, PROTOCOL.alpha)
+    assert kind == "limit" and "current fit predicts tension" in why
+    assert cand.tension_n == pytest.approx(t_fit, rel=1e-3)

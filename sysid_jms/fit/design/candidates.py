@@ -1,7 +1,7 @@
 """Candidate steps: the set to choose from, each planned as the rig would play it, and checked.
 
 A candidate is a frequency (in the protocol's band), a dwell (the
-measurement window: at least the protocol's ``measure_cycles`` periods,
+measurement window: at least the protocol's ``measure_min_s`` and ``measure_cycles`` periods,
 rounded up to whole periods) and an alpha. It is planned
 as a one-step protocol derived from the protocol being run: its timing
 (ramps, settling, including the automatic settling of the nominal model),
@@ -151,7 +151,8 @@ def plan_step(
 
     The amplitude follows the protocol's schedule through ``model`` (the
     current fit); the measurement window is ``dwell_s``, at least the
-    protocol's ``measure_cycles`` periods, rounded up to whole periods.
+    protocol's ``measure_min_s`` and ``measure_cycles`` periods, rounded up
+    to whole periods.
     ``settle_floor_s`` (from :func:`settle_floor_s`) saves finding the
     nominal model's slowest decay again for every candidate.
 
@@ -164,7 +165,10 @@ def plan_step(
     f = float(frequency_hz)
     # at least the protocol's measure_cycles: a window of one or two periods can come out of
     # the estimator's steady-state test too short to estimate from
-    periods = max(dwell_s * f, protocol.timing.measure_cycles)
+    # and at least the protocol's measure_min_s: a dwell below it is not the protocol's
+    timing0 = protocol.timing
+    periods = max(dwell_s, timing0.measure_min_s) * f
+    periods = max(periods, timing0.measure_cycles)
     window = max(1, math.ceil(periods - 1e-9)) / f
     command = float(scheduled_command(protocol, [f], alpha, model)[0])
     timing = dataclasses.replace(protocol.timing, measure_cycles=1.0, measure_min_s=window)

@@ -118,7 +118,20 @@ class NoiseModel:
             freq = np.exp(np.bincount(inverse, np.log(f[sel])) / np.bincount(inverse))
             levels[name] = (freq, np.sqrt(power))
         if not levels:
-            raise FitError("NoiseModel: no measured point has a finite, positive sigma")
+            checks = (
+                ("sigma", sigma),
+                ("command amplitude", command_mps),
+                ("dwell (samples used)", dwell_s),
+            )
+            bad = [
+                what
+                for what, v in checks
+                if not np.any(
+                    np.isfinite(np.asarray(v, dtype=float)) & (np.asarray(v, dtype=float) > 0)
+                )
+            ]
+            which = " or ".join(bad) if bad else "sigma, command amplitude and dwell together"
+            raise FitError(f"NoiseModel: no measured point has a finite, positive {which}")
         return cls(levels)
 
     @classmethod
