@@ -13,10 +13,12 @@ and a longer delay: ideal gain about 0.57, not 0.70) and several seeds:
 
 For the ideal gain and the low-frequency pole it prints each strategy's rig
 time, the ratio design / fixed, the widths and the coverage of the 95 %
-intervals over the seeds (goal: design <= 50 % of the fixed time, coverage
-90-99 %). With 10 seeds a coverage estimate has a standard error of about
-7 points: the coverage line says whether the intervals are grossly off,
-not whether they are at 95 % exactly.
+intervals over the seeds, each coverage with its exact binomial
+(Clopper-Pearson) 95 % interval (goal: design <= 50 % of the fixed time,
+coverage 90-99 %), and the wall time spent in fits and in design calls
+beside the rig time. With the default 20 seeds, 18 of 20 covered has a
+Clopper-Pearson interval of 68-99 %: the coverage line says whether the
+intervals are grossly off, not whether they are at 95 % exactly.
 
 Usage: ``python scripts/bench_design.py [--seeds N] [--first S]``.
 """
@@ -32,6 +34,7 @@ import numpy as np
 
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.acquisition.sim import SPECIMENS
+from sysid_jms.batch import design_loop
 from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
 from sysid_jms.excitation import build_sequence, load_protocol
 from sysid_jms.fit import fit
@@ -77,7 +80,42 @@ def fixed(seed: int):
     return seconds, fit(frfs, start=preset("damped"), cross_validate=False)
 
 
+#: Wall time [s] spent in the loop's fits and in its design calls.
+WALL = {"fit": 0.0, "design": 0.0}
+
+
+def _timed(key, function):
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            WALL[key] += time.perf_counter() - t0
+
+    return timed
+
+
+design_loop._fit = _timed("fit", design_loop._fit)
+design_loop.design_next_step = _timed("design", design_loop.design_next_step)
+
+
+def clopper_pearson(k: int, n: int) -> tuple[float, float]:
+    """Return the exact two-sided 95 % binomial interval of k successes in n trials."""
+    from scipy.stats import beta
+
+    lo = 0.0 if k == 0 else float(beta.ppf(0.025, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(0.975, k + 1, n - k))
+    return lo, hi
+
+
+def _cover(hits: list[bool]) -> str:
+    lo, hi = clopper_pearson(sum(hits), len(hits))
+    return f"{sum(hits)}/{len(hits)} [{100 * lo:.0f}-{100 * hi:.0f} %]"
+
+
 def interval(result, target):
+    if result is None:
+        return None
     q = target_quantity(result, target, TARGET_ALPHA)
     return None if q is None else q.interval95()
 
@@ -89,14 +127,17 @@ def covers(ci, target) -> bool:
 def main() -> None:
     """Run both strategies on every seed and print the comparison."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first", type=int, default=0)
     args = parser.parse_args()
     seeds = range(args.first, args.first + args.seeds)
     started = time.perf_counter()
     base = {}
+    fixed_wall = 0.0
     for seed in seeds:
+        t0 = time.perf_counter()
         seconds, result = fixed(seed)
+        fixed_wall += time.perf_counter() - t0
         base[seed] = (seconds, {t: interval(result, t) for t in TARGETS})
         print(
             f"fixed  seed {seed}: {seconds:.1f} s, "
@@ -112,6 +153,7 @@ def main() -> None:
         widths = [_w(base[s][1][target]) for s in seeds]
         goal = float(np.median(widths))
         runs = []
+        WALL.update(fit=0.0, design=0.0)
         for seed in seeds:
             out = run_design_loop(
                 DECOUPLED,
@@ -129,22 +171,27 @@ def main() -> None:
                 f"stopped at {out.decision.reason}, width {_w(ci):.3g} (goal {goal:.3g})",
                 flush=True,
             )
-        rows.append((target, goal, widths, runs))
+        rows.append((target, goal, widths, runs, dict(WALL)))
     print()
     print(f"specimen: {SPECIMEN.to_dict()}")
     print(f"{len(seeds)} seeds; fixed protocols: {fixed_s:.1f} s of rig time each")
-    header = "target        goal width  fixed cover  design time (median, max)  ratio   reached  "
-    print(header + "design cover")
-    for target, goal, _, runs in rows:
+    header = "target        goal width  fixed cover (CP 95 %)  design time (median, max)  ratio"
+    print(header + "  reached  design cover (CP 95 %)   wall: fits, design calls")
+    for target, goal, _, runs, wall in rows:
         t = np.array([r[0] for r in runs])
         reached = sum(r[1] == "width" for r in runs)
-        cover_f = np.mean([covers(base[s][1][target], target) for s in seeds])
-        cover_d = np.mean([covers(r[2], target) for r in runs])
+        cover_f = _cover([covers(base[s][1][target], target) for s in seeds])
+        cover_d = _cover([covers(r[2], target) for r in runs])
         print(
-            f"{target:12s}  {goal:10.3g}  {100 * cover_f:9.0f} %  "
+            f"{target:12s}  {goal:10.3g}  {cover_f:>21s}  "
             f"{np.median(t):8.1f} s, {t.max():6.1f} s        "
-            f"{np.median(t) / fixed_s:5.2f}   {reached:3d}/{len(runs)}  {100 * cover_d:9.0f} %"
+            f"{np.median(t) / fixed_s:5.2f}  {reached:3d}/{len(runs)}  {cover_d:>22s}   "
+            f"{wall['fit']:.0f} s, {wall['design']:.0f} s for {t.sum():.0f} s of rig time"
         )
+    print(
+        f"fixed protocols: {fixed_wall:.0f} s of wall time (playing, estimating, fitting) for "
+        f"{fixed_s * len(seeds):.0f} s of rig time"
+    )
     wall = time.perf_counter() - started
     print(f"(goal: ratio <= 0.50 and coverage 90-99 %; wall time {wall:.0f} s)")
 
