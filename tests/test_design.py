@@ -460,3 +460,21 @@ def test_the_current_fits_tension_refuses_a_step_the_nominal_model_allows():
     cand, why, kind = plan_candidate(proto, stiff, f, 0.2, PROTOCOL.alpha)
     assert kind == "limit" and "current fit predicts tension" in why
     assert cand.tension_n == pytest.approx(t_fit, rel=1e-3)
+
+
+def test_a_one_point_dataset_has_no_nrmse_and_its_fit_json_reads_back(loop, tmp_path):
+    """NRMSE normalises by the data's spread about their mean: one point has none (None)."""
+    import warnings
+
+    from sysid_jms.fit import FitResult, fit
+
+    _, out = loop
+    one = [r.select(np.arange(len(r)) == 0) if r.alpha == 0.0 else r for r in out.frfs]
+    assert any(len(r) == 1 for r in one)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no division by zero on the way
+        result = fit(one, start=out.result.values, cross_validate=False)
+    nrmse = {(d.alpha, d.output): d.nrmse_fit_pct for d in result.datasets}
+    assert all((v is None) == (a == 0.0) for (a, _), v in nrmse.items())
+    back = FitResult.read_json(result.write_json(tmp_path / "FIT.json"))
+    assert [d.nrmse_fit_pct for d in back.datasets] == [d.nrmse_fit_pct for d in result.datasets]
