@@ -327,13 +327,13 @@ def run_design_loop(
     result: FitResult | None = None
     decision: StopDecision | None = None
     try:
-        coarse_steps = []
+        pending = []  # played, not yet fitted and recorded
         for f, alpha in plan:
-            coarse_steps.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
+            pending.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
         result = _fit(exp.frfs(), settings, False)
-        for (step, seconds), alpha in coarse_steps:
+        for (step, seconds), alpha in pending:
             record(step, alpha, seconds, "coarse", "coarse sweep", result)
-        coarse_steps = []
+        pending = []
         while True:
             remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
             decision = should_stop(
@@ -341,7 +341,7 @@ def run_design_loop(
             )
             if decision.stop:
                 break
-            if exp.count >= max_steps or (remaining is not None and remaining <= 0):
+            if exp.count >= max_steps:
                 decision = _stopped(
                     decision, "budget", f"the loop's bound of {max_steps} steps is reached"
                 )
@@ -372,9 +372,9 @@ def run_design_loop(
             c = chosen.candidate
             alpha = c.alpha
             step, seconds = exp.play(result.values, c.requested_hz, chosen.dwell_s, alpha)
-            coarse_steps = [((step, seconds), alpha)]  # played, not yet recorded
+            pending = [((step, seconds), alpha)]
             result = _fit(exp.frfs(), settings, False)
-            coarse_steps = []
+            pending = []
             expected = None
             if target != "parameters" and np.isfinite(chosen.criterion):
                 expected = 2 * Z95 * float(np.sqrt(chosen.criterion))
@@ -387,7 +387,7 @@ def run_design_loop(
     except SysidError as exc:
         if exp.count == 0:
             raise  # nothing was played: nothing to keep
-        for (step, seconds), alpha in coarse_steps:  # played but not yet fitted
+        for (step, seconds), alpha in pending:
             record(step, alpha, seconds, "coarse" if result is None else "design", "played", None)
         width_now = None if result is None else target_width(result, target, alpha_t)
         decision = StopDecision(
