@@ -478,3 +478,20 @@ def test_a_one_point_dataset_has_no_nrmse_and_its_fit_json_reads_back(loop, tmp_
     assert all((v is None) == (a == 0.0) for (a, _), v in nrmse.items())
     back = FitResult.read_json(result.write_json(tmp_path / "FIT.json"))
     assert [d.nrmse_fit_pct for d in back.datasets] == [d.nrmse_fit_pct for d in result.datasets]
+
+
+def test_a_goal_the_linearised_variance_already_meets_does_not_make_steps_worthless():
+    """The fit's interval can be wider than the linearised one: the steps still rank by gain.
+
+    With a requested width far above the current one, every step would have
+    gained nothing (the loop's uninformative stop); the unclipped rate is ln(V_now / V_after).
+    """
+    prior = nominal_prior()
+    cands = CandidateSet((5.0, 20.0), (1.0,), (1.5,))
+    free = design_next_step(prior, flat_noise(), PROTOCOL, cands, target="ideal_alpha")
+    wide = design_next_step(prior, flat_noise(), PROTOCOL, cands, target="ideal_alpha", width=1.0)
+    assert wide.goal > wide.criterion_now and wide.informative
+    for a, b in zip(free.ranking, wide.ranking, strict=True):
+        assert b.rate == pytest.approx(a.rate) and b.rate > 0
+        step = b.candidate.step_s
+        assert b.rate == pytest.approx(math.log(wide.criterion_now / b.criterion) / step)

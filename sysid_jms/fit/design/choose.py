@@ -13,11 +13,13 @@ with ``C`` the target's variance (``parameters``: the log det itself takes
 the place of ``ln C``), ``step_s`` the step's rig time (ramps and settling
 included) and ``C_goal`` the variance at which the requested 95 % interval
 width is reached (a step that overshoots the goal gains nothing for it, so
-the shortest step that reaches it wins). Greedily, this spends the fewest
-seconds per factor of variance. A target that is not determined now is
-taken from a variance of its value squared (an excursion of 100 %, as the
-fit's identifiability rule does), so a step that determines it ranks by how
-well it does.
+the shortest step that reaches it wins). When ``C_now`` is already below
+``C_goal`` (the linearised variance meets the goal, the fit's interval does
+not yet), the goal is not applied: the rate is then ``ln C_now - ln
+C_after``. Greedily, this spends the fewest seconds per factor of variance.
+A target that is not determined now is taken from a variance of its value
+squared (an excursion of 100 %, as the fit's identifiability rule does), so
+a step that determines it ranks by how well it does.
 """
 
 from __future__ import annotations
@@ -146,7 +148,9 @@ def _rate(target: str, before: float, after: float, goal: float | None, step_s: 
         return (before - after) / step_s
     if not after > 0 or not math.isfinite(after):
         return -math.inf if after != 0 else math.inf
-    floor = after if goal is None else max(after, goal)
+    # the goal clips the gain only while it lies ahead: when the linearised variance already
+    # meets it but the fit's interval (inflated, checked) does not, every step would gain nothing
+    floor = after if goal is None or goal >= before else max(after, goal)
     return (math.log(before) - math.log(floor)) / step_s
 
 
