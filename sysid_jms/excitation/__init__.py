@@ -37,6 +37,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "extend_step",
             "ramp_down_from",
             "sample_segments",
+            "settle_floor_s",
         ),
     },
 )

@@ -47,6 +47,7 @@ __all__ = [
     "extend_step",
     "ramp_down_from",
     "sample_segments",
+    "settle_floor_s",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -431,7 +432,7 @@ def extend_step(sequence: StepSequence, index: int, periods: int) -> StepSequenc
     )
 
 
-def _settle_floor_s(protocol: Protocol) -> float:
+def settle_floor_s(protocol: Protocol) -> float:
     """Time for the nominal model's slowest mode to decay to ``settle_decay``."""
     rates = [
         2 * math.pi * r.frequency_hz * r.damping_ratio
@@ -493,7 +494,7 @@ def build_sequence(protocol: Protocol) -> StepSequence:
     fs = protocol.sample_rate_hz
     t = protocol.timing
     requested = protocol.frequencies.requested_hz()
-    settle_floor = _settle_floor_s(protocol) if t.settle_auto else 0.0
+    settle_floor = settle_floor_s(protocol) if t.settle_auto else 0.0
 
     plans = []
     total = 0.0

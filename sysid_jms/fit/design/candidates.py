@@ -27,8 +27,8 @@ import numpy as np
 
 from ...exceptions import FitError, ProtocolError
 from ...excitation import Protocol, StepSequence, build_sequence
+from ...excitation import settle_floor_s as nominal_settle_floor_s
 from ...excitation.protocol import MAX_ALPHA, Amplitude, FrequencyGrid, Limits
-from ...excitation.sequence import _settle_floor_s
 from ...model import Parameters, frequency_response
 from .noise import scheduled_command
 
@@ -194,7 +194,7 @@ def settle_floor_s(protocol: Protocol) -> float | None:
     ProtocolError
         If the nominal model is undamped, or decays too slowly for a step.
     """
-    return _settle_floor_s(protocol) if protocol.timing.settle_auto else None
+    return nominal_settle_floor_s(protocol) if protocol.timing.settle_auto else None
 
 
 def _capped(protocol: Protocol, model: Parameters, f: float, alpha: float) -> bool:
