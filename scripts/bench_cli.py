@@ -9,15 +9,24 @@ see the same load; the medians are printed with their ratio and difference
 no longer import (python-control, matplotlib, lmfit, scipy.signal; the
 package imported them all before its imports were made lazy). On a loaded
 machine every number grows; the ratios are what to compare between runs.
+
+The commands run with their byte code cached, as in any Python set-up after
+the first run (the children get ``PYTHONPYCACHEPREFIX``, a temporary folder,
+and ``PYTHONDONTWRITEBYTECODE`` unset; one untimed run of each fills the
+cache). A machine with ``PYTHONDONTWRITEBYTECODE=1`` (this one) otherwise
+compiles the package's sources at every start: about 0.08 s more per
+command here. ``--no-cache`` times that instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -35,10 +44,13 @@ def cli() -> list[str]:
     return [found] if found else [sys.executable, "-m", "sysid_jms"]
 
 
+ENV: dict[str, str] | None = None  # the children's environment (None: this one's)
+
+
 def once(argv: list[str]) -> float:
     """Return the wall time [s] of running ``argv`` to its end, output discarded."""
     t0 = time.perf_counter()
-    subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+    subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False, env=ENV)
     return time.perf_counter() - t0
 
 
@@ -54,7 +66,15 @@ def paired(argv: list[str], bare: list[str], repeat: int) -> tuple[float, float]
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=7, help="runs per command (median)")
+    parser.add_argument(
+        "--no-cache", action="store_true", help="compile the sources at every start"
+    )
     args = parser.parse_args()
+    global ENV
+    cache = tempfile.TemporaryDirectory(prefix="bench_cli_pycache_")
+    if not args.no_cache:
+        ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        ENV["PYTHONPYCACHEPREFIX"] = cache.name
     run = cli()
     cases = {
         "sysid-jms --help": [*run, "--help"],
@@ -71,7 +91,10 @@ def main() -> None:
         ],
     }
     bare = [sys.executable, "-c", "pass"]
-    print(f"each command and a bare `python -c pass` in turns, median of {args.repeat}")
+    for argv in cases.values():  # fills the byte-code cache (or, with --no-cache, warms the disk)
+        once(argv)
+    state = "compiled at every start" if args.no_cache else "byte code cached"
+    print(f"each command and a bare `python -c pass` in turns, median of {args.repeat} ({state})")
     print(f"{'command':40s} {'wall [s]':>9s} {'bare [s]':>9s} {'x bare':>7s} {'+ [s]':>7s}")
     for label, argv in cases.items():
         t, b = paired(argv, bare, args.repeat)
