@@ -185,15 +185,8 @@ class _Experiment:
 
 
 def _fit(frfs: list[FrequencyResponse], settings: FitSettings, checks: bool) -> FitResult:
-    return fit(
-        frfs,
-        start=settings.start_parameters(),
-        free=settings.free,
-        fixed=dict(settings.fixed),
-        tolerance=dict(settings.tolerance),
-        include_flagged=settings.include_flagged,
-        cross_validate=checks,
-    )
+    # the settings' profile intervals are not needed between steps: the loop reads stderr
+    return fit(frfs, **{**settings.fit_options(), "profile": False}, cross_validate=checks)
 
 
 def _stopped(decision: StopDecision, reason: str, why: str) -> StopDecision:

@@ -39,15 +39,7 @@ def fit_inputs(
 
     if frfs is None:
         frfs = [frf for path in paths for frf in load_frfs(path)]
-    result = fit(
-        frfs,
-        start=settings.start_parameters(),
-        free=settings.free,
-        fixed=dict(settings.fixed),
-        tolerance=dict(settings.tolerance),
-        include_flagged=settings.include_flagged,
-        profile=settings.profile,
-    )
+    result = fit(frfs, **settings.fit_options())
     provenance = {
         "software_version": __version__,
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -90,6 +90,17 @@ class FitSettings:
         """Return the start values (a preset, or read from the file)."""
         return preset(self.start) if self.start in PRESETS else load_parameters(self.start)
 
+    def fit_options(self) -> dict[str, Any]:
+        """Return the keyword arguments of :func:`~sysid_jms.fit.fit` these settings give."""
+        return {
+            "start": self.start_parameters(),
+            "free": self.free,
+            "fixed": dict(self.fixed),
+            "tolerance": dict(self.tolerance),
+            "include_flagged": self.include_flagged,
+            "profile": self.profile,
+        }
+
     def to_dict(self) -> dict[str, Any]:
         """Return a plain-JSON dict (``tolerance`` only when one is stated)."""
         out: dict[str, Any] = {
