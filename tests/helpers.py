@@ -112,3 +112,26 @@ def measured_frf(dataset, alpha, output, frequency_hz, value, sigma, **extra):
         sigma=sigma,
         **fields,
     )
+
+
+def empty_report_figures(monkeypatch, figsize: tuple[float, float] = (7.5, 3)) -> None:
+    """Draw the report's figures empty (its captions and tables stay): quick to render.
+
+    For tests that check a report's text, tables or pages, not its figures
+    (tests/test_report.py looks at the figures).
+    """
+    import dataclasses
+
+    from matplotlib.figure import Figure
+
+    from sysid_jms.report import render
+
+    real = render.build_document
+
+    def empty(fits, **kw):
+        return [
+            dataclasses.replace(b, figure=Figure(figsize=figsize)) if b.figure else b
+            for b in real(fits, **kw)
+        ]
+
+    monkeypatch.setattr(render, "build_document", empty)

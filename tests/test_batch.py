@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import dataclasses
 import fcntl
 import json
 import os
@@ -16,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from helpers import PROTOCOLS
+from helpers import PROTOCOLS, empty_report_figures
 
 from sysid_jms.acquisition import SimulatedRig
 from sysid_jms.archive import iter_steps, read_info, record_sweep
@@ -137,26 +136,9 @@ def test_report_html_is_self_contained_and_complete(run_dir):
     assert amplitudes.count("<tr>") == 1 + 2 * 24 and "CAPPED" in amplitudes
 
 
-def _small_figures(monkeypatch) -> None:
-    """Empty figures in reports (captions and tables stay): the PDF's pages, quickly."""
-    from matplotlib.figure import Figure
-
-    from sysid_jms.report import render
-
-    real = render.build_document
-
-    def small(fits, **kw):
-        return [
-            dataclasses.replace(b, figure=Figure(figsize=(7.5, 3))) if b.figure else b
-            for b in real(fits, **kw)
-        ]
-
-    monkeypatch.setattr(render, "build_document", small)
-
-
 def test_report_command_writes_once_and_needs_a_fit(run_dir, tmp_path, capsys, monkeypatch):
     """The PDF itself is looked at in tests/test_report.py (and test_fit_json's odd fit)."""
-    _small_figures(monkeypatch)
+    empty_report_figures(monkeypatch)
     out = tmp_path / "report.html"
     assert main(["report", str(run_dir), "--out", str(out), "--db"]) == 0
     assert out.read_text().startswith("<!DOCTYPE html>")
@@ -341,7 +323,7 @@ def test_dask_local_cluster_gives_the_local_results(shelf, mixed, tmp_path):
 
 
 def test_write_report_from_fit_json_files(run_dir, tmp_path, monkeypatch):
-    _small_figures(monkeypatch)
+    empty_report_figures(monkeypatch)
     out = write_report([run_dir / "FIT.json", run_dir / "FIT.json"], tmp_path / "two.html")
     page = out.read_text()
     assert page.count("<caption>Parameters</caption>") == 2

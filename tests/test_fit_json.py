@@ -18,7 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from matplotlib.figure import Figure
+from helpers import empty_report_figures
 
 import sysid_jms._files as files
 import sysid_jms.report.render as render
@@ -661,13 +661,7 @@ def test_odd_but_valid_fit_json_is_reported_as_html(capsys, tmp_path):
 
 
 def test_odd_but_valid_fit_json_is_reported_as_pdf(capsys, tmp_path, monkeypatch):
-    real_build = render.build_document
-
-    def small_figures(fits, **kw):  # the captions stay; the figures are empty (quick to draw)
-        blocks = real_build(fits, **kw)
-        return [replace(b, figure=Figure(figsize=(2, 2))) if b.figure else b for b in blocks]
-
-    monkeypatch.setattr(render, "build_document", small_figures)
+    empty_report_figures(monkeypatch, figsize=(2, 2))
     fit_json = dump(tmp_path, odd_but_valid())
     out = tmp_path / "r.pdf"
     assert main(["report", str(fit_json), "--out", str(out)]) == 0, capsys.readouterr().err

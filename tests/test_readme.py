@@ -28,6 +28,7 @@ from pathlib import Path
 
 import click
 import pytest
+from helpers import empty_report_figures
 
 from sysid_jms.cli import cli, main
 
@@ -85,25 +86,6 @@ def test_every_bash_block_says_what_it_is():
     assert len(blocks("run")) == len(blocks("live")) == 1 and len(blocks("setup")) == 2
 
 
-def _empty_figures(monkeypatch) -> None:
-    """Draw the report's figures empty (its captions and tables stay): quicker, same command."""
-    import dataclasses
-
-    from matplotlib.figure import Figure
-
-    from sysid_jms.report import render
-
-    real = render.build_document
-
-    def small(fits, **kw):
-        return [
-            dataclasses.replace(b, figure=Figure(figsize=(7.5, 3))) if b.figure else b
-            for b in real(fits, **kw)
-        ]
-
-    monkeypatch.setattr(render, "build_document", small)
-
-
 def test_the_use_examples_run_as_written(tmp_path, monkeypatch, capsys):
     venv = Path(sys.prefix)
     if sys.prefix == sys.base_prefix or not (venv / "bin" / "sysid-jms").exists():
@@ -124,7 +106,7 @@ def test_the_use_examples_run_as_written(tmp_path, monkeypatch, capsys):
     assert found.returncode == 0 and found.stdout.strip().endswith("/bin/sysid-jms"), found
     monkeypatch.chdir(clone)
     monkeypatch.setenv("COLUMNS", "80")  # and every table they print fits 80 columns, uncut
-    _empty_figures(monkeypatch)  # the report's figures are looked at in tests/test_report.py
+    empty_report_figures(monkeypatch)  # the report's figures are looked at in tests/test_report.py
     ran = 0
     for line in lines[1:]:
         argv = shlex.split(line, comments=True)

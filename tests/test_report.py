@@ -20,14 +20,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from matplotlib.figure import Figure
+from helpers import empty_report_figures
 from oracles import direct_solve
 
 from sysid_jms.exceptions import InputFileError
 from sysid_jms.fit import FitResult
 from sysid_jms.model import ideal_alpha
 from sysid_jms.model.bandwidth import control_metrics
-from sysid_jms.report import render, write_report
+from sysid_jms.report import write_report
 from sysid_jms.report.document import build_document
 from sysid_jms.report.render import render_html
 
@@ -141,22 +141,10 @@ def test_the_layout_check_catches_overlap_and_overflow(tmp_path):
     assert "no verdict box at the top" in problems
 
 
-def _small_figures(monkeypatch) -> None:
-    real = render.build_document
-
-    def small(fits, **kw):  # the captions and tables stay; figures are empty (quick to draw)
-        return [
-            dataclasses.replace(b, figure=Figure(figsize=(7.5, 3))) if b.figure else b
-            for b in real(fits, **kw)
-        ]
-
-    monkeypatch.setattr(render, "build_document", small)
-
-
 def test_the_pdf_is_the_html_on_a4_pages_with_every_table_inside(tmp_path, monkeypatch):
     weasyprint = pytest.importorskip("weasyprint")
     pdfium = pytest.importorskip("pypdfium2")
-    _small_figures(monkeypatch)
+    empty_report_figures(monkeypatch)
     laid_out = []  # the document WeasyPrint laid out and wrote
     write_pdf = weasyprint.document.Document.write_pdf
 
