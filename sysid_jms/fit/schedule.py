@@ -1,0 +1,396 @@
+"""The gain schedule alpha*(theta): the ideal decoupling gain across the range of motion.
+
+At each measured angle the fit gives the paper's exact ideal gain
+``k_lc k_ant / (k_ag (k_lc + k_ant))`` in the tendon-side model, where the
+agonist input is scaled to the antagonist's path. A controller multiplies
+actuator commands, so the gain it needs is that value times the moment-arm
+ratio ``rho = r_ag / r_ant`` measured at the angle (docs/elbow.md): the
+*physical* ideal gain. Its standard error combines the fit's and the ratio's
+relative errors in quadrature (independent measurements).
+
+Between the measured angles the schedule is a weighted least-squares
+polynomial in the angle of ``log alpha`` (a ratio of moment arms, so smooth
+in its logarithm, and never negative). Its degree is one above the lowest
+that the points do not reject (chi-square p >= 0.05), leaving at least one
+degree of freedom to check it by; when even that degree is rejected, the
+covariance of its coefficients is inflated by the reduced chi-square. The
+band adds, in quadrature to the propagated covariance, the difference
+between this interpolant and the one a degree lower: an embedded estimate of
+the interpolation error, as a Runge-Kutta pair estimates its step's error.
+Without it the band covered the true curve at only about 83 % of angles
+between five measured points (the lowest accepted degree is biased); with it,
+97-99 % (docs/schedule.md). The schedule is never extrapolated beyond the
+measured angles. See docs/schedule.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import FitError
+from .solve import Z95
+
+__all__ = [
+    "SCHEDULE_SCHEMA_VERSION",
+    "Schedule",
+    "SchedulePoint",
+    "build_schedule",
+    "schedule_csv",
+]
+
+#: Version of the schedule's JSON and CSV layout (docs/schedule.md).
+SCHEDULE_SCHEMA_VERSION = 1
+#: Highest polynomial degree of the interpolant.
+MAX_DEGREE = 6
+#: A degree is kept when the chi-square test's p-value is at least this.
+P_ACCEPT = 0.05
+
+
+def _positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise FitError(f"schedule: {name} must be finite and > 0, got {value}")
+
+
+def _nonnegative(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 0):
+        raise FitError(f"schedule: {name} must be finite and >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class SchedulePoint:
+    """The ideal gain measured at one angle.
+
+    Attributes
+    ----------
+    angle_deg : float
+        Joint angle [deg].
+    alpha_model : float
+        The fit's exact ideal gain in the tendon-side model (FIT.json's
+        ``ideal_alpha.exact``).
+    alpha_model_stderr : float
+        Its standard error.
+    rho : float
+        Moment-arm ratio ``r_ag / r_ant`` at the angle (1 where the rig's
+        coordinates are already the paper's).
+    rho_stderr : float
+        Its standard error (0 when exact by construction).
+    source : str
+        Where the point came from (a FIT.json's name), for tables.
+    """
+
+    angle_deg: float
+    alpha_model: float
+    alpha_model_stderr: float
+    rho: float = 1.0
+    rho_stderr: float = 0.0
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.angle_deg):
+            raise FitError(f"schedule: angle must be finite, got {self.angle_deg}")
+        _positive("the ideal gain", self.alpha_model)
+        _nonnegative("the ideal gain's standard error", self.alpha_model_stderr)
+        _positive("the moment-arm ratio", self.rho)
+        _nonnegative("the moment-arm ratio's standard error", self.rho_stderr)
+
+    @property
+    def alpha(self) -> float:
+        """The physical ideal gain: agonist actuator over antagonist actuator motion."""
+        return self.rho * self.alpha_model
+
+    @property
+    def relative_stderr(self) -> float:
+        """Relative standard error of :attr:`alpha`."""
+        return math.hypot(self.alpha_model_stderr / self.alpha_model, self.rho_stderr / self.rho)
+
+    @property
+    def stderr(self) -> float:
+        """Standard error of :attr:`alpha`."""
+        return self.alpha * self.relative_stderr
+
+    def interval95(self) -> tuple[float, float]:
+        """Return the 95 % Wald interval of :attr:`alpha`."""
+        half = Z95 * self.stderr
+        return self.alpha - half, self.alpha + half
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the point as plain JSON."""
+        lo, hi = self.interval95()
+        return {
+            "angle_deg": self.angle_deg,
+            "alpha": self.alpha,
+            "alpha_stderr": self.stderr,
+            "alpha_lo95": lo,
+            "alpha_hi95": hi,
+            "alpha_model": self.alpha_model,
+            "alpha_model_stderr": self.alpha_model_stderr,
+            "rho": self.rho,
+            "rho_stderr": self.rho_stderr,
+            "source": self.source,
+        }
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> SchedulePoint:
+        """Build the point from its JSON (the derived fields are recomputed, not trusted)."""
+        try:
+            return cls(
+                float(d["angle_deg"]),
+                float(d["alpha_model"]),
+                float(d["alpha_model_stderr"]),
+                float(d.get("rho", 1.0)),
+                float(d.get("rho_stderr", 0.0)),
+                str(d.get("source", "")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, FitError):
+                raise
+            raise FitError(f"schedule: a point lacks or mangles {exc}") from None
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """The measured points and the interpolant of ``log alpha`` in the angle.
+
+    Attributes
+    ----------
+    points : tuple of SchedulePoint
+        In increasing angle, each angle once.
+    degree : int
+        Degree of the interpolant.
+    coefficients : tuple of float
+        Of ``log alpha`` in powers of ``x = (angle - center) / half_range``,
+        from the constant up.
+    covariance : tuple of tuple of float
+        Of the coefficients, inflation included.
+    chi2 : float
+        Weighted residual sum of squares of the points about the interpolant.
+    dof : int
+        Points minus coefficients.
+    inflation : float
+        Factor applied to the covariance (>= 1): the reduced chi-square when the
+        chosen degree was rejected, else 1.
+    lower : tuple of float
+        Coefficients of the interpolant one degree lower (empty at degree 0):
+        the band adds the difference between the two as the interpolation error
+        (:func:`build_schedule` always sets them; empty, the band has no such term).
+    notes : tuple of str
+        What the schedule cannot tell, in plain words (too few angles, a
+        widened band).
+    """
+
+    points: tuple[SchedulePoint, ...]
+    degree: int
+    coefficients: tuple[float, ...]
+    covariance: tuple[tuple[float, ...], ...]
+    chi2: float
+    dof: int
+    inflation: float = 1.0
+    lower: tuple[float, ...] = ()
+    notes: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        angles = [p.angle_deg for p in self.points]
+        if not angles:
+            raise FitError("schedule: no points")
+        if angles != sorted(set(angles)):
+            raise FitError(f"schedule: angles must increase, each once, got {angles}")
+        n = self.degree + 1
+        if len(self.coefficients) != n or len(self.covariance) != n:
+            raise FitError(f"schedule: degree {self.degree} needs {n} coefficients")
+        if len(self.lower) not in (0, self.degree):
+            raise FitError(f"schedule: degree {self.degree} needs {self.degree} lower coefficients")
+        if not all(math.isfinite(c) for c in (*self.coefficients, *self.lower)):
+            raise FitError("schedule: a coefficient is not finite")
+        if not (math.isfinite(self.inflation) and self.inflation >= 1):
+            raise FitError(f"schedule: inflation must be >= 1, got {self.inflation}")
+
+    @property
+    def angle_range_deg(self) -> tuple[float, float]:
+        """The measured range; the schedule is not defined outside it."""
+        return self.points[0].angle_deg, self.points[-1].angle_deg
+
+    def _x(self, angles: NDArray[np.float64]) -> NDArray[np.float64]:
+        lo, hi = self.angle_range_deg
+        half = (hi - lo) / 2 or 1.0
+        return (angles - (lo + hi) / 2) / half
+
+    def evaluate(self, angles_deg: ArrayLike) -> tuple[NDArray, NDArray, NDArray]:
+        """Return the interpolated gain and its 95 % band at ``angles_deg``.
+
+        Raises
+        ------
+        FitError
+            For an angle outside the measured range (no extrapolation).
+        """
+        a = np.atleast_1d(np.asarray(angles_deg, dtype=float))
+        lo, hi = self.angle_range_deg
+        tol = 1e-9 * max(1.0, abs(lo), abs(hi))
+        if a.size and (not np.all(np.isfinite(a)) or a.min() < lo - tol or a.max() > hi + tol):
+            raise FitError(
+                f"schedule: defined over {lo:g}-{hi:g} deg, the measured angles only; "
+                f"asked for {a.min():g}-{a.max():g} deg"
+            )
+        v = np.vander(self._x(a), self.degree + 1, increasing=True)
+        y = v @ np.asarray(self.coefficients)
+        var = np.einsum("ij,jk,ik->i", v, np.asarray(self.covariance), v)
+        if self.lower:
+            var = var + (y - v[:, :-1] @ np.asarray(self.lower)) ** 2
+        half = Z95 * np.sqrt(np.maximum(var, 0.0))
+        return np.exp(y), np.exp(y - half), np.exp(y + half)
+
+    def grid_deg(self, step_deg: float = 1.0) -> NDArray[np.float64]:
+        """Angles of the CSV table: every ``step_deg`` across the range, and the measured ones."""
+        _positive("the grid step", step_deg)
+        lo, hi = self.angle_range_deg
+        inner = np.arange(math.ceil(lo / step_deg), math.floor(hi / step_deg) + 1) * step_deg
+        every = np.concatenate([inner, [p.angle_deg for p in self.points]])
+        return np.unique(np.round(every, 9))
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the schedule as plain JSON (docs/schedule.md)."""
+        lo, hi = self.angle_range_deg
+        return {
+            "schema_version": SCHEDULE_SCHEMA_VERSION,
+            "kind": "sysid_jms gain schedule",
+            "quantity": "ideal decoupling gain, agonist over antagonist actuator velocity",
+            "angle_range_deg": [lo, hi],
+            "points": [p.to_json() for p in self.points],
+            "interpolant": {
+                "form": "log(alpha) = sum_k c_k x^k, x = (angle_deg - center_deg) / half_range_deg",
+                "band": "log(alpha) +- 1.96 sqrt(v C v^T + (sum_k c_k x^k - sum_k l_k x^k)^2)",
+                "center_deg": (lo + hi) / 2,
+                "half_range_deg": (hi - lo) / 2 or 1.0,
+                "degree": self.degree,
+                "coefficients": list(self.coefficients),
+                "lower_coefficients": list(self.lower),
+                "covariance": [list(r) for r in self.covariance],
+                "chi2": self.chi2,
+                "dof": self.dof,
+                "inflation": self.inflation,
+            },
+            "notes": list(self.notes),
+        }
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> Schedule:
+        """Rebuild a schedule from its JSON; the interpolant is refitted from the points.
+
+        Raises
+        ------
+        FitError
+            For an unknown schema version or malformed content.
+        """
+        if not isinstance(d, Mapping) or d.get("schema_version") != SCHEDULE_SCHEMA_VERSION:
+            version = d.get("schema_version") if isinstance(d, Mapping) else None
+            raise FitError(
+                f"schedule: schema_version {version!r} is not one this version reads "
+                f"({SCHEDULE_SCHEMA_VERSION})"
+            )
+        points = d.get("points")
+        if not isinstance(points, list):
+            raise FitError("schedule: 'points' must be a list")
+        return build_schedule([SchedulePoint.from_json(p) for p in points])
+
+
+def _wls(x, y, w, degree):
+    v = np.vander(x, degree + 1, increasing=True)
+    q, r = np.linalg.qr(v * w[:, None])
+    coef = np.linalg.solve(r, q.T @ (y * w))
+    rinv = np.linalg.inv(r)
+    resid = (y - v @ coef) * w
+    return coef, rinv @ rinv.T, float(resid @ resid)
+
+
+def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEGREE) -> Schedule:
+    """Fit the interpolant to the points (see the module docstring).
+
+    Parameters
+    ----------
+    points : sequence of SchedulePoint
+        At distinct angles, in any order.
+    max_degree : int, optional
+        Highest degree tried.
+
+    Returns
+    -------
+    Schedule
+
+    Raises
+    ------
+    FitError
+        With no points, an angle twice, or a point without a standard error.
+    """
+    from scipy.stats import chi2 as chi2_dist
+
+    pts = tuple(sorted(points, key=lambda p: p.angle_deg))
+    if not pts:
+        raise FitError("schedule: no points (no fit with a determined ideal gain)")
+    angles = [p.angle_deg for p in pts]
+    if len(set(angles)) != len(angles):
+        raise FitError(f"schedule: an angle appears twice in {angles}")
+    rel = np.array([p.relative_stderr for p in pts])
+    if np.any(rel <= 0):
+        raise FitError("schedule: every point needs a standard error > 0")
+    n = len(pts)
+    lo, hi = angles[0], angles[-1]
+    half = (hi - lo) / 2 or 1.0
+    x = (np.array(angles) - (lo + hi) / 2) / half
+    y = np.log([p.alpha for p in pts])
+    w = 1 / rel
+    notes: list[str] = []
+    top = min(max_degree, n - 2) if n >= 3 else n - 1
+    lowest = next(
+        (d for d in range(top) if chi2_dist.sf(_wls(x, y, w, d)[2], n - d - 1) >= P_ACCEPT), top
+    )
+    degree = min(top, lowest + 1)
+    coef, cov, chi2 = _wls(x, y, w, degree)
+    dof = n - degree - 1
+    inflation = 1.0
+    if dof > 0 and chi2_dist.sf(chi2, dof) < P_ACCEPT:
+        inflation = chi2 / dof
+        notes.append(
+            f"no polynomial up to degree {degree} fits the points within their errors "
+            f"(chi-square {chi2:.3g} on {dof}); the band is widened {math.sqrt(inflation):.2f} "
+            "times to carry the interpolation's error: measure more angles"
+        )
+    if dof == 0 and n > 1:
+        notes.append(
+            f"{n} angles leave no degree of freedom to check the interpolant between them: "
+            "measure at least 3 angles"
+        )
+    lower = _wls(x, y, w, degree - 1)[0] if degree > 0 else np.empty(0)
+    return Schedule(
+        pts,
+        degree,
+        tuple(float(c) for c in coef),
+        tuple(tuple(float(c) for c in row) for row in cov * inflation),
+        chi2,
+        dof,
+        inflation,
+        tuple(float(c) for c in lower),
+        tuple(notes),
+    )
+
+
+def schedule_csv(schedule: Schedule, *, step_deg: float = 1.0) -> str:
+    """Return the controller's table: the interpolant on a grid of angles.
+
+    Columns: ``schema_version``, ``angle_deg``, ``alpha``, ``alpha_lo95``,
+    ``alpha_hi95`` and ``measured`` (1 at a measured angle). The values are
+    the interpolant's at every row, measured angles included; the points
+    themselves are in the JSON.
+    """
+    grid = schedule.grid_deg(step_deg)
+    alpha, lo, hi = schedule.evaluate(grid)
+    measured = {round(p.angle_deg, 9) for p in schedule.points}
+    lines = ["schema_version,angle_deg,alpha,alpha_lo95,alpha_hi95,measured"]
+    for a, v, lo_, hi_ in zip(grid, alpha, lo, hi, strict=True):
+        flag = int(round(float(a), 9) in measured)
+        lines.append(f"{SCHEDULE_SCHEMA_VERSION},{a:.6g},{v:.8g},{lo_:.8g},{hi_:.8g},{flag}")
+    return "\n".join(lines) + "\n"

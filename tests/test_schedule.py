@@ -1,0 +1,133 @@
+"""The gain schedule alpha*(theta): points, interpolant, band, files (sysid_jms.fit.schedule).
+
+The truth of the band tests is a curve written here: the ratio of the
+triceps to the biceps moment arm of Pigeon et al. (1996), the shape the
+physical ideal gain follows across the range of motion (docs/elbow.md),
+evaluated from its own polynomials, not from the package's geometry.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import numpy as np
+import pytest
+
+from sysid_jms.exceptions import FitError
+from sysid_jms.fit.schedule import (
+    SCHEDULE_SCHEMA_VERSION,
+    Schedule,
+    SchedulePoint,
+    build_schedule,
+    schedule_csv,
+)
+
+
+def _truth(angle_deg):
+    a = np.radians(angle_deg)
+    biceps = 1.963 - 1.44 * a + 3.031 * a**2 + 0.887 * a**3 - 1.418 * a**4 + 0.285 * a**5
+    triceps = 2.365 + 1.015 * a - 1.92 * a**2 + 1.035 * a**3 - 0.257 * a**4 + 0.0262 * a**5
+    return 0.63 * triceps / biceps
+
+
+def _points(rng, angles, rel):
+    return [
+        SchedulePoint(d, _truth(d) * (1 + rel * rng.standard_normal()), _truth(d) * rel)
+        for d in angles
+    ]
+
+
+def test_a_point_is_the_model_gain_times_the_moment_arm_ratio_with_both_errors():
+    p = SchedulePoint(70.0, 0.5, 0.005, rho=1.6, rho_stderr=0.008)
+    assert p.alpha == pytest.approx(0.8)
+    # relative errors 1 % and 0.5 % add in quadrature
+    assert p.stderr == pytest.approx(0.8 * np.hypot(0.01, 0.005))
+    lo, hi = p.interval95()
+    assert hi - lo == pytest.approx(2 * 1.959964 * p.stderr, rel=1e-6)
+    with pytest.raises(FitError, match="moment-arm ratio"):
+        SchedulePoint(70.0, 0.5, 0.005, rho=0.0)
+
+
+def _coverage(schedules, angles):
+    grid = np.linspace(angles[0], angles[-1], 41)
+    hits = [np.mean((lo <= _truth(grid)) & (_truth(grid) <= hi)) for _, lo, hi in schedules]
+    return float(np.mean(hits))
+
+
+def test_the_band_covers_the_true_curve_between_five_angles():
+    """The band holds the true curve at >= 93 % of angles over 100 seeded sweeps.
+
+    It covers 98.6 % in scripts' 300-seed runs (docs/schedule.md); the mutation
+    below, a band without the interpolation-error term, covers 83 %, and this
+    test fails it: the two differ by more than 20 standard errors of the mean
+    coverage over 100 seeds (about 0.5 %), so the test catches that
+    miscalibration with probability ~1. The points' own intervals cover at the
+    nominal 95 % (checked at the measured angles).
+    """
+    rng = np.random.default_rng(7)
+    angles = [30, 50, 70, 90, 110]
+    built = [build_schedule(_points(rng, angles, 0.005)) for _ in range(100)]
+    grid = np.linspace(30, 110, 41)
+    bands = [s.evaluate(grid) for s in built]
+    assert _coverage(bands, angles) >= 0.93
+
+    def without_error_term(s):
+        return Schedule(s.points, s.degree, s.coefficients, s.covariance, s.chi2, s.dof)
+
+    mutated = [without_error_term(s).evaluate(grid) for s in built]
+    assert _coverage(mutated, angles) < 0.9
+
+
+def test_the_interpolant_passes_near_precise_points_and_never_extrapolates():
+    rng = np.random.default_rng(1)
+    s = build_schedule(_points(rng, [30, 45, 60, 75, 90, 105, 120], 0.002))
+    alpha, lo, hi = s.evaluate([30, 75, 120])
+    np.testing.assert_allclose(alpha, _truth(np.array([30, 75, 120])), rtol=0.02)
+    assert np.all(lo < alpha) and np.all(alpha < hi)
+    with pytest.raises(FitError, match="measured angles only"):
+        s.evaluate([125.0])
+    with pytest.raises(FitError, match="measured angles only"):
+        s.evaluate([float("nan")])
+
+
+def test_too_few_angles_say_so():
+    s = build_schedule([SchedulePoint(60, 0.7, 0.007), SchedulePoint(90, 0.4, 0.004)])
+    assert any("at least 3 angles" in n for n in s.notes)
+    with pytest.raises(FitError, match="twice"):
+        build_schedule([SchedulePoint(60, 0.7, 0.007), SchedulePoint(60, 0.4, 0.004)])
+    with pytest.raises(FitError, match="no points"):
+        build_schedule([])
+
+
+def test_json_round_trip_and_an_unknown_version_is_refused():
+    rng = np.random.default_rng(3)
+    s = build_schedule(_points(rng, [30, 50, 70, 90, 110], 0.005))
+    text = json.dumps(s.to_json())
+    back = Schedule.from_json(json.loads(text))
+    assert back.coefficients == s.coefficients and back.points == s.points
+    bad = json.loads(text)
+    bad["schema_version"] = SCHEDULE_SCHEMA_VERSION + 1
+    with pytest.raises(FitError, match="schema_version"):
+        Schedule.from_json(bad)
+
+
+def test_the_csv_is_a_plain_table_a_controller_can_interpolate():
+    rng = np.random.default_rng(4)
+    s = build_schedule(_points(rng, [30, 50, 70, 90, 110], 0.005))
+    rows = list(csv.DictReader(io.StringIO(schedule_csv(s, step_deg=5.0))))
+    assert list(rows[0]) == [
+        "schema_version",
+        "angle_deg",
+        "alpha",
+        "alpha_lo95",
+        "alpha_hi95",
+        "measured",
+    ]
+    angles = [float(r["angle_deg"]) for r in rows]
+    assert angles == sorted(angles) and angles[0] == 30 and angles[-1] == 110
+    assert len(angles) == 17
+    assert sum(int(r["measured"]) for r in rows) == 5
+    for r in rows:
+        assert float(r["alpha_lo95"]) < float(r["alpha"]) < float(r["alpha_hi95"])
