@@ -39,11 +39,11 @@ def _points(rng, angles, rel):
     ]
 
 
-def test_a_point_is_the_model_gain_times_the_moment_arm_ratio_with_both_errors():
+def test_a_point_is_the_model_gain_times_the_moment_arm_ratio():
     p = SchedulePoint(70.0, 0.5, 0.005, rho=1.6, rho_stderr=0.008)
     assert p.alpha == pytest.approx(0.8)
-    # relative errors 1 % and 0.5 % add in quadrature
-    assert p.stderr == pytest.approx(0.8 * np.hypot(0.01, 0.005))
+    # the ratio cancels from the physical gain (module docstring): only the fit's 1 % counts
+    assert p.stderr == pytest.approx(0.8 * 0.01)
     lo, hi = p.interval95()
     assert hi - lo == pytest.approx(2 * 1.959964 * p.stderr, rel=1e-6)
     with pytest.raises(FitError, match="moment-arm ratio"):

@@ -4,22 +4,32 @@ At each measured angle the fit gives the paper's exact ideal gain
 ``k_lc k_ant / (k_ag (k_lc + k_ant))`` in the tendon-side model, where the
 agonist input is scaled to the antagonist's path. A controller multiplies
 actuator commands, so the gain it needs is that value times the moment-arm
-ratio ``rho = r_ag / r_ant`` measured at the angle (docs/elbow.md): the
-*physical* ideal gain. Its standard error combines the fit's and the ratio's
-relative errors in quadrature (independent measurements).
+ratio ``rho = r_ag / r_ant`` used to scale the agonist to the antagonist's
+path (docs/elbow.md): the *physical* ideal gain. The ratio cancels from it:
+a decoupled sweep at a physical gain ``a`` measures the agonist's input gain
+``b = a rho k_ag_s`` and the fit, told the paper's alpha ``a / rho``, returns
+``k_ag = b rho / a``; so ``rho * k_lc k_ant / (k_ag (k_lc + k_ant))`` is
+``a k_lc k_ant / (b (k_lc + k_ant))`` whatever ``rho`` was used. The
+physical gain's standard error is therefore ``rho`` times the fit's, and the
+ratio's own error does not enter it (it enters the fitted ``k_ag`` and
+``k_theta``, which the report shows per angle). A dedicated sweep alone
+(alpha = 0) never excites ``b``: the fit then says the ideal gain is not
+determined, and the angle has no point.
 
 Between the measured angles the schedule is a weighted least-squares
 polynomial in the angle of ``log alpha`` (a ratio of moment arms, so smooth
 in its logarithm, and never negative). Its degree is one above the lowest
 that the points do not reject (chi-square p >= 0.05), leaving at least one
-degree of freedom to check it by; when even that degree is rejected, the
-covariance of its coefficients is inflated by the reduced chi-square. The
+degree of freedom to check it by; when even degree n - 2 is rejected (the
+points are precise and the curve is not that smooth), it is the polynomial
+through every point. Where the degree is capped below that and rejected,
+the covariance of its coefficients is inflated by the reduced chi-square. The
 band adds, in quadrature to the propagated covariance, the difference
 between this interpolant and the one a degree lower: an embedded estimate of
 the interpolation error, as a Runge-Kutta pair estimates its step's error.
 Without it the band covered the true curve at only about 83 % of angles
 between five measured points (the lowest accepted degree is biased); with it,
-97-99 % (docs/schedule.md). The schedule is never extrapolated beyond the
+96-99 % (docs/schedule.md). The schedule is never extrapolated beyond the
 measured angles. See docs/schedule.md.
 """
 
@@ -79,7 +89,8 @@ class SchedulePoint:
         Moment-arm ratio ``r_ag / r_ant`` at the angle (1 where the rig's
         coordinates are already the paper's).
     rho_stderr : float
-        Its standard error (0 when exact by construction).
+        Its standard error (0 when exact by construction). Shown, but not part of
+        the physical gain's error, from which the ratio cancels (module docstring).
     source : str
         Where the point came from (a FIT.json's name), for tables.
     """
@@ -106,8 +117,8 @@ class SchedulePoint:
 
     @property
     def relative_stderr(self) -> float:
-        """Relative standard error of :attr:`alpha`."""
-        return math.hypot(self.alpha_model_stderr / self.alpha_model, self.rho_stderr / self.rho)
+        """Relative standard error of :attr:`alpha` (the fit's: the ratio cancels)."""
+        return self.alpha_model_stderr / self.alpha_model
 
     @property
     def stderr(self) -> float:
@@ -344,11 +355,13 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
     y = np.log([p.alpha for p in pts])
     w = 1 / rel
     notes: list[str] = []
-    top = min(max_degree, n - 2) if n >= 3 else n - 1
+    top = min(max_degree, n - 1)
     lowest = next(
         (d for d in range(top) if chi2_dist.sf(_wls(x, y, w, d)[2], n - d - 1) >= P_ACCEPT), top
     )
-    degree = min(top, lowest + 1)
+    # one degree above the lowest the points accept, leaving a degree of freedom to check it
+    # by; when even n - 2 is rejected, the polynomial through every point
+    degree = min(top, lowest + 1, max(n - 2, lowest))
     coef, cov, chi2 = _wls(x, y, w, degree)
     dof = n - degree - 1
     inflation = 1.0
@@ -359,10 +372,16 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
             f"(chi-square {chi2:.3g} on {dof}); the band is widened {math.sqrt(inflation):.2f} "
             "times to carry the interpolation's error: measure more angles"
         )
-    if dof == 0 and n > 1:
+    if dof == 0 and 1 < n < 3:
         notes.append(
             f"{n} angles leave no degree of freedom to check the interpolant between them: "
             "measure at least 3 angles"
+        )
+    elif dof == 0 and n >= 3:
+        notes.append(
+            f"no polynomial of degree up to {n - 2} fits the {n} points within their errors, so "
+            "the schedule passes through every point, and its band between them rests on the "
+            "embedded error estimate alone: measure more angles where the band is wide"
         )
     lower = _wls(x, y, w, degree - 1)[0] if degree > 0 else np.empty(0)
     return Schedule(
