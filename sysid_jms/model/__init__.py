@@ -11,6 +11,16 @@ from .._lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
+        ".elbow": (
+            "ElbowGeometry",
+            "MomentArm",
+            "OperatingPoint",
+            "draw_geometry",
+            "ideal_alpha_physical",
+            "linearise",
+            "operating_point",
+            "reference_geometry",
+        ),
         ".parameters": (
             "PARAMETER_NAMES",
             "PARAMETER_SPECS",
