@@ -21,6 +21,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
             "operating_point",
             "reference_geometry",
         ),
+        ".elbow_sim": ("Commands", "equilibrium_state", "simulate", "simulate_batch"),
         ".parameters": (
             "PARAMETER_NAMES",
             "PARAMETER_SPECS",
