@@ -15,6 +15,7 @@ __getattr__, __dir__, __all__ = lazy_exports(
         ".safety": ("SampleGuard", "Stop", "StreamTolerance", "stop_ramp"),
         ".select": ("open_rig",),
         ".sim": ("SPECIMENS", "SensorModel", "SimulatedRig"),
+        ".sim_elbow": ("AngleHold", "ExcursionSensors", "SimElbowRig"),
         ".streaming": ("StreamingSpecimen",),
         ".timing": ("TimingTally",),
     },

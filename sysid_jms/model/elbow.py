@@ -33,6 +33,7 @@ __all__ = [
     "OperatingPoint",
     "check_range",
     "draw_geometry",
+    "hold_positions",
     "ideal_alpha_physical",
     "linearise",
     "operating_point",
@@ -545,3 +546,38 @@ def draw_geometry(
             continue
         return geom
     raise ParameterError(f"no valid elbow geometry in {max_tries} draws")
+
+
+def hold_positions(
+    geom: ElbowGeometry, theta_rad: ArrayLike, pretension_n: float
+) -> tuple[Any, Any, Any, Any]:
+    """Return the actuator positions that hold angles at constant antagonist tension.
+
+    Vectorised form of :attr:`OperatingPoint.x_ant_m` and ``x_ag_m`` with their slopes
+    along the angle: the quasi-static path of a motion at constant antagonist tension.
+
+    Parameters
+    ----------
+    geom : ElbowGeometry
+    theta_rad : array_like
+        Joint angles [rad].
+    pretension_n : float
+        Antagonist tension [N].
+
+    Returns
+    -------
+    x_ant, dx_ant, x_ag, dx_ag : ndarray
+        Positions [m] and their derivatives by the angle [m/rad]. The agonist's tension
+        is not checked here (see :func:`check_range`).
+    """
+    th = np.asarray(theta_rad, dtype=float)
+    t = float(pretension_n)
+    r_ant, r_ag = geom.arm_ant(th), geom.arm_ag(th)
+    d_ant, d_ag = geom.arm_ant.derivative(th), geom.arm_ag.derivative(th)
+    moment = r_ant * t + geom.passive_moment(th)
+    moment_rate = d_ant * t + geom.k_joint + geom.gravity_stiffness(th)
+    t_ag = moment / r_ag
+    t_ag_rate = (moment_rate * r_ag - moment * d_ag) / r_ag**2
+    x_ant = t / geom.k_lc + t / geom.k_ant_s - geom.arm_ant.integral(th)
+    x_ag = t_ag / geom.k_ag_s + geom.arm_ag.integral(th)
+    return x_ant, -r_ant, x_ag, t_ag_rate / geom.k_ag_s + r_ag

@@ -21,7 +21,16 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import ParameterError
 from .elbow import ElbowGeometry, OperatingPoint
 
-__all__ = ["Commands", "equilibrium_state", "rhs", "simulate", "simulate_batch", "state_of"]
+__all__ = [
+    "Commands",
+    "equilibrium_state",
+    "minimum_jerk",
+    "rhs",
+    "simulate",
+    "simulate_batch",
+    "state_of",
+    "tabulated",
+]
 
 #: Step of the central difference that gives an actuator velocity when none is given [s].
 VELOCITY_STEP_S = 1e-6
@@ -339,3 +348,46 @@ def simulate(
     return simulate_batch(
         geom, t_s, [commands], states0=[state0], rtol=rtol, max_step_s=max_step_s
     )[0]
+
+
+def minimum_jerk(t_s: ArrayLike, start: float, stop: float, duration_s: float) -> tuple[Any, Any]:
+    """Return a minimum-jerk move from ``start`` to ``stop`` in ``duration_s`` and its rate.
+
+    ``start + (stop - start) (10 s^3 - 15 s^4 + 6 s^5)``, ``s = t / duration`` clipped to
+    [0, 1]: at rest at both ends; the peak rate is 1.875 (stop - start) / duration.
+    """
+    s = np.clip(np.asarray(t_s, dtype=float) / duration_s, 0.0, 1.0)
+    shape = s**3 * (10 - 15 * s + 6 * s**2)
+    rate = 30 * s**2 * (1 - s) ** 2 / duration_s
+    return start + (stop - start) * shape, (stop - start) * rate
+
+
+def tabulated(t_s: ArrayLike, x: ArrayLike, v: ArrayLike) -> tuple[Trajectory, Trajectory]:
+    """Return a position and a velocity function interpolating samples (cubic Hermite).
+
+    Outside the samples both hold their end values (the velocity: 0 if it was ~0).
+    """
+    import scipy.interpolate
+
+    t = np.asarray(t_s, dtype=float)
+    spline = scipy.interpolate.CubicHermiteSpline(t, x, v, extrapolate=False)
+    rate = spline.derivative()
+    lo, hi = float(t[0]), float(t[-1])
+    x_lo, x_hi = float(np.asarray(x)[0]), float(np.asarray(x)[-1])
+    v_lo, v_hi = float(np.asarray(v)[0]), float(np.asarray(v)[-1])
+
+    def pos(ti: float) -> float:
+        if ti <= lo:
+            return x_lo + v_lo * (ti - lo)
+        if ti >= hi:
+            return x_hi + v_hi * (ti - hi)
+        return float(spline(ti))
+
+    def vel(ti: float) -> float:
+        if ti <= lo:
+            return v_lo
+        if ti >= hi:
+            return v_hi
+        return float(rate(ti))
+
+    return pos, vel
