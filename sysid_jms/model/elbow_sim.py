@@ -23,6 +23,7 @@ from .elbow import ElbowGeometry, OperatingPoint
 
 __all__ = [
     "Commands",
+    "QuasiStatic",
     "equilibrium_state",
     "minimum_jerk",
     "rhs",
@@ -207,7 +208,7 @@ class Commands:
 def simulate_batch(
     geom: ElbowGeometry,
     t_s: ArrayLike,
-    commands: Sequence[Commands],
+    commands: Sequence[Commands] | Callable[[float], NDArray[np.float64]],
     *,
     states0: Sequence[ArrayLike | None] | None = None,
     rtol: float = 1e-8,
@@ -217,24 +218,37 @@ def simulate_batch(
 
     The copies share the integrator's steps, so differences between them (e.g. with and
     without a test signal) are free of most of the integration error. See :func:`simulate`.
+    ``commands`` is one :class:`Commands` per copy, or a function of the (delayed) time
+    returning all commands at once as a (4, n) array of (x_ant, v_ant, x_ag, v_ag) rows:
+    smooth analytic commands let the integrator take long steps (tabulated ones have a
+    kink at every sample, which holds the steps to the tabulation's spacing).
     """
     import scipy.integrate
 
     t = np.asarray(t_s, dtype=float)
     if t.ndim != 1 or t.size < 2 or not np.all(np.diff(t) > 0):
         raise ParameterError("t_s must be 1-D and increasing, with at least 2 times")
-    n = len(commands)
+    tau = geom.tau
+    if callable(commands):
+        stacked = commands
+
+        def inputs(ti: float) -> NDArray[np.float64]:
+            return np.asarray(stacked(ti - tau), dtype=float)
+
+        n = inputs(t[0]).shape[1]
+    else:
+        n = len(commands)
+        funcs = [
+            (c.x_ant, _velocity(c.x_ant, c.v_ant), c.x_ag, _velocity(c.x_ag, c.v_ag))
+            for c in commands
+        ]
+
+        def inputs(ti: float) -> NDArray[np.float64]:
+            td = ti - tau
+            return np.array([[f(td) for f in fs] for fs in funcs]).T  # (4, n)
+
     if n == 0:
         raise ParameterError("simulate_batch needs at least one set of commands")
-    tau = geom.tau
-    funcs = [
-        (c.x_ant, _velocity(c.x_ant, c.v_ant), c.x_ag, _velocity(c.x_ag, c.v_ag)) for c in commands
-    ]
-
-    def inputs(ti: float) -> NDArray[np.float64]:
-        td = ti - tau
-        return np.array([[f(td) for f in fs] for fs in funcs]).T  # (4, n)
-
     u0 = inputs(t[0])
     starts = list(states0) if states0 is not None else [None] * n
     if len(starts) != n:
@@ -391,3 +405,52 @@ def tabulated(t_s: ArrayLike, x: ArrayLike, v: ArrayLike) -> tuple[Trajectory, T
         return float(rate(ti))
 
     return pos, vel
+
+
+class QuasiStatic:
+    """Analytic commands that hold the operating points along a planned angle.
+
+    Calling it at a time gives the actuator positions and velocities
+    (:func:`~sysid_jms.model.elbow.hold_positions` along ``angle_of_t``, by the chain
+    rule), smooth wherever the plan is: what lets the integrator take long steps.
+
+    Parameters
+    ----------
+    geom : ElbowGeometry
+    pretension_n : float
+        Antagonist tension held [N].
+    angle_of_t : callable
+        ``t -> (theta [rad], rate [rad/s])``, the planned angle.
+    """
+
+    def __init__(
+        self,
+        geom: ElbowGeometry,
+        pretension_n: float,
+        angle_of_t: Callable[[float], tuple[float, float]],
+    ) -> None:
+        self.eom = _Batch(geom)
+        self.geom = geom
+        self.tension = float(pretension_n)
+        self.angle_of_t = angle_of_t
+
+    def hold(self, theta: float) -> tuple[float, float, float, float]:
+        """Return x_ant, dx_ant/dtheta, x_ag, dx_ag/dtheta [m, m/rad] at ``theta`` [rad]."""
+        g, t = self.geom, self.tension
+        (ra, dra, pa), (rg, drg, pg) = self.eom.arms
+        r_ant, r_ag = _horner(ra, theta), _horner(rg, theta)
+        d_ant, d_ag = _horner(dra, theta), _horner(drg, theta)
+        gravity = self.eom.gravity
+        moment = r_ant * t + g.k_joint * (theta - g.joint_rest_rad) + gravity * math.sin(theta)
+        moment_rate = d_ant * t + g.k_joint + gravity * math.cos(theta)
+        t_ag = moment / r_ag
+        t_ag_rate = (moment_rate * r_ag - moment * d_ag) / r_ag**2
+        x_ant = t / g.k_lc + t / g.k_ant_s - _horner(pa, theta)
+        x_ag = t_ag / g.k_ag_s + _horner(pg, theta)
+        return x_ant, -r_ant, x_ag, t_ag_rate / g.k_ag_s + r_ag
+
+    def __call__(self, t_s: float) -> tuple[float, float, float, float]:
+        """Return (x_ant, v_ant, x_ag, v_ag) at time ``t_s``."""
+        theta, rate = self.angle_of_t(t_s)
+        x_ant, dx_ant, x_ag, dx_ag = self.hold(theta)
+        return x_ant, dx_ant * rate, x_ag, dx_ag * rate
