@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Literal
@@ -13,7 +15,7 @@ from numpy.typing import NDArray
 
 from ..excitation import Step, StepSequence
 
-__all__ = ["CHANNELS", "CHANNEL_UNITS", "DwellCallback", "Recording", "Rig"]
+__all__ = ["CHANNELS", "CHANNEL_UNITS", "HOLD_REQUIRED", "DwellCallback", "Recording", "Rig"]
 
 #: Recorded channels, in archive order, with their units.
 CHANNEL_UNITS: dict[str, str] = {
@@ -24,6 +26,37 @@ CHANNEL_UNITS: dict[str, str] = {
     "position_m": "m",
 }
 CHANNELS: tuple[str, ...] = tuple(CHANNEL_UNITS)
+#: What a rig's hold record (:attr:`Recording.hold`) names at least: the joint angle held
+#: [deg] and the measured moment-arm ratio r_ag / r_ant there.
+HOLD_REQUIRED = ("angle_deg", "rho")
+
+
+def _plain_hold(hold: Any) -> dict[str, float | str]:
+    """Return a hold record (a mapping or a dataclass) as plain scalars: numbers and text.
+
+    Fields that are not scalars (arrays, nested records) are left out: the
+    archive keeps a step's plain attributes only.
+    """
+    items = dataclasses.asdict(hold) if dataclasses.is_dataclass(hold) else hold
+    if not isinstance(items, Mapping):
+        raise ValueError(f"Recording.hold must be a mapping or a dataclass, got {type(hold)}")
+    out: dict[str, float | str] = {}
+    for key, value in items.items():
+        if not isinstance(key, str) or not key.isidentifier():
+            raise ValueError(f"Recording.hold: a key must be a name, got {key!r}")
+        if isinstance(value, (bool, np.bool_)):
+            out[key] = float(value)
+        elif isinstance(value, (int, float, np.integer, np.floating)):
+            out[key] = float(value)
+        elif isinstance(value, str) and len(value) <= 256:
+            out[key] = value
+    for key in HOLD_REQUIRED:
+        value = out.get(key)
+        if not (isinstance(value, float) and math.isfinite(value)):
+            raise ValueError(f"Recording.hold must give a finite {key!r}, got {value!r}")
+    if not out["rho"] > 0:
+        raise ValueError(f"Recording.hold: rho must be > 0, got {out['rho']!r}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -62,6 +95,14 @@ class Recording:
         Whole periods an adaptive dwell added to the step's measurement
         (:func:`~sysid_jms.excitation.extend_step` of the sequence played gives
         the step as it was played; 0: as planned).
+    hold : mapping or None
+        A rig that moves between angles: what it measured at the angle it held
+        for the step, as plain scalars (a dataclass such as the elbow rig's
+        ``AngleHold`` is taken field by field; fields that are not numbers or
+        text are left out): at least ``angle_deg`` [deg] and ``rho`` (the
+        moment-arm ratio r_ag / r_ant), usually also ``rho_sigma``,
+        ``r_ant_m``, ``r_ag_m``, ``r_ant_sigma_m``. None for a rig at one
+        operating point.
     """
 
     step: int
@@ -77,8 +118,11 @@ class Recording:
     extra: dict[str, Any] = field(default_factory=dict)
     abort_kind: Literal["limit", "fault"] | None = None
     extended_periods: int = 0
+    hold: Mapping[str, float | str] | None = None
 
     def __post_init__(self) -> None:
+        if self.hold is not None:
+            object.__setattr__(self, "hold", _plain_hold(self.hold))
         if (self.abort_reason is None) != (self.abort_kind is None):
             raise ValueError("Recording.abort_reason and abort_kind are set together")
         if not (isinstance(self.extended_periods, int) and self.extended_periods >= 0):
@@ -123,6 +167,10 @@ class Rig(ABC):
     kind: str = "rig"
     #: Whether :meth:`play` can extend a step's measurement (an adaptive dwell).
     extends: bool = False
+    #: Whether the rig moves between joint angles: it plays a step whose ``angle_deg``
+    #: differs from the angle it holds by moving there first (inside :meth:`play`), and
+    #: gives each step's :attr:`Recording.hold`. A protocol's ``angles_deg`` needs it.
+    moves: bool = False
 
     def __enter__(self) -> Rig:
         return self

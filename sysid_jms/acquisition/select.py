@@ -20,7 +20,9 @@ def open_rig(
     spec : RigSpec
         The protocol's rig table.
     override : str, optional
-        ``"sim"`` or ``"lsl[:NAME]"``, as given to ``--rig``.
+        ``"sim"``, ``"sim-elbow"`` or ``"lsl[:NAME]"``, as given to ``--rig``.
+        ``sim-elbow`` takes the protocol's geometry when the protocol names
+        that rig, else the reference geometry.
     seed : int, optional
         Seed of the simulated rig.
     speed : float, optional
@@ -44,6 +46,8 @@ def open_rig(
         kind = override.split(":", 1)[0]
     if kind == "sim":
         return SimulatedRig(specimen=spec.specimen or DEFAULT_SPECIMEN, seed=seed, speed=speed)
+    if kind == "sim-elbow":
+        return _sim_elbow(spec, seed=seed, speed=speed)
     if speed is not None:
         raise RigError("--speed applies to the simulated rig only")
     if kind == "lsl":
@@ -51,4 +55,21 @@ def open_rig(
 
         name = override.split(":", 1)[1] if override and ":" in override else None
         return LslRig(name or spec.name or DEFAULT_RIG_NAME)
-    raise ParameterError(f"unknown rig {override!r}; known: sim, lsl[:NAME]")
+    raise ParameterError(f"unknown rig {override!r}; known: sim, sim-elbow, lsl[:NAME]")
+
+
+def _sim_elbow(spec: RigSpec, *, seed: int, speed: float | None) -> Rig:
+    """Open the simulated nonlinear elbow (imported here: it needs scipy).
+
+    Its geometry is the reference one unless the protocol's ``[rig]`` draws a
+    hidden one (``geometry_seed``: ``draw_geometry(np.random.default_rng(seed))``).
+    """
+    import numpy as np
+
+    from ..model.elbow import draw_geometry
+    from .sim_elbow import SimElbowRig
+
+    geometry = None
+    if spec.kind == "sim-elbow" and spec.geometry_seed is not None:
+        geometry = draw_geometry(np.random.default_rng(spec.geometry_seed))
+    return SimElbowRig(geometry=geometry, seed=seed, speed=speed)

@@ -26,17 +26,20 @@ from ..exceptions import InputFileError, ParameterError, ProtocolError
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, preset
 
 __all__ = [
+    "ANGLE_RANGE_DEG",
     "Amplitude",
     "DWELL_OUTPUTS",
     "FrequencyGrid",
     "HARMONICS",
     "Limits",
     "MAX_ALPHA",
+    "MAX_ANGLES",
     "MAX_DWELL_S",
     "MAX_PROTOCOL_BYTES",
     "MAX_SAMPLE_RATE_HZ",
     "MIN_FREQUENCY_HZ",
     "MIN_SAMPLE_RATE_HZ",
+    "MOVING_RIGS",
     "NAME_PATTERN",
     "Protocol",
     "RigSpec",
@@ -68,6 +71,13 @@ DWELL_OUTPUTS = ("tension", "position")
 MAX_DWELL_S = 600.0
 #: The most periods in one chunk of an adaptive dwell.
 _MAX_CHUNK_PERIODS = 1000
+#: The joint angles a protocol's ``angles_deg`` may hold [deg]: 0 (full extension) to 150
+#: (full flexion), the human elbow's range of motion; a rig may accept a narrower one.
+ANGLE_RANGE_DEG = (0.0, 150.0)
+#: The most angles in one protocol.
+MAX_ANGLES = 64
+#: The rig kinds that move between angles (``angles_deg`` needs one of them).
+MOVING_RIGS = ("sim-elbow",)
 #: The largest protocol file read.
 MAX_PROTOCOL_BYTES = 1 << 20
 _MAX_COUNT = 10_000
@@ -341,17 +351,30 @@ class RigSpec:
 
     Attributes
     ----------
-    kind : {"sim", "lsl"}
-        The simulated elbow JMS, or a real rig over Lab Streaming Layer.
+    kind : {"sim", "lsl", "sim-elbow"}
+        The simulated elbow JMS linearised at one angle, a real rig over Lab
+        Streaming Layer, or the simulated nonlinear elbow, which moves between
+        angles (``angles_deg``).
     name : str or None
         LSL stream name (``lsl`` only).
     specimen : str or None
         Specimen preset of the simulated rig (``sim`` only); None is its default.
+    geometry : {"reference"} or None
+        ``sim-elbow`` only: the reference geometry (None when ``geometry_seed`` is set).
+    geometry_seed : int or None
+        ``sim-elbow`` only: a hidden geometry drawn with this seed.
     """
 
-    kind: Literal["sim", "lsl"]
+    kind: Literal["sim", "lsl", "sim-elbow"]
     name: str | None
     specimen: str | None
+    geometry: Literal["reference"] | None = None
+    geometry_seed: int | None = None
+
+    @property
+    def moves(self) -> bool:
+        """Whether the rig moves between angles (a protocol's ``angles_deg`` needs it)."""
+        return self.kind in MOVING_RIGS
 
 
 @dataclass(frozen=True)
@@ -379,6 +402,10 @@ class Protocol:
         Nominal model, used for the amplitude schedule, auto settling and limit checks.
     source_text : str
         The TOML text the protocol was parsed from (archived verbatim).
+    angles_deg : tuple of float or None
+        Joint angles [deg] to identify at, in order: the whole frequency list
+        is played at each (the rig moves between them); None holds the rig's
+        one operating point, as before.
     """
 
     name: str
@@ -393,6 +420,7 @@ class Protocol:
     rig: RigSpec
     nominal: Parameters
     source_text: str
+    angles_deg: tuple[float, ...] | None = None
 
     @property
     def mode(self) -> Literal["dedicated", "decoupled"]:
@@ -572,6 +600,7 @@ _TOP_LEVEL_KEYS = (
     "limits",
     "rig",
     "nominal",
+    "angles_deg",
 )
 #: Upper bounds of forces [N], velocities [m/s] and displacements [m] (docs/protocols.md).
 _MAX_FORCE_N = 1e4
@@ -659,14 +688,13 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
             f"{limits.min_tension_n:g} N and max_tension_n {limits.max_tension_n:g} N"
         )
 
-    sec = top.section("rig")
-    kind = sec.choice("kind", ("sim", "lsl"), "sim")
-    rig = RigSpec(
-        kind,
-        sec.string("name", None) if kind == "lsl" else None,
-        sec.string("specimen", None) if kind == "sim" else None,
-    )
-    sec.done()
+    rig = _rig(top.section("rig"))
+    angles = _angles(top)
+    if angles is not None and not rig.moves:
+        raise ProtocolError(
+            f"angles_deg needs a rig that moves between angles ([rig] kind = "
+            f"{' or '.join(map(repr, MOVING_RIGS))}); the {rig.kind} rig holds one angle"
+        )
 
     nominal = _nominal(top.section("nominal"))
     top.done()
@@ -683,7 +711,62 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
         rig=rig,
         nominal=nominal,
         source_text=text,
+        angles_deg=angles,
     )
+
+
+def _rig(sec: _Section) -> RigSpec:
+    """Read ``[rig]``: the kind, and the keys of that kind only."""
+    kind = sec.choice("kind", ("sim", "lsl", *MOVING_RIGS), "sim")
+    geometry, geometry_seed = None, None
+    if kind == "sim-elbow":
+        geometry_seed = sec.number(
+            "geometry_seed", None, minimum=0, maximum=2**63 - 1, integer=True
+        )
+        if geometry_seed is None:
+            geometry = sec.choice("geometry", ("reference",), "reference")
+        elif "geometry" in sec.data:
+            raise ProtocolError(
+                f"{sec.key('geometry')} and {sec.key('geometry_seed')} exclude each other: "
+                "the reference geometry, or one drawn with the seed"
+            )
+    rig = RigSpec(
+        kind,
+        sec.string("name", None) if kind == "lsl" else None,
+        sec.string("specimen", None) if kind == "sim" else None,
+        geometry,
+        geometry_seed,
+    )
+    sec.done()
+    return rig
+
+
+def _angles(top: _Section) -> tuple[float, ...] | None:
+    """Read ``angles_deg``: 1 to MAX_ANGLES distinct finite angles within ANGLE_RANGE_DEG."""
+    raw = top.get("angles_deg", None)
+    if raw is None:
+        return None
+    low, high = ANGLE_RANGE_DEG
+    if not isinstance(raw, list) or not raw:
+        raise ProtocolError(
+            f"angles_deg must be a non-empty list of angles [deg], got {_show(raw)}"
+        )
+    if len(raw) > MAX_ANGLES:
+        raise ProtocolError(f"angles_deg must hold at most {MAX_ANGLES} angles, got {len(raw)}")
+    out: list[float] = []
+    for i, v in enumerate(raw):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ProtocolError(f"angles_deg[{i}] must be a number [deg], got {_show(v)}")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ProtocolError(f"angles_deg[{i}] must be finite, got {_show(v)}")
+        if not low <= v <= high:
+            raise ProtocolError(
+                f"angles_deg[{i}] must be from {low:g} to {high:g} deg, got {_show(v)}"
+            )
+        if float(v) in out:
+            raise ProtocolError(f"angles_deg[{i}] repeats the angle {float(v):g} deg")
+        out.append(float(v))
+    return tuple(out)
 
 
 def load_protocol(path: str | Path) -> Protocol:

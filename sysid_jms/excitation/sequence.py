@@ -135,6 +135,9 @@ class Step:
     n_extended : int
         Samples an adaptive dwell added to the measurement window (included in
         ``n_measure``; 0 as planned), see :func:`extend_step`.
+    angle_deg : float or None
+        Joint angle [deg] the rig holds for the step (the protocol's
+        ``angles_deg``); None for a protocol at one operating point.
     """
 
     index: int
@@ -150,6 +153,7 @@ class Step:
     capped: bool
     n_ramp_down: int
     n_extended: int = 0
+    angle_deg: float | None = None
 
     @property
     def n_measure_planned(self) -> int:
@@ -494,6 +498,7 @@ def build_sequence(protocol: Protocol) -> StepSequence:
     fs = protocol.sample_rate_hz
     t = protocol.timing
     requested = protocol.frequencies.requested_hz()
+    angles: tuple[float | None, ...] = protocol.angles_deg or (None,)
     settle_floor = settle_floor_s(protocol) if t.settle_auto else 0.0
 
     plans = []
@@ -525,6 +530,12 @@ def build_sequence(protocol: Protocol) -> StepSequence:
                 f"{MAX_SWEEP_SAMPLES:g} samples (reached at step {i}); use fewer frequencies "
                 "or shorter [timing]"
             )
+        if total * len(angles) > MAX_SWEEP_S or total * len(angles) * fs > MAX_SWEEP_SAMPLES:
+            raise ProtocolError(
+                f"the sweep at {len(angles)} angles would last more than {MAX_SWEEP_S:g} s or "
+                f"hold more than {MAX_SWEEP_SAMPLES:g} samples (reached at frequency {i}); use "
+                "fewer angles or frequencies, or shorter [timing]"
+            )
         measure_periods = _periods(measure_s, f)
         n_measure = 0
         if protocol.frequencies.snap:
@@ -548,9 +559,9 @@ def build_sequence(protocol: Protocol) -> StepSequence:
     segments: list[Segment] = []
     sample = 0
     phase = 0.0
-    for i, ((f_req, f, k_ramp, k_settle, k_measure, n_snapped), g) in enumerate(
-        zip(plans, gain, strict=True)
-    ):
+    # every angle plays the whole frequency list, in the protocol's order; the indices go on
+    planned = [(angle, plan, g) for angle in angles for plan, g in zip(plans, gain, strict=True)]
+    for i, (angle, (f_req, f, k_ramp, k_settle, k_measure, n_snapped), g) in enumerate(planned):
         omega = _TWO_PI * f
         capped = False
         if amp.mode == "command":
@@ -586,6 +597,7 @@ def build_sequence(protocol: Protocol) -> StepSequence:
             predicted_tension_n=velocity * float(g),
             capped=capped,
             n_ramp_down=n_down,
+            angle_deg=angle,
         )
         _check_step(protocol, step)
         for n, d0, d1 in (
