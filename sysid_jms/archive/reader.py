@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import math
 import os
 import re
 import stat
@@ -34,12 +35,15 @@ from ..excitation.sequence import MAX_STEP_SAMPLES
 
 __all__ = [
     "ABORT_KINDS",
+    "ANGLES_SCHEMA_VERSION",
     "DWELL_STOPS",
     "FORMAT_NAME",
+    "HOLD_PREFIX",
     "MAX_ABS_SAMPLE",
     "MAX_SAMPLES",
     "MAX_STEPS",
     "MIN_COMMAND_MPS",
+    "NEWEST_SCHEMA_VERSION",
     "SCHEMA_VERSION",
     "ArchiveInfo",
     "StepInfo",
@@ -52,7 +56,14 @@ __all__ = [
 
 FORMAT_NAME = "sysid_jms.archive"
 #: 2: each step records its planned and achieved dwell and why it stopped (adaptive dwell).
+#: The version a sweep at one operating point writes (unchanged by the angles).
 SCHEMA_VERSION = 2
+#: 3: a sweep across angles; each step also records its angle and the rig's hold record.
+ANGLES_SCHEMA_VERSION = 3
+#: The newest version this sysid_jms reads.
+NEWEST_SCHEMA_VERSION = ANGLES_SCHEMA_VERSION
+#: Prefix of a step's attributes that hold the rig's hold record (``hold_rho``, ...).
+HOLD_PREFIX = "hold_"
 #: Why a step's measurement ended: the target sigma, a flag no dwell clears (stopped early),
 #: the maximum dwell, or a fixed dwell.
 DWELL_STOPS = ("target", "flagged", "max_dwell", "fixed")
@@ -96,6 +107,14 @@ class StepInfo:
         Why the measurement ended (schema 1: ``fixed``).
     extended_periods : int
         Whole periods an adaptive dwell added (schema 1: 0).
+    angle_deg : float or None
+        Joint angle [deg] the step was played at (schema 3, a sweep across
+        angles); None at one operating point.
+    hold : mapping or None
+        The rig's record of the angle it held for the step (schema 3):
+        ``angle_deg``, ``rho`` (r_ag / r_ant measured there) and whatever
+        else the rig measured (``rho_sigma``, ``r_ant_m``, ...), numbers or
+        text; None when the step has none.
     """
 
     index: int
@@ -111,6 +130,8 @@ class StepInfo:
     dwell_s: float = 0.0
     dwell_stop: str = "fixed"
     extended_periods: int = 0
+    angle_deg: float | None = None
+    hold: dict[str, float | str] | None = None
 
     @property
     def planned_window(self) -> tuple[int, int]:
@@ -133,6 +154,8 @@ class StepInfo:
             "dwell_s": self.dwell_s,
             "dwell_stop": self.dwell_stop,
             "extended_periods": self.extended_periods,
+            **({} if self.angle_deg is None else {"angle_deg": self.angle_deg}),
+            **({} if self.hold is None else {"hold": dict(self.hold)}),
         }
 
 
@@ -246,7 +269,7 @@ def _label(path: str | Path) -> str:
 def _check_format(f: h5py.File, path: str | Path) -> None:
     """Refuse an HDF5 file that is not a sysid_jms archive, or one of a newer schema."""
     Typed(f, _label(path), ArchiveError).check_format(
-        FORMAT_NAME, SCHEMA_VERSION, name=str(path), kind="archive"
+        FORMAT_NAME, NEWEST_SCHEMA_VERSION, name=str(path), kind="archive"
     )
 
 
@@ -327,7 +350,7 @@ def _read(f: h5py.File, path: str | Path) -> _Contents:
     elif reason:
         kind = "limit"
     seed = root.int("seed", -1, minimum=-1, maximum=2**64 - 1)
-    schema = root.int("schema_version", minimum=1, maximum=SCHEMA_VERSION)
+    schema = root.int("schema_version", minimum=1, maximum=NEWEST_SCHEMA_VERSION)
     info = ArchiveInfo(
         specimen_name=_specimen_name(root, label),
         path=str(path),
@@ -419,6 +442,7 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
                 f"{frequency:g} Hz), but 'dwell_s' - 'dwell_planned_s' is {extra_s:g} s"
             )
     return StepInfo(
+        **_angle(step),
         index=index,
         frequency_hz=frequency,
         amplitude_mps=step.float("amplitude_mps", minimum=0.0),
@@ -430,6 +454,37 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
         capped=step.bool("capped", None),
         **dwell,
     )
+
+
+def _angle(step: Typed) -> dict[str, Any]:
+    """Read a step's angle and hold record (schema 3), when it has them."""
+    attrs = step.obj.attrs
+    if "angle_deg" not in attrs:
+        if any(str(k).startswith(HOLD_PREFIX) for k in attrs):
+            raise step.fail(f"a hold record ('{HOLD_PREFIX}...') without 'angle_deg'")
+        return {}
+    angle = step.float("angle_deg", minimum=-360.0)
+    if angle > 360.0:
+        raise step.fail(f"attribute 'angle_deg' must be <= 360, got {angle!r}")
+    hold: dict[str, float | str] = {}
+    for key in sorted(str(k) for k in attrs):
+        if not key.startswith(HOLD_PREFIX):
+            continue
+        name = key[len(HOLD_PREFIX) :]
+        raw = attrs[key]
+        text = isinstance(raw, (str, bytes)) or (
+            isinstance(raw, np.ndarray) and raw.dtype.kind in "SUO"
+        )
+        hold[name] = step.str(key) if text else step.float(key, finite=False)
+    if not hold:
+        return {"angle_deg": angle}
+    for name, rule in (("angle_deg", "a finite number"), ("rho", "a finite number > 0")):
+        value = hold.get(name)
+        if not (isinstance(value, float) and math.isfinite(value)) or (
+            name == "rho" and not value > 0
+        ):
+            raise step.fail(f"attribute '{HOLD_PREFIX}{name}' must be {rule}, got {value!r}")
+    return {"angle_deg": angle, "hold": hold}
 
 
 def read_info(path: str | Path) -> ArchiveInfo:

@@ -17,6 +17,9 @@ Layout (schema version 2, see docs/archive-format.md)::
 Schema 2 added each step's dwell (planned, achieved, why it stopped); a
 schema 1 archive still reads (its steps were measured as planned), and one
 resumed is continued in schema 1.
+Schema 3 is written by a sweep across angles only: each step also records
+its ``angle_deg`` and the rig's hold record as ``hold_<name>`` attributes
+(a sweep at one operating point still writes schema 2).
 
 Every completed step is written and then flushed before the next begins; a
 step's ``complete`` attribute is written last, so a reader ignores a step that
@@ -54,8 +57,10 @@ from ..model import PARAMETER_SPECS
 from ._stub import exists_error, put_back, set_aside_stub
 from .reader import (
     ABORT_KINDS,
+    ANGLES_SCHEMA_VERSION,
     DWELL_STOPS,
     FORMAT_NAME,
+    HOLD_PREFIX,
     MAX_ABS_SAMPLE,
     MAX_SAMPLES,
     MIN_COMMAND_MPS,
@@ -261,6 +266,8 @@ class ArchiveWriter:
             "n_steps_planned": int(n_steps),
             "seed": _seed_attr(seed),
         }
+        if protocol.angles_deg is not None:  # a sweep across angles: schema 3
+            attrs["schema_version"] = ANGLES_SCHEMA_VERSION
         return cls._new(
             path,
             attrs=attrs,
@@ -442,6 +449,10 @@ class ArchiveWriter:
                 a["extended_periods"] = int(recording.extended_periods)
             for key, value in recording.extra.items():  # e.g. an LSL rig's timing statistics
                 a[f"rig_{key}"] = value
+            if step.angle_deg is not None:  # schema 3: the angle, and what the rig held there
+                a["angle_deg"] = float(step.angle_deg)
+                for key, value in (recording.hold or {}).items():
+                    a[f"{HOLD_PREFIX}{key}"] = value
             self._h.flush()
             a["complete"] = True  # last: a reader ignores a step without it
             self._h.flush()

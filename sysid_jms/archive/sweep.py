@@ -70,6 +70,12 @@ def _replay_extensions(writer: ArchiveWriter, sequence: StepSequence, path: str 
     maximum dwell allows before the plan is extended by it.
     """
     for info in writer.recorded:
+        if info.angle_deg != sequence.steps[info.index].angle_deg:
+            raise ArchiveError(
+                f"{str(path)!r}: step {info.index} was played at "
+                f"{_angle_text(info.angle_deg)}, but the plan puts it at "
+                f"{_angle_text(sequence.steps[info.index].angle_deg)}; start a new archive"
+            )
         if info.extended_periods:
             periods, most = dwell_periods(sequence, info.index)
             if periods + info.extended_periods > most:
@@ -86,6 +92,10 @@ def _replay_extensions(writer: ArchiveWriter, sequence: StepSequence, path: str 
                 f"{sequence.steps[info.index].n_measure}; start a new archive"
             )
     return sequence
+
+
+def _angle_text(angle: float | None) -> str:
+    return "one operating point" if angle is None else f"{angle:g} deg"
 
 
 def record_sweep(
@@ -139,7 +149,8 @@ def record_sweep(
         If the archive exists (without resume) or cannot be resumed.
     RigError
         If the rig cannot play the sweep (an adaptive dwell on a rig that
-        cannot extend a step included); raised before the archive is touched.
+        cannot extend a step, or a protocol's ``angles_deg`` on a rig that
+        cannot move, included); raised before the archive is touched.
         Also if a rig played an adaptive step without asking the rule, or
         added other periods than it answered (after the completed steps are
         flushed, and after an aborted step's cause is recorded).
@@ -149,6 +160,14 @@ def record_sweep(
     RigFault
         If the rig's stream misbehaved (NaN, gap, wrong shape, time running
         backwards, flood, silence, timing beyond tolerance); handled likewise.
+
+    Notes
+    -----
+    A protocol's ``angles_deg`` needs a rig whose ``moves`` is true: it
+    moves to each step's angle itself, inside ``play``, and gives each
+    recording its hold record, which the archive keeps with the step
+    (schema 3). A resumed sweep's recorded steps must lie at the angles the
+    plan puts them at.
     """
     sequence = build_sequence(protocol)
     adaptive = protocol.timing.adaptive
@@ -161,6 +180,11 @@ def record_sweep(
         raise RigError(
             f"the {rig.kind} rig cannot extend a step's measurement, which the protocol's "
             "adaptive dwell ([timing].target_sigma_rel) needs"
+        )
+    if protocol.angles_deg is not None and not rig.moves:
+        raise RigError(
+            f"the {rig.kind} rig holds one angle and cannot move between the protocol's "
+            f"angles_deg ({', '.join(f'{a:g}' for a in protocol.angles_deg)} deg)"
         )
     rig.start(sequence)  # a rig that cannot play refuses before any archive is made
     if resume:
