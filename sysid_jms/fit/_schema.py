@@ -5,7 +5,8 @@ where numbers belong, as floats or ints) of everything
 :class:`~sysid_jms.fit.FitResult`, the report and the CLI use, or raises
 :class:`InvalidFitJson` naming the key path (``parameters/k_ag/ci95/1``) and
 what was expected there. Keys it does not know are left as they are; the
-records (:mod:`.records`) ignore them. Schema version 2 is written; version
+records (:mod:`.records`) ignore them. Schema version 2 is written (3 for a
+fit at one angle of a sweep across angles: 2 plus ``operating_point``); version
 1 still reads: its derived quantities are determined where their stderr is
 finite (:func:`upgrade_v1`), and its verdict is rebuilt from the records,
 saying no goodness-of-fit tests ran.
@@ -33,6 +34,7 @@ __all__ = [
     "MAX_POINTS",
     "MAX_PROTOCOL_TEXT",
     "MAX_TEXT",
+    "OPERATING_POINT_VERSION",
     "READABLE_VERSIONS",
     "SCHEMA_VERSION",
     "VERDICT_STATUS",
@@ -43,10 +45,13 @@ __all__ = [
 ]
 
 FORMAT = "sysid_jms.fit"
-#: The version :meth:`FitResult.to_dict` writes.
+#: The version :meth:`FitResult.to_dict` writes for a fit at one operating point.
 SCHEMA_VERSION = 2
+#: The version it writes for a fit at one angle of a sweep across angles: version 2 and an
+#: ``operating_point`` (angle, moment-arm ratio, the data's physical gains).
+OPERATING_POINT_VERSION = 3
 #: The versions this sysid_jms reads.
-READABLE_VERSIONS = (1, 2)
+READABLE_VERSIONS = (1, 2, 3)
 #: Kinds of interval a parameter carries.
 INTERVAL_KINDS = ("wald", "profile", "tolerance", "none")
 VERDICT_STATUS = ("ok", "warnings", "undetermined")
@@ -502,6 +507,16 @@ def _derived(v: Any, where: str) -> dict[str, Any]:
     return out
 
 
+def _operating_point(v: Any, where: str) -> dict[str, Any]:
+    out = dict(_obj(v, where))
+    _req(out, "angle_deg", where, lambda x, w: _num(x, w))
+    _opt(out, "rho", where, lambda x, w: _num(x, w, positive=True, null=True))
+    for key in ("rho_sigma", "r_ant_m"):
+        _opt(out, key, where, _stderr)
+    _opt(out, "alpha_physical", where, lambda x, w: _list(x, w, _non_negative))
+    return out
+
+
 def _input(v: Any, where: str) -> dict[str, Any]:
     out = dict(_obj(v, where))
     _req(out, "path", where, _str)
@@ -546,7 +561,8 @@ def check_version(data: dict[str, Any]) -> int:
         got = describe(data["format"]) if "format" in data else "none"
         raise InvalidFitJson(f"format: expected {FORMAT!r} (not a sysid_jms FIT.json), got {got}")
     version = _get(data, "schema_version", "")
-    if isinstance(version, int) and not isinstance(version, bool) and version > SCHEMA_VERSION:
+    newest = READABLE_VERSIONS[-1]
+    if isinstance(version, int) and not isinstance(version, bool) and version > newest:
         raise InvalidFitJson(
             f"schema_version {version} is newer than this sysid_jms reads "
             f"({', '.join(map(str, READABLE_VERSIONS))}); update sysid_jms"
@@ -573,6 +589,8 @@ def check_fit_json(data: Any) -> dict[str, Any]:
     _req(out, "datasets", "", _datasets)
     out["derived"] = _derived(out.get("derived", {}), "derived")
     out["provenance"] = _provenance(out.get("provenance", {}), "provenance")
+    if out["schema_version"] >= OPERATING_POINT_VERSION:
+        _req(out, "operating_point", "", _operating_point)
     if out["schema_version"] == 1:
         return upgrade_v1(out)
     _req(out, "warnings", "", lambda x, w: _list(x, w, _str))

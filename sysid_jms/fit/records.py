@@ -30,6 +30,7 @@ __all__ = [
     "CrossValidation",
     "DatasetFit",
     "Derived",
+    "HeldAngle",
     "IdealGain",
     "Identifiability",
     "IntervalKind",
@@ -842,6 +843,111 @@ class Verdict:
     def to_json(self) -> dict[str, Any]:
         """Return the record as FIT.json content."""
         return {"status": self.status, "ideal_alpha": self.ideal_alpha, "lines": list(self.lines)}
+
+
+@dataclass(frozen=True)
+class HeldAngle:
+    """The operating point of a fit at one joint angle (a sweep across angles).
+
+    Attributes
+    ----------
+    angle_deg : float
+        Joint angle the data were measured at [deg].
+    rho : float or None
+        The moment-arm ratio r_ag / r_ant the rig measured there (combined
+        over the inputs, :func:`~sysid_jms.frf.archive.combine_ratios`); the
+        datasets' ``alpha`` is the paper's gain, ``alpha_physical / rho``.
+        None when the rig gave none (dedicated data only).
+    rho_sigma : float or None
+        Standard uncertainty of ``rho``. It is not in the fit's intervals
+        (the fit takes ``rho`` as exact); a gain schedule carries it into
+        the physical gain, ``alpha_phys* = rho alpha*``.
+    r_ant_m : float or None
+        The antagonist's moment arm measured there [m] (the position's
+        scale: x_EL = r_ant d theta).
+    alpha_physical : tuple of float
+        The actuators' gains of the data (agonist velocity over the
+        antagonist's), one per distinct sweep, in input order.
+    """
+
+    angle_deg: float
+    rho: float | None = None
+    rho_sigma: float | None = None
+    r_ant_m: float | None = None
+    alpha_physical: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        _check(math.isfinite(self.angle_deg), f"angle_deg must be finite, got {self.angle_deg}")
+        _check(
+            self.rho is None or (math.isfinite(self.rho) and self.rho > 0),
+            f"rho must be > 0, got {self.rho}",
+        )
+        for name in ("rho_sigma", "r_ant_m"):
+            value = getattr(self, name)
+            _check(
+                value is None or (math.isfinite(value) and value >= 0),
+                f"{name} must be >= 0, got {value}",
+            )
+        gains = tuple(float(a) for a in self.alpha_physical)
+        _check(all(math.isfinite(a) and a >= 0 for a in gains), "alpha_physical must be >= 0")
+        object.__setattr__(self, "alpha_physical", gains)
+
+    @classmethod
+    def from_frfs(cls, frfs: Sequence[FrequencyResponse]) -> HeldAngle:
+        """Build the record from the FRFs of one angle (every input's).
+
+        Raises
+        ------
+        ValueError
+            If the FRFs are of several angles, or of none.
+        """
+        from ..frf.archive import combine_ratios
+
+        angles = {f.angle_deg for f in frfs}
+        _check(len(angles) == 1 and None not in angles, f"one angle expected, got {angles}")
+        # one record per dataset (a sweep's outputs share theirs), each sweep's its own
+        ratios: dict[str, tuple[float, float | None]] = {}
+        arms: dict[str, float] = {}
+        gains: dict[float, None] = {}
+        for f in frfs:
+            if f.rho is not None:
+                ratios[f.dataset] = (f.rho, f.rho_sigma)
+            if f.r_ant_m is not None:
+                arms[f.dataset] = f.r_ant_m
+            if f.alpha_physical is not None:
+                gains[f.alpha_physical] = None
+        rho, sigma = (None, None)
+        if ratios:
+            pairs = list(ratios.values())
+            rho, sigma = combine_ratios([r for r, _ in pairs], [s for _, s in pairs])
+        return cls(
+            angle_deg=float(angles.pop()),  # type: ignore[arg-type]
+            rho=rho,
+            rho_sigma=sigma,
+            r_ant_m=float(np.mean(list(arms.values()))) if arms else None,
+            alpha_physical=tuple(gains),
+        )
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> HeldAngle:
+        """Build the record from checked FIT.json content."""
+        return cls(
+            angle_deg=float(d["angle_deg"]),
+            rho=_opt_float(d.get("rho")),
+            rho_sigma=_opt_float(d.get("rho_sigma")),
+            r_ant_m=_opt_float(d.get("r_ant_m")),
+            alpha_physical=tuple(d.get("alpha_physical", ())),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the record as FIT.json content."""
+        return {
+            "angle_deg": self.angle_deg,
+            "rho": self.rho,
+            "rho_sigma": self.rho_sigma,
+            "r_ant_m": self.r_ant_m,
+            "alpha_physical": list(self.alpha_physical),
+        }
 
 
 def _without_none(d: dict[str, Any], keys: Sequence[str]) -> dict[str, Any]:

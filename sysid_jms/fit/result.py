@@ -5,7 +5,9 @@ the only place they become JSON (:meth:`FitResult.to_dict`) or are rebuilt
 from it (:meth:`FitResult.from_dict`, after the key-by-key check of
 :mod:`._schema`).
 
-FIT.json is schema version 2 (parameters say whether they are at a bound and
+FIT.json is schema version 2 (3 for a fit at one angle of a sweep across
+angles: version 2 and its ``operating_point``, :class:`~.records.HeldAngle`)
+(parameters say whether they are at a bound and
 which kind of interval they carry; derived quantities say whether they are
 determined; ``statistics`` gives the chi-square test's p-value, whiteness
 and cross-validation; top-level ``warnings`` and ``verdict``). Schema-1
@@ -29,11 +31,12 @@ from .._files import write_text
 from .._json import read_json as read_json_file
 from ..exceptions import FitError, InputFileError
 from ..model import Parameters
-from ._schema import SCHEMA_VERSION, InvalidFitJson, check_fit_json
+from ._schema import OPERATING_POINT_VERSION, SCHEMA_VERSION, InvalidFitJson, check_fit_json
 from .records import (
     Correlation,
     DatasetFit,
     Derived,
+    HeldAngle,
     Identifiability,
     ParameterEstimate,
     Quantity,
@@ -76,6 +79,10 @@ class FitResult:
     verdict : Verdict
         Status (``ok``, ``warnings`` or ``undetermined``), the ideal gain when
         determined, and summary lines.
+    operating_point : HeldAngle or None
+        The angle the data were measured at, with the moment-arm ratio there
+        and the data's physical gains (a fit at one angle of a sweep across
+        angles; FIT.json schema 3); None at one operating point (schema 2).
     """
 
     parameters: Mapping[str, ParameterEstimate]
@@ -87,6 +94,7 @@ class FitResult:
     provenance: Mapping[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     verdict: Verdict = field(default_factory=lambda: Verdict("undetermined", None))
+    operating_point: HeldAngle | None = None
 
     def __post_init__(self) -> None:
         for name, p in self.parameters.items():
@@ -205,6 +213,11 @@ class FitResult:
                 provenance=clean["provenance"],
                 warnings=tuple(clean.get("warnings", ())),
                 verdict=decided,
+                operating_point=(
+                    HeldAngle.from_json(clean["operating_point"])
+                    if "operating_point" in clean and clean["schema_version"] >= 3
+                    else None
+                ),
             )
         except ValueError as exc:  # a record's own check: content that contradicts itself
             raise InvalidFitJson(str(exc)) from None
@@ -244,10 +257,14 @@ class FitResult:
 
     def to_dict(self) -> dict[str, Any]:
         """Return the plain-JSON FIT.json content (NaN and inf become null)."""
+        angle = {}
+        if self.operating_point is not None:  # schema 3: a fit at one angle
+            angle = {"operating_point": self.operating_point.to_json()}
         return _plain(
             {
                 "format": "sysid_jms.fit",
-                "schema_version": SCHEMA_VERSION,
+                "schema_version": SCHEMA_VERSION if not angle else OPERATING_POINT_VERSION,
+                **angle,
                 "verdict": self.verdict.to_json(),
                 "warnings": list(self.warnings),
                 "parameters": {k: p.to_json() for k, p in self.parameters.items()},

@@ -9,11 +9,18 @@ within 1 %); no infinite sample, none beyond :data:`MAX_ABS_SAMPLE`; a command
 that moves (peak at least :data:`MIN_COMMAND_MPS`) in the planned window.
 Missing samples (NaN) of the outputs and the command are allowed: the
 estimator leaves them out. Anything else is one ArchiveError line.
+
+A sweep across angles (archive schema 3) gives one FRF pair per angle, in the
+order the angles were played, each carrying its operating point: the angle,
+the moment-arm ratio rho the rig measured there, and the paper's gain
+``alpha = alpha_physical / rho`` (the actuators' gain over the ratio; see
+docs/frf.md, *Several angles*).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +33,8 @@ __all__ = [
     "MAX_ABS_SAMPLE",
     "MEASURED_OUTPUTS",
     "MIN_COMMAND_MPS",
+    "by_angle",
+    "combine_ratios",
     "describe_input",
     "estimate_archive",
     "frfs_from_estimates",
@@ -132,9 +141,140 @@ def estimate_archive(
             f"{', '.join(map(str, singular)) or '?'} (too few samples for the drift and "
             "harmonics it fits)"
         ) from None
-    return frfs_from_estimates(
-        dataset or Path(path).stem, info.alpha, [step.index for step, _ in steps], estimates
+    name = dataset or Path(path).stem
+    indices = [step.index for step, _ in steps]
+    if all(step.angle_deg is None for step, _ in steps):
+        return frfs_from_estimates(name, info.alpha, indices, estimates)
+    out: list[FrequencyResponse] = []
+    for angle, members in _angle_groups([step for step, _ in steps]).items():
+        point = _operating_point(path, angle, [steps[i][0] for i in members], info.alpha)
+        rho = point["rho"]
+        alpha = info.alpha if rho is None else info.alpha / rho
+        frfs = frfs_from_estimates(
+            f"{name}@{angle:g}deg",
+            alpha,
+            [indices[i] for i in members],
+            [estimates[i] for i in members],
+        )
+        out.extend(replace(frf, **point) for frf in frfs)
+    return out
+
+
+def _angle_groups(steps: Sequence[StepInfo]) -> dict[float, list[int]]:
+    """Positions of the steps at each angle, the angles in the order they were played."""
+    from ..exceptions import ArchiveError
+
+    groups: dict[float, list[int]] = {}
+    for i, step in enumerate(steps):
+        if step.angle_deg is None:
+            raise ArchiveError(f"step {step.index} records no angle, but others do")
+        groups.setdefault(step.angle_deg, []).append(i)
+    return groups
+
+
+def _operating_point(
+    path: str | Path, angle: float, steps: Sequence[StepInfo], alpha_physical: float
+) -> dict[str, float | None]:
+    """Return the operating point of the steps at one angle, from the rig's hold records.
+
+    The rig measures the moment arms each time it moves to an angle, so the
+    steps of one angle hold one record, or several after a resumed sweep
+    (the rig moved there again): their ratios are then averaged, weighted by
+    their inverse variances (plainly when a record gives no ``rho_sigma``),
+    and the moment arms plainly.
+    """
+    from ..exceptions import ArchiveError
+
+    holds = []
+    for step in steps:
+        if step.hold is None:
+            continue
+        record = {k: v for k, v in step.hold.items() if isinstance(v, float)}
+        if record not in holds:
+            holds.append(record)
+    point: dict[str, float | None] = {
+        "angle_deg": angle,
+        "rho": None,
+        "rho_sigma": None,
+        "r_ant_m": None,
+        "alpha_physical": alpha_physical,
+    }
+    if not holds:
+        if alpha_physical != 0.0:
+            raise ArchiveError(
+                f"archive {str(path)!r}: the steps at {angle:g} deg record no moment-arm ratio "
+                f"(rho), so the paper's gain of alpha {alpha_physical:g} there is not known"
+            )
+        return point
+    point["rho"], point["rho_sigma"] = combine_ratios(
+        [h["rho"] for h in holds], [h.get("rho_sigma") for h in holds]
     )
+    arms = np.array([h.get("r_ant_m", np.nan) for h in holds])
+    if np.all(np.isfinite(arms)):
+        point["r_ant_m"] = float(np.mean(arms))
+    return point
+
+
+def combine_ratios(
+    rho: Sequence[float], sigma: Sequence[float | None]
+) -> tuple[float, float | None]:
+    """Combine several measurements of one moment-arm ratio.
+
+    Parameters
+    ----------
+    rho : sequence of float
+        The measured ratios r_ag / r_ant (one angle).
+    sigma : sequence of float or None
+        Their standard uncertainties (None or NaN: not given).
+
+    Returns
+    -------
+    rho : float
+        The inverse-variance weighted mean when every sigma is > 0, else the plain mean.
+    sigma : float or None
+        Its standard uncertainty: ``1 / sqrt(sum 1 / sigma_i**2)``, or, for a
+        plain mean, ``sqrt(sum sigma_i**2) / n``; None when a sigma is not given.
+    """
+    r = np.asarray(rho, dtype=float)
+    s = np.array([np.nan if x is None else x for x in sigma], dtype=float)
+    if np.all(np.isfinite(s) & (s > 0)):
+        weights = 1.0 / s**2
+        return float(np.sum(weights * r) / np.sum(weights)), float(1.0 / np.sqrt(np.sum(weights)))
+    if np.all(np.isfinite(s)):
+        return float(np.mean(r)), float(np.sqrt(np.sum(s**2)) / s.size)
+    return float(np.mean(r)), None
+
+
+def by_angle(frfs: Sequence[FrequencyResponse]) -> dict[float | None, list[FrequencyResponse]]:
+    """Group FRFs by the angle they were measured at, the angles in order of appearance.
+
+    Parameters
+    ----------
+    frfs : sequence of FrequencyResponse
+        Of one or several inputs (archives or FRF files).
+
+    Returns
+    -------
+    dict
+        Angle [deg] -> its FRFs (every output, every input); the key is None
+        for FRFs measured at one operating point (no angle), and then the only one.
+
+    Raises
+    ------
+    FitError
+        If FRFs with an angle and FRFs without one are mixed.
+    """
+    from ..exceptions import FitError
+
+    groups: dict[float | None, list[FrequencyResponse]] = {}
+    for frf in frfs:
+        groups.setdefault(frf.angle_deg, []).append(frf)
+    if None in groups and len(groups) > 1:
+        raise FitError(
+            "some inputs were measured at angles and others at one operating point; "
+            "fit them separately"
+        )
+    return groups
 
 
 def frfs_from_estimates(

@@ -36,7 +36,7 @@ from .._hdf5_typed import Typed
 from .._hdf5_write import HDF5Writer
 from ..archive.reader import MAX_STEPS
 from ..exceptions import InputFileError
-from .response import CSV_COLUMNS, FrequencyResponse
+from .response import ANGLE_COLUMNS, CSV_COLUMNS, FrequencyResponse
 
 __all__ = ["FRF_FORMAT", "FRF_SCHEMA_VERSION", "read_frf", "write_frf"]
 
@@ -122,6 +122,9 @@ def _write_h5(h5: h5py.File, frfs: Sequence[FrequencyResponse]) -> None:
         for name, matrix in f.covariance_columns().items():
             g.create_dataset(name, data=matrix)
         g.attrs["flags"] = json.dumps([list(fl) for fl in f.flags])
+        for name, value in f.operating_point().items():  # a sweep across angles only
+            if f.angle_deg is not None:
+                g.attrs[name] = math.nan if value is None else value
 
 
 def _covariance_fields(columns: dict[str, np.ndarray], n: int) -> dict[str, Any]:
@@ -249,8 +252,24 @@ def _read_csv(fh: IO[bytes]) -> list[FrequencyResponse]:
                 window_start_s=col("window_start_s", np.nan),
                 window_stop_s=col("window_stop_s", np.nan),
                 **_covariance_fields({c: _numbers(part[c], c) for c in extra}, n),
+                **_operating_point(part, str(dataset)),
             )
         )
+    return out
+
+
+def _operating_point(part: Any, dataset: str) -> dict[str, float | None]:
+    """Read one FRF's angle columns (one value per FRF; absent or empty: none)."""
+    out: dict[str, float | None] = {}
+    for name in ANGLE_COLUMNS:
+        if name not in part:
+            continue
+        values = _numbers(part[name], name)
+        if np.isnan(values).all():
+            continue
+        if not np.all(values == values[0]):
+            raise ValueError(f"column {name} must be one number per dataset ({dataset[:40]})")
+        out[name] = float(values[0])
     return out
 
 
@@ -310,6 +329,7 @@ def _read_h5(h5: h5py.File, path: Path) -> list[FrequencyResponse]:
                     output=g.str("output"),
                     value=g.read("re", n, kinds="fiu") + 1j * g.read("im", n, kinds="fiu"),
                     flags=tuple(tuple(fl) for fl in flags),
+                    **{k: g.float(k, finite=False) for k in ANGLE_COLUMNS if k in g.obj.attrs},
                     **arrays,
                     **_covariance_fields({k: g.read(k, n, kinds="fiu") for k in named}, n),
                 )

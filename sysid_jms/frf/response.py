@@ -13,6 +13,7 @@ at the edges: :meth:`FrequencyResponse.to_pandas` and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
@@ -24,7 +25,14 @@ if TYPE_CHECKING:
     import control
     import pandas as pd
 
-__all__ = ["CSV_COLUMNS", "FLAGS", "OUTPUT_UNITS", "FrequencyResponse", "MeasuredOutput"]
+__all__ = [
+    "ANGLE_COLUMNS",
+    "CSV_COLUMNS",
+    "FLAGS",
+    "OUTPUT_UNITS",
+    "FrequencyResponse",
+    "MeasuredOutput",
+]
 
 MeasuredOutput = Literal["tension", "position"]
 #: Units of the measured transfer functions from U_F [m/s].
@@ -68,6 +76,10 @@ _EXTRA_COLUMNS: tuple[str, ...] = (
     "cov_im_im",
 )
 
+#: The operating point's columns, written only by FRFs measured at an angle (a sweep
+#: across angles): one value per FRF, repeated on each of its rows.
+ANGLE_COLUMNS: tuple[str, ...] = ("angle_deg", "rho", "rho_sigma", "r_ant_m", "alpha_physical")
+
 _Z95 = 1.959963984540054
 
 
@@ -110,6 +122,19 @@ class FrequencyResponse:
         is the covariance of part ``a`` (Re, Im) of this point ``k`` with part
         ``b`` of that output's point of the same step [unit x its unit].
         NaN where that output has no point of this step. Default: none.
+    angle_deg : float or None
+        Joint angle [deg] the points were measured at (a sweep across
+        angles); None, and the four below None, at one operating point.
+    rho : float or None
+        The moment-arm ratio r_ag / r_ant the rig measured at that angle;
+        ``alpha`` is then the paper's gain, ``alpha_physical / rho``.
+    rho_sigma : float or None
+        Standard uncertainty of ``rho`` (not carried into a fit's
+        intervals: it goes to the gain schedule); None when the rig gave none.
+    r_ant_m : float or None
+        The antagonist's moment arm measured there [m]; None when not given.
+    alpha_physical : float or None
+        The actuators' gain of the sweep, agonist velocity over antagonist's.
     """
 
     dataset: str
@@ -127,8 +152,14 @@ class FrequencyResponse:
     window_stop_s: NDArray[np.float64]
     covariance: NDArray[np.float64] | None = None
     cross_covariance: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+    angle_deg: float | None = None
+    rho: float | None = None
+    rho_sigma: float | None = None
+    r_ant_m: float | None = None
+    alpha_physical: float | None = None
 
     def __post_init__(self) -> None:
+        self._check_angle()
         conv = {
             "frequency_hz": np.float64,
             "value": np.complex128,
@@ -175,6 +206,32 @@ class FrequencyResponse:
             arr.setflags(write=False)
             cross[other] = arr
         object.__setattr__(self, "cross_covariance", cross)
+
+    def _check_angle(self) -> None:
+        """Check the operating point's fields: all None, or an angle (with rho when known)."""
+        values = {name: getattr(self, name) for name in ANGLE_COLUMNS}
+        if self.angle_deg is None:
+            named = [k for k, v in values.items() if v is not None]
+            if named:
+                raise ValueError(f"FrequencyResponse.{named[0]} needs angle_deg")
+            return
+        for name, value in values.items():  # NaN (a file's empty cell) is not known: None
+            value = None if value is None or math.isnan(float(value)) else float(value)
+            object.__setattr__(self, name, value)
+        if self.angle_deg is None:
+            raise ValueError("FrequencyResponse.angle_deg must be finite, got nan")
+        if not math.isfinite(self.angle_deg):  # type: ignore[arg-type]
+            raise ValueError(f"FrequencyResponse.angle_deg must be finite, got {self.angle_deg}")
+        if self.rho is not None and not (math.isfinite(self.rho) and self.rho > 0):
+            raise ValueError(f"FrequencyResponse.rho must be > 0, got {self.rho}")
+        for name in ("rho_sigma", "r_ant_m", "alpha_physical"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"FrequencyResponse.{name} must be >= 0, got {value}")
+
+    def operating_point(self) -> dict[str, float | None]:
+        """Return the operating point's fields by name (:data:`ANGLE_COLUMNS`), None included."""
+        return {name: getattr(self, name) for name in ANGLE_COLUMNS}
 
     def _own_covariance(self) -> NDArray[np.float64]:
         """Check the (n, 2, 2) covariance against sigma, or make it from sigma."""
@@ -271,6 +328,7 @@ class FrequencyResponse:
             window_stop_s=self.window_stop_s[mask],
             covariance=self.covariance[mask],
             cross_covariance={k: v[mask] for k, v in self.cross_covariance.items()},
+            **self.operating_point(),
         )
 
     def to_pandas(self) -> pd.DataFrame:
@@ -305,7 +363,12 @@ class FrequencyResponse:
             **self.covariance_columns(),
         }
         cross = [k for k in data if k.startswith("xcov_")]
-        return pd.DataFrame(data, columns=[*CSV_COLUMNS, *_EXTRA_COLUMNS, *cross])
+        angle: list[str] = []
+        if self.angle_deg is not None:  # a sweep across angles: the operating point's columns
+            angle = list(ANGLE_COLUMNS)
+            for name, value in self.operating_point().items():
+                data[name] = np.full(n, math.nan if value is None else value)
+        return pd.DataFrame(data, columns=[*CSV_COLUMNS, *_EXTRA_COLUMNS, *angle, *cross])
 
     def covariance_columns(self) -> dict[str, NDArray[np.float64]]:
         """Return the covariances as the files' columns.
