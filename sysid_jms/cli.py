@@ -533,7 +533,12 @@ def estimate_command(archive: str, out: str) -> None:
     with _busy(f"estimating the frequency responses of {archive}"):
         frfs = estimate_archive(archive)
         write_frf(frfs, out)
-    tension, position = frfs
+    for tension, position in zip(frfs[::2], frfs[1::2], strict=True):  # one pair per angle
+        _print_frf_pair(out, tension, position)
+
+
+def _print_frf_pair(out: str, tension: Any, position: Any) -> None:
+    """Print one angle's (or the one operating point's) tension and position FRF table."""
     columns = (
         "f [Hz]",
         "|F_M/U_F| [N s/m]",
@@ -558,6 +563,9 @@ def estimate_command(archive: str, out: str) -> None:
         for i in range(len(tension))
     ]
     title = f"{out}: {len(tension)} points per output"
+    if tension.angle_deg is not None:
+        rho = "" if tension.rho is None else f", rho {tension.rho:.4g}, alpha {tension.alpha:.4g}"
+        title = f"{out} at {tension.angle_deg:g} deg{rho}: {len(tension)} points per output"
     _show(_console(), columns, rows, title=title, left={"flags"})
 
 
@@ -612,7 +620,28 @@ def import_command(recording: str, alpha: float, out: str) -> None:
     "where a Wald interval is not to be trusted).",
 )
 @click.option("--include-flagged", is_flag=True, help="Fit flagged FRF points too.")
-@_out_option("FIT.json to write (plain JSON; refuses to overwrite).")
+@click.option(
+    "--out",
+    "out",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="FIT.json to write (plain JSON; refuses to overwrite).",
+)
+@click.option(
+    "--angle",
+    "angle",
+    type=_Finite(min=-360.0, max=360.0),
+    default=None,
+    metavar="DEG",
+    help="Data measured across angles: fit this angle only, into --out.",
+)
+@click.option(
+    "--out-dir",
+    "out_dir",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Data measured across angles: write FIT_<angle>deg.json per angle into this folder.",
+)
 def fit_command(
     inputs: tuple[str, ...],
     fixes: tuple[str, ...],
@@ -621,13 +650,21 @@ def fit_command(
     start_name: str,
     profile: bool,
     include_flagged: bool,
-    out: str,
+    out: str | None,
+    angle: float | None,
+    out_dir: str | None,
 ) -> None:
-    """Fit the AA model jointly to FRFs (CSV/HDF5 from estimate, or archives)."""
-    from .batch import fit_inputs
+    """Fit the AA model jointly to FRFs (CSV/HDF5 from estimate, or archives).
 
-    if os.path.lexists(out):  # fails fast; the write itself never overwrites either
+    Data measured across angles are fitted one angle at a time: give --angle
+    DEG with --out, or --out-dir for one FIT_<angle>deg.json per angle.
+    """
+    if (out is None) == (out_dir is None):
+        raise click.UsageError("give --out FIT.json, or --out-dir DIR for data across angles")
+    if out is not None and os.path.lexists(out):  # fails fast; the write never overwrites
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
+    if out_dir is not None and os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        raise InputFileError(f"{out_dir!r} exists and is not a folder")
     settings = _fit_settings(
         fixes,
         tolerances,
@@ -638,9 +675,51 @@ def fit_command(
     )
     settings.start_parameters()  # a bad --start fails before any work
     with _busy(f"fitting the model to {len(inputs)} input(s)"):
-        result = fit_inputs(inputs, settings)
+        _fit_and_write(inputs, settings, out=out, angle=angle, out_dir=out_dir)
+
+
+def _fit_and_write(
+    inputs: Sequence[str],
+    settings: Any,
+    *,
+    out: str | None,
+    angle: float | None,
+    out_dir: str | None,
+) -> None:
+    """Fit (each angle separately, for data across angles), write and print the FIT file(s)."""
+    from .batch.pipeline import fit_by_angle, fit_file_name
+    from .frf import load_frfs
+    from .frf.archive import by_angle
+
+    frfs = [frf for path in inputs for frf in load_frfs(path)]
+    measured = [a for a in by_angle(frfs) if a is not None]
+    if out is not None and angle is None and len(measured) > 1:
+        raise click.UsageError(
+            f"the inputs were measured at {len(measured)} angles "
+            f"({', '.join(f'{a:g}' for a in measured)} deg): fit one with --angle DEG, or "
+            "each with --out-dir DIR"
+        )
+    if out_dir is not None and not measured:
+        raise click.UsageError("--out-dir is for data measured across angles; give --out")
+    angles = None if angle is None else [angle]
+    results = fit_by_angle(inputs, settings, frfs=frfs, angles=angles)
+    if out is not None:
+        (result,) = results.values()
         result.write_json(out)
-    _print_fit(result, out)
+        _print_fit(result, out)
+        return
+    folder = Path(out_dir)  # type: ignore[arg-type]
+    targets = {a: folder / fit_file_name(a) for a in results}  # type: ignore[arg-type]
+    taken = [str(p) for p in targets.values() if os.path.lexists(p)]
+    if taken:
+        raise InputFileError(f"{taken[0]!r} already exists; refusing to overwrite it")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputFileError(f"cannot create {str(folder)!r}: {exc.strerror or exc}") from None
+    for a, result in results.items():
+        result.write_json(targets[a])
+        _print_fit(result, str(targets[a]))
 
 
 @cli.command("run")
@@ -672,7 +751,11 @@ def run_command(
     frees: tuple[str, ...],
     tolerances: tuple[tuple[str, float], ...],
 ) -> int:
-    """Sweep each protocol, estimate, fit jointly and report: the main job."""
+    """Sweep each protocol, estimate, fit jointly and report: the main job.
+
+    Protocols across angles (angles_deg) are fitted per angle: FIT_<angle>deg.json
+    each, frf.csv with the angle columns, and the report of the first angle.
+    """
     with (
         _StepProgress("sweep", out, folder=True) as progress,
         _resume_hint(InputFileError, resume, "use --resume to continue a killed run in it"),
@@ -696,6 +779,8 @@ def run_command(
             on_phase=progress.phase,
         )
     click.echo(f"report: {outputs.report}")
+    if len(outputs.fits) > 1:  # across angles: one FIT file per angle, the first shown
+        click.echo(f"fits, one per angle: {', '.join(p.name for p in outputs.fits)}")
     _print_fit(outputs.result, str(outputs.fit))
     return progress.timing_code()
 

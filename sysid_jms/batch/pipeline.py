@@ -6,10 +6,17 @@ missing ones are recorded, and then ``frf.csv``, ``FIT.json`` and
 ``report.html`` are written if they are missing. The simulated rig draws each
 step from its own stream (seed, step), so a resumed run records the same
 samples as an uninterrupted one with the same seed.
+
+Data measured across angles (a protocol's ``angles_deg``) are fitted one
+angle at a time (:func:`fit_by_angle`): the run folder then holds one
+``FIT_<angle>deg.json`` per angle (:func:`fit_file_name`) instead of
+``FIT.json``, an ``frf.csv`` with the angle columns, and a report of the
+first angle.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -18,15 +25,17 @@ from pathlib import Path
 from .._files import describe_os_error
 from ..acquisition import open_rig
 from ..archive import read_info, record_sweep
-from ..exceptions import ArchiveError, InputFileError, ParameterError
+from ..exceptions import ArchiveError, FitError, InputFileError, ParameterError
 from ..excitation import Protocol, Step, load_protocol
 from ..fit import FitResult, FitSettings
-from ..frf import FrequencyResponse, estimate_archive, write_frf
+from ..fit.records import HeldAngle
+from ..frf import FrequencyResponse, estimate_archive, load_frfs, write_frf
+from ..frf.archive import by_angle
 from ..frf.dwell import dwell_rule_for
 from ..report import write_report
 from .jobs import fit_inputs
 
-__all__ = ["MAX_SEED", "RunOutputs", "identify"]
+__all__ = ["MAX_SEED", "RunOutputs", "fit_by_angle", "fit_file_name", "identify"]
 
 #: The largest seed: seeds are stored as int64 archive attributes.
 MAX_SEED = 2**63 - 1
@@ -41,8 +50,12 @@ class RunOutputs:
     archives : tuple of Path
     frf : Path
     fit : Path
+        ``FIT.json``; across angles, the first angle's ``FIT_<angle>deg.json``.
     report : Path
     result : FitResult
+        The fit of ``fit``.
+    fits : tuple of Path
+        Every FIT file written: ``(fit,)``, or one per angle in the order measured.
     """
 
     archives: tuple[Path, ...]
@@ -50,6 +63,68 @@ class RunOutputs:
     fit: Path
     report: Path
     result: FitResult
+    fits: tuple[Path, ...] = ()
+
+
+def fit_file_name(angle_deg: float) -> str:
+    """Return the FIT file name of one angle, e.g. ``FIT_30deg.json``, ``FIT_42.5deg.json``."""
+    return f"FIT_{angle_deg:g}deg.json"
+
+
+def fit_by_angle(
+    paths: Sequence[str | Path],
+    settings: FitSettings,
+    *,
+    frfs: Sequence[FrequencyResponse] | None = None,
+    angles: Sequence[float] | None = None,
+) -> dict[float | None, FitResult]:
+    """Fit the inputs, each angle separately (every input's FRFs at that angle jointly).
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Archives, or FRF files from ``sysid-jms estimate``.
+    settings : FitSettings
+    frfs : sequence of FrequencyResponse, optional
+        The inputs' FRFs, when already estimated.
+    angles : sequence of float, optional
+        Fit only these angles [deg] (default: every angle of the data).
+
+    Returns
+    -------
+    dict
+        Angle [deg] -> its FitResult, with its ``operating_point``
+        (:class:`~sysid_jms.fit.records.HeldAngle`), the angles in the order
+        measured; ``{None: result}`` for data at one operating point (a
+        joint fit, as before).
+
+    Raises
+    ------
+    FitError
+        If an angle asked for is not in the data, angles are asked of data
+        without them, or data with and without angles are mixed.
+    """
+    if frfs is None:
+        frfs = [frf for path in paths for frf in load_frfs(path)]
+    groups = by_angle(frfs)
+    if angles is not None:
+        measured = [a for a in groups if a is not None]
+        if not measured:
+            raise FitError("the inputs were measured at one operating point, not at angles")
+        missing = [a for a in angles if a not in groups]
+        if missing:
+            raise FitError(
+                f"no data at {missing[0]:g} deg; the inputs hold "
+                f"{', '.join(f'{a:g}' for a in measured)} deg"
+            )
+        groups = {a: groups[a] for a in angles}
+    out: dict[float | None, FitResult] = {}
+    for angle, members in groups.items():
+        result = fit_inputs(paths, settings, frfs=members)
+        if angle is not None:
+            result = dataclasses.replace(result, operating_point=HeldAngle.from_frfs(members))
+        out[angle] = result
+    return out
 
 
 def _holds_anything(folder: Path) -> bool:
@@ -160,24 +235,53 @@ def identify(
 def _results(
     archives: list[Path], out: Path, settings: FitSettings, on_phase: Callable[[str], None]
 ) -> RunOutputs:
-    """Write frf.csv, FIT.json and report.html, each only if it is missing."""
-    frf_path, fit_path, report = out / "frf.csv", out / "FIT.json", out / "report.html"
+    """Write frf.csv, the FIT file(s) and report.html, each only if it is missing."""
+    frf_path, report = out / "frf.csv", out / "report.html"
+    angles = _run_angles(archives)
+    names = ["FIT.json"] if angles is None else [fit_file_name(a) for a in angles]
+    fit_paths = [out / name for name in names]
     frfs: list[FrequencyResponse] | None = None
-    if not os.path.lexists(frf_path) or not os.path.lexists(fit_path):
+    if not os.path.lexists(frf_path) or not all(map(os.path.lexists, fit_paths)):
         on_phase(f"estimating the frequency responses of {len(archives)} archive(s)")
         frfs = [frf for a in archives for frf in estimate_archive(a)]
     if not os.path.lexists(frf_path):
         write_frf(frfs or [], frf_path)
-    if os.path.lexists(fit_path):
-        result = FitResult.read_json(fit_path)
-    else:
-        on_phase(f"fitting the model to {sum(len(f) for f in frfs or [])} FRF points")
-        result = fit_inputs(archives, settings, frfs=frfs)
+    results: list[FitResult] = []
+    for i, fit_path in enumerate(fit_paths):
+        if os.path.lexists(fit_path):
+            results.append(FitResult.read_json(fit_path))
+            continue
+        subset = frfs or []
+        where = ""
+        if angles is not None:
+            subset = [f for f in subset if f.angle_deg == angles[i]]
+            where = f" at {angles[i]:g} deg"
+        on_phase(f"fitting the model to {sum(len(f) for f in subset)} FRF points{where}")
+        result = next(iter(fit_by_angle(archives, settings, frfs=subset).values()))
         result.write_json(fit_path)
+        results.append(result)
     if not os.path.lexists(report):
         on_phase(f"writing {report.name}")
-        write_report([fit_path], report)
-    return RunOutputs(tuple(archives), frf_path, fit_path, report, result)
+        write_report([fit_paths[0]], report)
+    return RunOutputs(
+        tuple(archives), frf_path, fit_paths[0], report, results[0], fits=tuple(fit_paths)
+    )
+
+
+def _run_angles(archives: list[Path]) -> list[float] | None:
+    """Return the angles the run's archives were measured at, in order (None: no angles)."""
+    seen: dict[float, None] = {}
+    flat = 0
+    for path in archives:
+        steps = read_info(path).steps
+        flat += any(s.angle_deg is None for s in steps)
+        seen.update((s.angle_deg, None) for s in steps if s.angle_deg is not None)
+    if seen and flat:
+        raise FitError(
+            "some protocols of the run are at angles and others at one operating point; "
+            "run them separately"
+        )
+    return list(seen) or None
 
 
 def _check_seed(seed: int, n_protocols: int) -> None:
