@@ -205,12 +205,13 @@ def test_open_rig_draws_the_hidden_geometry_from_its_seed(monkeypatch):
     assert made["geometry"] is None and made["seed"] == 1
 
 
-def test_the_shipped_angles_protocol_plans_five_angles():
+@pytest.mark.parametrize(("name", "alpha"), [("dedicated", 0.0), ("decoupled", 1.5)])
+def test_the_shipped_angles_protocols_plan_five_angles(name, alpha):
     from sysid_jms.excitation import load_protocol
 
-    protocol = load_protocol(ROOT / "protocols" / "elbow_fe_angles.toml")
+    protocol = load_protocol(ROOT / "protocols" / f"elbow_fe_angles_{name}.toml")
     steps = build_sequence(protocol).steps
-    assert protocol.angles_deg == (30.0, 50.0, 70.0, 90.0, 110.0) and protocol.alpha == 0
+    assert protocol.angles_deg == (30.0, 50.0, 70.0, 90.0, 110.0) and protocol.alpha == alpha
     assert len(steps) == 5 * len(protocol.frequencies.values_hz)
     assert build_sequence(protocol).total_duration_s < 300
 

@@ -113,7 +113,7 @@ class AngleHold:
     move_agonist_max_n: float = math.nan
 
     def to_dict(self) -> dict[str, float]:
-        """Return the hold as plain numbers, by field name (for a Recording's ``extra``)."""
+        """Return the hold as plain numbers, by field name (a Recording's ``hold``)."""
         return {k: float(v) for k, v in dataclasses.asdict(self).items()}
 
 
@@ -183,6 +183,7 @@ class SimElbowRig(Rig):
 
     kind = "sim-elbow"
     extends = True
+    moves = True
 
     def __init__(
         self,
@@ -396,7 +397,8 @@ class SimElbowRig(Rig):
         A step without an ``angle_deg`` (a single-angle protocol) plays at the held angle.
         The position channel is the joint angle sensor scaled to the antagonist path by the
         measured moment arm, ``r_ant_hat (theta - theta*)``. The Recording's ``extra``
-        carries the hold (:meth:`AngleHold.to_dict`); :attr:`holds` keeps it by step.
+        carries the hold (:attr:`Recording.hold`, the archive's ``hold_*`` attributes);
+        :attr:`holds` keeps it by step.
 
         Raises
         ------
@@ -414,8 +416,7 @@ class SimElbowRig(Rig):
         hold = self.hold
         scale = hold.r_ant_m / self._op.r_ant_m  # the sensor reads r_ant_hat * d theta
         self.holds[index] = hold
-        extra = {**rec.extra, **{f"hold_{k}": v for k, v in hold.to_dict().items()}}
-        return dataclasses.replace(rec, position_m=rec.position_m * scale, extra=extra)
+        return dataclasses.replace(rec, position_m=rec.position_m * scale, hold=hold.to_dict())
 
 
 def _first_angle(sequence: StepSequence) -> float:

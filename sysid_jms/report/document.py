@@ -19,6 +19,7 @@ from matplotlib.figure import Figure
 from ..fit import FitResult
 from ..fit.records import DatasetFit
 from ..model import Parameters, ideal_alpha
+from ..model.response import MAX_ALPHA_MODEL
 from .bands import model_band
 from .figures import (
     dense_grid,
@@ -357,7 +358,9 @@ def _family_blocks(fit: FitResult, fitted: Parameters) -> list[Block]:
     alphas = [(a, f"{label} (alpha = {a:.3g})") for label, a in control_gains(fit)]
     if fit.recommended_gain is None:
         ideal = ideal_alpha(fitted)["exact"]
-        alphas.append((ideal, f"ideal at the fitted values ({ideal:.3g}; not determined)"))
+        # an undetermined fit can put it anywhere, even beyond what the model evaluates
+        if math.isfinite(ideal) and abs(ideal) <= MAX_ALPHA_MODEL:
+            alphas.append((ideal, f"ideal at the fitted values ({ideal:.3g}; not determined)"))
     fig, ax = _figure(3.4, rows=1, cols=2, width=10)
     plot_family(fitted, output="applied", ax=ax[0, 0], alphas=alphas)
     plot_family(fitted, output="position", ax=ax[0, 1], alphas=alphas)
