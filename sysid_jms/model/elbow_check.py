@@ -23,7 +23,14 @@ from ..exceptions import ParameterError
 from .elbow import REFERENCE_PRETENSION_N, ElbowGeometry, ideal_alpha_physical
 from .elbow_sim import QuasiStatic, minimum_jerk, simulate_batch
 
-__all__ = ["Motion", "MotionDisturbance", "best_fixed_alpha", "motion_disturbance"]
+__all__ = [
+    "Motion",
+    "MotionDisturbance",
+    "best_fixed_alpha",
+    "ideal_schedule",
+    "motion_disturbance",
+    "motion_disturbances",
+]
 
 
 @dataclass(frozen=True)
@@ -213,10 +220,21 @@ def _record(
     )
 
 
+def motion_disturbances(
+    geom: ElbowGeometry, gains: Sequence[Gain], motion: Motion | None = None
+) -> list[MotionDisturbance]:
+    """Return the position disturbance of the test signal for each gain, from one run.
+
+    All gains and the run without the test signal are integrated together (see
+    :func:`motion_disturbance`), so their comparison shares the integrator's steps.
+    """
+    motion = motion or Motion()
+    t, runs, alphas = _run(geom, motion, [(0.0, 0.0), *((1.0, g) for g in gains)])
+    return [_record(t, runs[0], run, a) for run, a in zip(runs[1:], alphas[1:], strict=True)]
+
+
 def motion_disturbance(
-    geom: ElbowGeometry,
-    alpha_of_theta: Callable[[NDArray[np.float64]], NDArray[np.float64]] | float,
-    motion: Motion | None = None,
+    geom: ElbowGeometry, alpha_of_theta: Gain, motion: Motion | None = None
 ) -> MotionDisturbance:
     """Return the position disturbance of the test signal with gain ``alpha_of_theta``.
 
@@ -239,9 +257,24 @@ def motion_disturbance(
     ParameterError
         If the motion leaves the range of motion or the simulation fails.
     """
-    motion = motion or Motion()
-    t, (base, test), (_, alpha) = _run(geom, motion, [(0.0, 0.0), (1.0, alpha_of_theta)])
-    return _record(t, base, test, alpha)
+    return motion_disturbances(geom, [alpha_of_theta], motion)[0]
+
+
+def ideal_schedule(
+    geom: ElbowGeometry, pretension_n: float = REFERENCE_PRETENSION_N
+) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
+    """Return the true ideal gain alpha_phys*(theta) [theta in rad] as a vectorised function.
+
+    A cubic spline through :func:`~sysid_jms.model.elbow.ideal_alpha_physical` at 1-deg
+    steps over the range of motion (exact to ~1e-7 in between), extrapolated beyond it.
+    """
+    import scipy.interpolate
+
+    angles = np.arange(geom.range_deg[0], geom.range_deg[1] + 0.5, 1.0)
+    angles[-1] = min(angles[-1], geom.range_deg[1])
+    values = [ideal_alpha_physical(geom, a, pretension_n) for a in angles]
+    spline = scipy.interpolate.CubicSpline(np.radians(angles), values, extrapolate=True)
+    return lambda theta: spline(np.asarray(theta, dtype=float))
 
 
 def best_fixed_alpha(

@@ -37,6 +37,8 @@ __all__ = [
 VELOCITY_STEP_S = 1e-6
 #: Absolute tolerances of the states: theta [rad], rate [rad/s], f_lc [N], v_lc [m/s].
 ATOL = (1e-10, 1e-8, 1e-6, 1e-9)
+#: The integrator (scipy.integrate.solve_ivp method).
+METHOD = "Radau"
 
 
 def state_of(op: OperatingPoint) -> NDArray[np.float64]:
@@ -275,7 +277,7 @@ def simulate_batch(
         fun,
         (t[0], t[-1]),
         y0,
-        method="Radau",
+        method=METHOD,
         t_eval=t,
         jac=jac,
         rtol=rtol,
