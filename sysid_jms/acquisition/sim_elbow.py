@@ -229,7 +229,9 @@ class SimElbowRig(Rig):
         if self.hold is None:
             self._arrive(sequence, _first_angle(sequence), move=None)
 
-    def operating_point(self, sequence: StepSequence, angle_deg: float) -> OperatingPoint:
+    def operating_point(
+        self, sequence: StepSequence, angle_deg: float, *, step: int = 0
+    ) -> OperatingPoint:
         """Return the true operating point at an angle under the protocol, or refuse.
 
         Raises
@@ -243,15 +245,16 @@ class SimElbowRig(Rig):
         try:
             _, op = linearise(self.geometry, angle_deg, pretension)
         except ParameterError as exc:
-            raise SafetyAbort(f"cannot hold {angle_deg:g} deg: {exc}") from None
+            raise SafetyAbort(f"cannot hold {angle_deg:g} deg: {exc}", step) from None
         if op.tension_ag_n < limits.min_tension_n:
             raise SafetyAbort(
                 f"cannot hold {angle_deg:g} deg: agonist tension {op.tension_ag_n:.3g} N "
-                f"would be below the slack margin {limits.min_tension_n:g} N"
+                f"would be below the slack margin {limits.min_tension_n:g} N",
+                step,
             )
         return op
 
-    def move_to(self, angle_deg: float, sequence: StepSequence) -> AngleHold:
+    def move_to(self, angle_deg: float, sequence: StepSequence, *, step: int = 0) -> AngleHold:
         """Move safely from the held angle to ``angle_deg``, hold it, measure the moment arms.
 
         The move is minimum-jerk in the angle, the actuators following the quasi-static
@@ -273,19 +276,19 @@ class SimElbowRig(Rig):
         if math.isclose(angle_deg, self._op.angle_deg, abs_tol=1e-9):
             assert self.hold is not None
             return self.hold
-        target = self.operating_point(sequence, angle_deg)
-        move = self._simulate_move(sequence, self._op, target)
+        target = self.operating_point(sequence, angle_deg, step=step)
+        move = self._simulate_move(sequence, self._op, target, step)
         return self._arrive(sequence, angle_deg, move=move)
 
     def _simulate_move(
-        self, sequence: StepSequence, start: OperatingPoint, target: OperatingPoint
+        self, sequence: StepSequence, start: OperatingPoint, target: OperatingPoint, step: int
     ) -> dict[str, Any]:
         proto = sequence.protocol
         limits = proto.limits
         geom = self.geometry
         grid = np.linspace(start.theta_rad, target.theta_rad, 201)
         for th in grid:  # every angle on the way must be holdable
-            self.operating_point(sequence, math.degrees(th))
+            self.operating_point(sequence, math.degrees(th), step=step)
         _, dxa, _, dxg = hold_positions(geom, grid, proto.pretension_n)
         slope = float(max(np.abs(dxa).max(), np.abs(dxg).max()))  # [m/rad]
         span = abs(target.theta_rad - start.theta_rad)
@@ -311,15 +314,16 @@ class SimElbowRig(Rig):
         f_m, f_ag = run["tension_measured_n"], run["tension_ag_n"]
         where = f"moving {start.angle_deg:g} -> {target.angle_deg:g} deg"
         if np.any(run["slack"]) or f_ag.min() < limits.min_tension_n:
-            raise SafetyAbort(f"{where}: agonist tension would fall to {f_ag.min():.3g} N")
+            raise SafetyAbort(f"{where}: agonist tension would fall to {f_ag.min():.3g} N", step)
         if f_m.min() < limits.min_tension_n or f_m.max() > limits.max_tension_n:
             raise SafetyAbort(
                 f"{where}: measured tension would leave {limits.min_tension_n:g}-"
-                f"{limits.max_tension_n:g} N ({f_m.min():.3g}-{f_m.max():.3g} N)"
+                f"{limits.max_tension_n:g} N ({f_m.min():.3g}-{f_m.max():.3g} N)",
+                step,
             )
         peak = max(float(np.abs(dxa * om).max()), float(np.abs(dxg * om).max()))
         if peak > limits.max_velocity_mps:  # not reached by construction; checked all the same
-            raise SafetyAbort(f"{where}: actuator velocity {peak:.3g} m/s above the limit")
+            raise SafetyAbort(f"{where}: actuator velocity {peak:.3g} m/s above the limit", step)
         run["duration_s"] = duration
         return run
 
@@ -350,8 +354,7 @@ class SimElbowRig(Rig):
 
         An external fixture rotates the forearm while each tendon's tension is held, so
         each actuator's excursion is its tendon path's: slope -r_ant and +r_ag against the
-        joint angle sensor. A quadratic in the measured angle absorbs the moment arms'
-        change over the rotation. Returns r_ant, its sigma, r_ag, its sigma [m].
+        joint angle sensor. Returns r_ant, its sigma, r_ag, its sigma [m].
         """
         ex = self.excursion
         rng = np.random.default_rng([self.seed, 1 << 20, self._moves])
@@ -360,13 +363,19 @@ class SimElbowRig(Rig):
         geom = self.geometry
         measured = theta + ex.angle_noise_rad * rng.standard_normal(theta.size)
         d = measured - op.theta_rad
-        basis = np.column_stack([np.ones_like(d), d, d**2])
+        # A cubic in the angle absorbs the arms' change over the rotation. The angle sensor's
+        # noise (known) would bias an ordinary fit (errors in the regressor): the moments
+        # of the angle are replaced by their unbiased estimates from the measured one
+        # (corrected least squares, the Hermite polynomials t_k of d with E[t_k(w)] = d^k).
+        t = _hermite_moments(d, ex.angle_noise_rad)  # (7, n): t_0 .. t_6
+        gram = np.array([[t[j + k].mean() for k in range(4)] for j in range(4)])
+        basis = np.column_stack([np.ones_like(d), d, d**2, d**3])
         out: list[float] = []
         for path, sign in ((geom.arm_ant.integral, -1.0), (geom.arm_ag.integral, 1.0)):
             x = sign * path(theta) + ex.excursion_noise_m * rng.standard_normal(theta.size)
-            coef, res, _, _ = np.linalg.lstsq(basis, x, rcond=None)
-            dof = theta.size - basis.shape[1]
-            s2 = float(res[0]) / dof if res.size else 0.0
+            coef = np.linalg.solve(gram, t[:4] @ x / d.size)
+            resid = x - basis @ coef
+            s2 = float(resid @ resid) / (d.size - 4)
             cov = s2 * np.linalg.inv(basis.T @ basis)
             out += [abs(float(coef[1])), math.sqrt(cov[1, 1])]
         return tuple(out)
@@ -408,7 +417,7 @@ class SimElbowRig(Rig):
             self.start(sequence)
         assert self._op is not None and self.hold is not None
         if angle is not None and not math.isclose(angle, self._op.angle_deg, abs_tol=1e-9):
-            self.move_to(angle, sequence)
+            self.move_to(angle, sequence, step=index)
         rig = self._rig_at(sequence)
         rec = rig.play(sequence, index, dwell=dwell)
         hold = self.hold
@@ -425,3 +434,19 @@ def _first_angle(sequence: StepSequence) -> float:
         angles = getattr(sequence.protocol, "angles_deg", None)
         angle = angles[0] if angles else REFERENCE_ANGLE_DEG
     return float(angle)
+
+
+def _hermite_moments(w: NDArray[np.float64], sigma: float) -> NDArray[np.float64]:
+    """Return t_k(w), k = 0..6: unbiased for d^k when w = d + N(0, sigma^2) noise."""
+    v = sigma**2
+    return np.array(
+        [
+            np.ones_like(w),
+            w,
+            w**2 - v,
+            w**3 - 3 * v * w,
+            w**4 - 6 * v * w**2 + 3 * v**2,
+            w**5 - 10 * v * w**3 + 15 * v**2 * w,
+            w**6 - 15 * v * w**4 + 45 * v**2 * w**2 - 15 * v**3,
+        ]
+    )
