@@ -112,7 +112,7 @@ def test_the_sweep_on_the_linearisation_is_within_a_percent_of_the_nonlinear_elb
 
     The steady fundamental of the nonlinear elbow, driven by the step's own command, is
     compared with the linearisation's FRF: the error bound that playing the sweep on the
-    exact linearisation makes (measured 1e-3 here; tolerance 1 %).
+    exact linearisation makes (measured 4e-3 in position, 5e-5 in tension; tolerance 1 %).
     """
     geom = draw_geometry(np.random.default_rng(3))
     angle = 100.0
