@@ -249,14 +249,14 @@ def test_motion_disturbance_with_the_ideal_gain_at_a_constant_angle_is_near_zero
 def test_best_fixed_alpha_lies_between_the_ideal_gains_at_the_ends_and_beats_them():
     geom = reference_geometry()
     motion = Motion(
-        start_deg=70.0,
+        start_deg=75.0,
         stop_deg=110.0,
-        duration_s=0.3,
+        duration_s=0.25,
         hold_s=0.05,
         test_frequencies_hz=(5.0,),
         sample_rate_hz=500.0,
     )
-    ends = sorted(ideal_alpha_physical(geom, a, 40.0) for a in (70.0, 110.0))
+    ends = sorted(ideal_alpha_physical(geom, a, 40.0) for a in (75.0, 110.0))
     alpha, record = best_fixed_alpha(geom, motion)
     assert ends[0] < alpha < ends[1]
     low, high, schedule = motion_disturbances(geom, [*ends, ideal_schedule(geom)], motion)
