@@ -1090,6 +1090,42 @@ def _print_analysis(analysis: PoleZeroAnalysis) -> None:
     )
 
 
+@cli.command("schedule")
+@click.argument("fits", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@_out_option("Schedule to write: .csv (the controller's table) or .json (refuses to overwrite).")
+@click.option(
+    "--step-deg",
+    type=_Finite(min=0.01, max=90.0),
+    default=1.0,
+    show_default=True,
+    help="Angle step of the CSV table [deg].",
+)
+def schedule_command(fits: tuple[str, ...], out: str, step_deg: float) -> None:
+    """Build the gain schedule alpha*(theta) from one FIT file per angle (docs/schedule.md)."""
+    from .batch.schedule import read_schedule_inputs, write_schedule
+
+    if os.path.lexists(out):  # fails fast; the write never overwrites
+        raise InputFileError(f"{out!r} already exists; refusing to overwrite it")
+    inputs = read_schedule_inputs(fits)
+    schedule = inputs.schedule()
+    write_schedule(schedule, out, step_deg=step_deg)
+    click.echo("angle_deg  alpha      95 % interval          rho      source")
+    for p in schedule.points:
+        lo, hi = p.interval95()
+        click.echo(
+            f"{p.angle_deg:9g}  {p.alpha:<9.5g}  [{lo:.5g}, {hi:.5g}]{'':<4}  {p.rho:<7.4g}  "
+            f"{p.source}"
+        )
+    lo, hi = schedule.angle_range_deg
+    click.echo(
+        f"interpolant: degree {schedule.degree} in log alpha over {lo:g}-{hi:g} deg "
+        "(not extrapolated)"
+    )
+    for line in (*inputs.skipped, *schedule.notes):
+        click.echo(f"note: {line}")
+    click.echo(f"wrote {out}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI in-process and return its exit code.
 

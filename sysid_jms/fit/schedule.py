@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,11 +46,15 @@ from numpy.typing import ArrayLike, NDArray
 from ..exceptions import FitError
 from .solve import Z95
 
+if TYPE_CHECKING:
+    from .result import FitResult
+
 __all__ = [
     "SCHEDULE_SCHEMA_VERSION",
     "Schedule",
     "SchedulePoint",
     "build_schedule",
+    "point_from_fit",
     "schedule_csv",
 ]
 
@@ -413,3 +417,34 @@ def schedule_csv(schedule: Schedule, *, step_deg: float = 1.0) -> str:
         flag = int(round(float(a), 9) in measured)
         lines.append(f"{SCHEDULE_SCHEMA_VERSION},{a:.6g},{v:.8g},{lo_:.8g},{hi_:.8g},{flag}")
     return "\n".join(lines) + "\n"
+
+
+def point_from_fit(fit: FitResult, *, source: str = "") -> SchedulePoint:
+    """Return the schedule point of a fit at one angle of a sweep across angles.
+
+    Raises
+    ------
+    FitError
+        If the fit has no operating point (it is not at one angle of such a
+        sweep), or does not determine the ideal gain (the message says why,
+        e.g. a dedicated sweep alone).
+    """
+    name = source or "the fit"
+    op = fit.operating_point
+    if op is None:
+        raise FitError(
+            f"{name} has no operating point: it is not a fit at one angle of a sweep across "
+            "angles (angles_deg)"
+        )
+    gain = fit.ideal_gain
+    if gain is None or gain.value is None or gain.stderr is None or not gain.determined:
+        advice = gain.advice if gain is not None and gain.advice else "not determined"
+        raise FitError(f"{name} at {op.angle_deg:g} deg: the ideal gain is {advice}")
+    return SchedulePoint(
+        op.angle_deg,
+        gain.value,
+        gain.stderr,
+        op.rho if op.rho is not None else 1.0,
+        op.rho_sigma if op.rho_sigma is not None else 0.0,
+        source,
+    )
