@@ -260,7 +260,11 @@ def excitation_command(protocol_file: str, out: str) -> None:
 )
 @click.option("--resume", is_flag=True, help="Continue an incomplete archive.")
 @click.option(
-    "--rig", "rig_name", default=None, metavar="sim|lsl[:NAME]", help="Override the protocol's rig."
+    "--rig",
+    "rig_name",
+    default=None,
+    metavar="sim|sim-elbow|lsl[:NAME]",
+    help="Override the protocol's rig.",
 )
 @click.option(
     "--speed",

@@ -154,7 +154,9 @@ def identify(
     protocols : sequence of path
         Sweep protocols, e.g. the dedicated and the decoupled elbow sweeps.
     out_dir : path
-        Receives ``<protocol>.h5`` archives, ``frf.csv``, ``FIT.json`` and ``report.html``.
+        Receives ``<protocol>.h5`` archives, ``frf.csv``, ``FIT.json`` and ``report.html``
+        (for protocols across angles, one ``FIT_<angle>deg.json`` per angle instead of
+        ``FIT.json``, and the report of the first angle).
     rig : str, optional
         Override the protocols' rig (``sim``).
     seed : int, optional

@@ -8,6 +8,10 @@ of this point with part ``b`` of the other's, in the product of their units).
 Schema 2 added them and a ``schema_version`` column to the CSV; schema-1
 files (and CSVs without the columns) still read, as uncorrelated parts
 without cross terms.
+FRFs measured at an angle (a sweep across angles) also carry their operating
+point, one value per FRF (:data:`~sysid_jms.frf.response.ANGLE_COLUMNS`:
+CSV columns repeated on each row, HDF5 group attributes); files without them
+read with no angle.
 
 Both are written through :mod:`sysid_jms._files` (a temporary file in a
 private folder, published without overwriting anything; CSV via
