@@ -213,6 +213,13 @@ def test_the_shipped_angles_protocol_plans_five_angles():
     assert protocol.angles_deg == (30.0, 50.0, 70.0, 90.0, 110.0) and protocol.alpha == 0
     assert len(steps) == 5 * len(protocol.frequencies.values_hz)
     assert build_sequence(protocol).total_duration_s < 300
+    twin = load_protocol(ROOT / "protocols" / "elbow_fe_angles_decoupled.toml")
+    assert (twin.alpha, twin.angles_deg, twin.frequencies) == (
+        1.5,
+        protocol.angles_deg,
+        protocol.frequencies,
+    )
+    assert build_sequence(twin).n_samples == build_sequence(protocol).n_samples
 
 
 # --- sequence ------------------------------------------------------------------------------
