@@ -254,6 +254,36 @@ def test_a_protocol_without_angles_plans_as_before():
     assert [dataclasses.asdict(s)["angle_deg"] for s in plan.steps] == [None] * len(plan.steps)
 
 
+def _plan_digest(sequence):
+    """SHA-256 of a plan's steps (their fields before the angles) and segments, as text."""
+    import hashlib
+
+    fields = [f.name for f in dataclasses.fields(sequence.steps[0]) if f.name != "angle_deg"]
+    rows = [tuple(getattr(s, k) for k in fields) for s in sequence.steps]
+    rows += [dataclasses.astuple(g) for g in sequence.segments]
+    return hashlib.sha256(repr(rows).encode()).hexdigest()[:16]
+
+
+@pytest.mark.parametrize(
+    "name, digest",
+    [
+        ("test", "7fd0c9d8f940eb48"),
+        ("elbow_fe_dedicated", "c08828a6e7df2a5c"),
+        ("elbow_fe_decoupled", "a9ca47480504b21e"),
+        ("smoke", "76482525ffcd9f1d"),
+    ],
+)
+def test_single_angle_plans_are_the_same_to_the_bit_as_before_the_angles(name, digest):
+    """The digests were computed by the code before angles existed (main at fce25a2)."""
+    from sysid_jms.excitation import load_protocol
+
+    if name == "test":
+        protocol = parse_protocol(protocol_text())
+    else:
+        protocol = load_protocol(ROOT / "protocols" / f"{name}.toml")
+    assert _plan_digest(build_sequence(protocol)) == digest
+
+
 def test_the_sweep_bound_counts_every_angle():
     """50 angles of a 1006 s step pass the 12 h bound of a sweep; one angle does not."""
     angles = list(range(0, 150, 3))
@@ -392,8 +422,9 @@ def test_frf_files_keep_the_angle_and_old_files_read(tmp_path, capsys):
 
     frame = pd.read_csv(tmp_path / "f.csv")
     assert set(frame["angle_deg"]) == {40.0, 80.0} and "rho_sigma" in frame
-    one = estimate_archive(sorted((ROOT / "data").glob("*.h5"))[0])
-    write_frf(one, tmp_path / "one.csv")
+    flat = tmp_path / "flat.h5"
+    record_sweep(parse_protocol(protocol_text(freqs="[11.0]")), flat, rig=SimulatedRig(), seed=0)
+    write_frf(estimate_archive(flat), tmp_path / "one.csv")
     assert "angle_deg" not in pd.read_csv(tmp_path / "one.csv")
     assert all(f.angle_deg is None for f in read_frf(tmp_path / "one.csv"))
     assert main(["estimate", str(path), "--out", str(tmp_path / "cli.csv")]) == 0
@@ -411,6 +442,8 @@ def test_combine_ratios_weights_by_inverse_variance():
 
 
 FIT_FREQS = "[1.5, 4.0, 9.0, 14.0, 25.0, 45.0, 70.0]"
+#: For the tests of what the commands write, not of the fit: the dampings and delay fixed.
+QUICK = [f"--fix={k}={getattr(BASE, k)!r}" for k in ("c_el", "c_ag", "c_ant", "tau")]
 
 
 @pytest.fixture(scope="module")
@@ -496,7 +529,7 @@ def test_fit_cli_across_angles(two_sweeps, tmp_path, capsys):
     assert "no data at 60 deg; the inputs hold 40, 80 deg" in capsys.readouterr().err
     assert not (tmp_path / "F.json").exists()
     with bounded(240):
-        assert main(["fit", *inputs, "--out-dir", str(tmp_path / "fits")]) == 0
+        assert main(["fit", *inputs, "--out-dir", str(tmp_path / "fits"), *QUICK]) == 0
     written = sorted(p.name for p in (tmp_path / "fits").iterdir())
     assert (
         written
@@ -533,7 +566,7 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
     protocol.write_text(angle_protocol("[80, 40]", freqs="[2.0, 8.0, 25.0, 60.0]"))
     out = tmp_path / "run"
     with bounded(300):
-        assert main(["run", str(protocol), "--out", str(out)]) == 0
+        assert main(["run", str(protocol), "--out", str(out), *QUICK]) == 0
     assert "fits, one per angle: FIT_80deg.json, FIT_40deg.json" in capsys.readouterr().out
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(
@@ -547,5 +580,5 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
     (out / "FIT_40deg.json").unlink()
     (out / "report.html").unlink()
     with bounded(300):
-        assert main(["run", str(protocol), "--out", str(out), "--resume"]) == 0
+        assert main(["run", str(protocol), "--out", str(out), "--resume", *QUICK]) == 0
     assert (out / "FIT_40deg.json").exists() and (out / "report.html").exists()
