@@ -26,6 +26,7 @@ from sysid_jms.acquisition.sim import SensorModel
 from sysid_jms.archive import iter_steps, read_info, record_sweep
 from sysid_jms.batch.pipeline import fit_by_angle, fit_file_name
 from sysid_jms.cli import main
+from sysid_jms.exceptions import RigError
 from sysid_jms.excitation import build_sequence, parse_protocol
 from sysid_jms.fit import FitResult, FitSettings
 from sysid_jms.fit.records import HeldAngle
@@ -367,6 +368,21 @@ def test_an_interrupted_sweep_resumes_moving_to_the_missing_steps_angle(tmp_path
     assert [s for s, _ in a] == [s for s, _ in b]
     for (_, x), (_, y) in zip(a, b, strict=True):
         assert all(np.array_equal(x[k], y[k], equal_nan=True) for k in x)
+
+
+def test_a_hold_record_of_another_angle_stops_the_sweep_keeping_the_steps_before(tmp_path):
+    class Astray(AngleRig):
+        def play(self, sequence, index, *, dwell=None):
+            recording = super().play(sequence, index)
+            if index == 2:
+                hold = {**recording.hold, "angle_deg": 55.0}
+                recording = dataclasses.replace(recording, hold=hold)
+            return recording
+
+    path = tmp_path / "a.h5"
+    with pytest.raises(RigError, match="step 2 holding 55 deg, where the plan puts it at 80"):
+        record_sweep(parse_protocol(angle_protocol(freqs="[3.0, 11.0]")), path, rig=Astray())
+    assert len(read_info(path).steps) == 2
 
 
 def test_a_resume_refuses_steps_recorded_at_other_angles(tmp_path, capsys):

@@ -231,11 +231,23 @@ def record_sweep(
                     ) from None
                 raise stopped(recording.abort_reason, step.index, f"{done} and records the cause")
             reason = "fixed" if dwell is None else _checked(rig, index, dwell, recording)
+            _check_hold(rig, step, recording)
             writer.write_step(step, recording, dwell_stop=reason)
             if on_step is not None:
                 on_step(step, recording)
         writer.finish()
     return Path(path)
+
+
+def _check_hold(rig: Rig, step: Step, recording: Recording) -> None:
+    """Refuse a hold record of another angle than the step's (the rig played it elsewhere)."""
+    held = None if recording.hold is None else recording.hold["angle_deg"]
+    if step.angle_deg is None or held is None or abs(held - step.angle_deg) <= 1e-6:
+        return
+    raise RigError(
+        f"the {rig.kind} rig played step {step.index} holding {held:g} deg, where the plan "
+        f"puts it at {step.angle_deg:g} deg"
+    )
 
 
 def _checked(rig: Rig, index: int, dwell: _Dwell, recording: Recording) -> str:
