@@ -26,6 +26,7 @@ from sysid_jms.acquisition.sim import SensorModel
 from sysid_jms.archive import iter_steps, read_info, record_sweep
 from sysid_jms.batch.pipeline import fit_by_angle, fit_file_name
 from sysid_jms.cli import main
+from sysid_jms.exceptions import RigError
 from sysid_jms.excitation import build_sequence, parse_protocol
 from sysid_jms.fit import FitResult, FitSettings
 from sysid_jms.fit.records import HeldAngle
@@ -205,15 +206,21 @@ def test_open_rig_draws_the_hidden_geometry_from_its_seed(monkeypatch):
     assert made["geometry"] is None and made["seed"] == 1
 
 
-@pytest.mark.parametrize(("name", "alpha"), [("dedicated", 0.0), ("decoupled", 1.5)])
-def test_the_shipped_angles_protocols_plan_five_angles(name, alpha):
+def test_the_shipped_angles_protocol_plans_five_angles():
     from sysid_jms.excitation import load_protocol
 
-    protocol = load_protocol(ROOT / "protocols" / f"elbow_fe_angles_{name}.toml")
+    protocol = load_protocol(ROOT / "protocols" / "elbow_fe_angles.toml")
     steps = build_sequence(protocol).steps
-    assert protocol.angles_deg == (30.0, 50.0, 70.0, 90.0, 110.0) and protocol.alpha == alpha
+    assert protocol.angles_deg == (30.0, 50.0, 70.0, 90.0, 110.0) and protocol.alpha == 0
     assert len(steps) == 5 * len(protocol.frequencies.values_hz)
     assert build_sequence(protocol).total_duration_s < 300
+    twin = load_protocol(ROOT / "protocols" / "elbow_fe_angles_decoupled.toml")
+    assert (twin.alpha, twin.angles_deg, twin.frequencies) == (
+        1.5,
+        protocol.angles_deg,
+        protocol.frequencies,
+    )
+    assert build_sequence(twin).n_samples == build_sequence(protocol).n_samples
 
 
 # --- sequence ------------------------------------------------------------------------------
@@ -246,6 +253,36 @@ def test_a_protocol_without_angles_plans_as_before():
     assert plan.steps == again.steps and plan.segments == again.segments
     assert parse_protocol(text).angles_deg is None
     assert [dataclasses.asdict(s)["angle_deg"] for s in plan.steps] == [None] * len(plan.steps)
+
+
+def _plan_digest(sequence):
+    """SHA-256 of a plan's steps (their fields before the angles) and segments, as text."""
+    import hashlib
+
+    fields = [f.name for f in dataclasses.fields(sequence.steps[0]) if f.name != "angle_deg"]
+    rows = [tuple(getattr(s, k) for k in fields) for s in sequence.steps]
+    rows += [dataclasses.astuple(g) for g in sequence.segments]
+    return hashlib.sha256(repr(rows).encode()).hexdigest()[:16]
+
+
+@pytest.mark.parametrize(
+    "name, digest",
+    [
+        ("test", "7fd0c9d8f940eb48"),
+        ("elbow_fe_dedicated", "c08828a6e7df2a5c"),
+        ("elbow_fe_decoupled", "a9ca47480504b21e"),
+        ("smoke", "76482525ffcd9f1d"),
+    ],
+)
+def test_single_angle_plans_are_the_same_to_the_bit_as_before_the_angles(name, digest):
+    """The digests were computed by the code before angles existed (main at fce25a2)."""
+    from sysid_jms.excitation import load_protocol
+
+    if name == "test":
+        protocol = parse_protocol(protocol_text())
+    else:
+        protocol = load_protocol(ROOT / "protocols" / f"{name}.toml")
+    assert _plan_digest(build_sequence(protocol)) == digest
 
 
 def test_the_sweep_bound_counts_every_angle():
@@ -333,6 +370,21 @@ def test_an_interrupted_sweep_resumes_moving_to_the_missing_steps_angle(tmp_path
         assert all(np.array_equal(x[k], y[k], equal_nan=True) for k in x)
 
 
+def test_a_hold_record_of_another_angle_stops_the_sweep_keeping_the_steps_before(tmp_path):
+    class Astray(AngleRig):
+        def play(self, sequence, index, *, dwell=None):
+            recording = super().play(sequence, index)
+            if index == 2:
+                hold = {**recording.hold, "angle_deg": 55.0}
+                recording = dataclasses.replace(recording, hold=hold)
+            return recording
+
+    path = tmp_path / "a.h5"
+    with pytest.raises(RigError, match="step 2 holding 55 deg, where the plan puts it at 80"):
+        record_sweep(parse_protocol(angle_protocol(freqs="[3.0, 11.0]")), path, rig=Astray())
+    assert len(read_info(path).steps) == 2
+
+
 def test_a_resume_refuses_steps_recorded_at_other_angles(tmp_path, capsys):
     text = angle_protocol("[40, 80]", freqs="[3.0, 11.0]")
     part = tmp_path / "part.h5"
@@ -386,8 +438,9 @@ def test_frf_files_keep_the_angle_and_old_files_read(tmp_path, capsys):
 
     frame = pd.read_csv(tmp_path / "f.csv")
     assert set(frame["angle_deg"]) == {40.0, 80.0} and "rho_sigma" in frame
-    one = estimate_archive(sorted((ROOT / "data").glob("*.h5"))[0])
-    write_frf(one, tmp_path / "one.csv")
+    flat = tmp_path / "flat.h5"
+    record_sweep(parse_protocol(protocol_text(freqs="[11.0]")), flat, rig=SimulatedRig(), seed=0)
+    write_frf(estimate_archive(flat), tmp_path / "one.csv")
     assert "angle_deg" not in pd.read_csv(tmp_path / "one.csv")
     assert all(f.angle_deg is None for f in read_frf(tmp_path / "one.csv"))
     assert main(["estimate", str(path), "--out", str(tmp_path / "cli.csv")]) == 0
@@ -405,6 +458,8 @@ def test_combine_ratios_weights_by_inverse_variance():
 
 
 FIT_FREQS = "[1.5, 4.0, 9.0, 14.0, 25.0, 45.0, 70.0]"
+#: For the tests of what the commands write, not of the fit: the dampings and delay fixed.
+QUICK = [f"--fix={k}={getattr(BASE, k)!r}" for k in ("c_el", "c_ag", "c_ant", "tau")]
 
 
 @pytest.fixture(scope="module")
@@ -490,7 +545,7 @@ def test_fit_cli_across_angles(two_sweeps, tmp_path, capsys):
     assert "no data at 60 deg; the inputs hold 40, 80 deg" in capsys.readouterr().err
     assert not (tmp_path / "F.json").exists()
     with bounded(240):
-        assert main(["fit", *inputs, "--out-dir", str(tmp_path / "fits")]) == 0
+        assert main(["fit", *inputs, "--out-dir", str(tmp_path / "fits"), *QUICK]) == 0
     written = sorted(p.name for p in (tmp_path / "fits").iterdir())
     assert (
         written
@@ -527,7 +582,7 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
     protocol.write_text(angle_protocol("[80, 40]", freqs="[2.0, 8.0, 25.0, 60.0]"))
     out = tmp_path / "run"
     with bounded(300):
-        assert main(["run", str(protocol), "--out", str(out)]) == 0
+        assert main(["run", str(protocol), "--out", str(out), *QUICK]) == 0
     assert "fits, one per angle: FIT_80deg.json, FIT_40deg.json" in capsys.readouterr().out
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(
@@ -541,5 +596,5 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
     (out / "FIT_40deg.json").unlink()
     (out / "report.html").unlink()
     with bounded(300):
-        assert main(["run", str(protocol), "--out", str(out), "--resume"]) == 0
+        assert main(["run", str(protocol), "--out", str(out), "--resume", *QUICK]) == 0
     assert (out / "FIT_40deg.json").exists() and (out / "report.html").exists()
