@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 
 import h5py
 import numpy as np
@@ -497,7 +496,7 @@ def test_fit_per_angle_recovers_each_angles_parameters(angle_fits):
         point = result.operating_point
         assert point.angle_deg == angle and point.alpha_physical == (0.0, 1.5)
         assert point.rho == pytest.approx(rho_at(angle)) and point.r_ant_m == 0.02
-        assert point.rho_sigma == pytest.approx(0.002 / math.sqrt(2))  # two sweeps' records
+        assert point.rho_sigma == 0.002  # the decoupled sweep's record
         gains = sorted({d.alpha for d in result.datasets})
         assert gains == [0.0, pytest.approx(1.5 / rho_at(angle))]
         for name in ("k_ag", "m_el", "k_theta", "k_ant"):
@@ -508,6 +507,30 @@ def test_fit_per_angle_recovers_each_angles_parameters(angle_fits):
         )
 
 
+def test_the_physical_ideal_gain_does_not_depend_on_the_ratio_used(two_sweeps, angle_fits):
+    """rho alpha* is the same whatever rho the data were converted with (docs/fit.md).
+
+    The decoupled data of 80 deg are refitted as if the rig had measured a
+    ratio 5 % too large: the fitted k_ag moves by the 5 %, rho alpha* by far
+    less than its own standard error.
+    """
+    csv, frfs = two_sweeps
+    wrong = [
+        dataclasses.replace(f, rho=f.rho * 1.05, alpha=f.alpha / 1.05) if f.alpha else f
+        for f in frfs
+        if f.angle_deg == 80.0
+    ]
+    with bounded(120):
+        (off,) = fit_by_angle([csv], FitSettings(), frfs=wrong).values()
+    right = angle_fits[80.0]
+    assert off.operating_point.rho == pytest.approx(1.05 * right.operating_point.rho)
+    k_ag = off.parameters["k_ag"].value / right.parameters["k_ag"].value
+    assert k_ag == pytest.approx(1.05, rel=2e-3)
+    physical = [r.operating_point.rho * r.ideal_gain.value for r in (off, right)]
+    se = right.operating_point.rho * right.ideal_gain.stderr
+    assert abs(physical[0] - physical[1]) < 0.2 * se
+
+
 def test_fit_json_keeps_the_operating_point_and_old_ones_read(angle_fits, tmp_path):
     result = angle_fits[80.0]
     out = result.write_json(tmp_path / "FIT_80deg.json")
@@ -516,7 +539,7 @@ def test_fit_json_keeps_the_operating_point_and_old_ones_read(angle_fits, tmp_pa
     assert data["operating_point"] == {
         "angle_deg": 80.0,
         "rho": pytest.approx(rho_at(80.0)),
-        "rho_sigma": pytest.approx(0.002 / math.sqrt(2)),
+        "rho_sigma": 0.002,
         "r_ant_m": 0.02,
         "alpha_physical": [0.0, 1.5],
     }

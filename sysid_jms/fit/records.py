@@ -854,14 +854,16 @@ class HeldAngle:
     angle_deg : float
         Joint angle the data were measured at [deg].
     rho : float or None
-        The moment-arm ratio r_ag / r_ant the rig measured there (combined
-        over the inputs, :func:`~sysid_jms.frf.archive.combine_ratios`); the
-        datasets' ``alpha`` is the paper's gain, ``alpha_physical / rho``.
-        None when the rig gave none (dedicated data only).
+        The moment-arm ratio r_ag / r_ant the rig measured there: the one
+        the decoupled data's paper gain ``alpha_physical / rho`` was
+        converted with (several decoupled sweeps' ratios combined by
+        :func:`~sysid_jms.frf.archive.combine_ratios`; with dedicated data
+        only, theirs). None when the rig gave none.
     rho_sigma : float or None
-        Standard uncertainty of ``rho``. It is not in the fit's intervals
-        (the fit takes ``rho`` as exact); a gain schedule carries it into
-        the physical gain, ``alpha_phys* = rho alpha*``.
+        Standard uncertainty of ``rho``. The physical ideal gain ``rho
+        alpha*`` does not depend on it (with one decoupled sweep the ratio
+        cancels: docs/fit.md); the fitted k_ag and k_theta do, and their
+        intervals leave it out.
     r_ant_m : float or None
         The antagonist's moment arm measured there [m] (the position's
         scale: x_EL = r_ant d theta).
@@ -905,12 +907,15 @@ class HeldAngle:
 
         angles = {f.angle_deg for f in frfs}
         _check(len(angles) == 1 and None not in angles, f"one angle expected, got {angles}")
-        # one record per dataset (a sweep's outputs share theirs), each sweep's its own
+        # one record per dataset (a sweep's outputs share theirs); the ratio is that of the
+        # decoupled sweeps when there are any: the one their paper gain was converted with, so
+        # that rho times the fitted ideal gain is free of the ratio's error
+        decoupled = [f for f in frfs if f.alpha_physical and f.rho is not None]
         ratios: dict[str, tuple[float, float | None]] = {}
         arms: dict[str, float] = {}
         gains: dict[float, None] = {}
         for f in frfs:
-            if f.rho is not None:
+            if f.rho is not None and (not decoupled or any(f is d for d in decoupled)):
                 ratios[f.dataset] = (f.rho, f.rho_sigma)
             if f.r_ant_m is not None:
                 arms[f.dataset] = f.r_ant_m
