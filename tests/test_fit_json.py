@@ -245,11 +245,11 @@ def test_missing_key(capsys, tmp_path, path, needle):
 @pytest.mark.parametrize(
     ("version", "needle"),
     [
-        (3, "schema_version 3 is newer than this sysid_jms reads (1, 2); update sysid_jms"),
-        (0, "schema_version: expected one of 1, 2, got 0"),
-        ("1", "schema_version: expected one of 1, 2, got the string '1'"),
-        (True, "schema_version: expected one of 1, 2, got true"),
-        (1.5, "schema_version: expected one of 1, 2, got 1.5"),
+        (4, "schema_version 4 is newer than this sysid_jms reads (1, 2, 3); update sysid_jms"),
+        (0, "schema_version: expected one of 1, 2, 3, got 0"),
+        ("1", "schema_version: expected one of 1, 2, 3, got the string '1'"),
+        (True, "schema_version: expected one of 1, 2, 3, got true"),
+        (1.5, "schema_version: expected one of 1, 2, 3, got 1.5"),
     ],
 )
 def test_wrong_schema_version(capsys, tmp_path, version, needle):

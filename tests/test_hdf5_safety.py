@@ -328,7 +328,7 @@ def replace_dataset(path, where, name, **create):
         (lambda p: set_attr(p, "/", "complete", "yes"), "'complete' must be true or false"),
         (lambda p: set_attr(p, "/", "protocol_name", 7), "'protocol_name' must be text, got 7"),
         (lambda p: set_attr(p, "/", "schema_version", None), "'schema_version' is missing"),
-        (lambda p: set_attr(p, "/", "schema_version", 3), "schema version 3; this sysid_jms"),
+        (lambda p: set_attr(p, "/", "schema_version", 4), "schema version 4; this sysid_jms"),
         (lambda p: set_attr(p, "/", "n_steps_planned", 2**62), "'n_steps_planned' must be"),
         (
             lambda p: set_attr(p, "steps/0002", "index", 3),

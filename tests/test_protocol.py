@@ -142,7 +142,7 @@ def test_a_fifo_or_a_device_is_refused_before_it_is_read(tmp_path):
 
 def test_every_shipped_protocol_and_example_parses_and_plans():
     files = sorted(PROTOCOLS.glob("*.toml")) + sorted((ROOT / "data").glob("*.toml"))
-    assert len(files) == 6
+    assert len(files) == 8
     for path in files:
         protocol = load_protocol(path)
         assert re.fullmatch(NAME_PATTERN, protocol.name)

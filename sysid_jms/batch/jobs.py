@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
+from ..exceptions import FitError
 from ..fit import FitResult, FitSettings, fit
 from ..frf import FrequencyResponse, describe_input, load_frfs
 
@@ -39,6 +40,12 @@ def fit_inputs(
 
     if frfs is None:
         frfs = [frf for path in paths for frf in load_frfs(path)]
+    angles = sorted({f.angle_deg for f in frfs if f.angle_deg is not None})
+    if len(angles) > 1:
+        raise FitError(
+            f"the inputs hold data at {len(angles)} angles ({', '.join(f'{a:g}' for a in angles)} "
+            "deg); each angle is fitted on its own"
+        )
     result = fit(frfs, **settings.fit_options())
     provenance = {
         "software_version": __version__,

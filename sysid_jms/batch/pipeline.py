@@ -71,6 +71,14 @@ def fit_file_name(angle_deg: float) -> str:
     return f"FIT_{angle_deg:g}deg.json"
 
 
+#: Outputs a fit at an angle leaves out: the position channel there is the joint angle
+#: scaled by a measured moment arm, and that scale's error (1e-4 to 5e-4 on the simulated
+#: elbow, percent on a real one) is larger than the position points' own sigma; fitted, it
+#: biased the ideal gain by 2-4 standard errors. The tension data determine every parameter
+#: of the two gains' fit without it (docs/fit.md).
+UNCALIBRATED = ("position",)
+
+
 def fit_by_angle(
     paths: Sequence[str | Path],
     settings: FitSettings,
@@ -79,6 +87,8 @@ def fit_by_angle(
     angles: Sequence[float] | None = None,
 ) -> dict[float | None, FitResult]:
     """Fit the inputs, each angle separately (every input's FRFs at that angle jointly).
+
+    At an angle the fit uses the tension outputs only (:data:`UNCALIBRATED`).
 
     Parameters
     ----------
@@ -120,7 +130,13 @@ def fit_by_angle(
         groups = {a: groups[a] for a in angles}
     out: dict[float | None, FitResult] = {}
     for angle, members in groups.items():
-        result = fit_inputs(paths, settings, frfs=members)
+        used = members if angle is None else [m for m in members if m.output not in UNCALIBRATED]
+        if not used:
+            raise FitError(
+                f"at {angle:g} deg the inputs hold only {', '.join(UNCALIBRATED)} data, which a "
+                "fit at an angle does not use (docs/fit.md)"
+            )
+        result = fit_inputs(paths, settings, frfs=used)
         if angle is not None:
             result = dataclasses.replace(result, operating_point=HeldAngle.from_frfs(members))
         out[angle] = result

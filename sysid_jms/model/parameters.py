@@ -260,7 +260,7 @@ def parse_assignment(text: str) -> tuple[str, float]:
 #: A FIT.json's format and the schema versions read (as in sysid_jms.fit, which model
 #: cannot import: it is a later stage).
 _FIT_FORMAT = "sysid_jms.fit"
-_FIT_VERSIONS = (1, 2)
+_FIT_VERSIONS = (1, 2, 3)
 
 
 def load_parameters(path: str | Path) -> Parameters:
