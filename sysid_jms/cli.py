@@ -1106,7 +1106,7 @@ def _print_analysis(analysis: PoleZeroAnalysis) -> None:
 )
 def schedule_command(fits: tuple[str, ...], out: str, step_deg: float) -> None:
     """Build the gain schedule alpha*(theta) from one FIT file per angle (docs/schedule.md)."""
-    from .batch.schedule import read_schedule_inputs, write_schedule
+    from .fit.schedule_files import read_schedule_inputs, write_schedule
 
     if os.path.lexists(out):  # fails fast; the write never overwrites
         raise InputFileError(f"{out!r} already exists; refusing to overwrite it")

@@ -56,6 +56,9 @@ class RunOutputs:
         The fit of ``fit``.
     fits : tuple of Path
         Every FIT file written: ``(fit,)``, or one per angle in the order measured.
+    schedule : tuple of Path
+        Across angles, ``schedule.csv`` and ``schedule.json`` (docs/schedule.md);
+        empty otherwise, or when no angle's fit gives a point.
     """
 
     archives: tuple[Path, ...]
@@ -64,6 +67,7 @@ class RunOutputs:
     report: Path
     result: FitResult
     fits: tuple[Path, ...] = ()
+    schedule: tuple[Path, ...] = ()
 
 
 def fit_file_name(angle_deg: float) -> str:
@@ -247,11 +251,29 @@ def identify(
             if unreadable is not None and not _reads(path):
                 raise unreadable from None  # not a stub a new sweep may replace: say why
             raise exc from None
-    return _results(paths, out, settings or FitSettings(), on_phase or (lambda _: None))
+    return _results(
+        paths, out, settings or FitSettings(), on_phase or (lambda _: None), _truth(loaded, rig)
+    )
+
+
+def _truth(loaded: Sequence[Protocol], rig: str | None) -> object | None:
+    """Return the simulated elbow's true geometry when every sweep ran on the same one."""
+    specs = {p.rig for p in loaded}
+    if len(specs) != 1 or (rig is not None and rig.split(":", 1)[0] != "sim-elbow"):
+        return None
+    spec = next(iter(specs))
+    if spec.kind != "sim-elbow" and rig is None:
+        return None
+    with open_rig(spec, override=rig, seed=0) as r:
+        return getattr(r, "geometry", None)
 
 
 def _results(
-    archives: list[Path], out: Path, settings: FitSettings, on_phase: Callable[[str], None]
+    archives: list[Path],
+    out: Path,
+    settings: FitSettings,
+    on_phase: Callable[[str], None],
+    geometry: object | None = None,
 ) -> RunOutputs:
     """Write frf.csv, the FIT file(s) and report.html, each only if it is missing."""
     frf_path, report = out / "frf.csv", out / "report.html"
@@ -278,12 +300,60 @@ def _results(
         result = next(iter(fit_by_angle(archives, settings, frfs=subset).values()))
         result.write_json(fit_path)
         results.append(result)
-    if not os.path.lexists(report):
+    schedule: tuple[Path, ...] = ()
+    if angles is not None:
+        schedule = _schedule(fit_paths, out, report, geometry, on_phase)
+    elif not os.path.lexists(report):
         on_phase(f"writing {report.name}")
         write_report([fit_paths[0]], report)
     return RunOutputs(
-        tuple(archives), frf_path, fit_paths[0], report, results[0], fits=tuple(fit_paths)
+        tuple(archives),
+        frf_path,
+        fit_paths[0],
+        report,
+        results[0],
+        fits=tuple(fit_paths),
+        schedule=schedule,
     )
+
+
+def _schedule(
+    fit_paths: list[Path],
+    out: Path,
+    report: Path,
+    geometry: object | None,
+    on_phase: Callable[[str], None],
+) -> tuple[Path, ...]:
+    """Across angles: the schedule's files and the report, each only if it is missing.
+
+    With no angle's fit giving a point, there is no schedule and the report is
+    the first angle's (its verdict says why).
+    """
+    from ..fit.schedule_files import read_schedule_inputs, write_schedule
+    from ..report.render import write_angles_report
+
+    try:
+        schedule = read_schedule_inputs(fit_paths).schedule()
+    except FitError:
+        if not os.path.lexists(report):
+            on_phase(f"writing {report.name} (no angle determines the ideal gain)")
+            write_report([fit_paths[0]], report)
+        return ()
+    written = []
+    for name in ("schedule.csv", "schedule.json"):
+        if not os.path.lexists(out / name):
+            write_schedule(schedule, out / name)
+        written.append(out / name)
+    if not os.path.lexists(report):
+        check = ()
+        if geometry is not None:
+            from ..report.angles import check_rows
+
+            on_phase("checking the schedule on the simulated elbow's nonlinear model")
+            check = tuple(check_rows(geometry, schedule))
+        on_phase(f"writing {report.name}")
+        write_angles_report(fit_paths, report, check=check)
+    return tuple(written)
 
 
 def _run_angles(archives: list[Path]) -> list[float] | None:

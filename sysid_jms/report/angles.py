@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from ..model.bandwidth import control_metrics
 from .bands import metric_intervals
 from .document import Block, _figure
 
-__all__ = ["MotionCheckRow", "angle_blocks", "mid_range_alpha"]
+__all__ = ["MotionCheckRow", "angle_blocks", "check_rows", "mid_range_alpha"]
 
 #: Parameters drawn against the angle (tendon-side, as fitted).
 ANGLE_PARAMETERS = ("k_ag", "k_ant", "k_theta", "m_el", "c_el", "tau")
@@ -52,6 +53,45 @@ class MotionCheckRow:
     case: str
     rms_deg: float
     peak_deg: float
+
+
+def check_rows(geometry: Any, schedule: Schedule) -> list[MotionCheckRow]:
+    """Run the time-domain check of a schedule on a simulated elbow (docs/elbow.md).
+
+    A minimum-jerk flexion across the schedule's range and back, with the
+    tension-control test signal on top, on the elbow's nonlinear model: the
+    joint disturbance with dedicated control, with the best fixed gain for
+    that motion (found on the true elbow, so the fairest fixed gain there is)
+    and with the measured schedule (held at its end values beyond the
+    measured range, as a controller would).
+
+    Parameters
+    ----------
+    geometry : ElbowGeometry
+        The simulated elbow's true geometry.
+    schedule : Schedule
+
+    Returns
+    -------
+    list of MotionCheckRow
+        Dedicated, best fixed gain, schedule.
+    """
+    from ..model.elbow_check import Motion, best_fixed_alpha, motion_disturbances
+
+    lo, hi = schedule.angle_range_deg
+    motion = Motion(start_deg=lo, stop_deg=hi)
+
+    def scheduled(theta_rad: Any) -> Any:
+        a = np.clip(np.degrees(np.asarray(theta_rad, dtype=float)), lo, hi)
+        return schedule.evaluate(a.ravel())[0].reshape(a.shape)
+
+    best, _ = best_fixed_alpha(geometry, motion)
+    dedicated, fixed, ours = motion_disturbances(geometry, [0.0, best, scheduled], motion)
+    return [
+        MotionCheckRow("dedicated control (alpha = 0)", dedicated.rms_deg, dedicated.peak_deg),
+        MotionCheckRow(f"best fixed alpha = {best:.4g}", fixed.rms_deg, fixed.peak_deg),
+        MotionCheckRow("the measured schedule", ours.rms_deg, ours.peak_deg),
+    ]
 
 
 def mid_range_alpha(schedule: Schedule) -> tuple[float, float]:
@@ -250,12 +290,12 @@ def angle_blocks(
             )
         )
         if len(check) >= 2 and check[-1].rms_deg > 0:
-            ratio = check[0].rms_deg / check[-1].rms_deg
+            ratio = check[-2].rms_deg / check[-1].rms_deg
             blocks.append(
                 Block(
                     "text",
-                    f"The schedule reduces the RMS disturbance {ratio:.2g} times against "
-                    f"{check[0].case}.",
+                    f"The schedule reduces the RMS disturbance {ratio:.3g} times against the "
+                    f"{check[-2].case} (the fixed gain that minimises it on the true elbow).",
                 )
             )
     return blocks

@@ -11,9 +11,9 @@ import base64
 import html
 import io
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -21,9 +21,17 @@ from matplotlib.figure import Figure
 from .._files import write_text, write_with
 from ..exceptions import FitError, InputFileError
 from ..fit import FitResult
+from ..fit.schedule_files import read_schedule_inputs
 from .document import Block, build_document
 
-__all__ = ["REPORT_SUFFIXES", "load_fits", "render_html", "write_pdf", "write_report"]
+__all__ = [
+    "REPORT_SUFFIXES",
+    "load_fits",
+    "render_html",
+    "write_angles_report",
+    "write_pdf",
+    "write_report",
+]
 
 #: What a report file may be called: its format follows from its suffix.
 REPORT_SUFFIXES = {".html": "html", ".pdf": "pdf"}
@@ -221,18 +229,73 @@ def write_report(
     if not out.parent.is_dir():
         raise InputFileError(f"cannot write {str(out)!r}: no folder {str(out.parent)!r}")
     fits = load_fits(sources)
+    folders = [Path(src) if Path(src).is_dir() else Path(src).parent for src in sources]
+    return _write_blocks(
+        lambda: build_document(fits, db=db, folders=folders), out, fmt, [str(s) for s in sources]
+    )
+
+
+def _write_blocks(
+    build: Callable[[], list[Block]], out: Path, fmt: str, names: Sequence[str]
+) -> Path:
+    """Build the blocks and write them; absurd numbers give one line, not a traceback."""
     # Numbers that are valid in a FIT.json but absurd (1e300 N/m) overflow the
     # model or the plots: one line, rather than warnings or a traceback.
     try:
         with np.errstate(divide="raise", over="raise", invalid="raise"):
-            folders = [Path(src) if Path(src).is_dir() else Path(src).parent for src in sources]
-            blocks = build_document(fits, db=db, folders=folders)
+            blocks = build()
             if fmt == "pdf":
                 return write_pdf(blocks, out)
             return write_text(out, render_html(blocks), error=InputFileError)
     except (ArithmeticError, np.linalg.LinAlgError) as exc:
-        names = ", ".join(repr(str(s)) for s in sources[:3]) + (", ..." if len(sources) > 3 else "")
+        shown = ", ".join(repr(n) for n in names[:3]) + (", ..." if len(names) > 3 else "")
         raise FitError(
-            f"cannot report {names}: its values are beyond what the model and the plots "
+            f"cannot report {shown}: its values are beyond what the model and the plots "
             f"can compute ({' '.join(str(exc).split())})"
         ) from None
+
+
+def write_angles_report(
+    sources: Sequence[str | Path],
+    out: str | Path,
+    *,
+    check: Sequence[Any] = (),
+) -> Path:
+    """Write the report of a run across angles: the range-of-motion page, then each angle's fit.
+
+    Parameters
+    ----------
+    sources : sequence of path
+        One FIT file per angle.
+    out : path
+        The report (.html or .pdf; never overwritten).
+    check : sequence of MotionCheckRow, optional
+        The time-domain check of the schedule (simulated elbow only).
+
+    Raises
+    ------
+    InputFileError, FitError
+        As :func:`write_report`; FitError also when no fit gives a point of the schedule.
+    """
+    from .angles import angle_blocks
+
+    out = Path(out)
+    fmt = REPORT_SUFFIXES.get(out.suffix.lower())
+    if fmt is None:
+        raise InputFileError(
+            f"cannot write a report to {str(out)!r}: its name must end in .html or .pdf"
+        )
+    if os.path.lexists(out):
+        raise InputFileError(f"{str(out)!r} already exists; refusing to overwrite it")
+    inputs = read_schedule_inputs(sources)
+    schedule = inputs.schedule()
+    fits = [(Path(src).stem, r) for src, (_, r) in zip(sources, load_fits(sources), strict=True)]
+    folders = [Path(src).parent for src in sources]
+
+    def build() -> list[Block]:
+        blocks = [Block("heading", "sysid_jms identification report across angles", level=1)]
+        blocks += angle_blocks(inputs.entries, schedule, check=check)
+        blocks += [Block("text", f"Not in the schedule: {line}") for line in inputs.skipped]
+        return blocks + build_document(fits, folders=folders)[1:]
+
+    return _write_blocks(build, out, fmt, [str(s) for s in sources])

@@ -1,4 +1,4 @@
-"""The gain schedule from FIT files: read the fits at each angle, build, write CSV or JSON.
+"""The gain schedule's files: read the FIT files of each angle, write the schedule as CSV or JSON.
 
 The edge of :mod:`sysid_jms.fit.schedule`: files in, a file out (through the
 atomic, no-overwrite writer). See docs/schedule.md.
@@ -13,8 +13,8 @@ from pathlib import Path
 
 from .._files import write_text
 from ..exceptions import FitError, InputFileError
-from ..fit import FitResult
-from ..fit.schedule import Schedule, SchedulePoint, build_schedule, point_from_fit, schedule_csv
+from .result import FitResult
+from .schedule import Schedule, SchedulePoint, build_schedule, point_from_fit, schedule_csv
 
 __all__ = ["SCHEDULE_SUFFIXES", "ScheduleInputs", "read_schedule_inputs", "write_schedule"]
 
