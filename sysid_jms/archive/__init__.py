@@ -11,6 +11,7 @@ from .._lazy import lazy_exports
 __getattr__, __dir__, __all__ = lazy_exports(
     __name__,
     {
+        ".design": ("DesignRecord", "read_design"),
         ".importer": ("REQUIRED_COLUMNS", "import_recording", "read_recording"),
         ".reader": ("MAX_STEPS",),
         ".store": (

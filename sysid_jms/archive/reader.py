@@ -96,6 +96,9 @@ class StepInfo:
         Why the measurement ended (schema 1: ``fixed``).
     extended_periods : int
         Whole periods an adaptive dwell added (schema 1: 0).
+    alpha : float or None
+        The step's own decoupling gain (a designed experiment's steps); None:
+        the archive's ``alpha``.
     """
 
     index: int
@@ -111,6 +114,7 @@ class StepInfo:
     dwell_s: float = 0.0
     dwell_stop: str = "fixed"
     extended_periods: int = 0
+    alpha: float | None = None
 
     @property
     def planned_window(self) -> tuple[int, int]:
@@ -133,6 +137,7 @@ class StepInfo:
             "dwell_s": self.dwell_s,
             "dwell_stop": self.dwell_stop,
             "extended_periods": self.extended_periods,
+            **({} if self.alpha is None else {"alpha": self.alpha}),
         }
 
 
@@ -428,6 +433,7 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
         n_measure=n_measure,
         flags=tuple(flags),
         capped=step.bool("capped", None),
+        alpha=step.float("alpha", None),
         **dwell,
     )
 

@@ -394,7 +394,14 @@ class ArchiveWriter:
         raw = 8 * recording.n_samples * len(CHANNELS)
         self._h.reserve(raw + raw // 64 + (256 << 10))
 
-    def write_step(self, step: Step, recording: Recording, *, dwell_stop: str = "fixed") -> None:
+    def write_step(
+        self,
+        step: Step,
+        recording: Recording,
+        *,
+        dwell_stop: str = "fixed",
+        alpha: float | None = None,
+    ) -> None:
         """Write one completed step and flush it to disk.
 
         Parameters
@@ -405,6 +412,9 @@ class ArchiveWriter:
         dwell_stop : {"target", "max_dwell", "fixed"}, optional
             Why its measurement ended (recorded from schema 2 on; an archive
             of schema 1 being resumed stays schema 1).
+        alpha : float, optional
+            The step's own decoupling gain, where it differs from step to step
+            (a designed experiment); default the archive's ``alpha``.
 
         Raises
         ------
@@ -440,6 +450,8 @@ class ArchiveWriter:
                 a["dwell_s"] = step.n_measure / fs
                 a["dwell_stop"] = dwell_stop
                 a["extended_periods"] = int(recording.extended_periods)
+            if alpha is not None:
+                a["alpha"] = float(alpha)
             for key, value in recording.extra.items():  # e.g. an LSL rig's timing statistics
                 a[f"rig_{key}"] = value
             self._h.flush()
@@ -474,8 +486,43 @@ class ArchiveWriter:
         except OSError as exc:
             raise self._broken(exc) from None
 
-    def finish(self) -> None:
+    def write_log(self, group: str, attrs: dict[str, Any]) -> None:
+        """Write attributes of a log group (numbers, strings, booleans) and flush them.
+
+        Parameters
+        ----------
+        group : str
+            A path below ``/design`` (e.g. ``design`` or ``design/log/0003``),
+            created if missing; a designed experiment's settings and log.
+        attrs : dict
+            Attribute name -> value; a value of None is not written.
+
+        Raises
+        ------
+        ArchiveError
+            If the file cannot be written (the steps completed before stay readable).
+        """
+        if group.split("/")[0] != "design":
+            raise ValueError(f"a log group lies below /design, not {group!r}")
+        self._usable()
+        try:
+            node = self._f.require_group(group)
+            for key, value in attrs.items():
+                if value is not None:
+                    node.attrs[key] = value
+            self._h.flush()
+        except OSError as exc:
+            raise self._broken(exc) from None
+
+    def finish(self, *, n_steps: int | None = None) -> None:
         """Mark the archive complete (only after every planned step), flush it to disk, close it.
+
+        Parameters
+        ----------
+        n_steps : int, optional
+            The steps it holds, where the plan could not know them (a designed
+            experiment, created with its bound on the steps): recorded as
+            ``n_steps_planned``, at most the bound.
 
         Raises
         ------
@@ -484,9 +531,12 @@ class ArchiveWriter:
         """
         self._usable()
         planned = int(self._f.attrs["n_steps_planned"])
+        if n_steps is not None and self._done == n_steps <= planned:
+            planned = n_steps
         if self._done != planned:
             raise ArchiveError(f"cannot mark complete: {self._done} of {planned} steps recorded")
         try:
+            self._f.attrs["n_steps_planned"] = planned
             self._f.attrs["complete"] = True
             self._h.sync()
         except OSError as exc:

@@ -6,8 +6,10 @@ schedule), checked before it is played, played on a rig from ``rigs(k)``
 (the simulated rig by default: a fresh stream per step), estimated
 (:func:`~sysid_jms.frf.estimate_step`) and added to the dataset of its
 alpha; then everything is refitted, the stopping rule is asked, and the
-design proposes the next step. Nothing is archived yet: the loop returns the
-FRFs, the fit and the log of what it chose and why.
+design proposes the next step. The loop returns the FRFs, the fit and the log
+of what it chose and why. Given an archive, it also writes every step and its
+log there as it goes (:mod:`sysid_jms.batch.design_record`), and a killed
+loop resumed from it keeps the steps recorded, refits them and goes on.
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
@@ -42,7 +45,9 @@ from ..fit.design import (
 from ..fit.design.candidates import settle_floor_s
 from ..fit.solve import Z95
 from ..frf import FrequencyResponse, StepEstimate, estimate_step, frfs_from_estimates
+from ..frf.archive import MEASURED_OUTPUTS
 from ..model import Parameters
+from .design_record import DesignArchive, RecordedStep, settings_attrs
 
 __all__ = ["LoopResult", "LoopStep", "run_design_loop", "simulated_rigs"]
 
@@ -72,6 +77,8 @@ class LoopStep:
         (None while not determined; value None for ``parameters``).
     expected_width : float or None
         The width the design expected after it (design steps of a scalar target).
+    low, high : float or None
+        The target's 95 % interval in the fit after the step (None while not determined).
     """
 
     index: int
@@ -86,6 +93,8 @@ class LoopStep:
     value: float | None = None
     width: float | None = None
     expected_width: float | None = None
+    low: float | None = None
+    high: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,12 +130,16 @@ def simulated_rigs(
     *,
     seed: int = 0,
     sensors: SensorModel | None = None,
+    speed: float | None = None,
 ) -> Callable[[int], Rig]:
     """Return a factory of simulated rigs, one per step, each on its own noise stream.
 
-    Step ``k`` plays on ``SimulatedRig(seed=seed * SEED_STRIDE + k)``.
+    Step ``k`` plays on ``SimulatedRig(seed=seed * SEED_STRIDE + k)``, paced
+    at ``speed`` times real time if given.
     """
-    return lambda k: SimulatedRig(specimen=specimen, sensors=sensors, seed=seed * SEED_STRIDE + k)
+    return lambda k: SimulatedRig(
+        specimen=specimen, sensors=sensors, seed=seed * SEED_STRIDE + k, speed=speed
+    )
 
 
 def _dataset(alpha: float) -> str:
@@ -136,17 +149,22 @@ def _dataset(alpha: float) -> str:
 class _Experiment:
     """The steps played so far: their estimates by alpha, amplitudes, rig time."""
 
-    def __init__(self, protocol: Protocol, rigs: Callable[[int], Rig]) -> None:
+    def __init__(
+        self, protocol: Protocol, rigs: Callable[[int], Rig], archive: DesignArchive | None
+    ) -> None:
         self.protocol = protocol
         self.rigs = rigs
+        self.archive = archive
         self.settle = settle_floor_s(protocol)
         self.estimates: dict[float, list[tuple[int, StepEstimate]]] = {}
         self.commands: dict[tuple[str, int], float] = {}
         self.elapsed = 0.0
         self.count = 0
 
-    def play(self, model: Parameters, f: float, dwell: float, alpha: float) -> tuple:
-        """Check, plan and play one step; return (step, its rig time)."""
+    def play(
+        self, model: Parameters, f: float, dwell: float, alpha: float, log: dict[str, Any]
+    ) -> tuple:
+        """Check, plan and play one step (archiving it and ``log``); return (step, rig time)."""
         _, why, _ = plan_candidate(self.protocol, model, f, dwell, alpha, settle_s=self.settle)
         if why is not None:
             raise ProtocolError(why)
@@ -155,24 +173,58 @@ class _Experiment:
         k = self.count
         with self.rigs(k) as rig:
             rig.start(seq)
+            if self.archive is not None:
+                self.archive.chosen(k, log, rig)
             rec = rig.play(seq, 0)
+        if self.archive is not None:
+            self.archive.played(k, step, rec, alpha)
         if rec.abort_reason is not None:
             stopped = RigFault if rec.abort_kind == "fault" else SafetyAbort
-            raise stopped(rec.abort_reason, k, "the command was ramped down to zero")
-        window = (step.measure_start, step.measure_start + step.n_measure)
-        est = estimate_step(
+            where = "" if self.archive is None else f"; {self.archive.path} records the cause"
+            raise stopped(rec.abort_reason, k, f"the command was ramped down to zero{where}")
+        self._add(
+            k,
+            alpha,
+            step,
+            seq.total_duration_s,
             rec.time_s,
             rec.command_mps,
             {"tension": rec.tension_n, "position": rec.position_m},
+            rec.flags,
+        )
+        return step, seq.total_duration_s
+
+    def _add(self, k, alpha, step, seconds, time_s, command, outputs, flags) -> None:
+        est = estimate_step(
+            time_s,
+            command,
+            outputs,
             step.frequency_hz,
-            planned=window,
-            rig_flags=rec.flags,
+            planned=(step.measure_start, step.measure_start + step.n_measure),
+            rig_flags=flags,
         )
         self.estimates.setdefault(alpha, []).append((k, est))
         self.commands[(_dataset(alpha), k)] = step.amplitude_mps
         self.count += 1
-        self.elapsed += seq.total_duration_s
-        return step, seq.total_duration_s
+        self.elapsed += seconds
+
+    def replay(self, recorded: RecordedStep) -> tuple:
+        """Add a step the archive recorded, estimated again from its samples; return (step, s)."""
+        info, data = recorded.info, recorded.channels
+        alpha = self.protocol.alpha if info.alpha is None else info.alpha
+        seconds = info.n_samples / self.protocol.sample_rate_hz
+        outputs = {name: data[ch] for name, ch in MEASURED_OUTPUTS.items()}
+        self._add(
+            info.index,
+            alpha,
+            info,
+            seconds,
+            data["time_s"],
+            data["command_mps"],
+            outputs,
+            info.flags,
+        )
+        return info, seconds
 
     def frfs(self) -> list[FrequencyResponse]:
         out = []
@@ -227,6 +279,9 @@ def run_design_loop(
     max_steps: int = 200,
     final_checks: bool = True,
     on_step: Callable[[LoopStep], None] | None = None,
+    archive: str | Path | None = None,
+    resume: bool = False,
+    seed: int | None = None,
 ) -> LoopResult:
     """Run the sequential experiment until the stopping rule says stop.
 
@@ -259,6 +314,18 @@ def run_design_loop(
         skip it (it does not change an interval).
     on_step : callable, optional
         Called with each :class:`LoopStep` once it is fitted.
+    archive : path, optional
+        Write every step and the loop's log there, each flushed as it is
+        written (created at the first step; marked complete when the loop
+        stops, not after an error). See :mod:`sysid_jms.archive.design`.
+    resume : bool, optional
+        Continue the incomplete design archive ``archive``: its steps are kept,
+        estimated again and refitted, and the loop goes on from there (the
+        coarse sweep first, if it was cut short). The protocol and the design's
+        settings must be those it was recorded with; ``rigs`` must give the
+        rigs of the steps still to play (step ``k`` on ``rigs(k)``).
+    seed : int, optional
+        Seed of the simulated rigs, recorded in the archive.
 
     Returns
     -------
@@ -269,6 +336,9 @@ def run_design_loop(
     ProtocolError
         If a coarse step would break a limit, or the coarse sweep alone would
         pass the time budget (before any step is played).
+    ArchiveError
+        If the archive exists (without ``resume``), or cannot be resumed
+        (another protocol or design, complete, stopped by the rig).
     SysidError
         If the first step cannot be played (nothing is lost). Once a step has
         been played, an error (the rig stopped a step, a fit failed) ends the
@@ -281,13 +351,78 @@ def run_design_loop(
     alpha_t = float(protocol.alpha if target_alpha is None else target_alpha)
     dwell0 = coarse_dwell_s or max(protocol.timing.measure_min_s, 0.5)
     plan = list(coarse or _coarse_plan(protocol, sorted(candidates.alpha), coarse_count))
-    exp = _Experiment(protocol, rigs)
+    book = None
+    if archive is not None:
+        attrs = settings_attrs(
+            target=target,
+            target_alpha=alpha_t,
+            width=rule.width,
+            budget_s=rule.budget_s,
+            coarse=plan,
+            coarse_dwell_s=dwell0,
+            candidates=dataclasses.asdict(candidates),
+            max_steps=max_steps,
+        )
+        book = DesignArchive(
+            archive, protocol, attrs, max_steps=max_steps, seed=seed, resume=resume
+        )
+    try:
+        return _loop(
+            protocol,
+            target,
+            rule,
+            rigs,
+            candidates,
+            plan,
+            dwell0,
+            alpha_t,
+            settings,
+            max_steps,
+            final_checks,
+            on_step,
+            book,
+        )
+    finally:
+        if book is not None:
+            book.close()
+
+
+def _interval(result: FitResult | None, target: Target, alpha_t: float) -> dict[str, Any]:
+    """Return the target's value, width and interval in a fit (None where unknown)."""
+    if result is None:
+        return {"value": None, "width": None, "low": None, "high": None}
+    q = None if target == "parameters" else target_quantity(result, target, alpha_t)
+    ci = None if q is None else q.interval95()
+    return {
+        "value": None if q is None else q.value,
+        "width": target_width(result, target, alpha_t),
+        "low": None if ci is None else float(ci[0]),
+        "high": None if ci is None else float(ci[1]),
+    }
+
+
+def _loop(
+    protocol,
+    target,
+    rule,
+    rigs,
+    candidates,
+    plan,
+    dwell0,
+    alpha_t,
+    settings,
+    max_steps,
+    final_checks,
+    on_step,
+    book,
+) -> LoopResult:
+    """Run the loop of :func:`run_design_loop`, writing through ``book`` (or not, if None)."""
+    exp = _Experiment(protocol, rigs, book)
     log: list[LoopStep] = []
 
-    def record(step, alpha, seconds, phase, why, result, expected=None) -> None:
-        q = None
-        if result is not None and target != "parameters":
-            q = target_quantity(result, target, alpha_t)
+    def record(step, alpha, seconds, phase, why, result, expected=None, *, elapsed=None, got=None):
+        fitted = got is None and result is not None
+        got = got or _interval(result, target, alpha_t)
         entry = LoopStep(
             index=len(log),
             phase=phase,
@@ -296,13 +431,14 @@ def run_design_loop(
             dwell_s=step.n_measure / protocol.sample_rate_hz,
             step_s=seconds,
             command_mps=step.amplitude_mps,
-            elapsed_s=exp.elapsed,
+            elapsed_s=exp.elapsed if elapsed is None else elapsed,
             why=why,
-            value=None if q is None else q.value,
-            width=None if result is None else target_width(result, target, alpha_t),
             expected_width=expected,
+            **got,
         )
         log.append(entry)
+        if book is not None and fitted:
+            book.fitted(entry.index, {**got, "elapsed_s": entry.elapsed_s, "step_s": seconds})
         if on_step is not None:
             on_step(entry)
 
@@ -319,13 +455,33 @@ def run_design_loop(
     width = rule.width if target != "parameters" else None
     result: FitResult | None = None
     decision: StopDecision | None = None
+    # played, not yet fitted and recorded: (step, alpha, seconds, phase, why, expected, elapsed)
+    pending: list[tuple] = []
+    coarse_log = {"phase": "coarse", "why": "coarse sweep"}
     try:
-        pending = []  # played, not yet fitted and recorded
-        for f, alpha in plan:
-            pending.append((exp.play(protocol.nominal, f, dwell0, alpha), alpha))
+        for recorded in book.recorded if book is not None else ():
+            step, seconds = exp.replay(recorded)
+            alpha = protocol.alpha if recorded.info.alpha is None else recorded.info.alpha
+            entry = recorded.log
+            item = (
+                step,
+                alpha,
+                seconds,
+                entry.get("phase", "design"),
+                entry.get("why", "played"),
+                entry.get("expected_width"),
+            )
+            if "elapsed_s" in entry:  # fitted before the kill: its log as it was
+                got = {k: entry.get(k) for k in _FITTED}
+                record(*item[:5], None, item[5], elapsed=entry["elapsed_s"], got=got)
+            else:
+                pending.append((*item, exp.elapsed))
+        for f, alpha in plan[exp.count :]:
+            step, seconds = exp.play(protocol.nominal, f, dwell0, alpha, coarse_log)
+            pending.append((step, alpha, seconds, "coarse", "coarse sweep", None, exp.elapsed))
         result = _fit(exp.frfs(), settings, False)
-        for (step, seconds), alpha in pending:
-            record(step, alpha, seconds, "coarse", "coarse sweep", result)
+        for item in pending:
+            record(*item[:5], result, item[5], elapsed=item[6])
         pending = []
         while True:
             remaining = None if rule.budget_s is None else rule.budget_s - exp.elapsed
@@ -364,24 +520,30 @@ def run_design_loop(
             assert chosen.candidate is not None
             c = chosen.candidate
             alpha = c.alpha
-            step, seconds = exp.play(result.values, c.requested_hz, chosen.dwell_s, alpha)
-            pending = [((step, seconds), alpha)]
-            result = _fit(exp.frfs(), settings, False)
-            pending = []
             expected = None
             if target != "parameters" and np.isfinite(chosen.criterion):
                 expected = 2 * Z95 * float(np.sqrt(chosen.criterion))
             skipped = f"; {len(d.refused)} refused" if d.refused else ""
             why = f"best expected rate {chosen.rate:.3g}/s of {len(d.ranking)} admissible{skipped}"
-            record(step, alpha, seconds, "design", why, result, expected)
+            choice = {
+                "phase": "design",
+                "why": why,
+                "rate": float(chosen.rate),
+                "expected_width": expected,
+            }
+            step, seconds = exp.play(result.values, c.requested_hz, chosen.dwell_s, alpha, choice)
+            pending = [(step, alpha, seconds, "design", why, expected, exp.elapsed)]
+            result = _fit(exp.frfs(), settings, False)
+            record(*pending[0][:5], result, expected)
+            pending = []
         if final_checks:
             result = _fit(exp.frfs(), settings, True)
             decision = dataclasses.replace(decision, width=target_width(result, target, alpha_t))
     except SysidError as exc:
         if exp.count == 0:
             raise  # nothing was played: nothing to keep
-        for (step, seconds), alpha in pending:
-            record(step, alpha, seconds, "coarse" if result is None else "design", "played", None)
+        for item in pending:
+            record(*item[:4], "played", None, elapsed=item[6])
         width_now = None if result is None else target_width(result, target, alpha_t)
         decision = StopDecision(
             True,
@@ -390,5 +552,27 @@ def run_design_loop(
             exp.elapsed,
             f"stopped after {exp.count} steps ({exp.elapsed:.1f} s): {exc}",
         )
+        _write_stop(book, decision, exp.count, complete=False)
         return LoopResult(tuple(log), result, decision, tuple(exp.frfs()), exp.elapsed, exc)
+    _write_stop(book, decision, exp.count, complete=True)
     return LoopResult(tuple(log), result, decision, tuple(exp.frfs()), exp.elapsed)
+
+
+#: What a step's log holds once refitted (read back on resume).
+_FITTED = ("value", "width", "low", "high")
+
+
+def _write_stop(book, decision: StopDecision, steps: int, *, complete: bool) -> None:
+    if book is None:
+        return
+    attrs = {
+        "reason": decision.reason,
+        "message": decision.message,
+        "width": decision.width,
+        "elapsed_s": decision.elapsed_s,
+    }
+    try:
+        book.stopped(attrs, steps=steps, complete=complete)
+    except SysidError:
+        if complete:
+            raise

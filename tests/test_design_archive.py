@@ -1,0 +1,177 @@
+"""The design loop's archive: every step and the log written as it goes, kill -9 and resume.
+
+The oracle of the archive is the loop's own in-memory log and FRFs, read back
+through the archive's reader (which shares no code with the writer's
+bookkeeping), and an uninterrupted run of the same loop: the simulated rig
+draws each step from its own stream, so a resumed loop must record the very
+same samples and make the very same choices.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from sysid_jms.acquisition import CHANNELS
+from sysid_jms.archive import iter_steps, read_design, read_info
+from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
+from sysid_jms.exceptions import ArchiveError
+from sysid_jms.excitation import load_protocol
+from sysid_jms.fit.design import CandidateSet, StopRule
+
+ROOT = Path(__file__).resolve().parents[1]
+PROTOCOL_FILE = ROOT / "protocols" / "elbow_fe_decoupled.toml"
+PROTOCOL = load_protocol(PROTOCOL_FILE)
+COARSE = [(5.0, 0.0), (12.0, 1.5), (30.0, 0.0), (60.0, 1.5)]
+#: A short loop: 4 coarse steps, then designed ones until 28 s of rig time are spent.
+LOOP = dict(
+    target="lfp",
+    rule=StopRule(width=1e-9, budget_s=28.0),
+    candidates=CandidateSet((4.0, 8.0, 16.0, 40.0), (1.0,), (0.0, 1.5)),
+    coarse=COARSE,
+    final_checks=False,
+)
+SEED = 4
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted loop with its archive."""
+    path = tmp_path_factory.mktemp("ref") / "design.h5"
+    out = run_design_loop(
+        PROTOCOL, rigs=simulated_rigs("elbow_mech", seed=SEED), archive=path, seed=SEED, **LOOP
+    )
+    return path, out
+
+
+def test_the_loop_archives_every_step_with_its_alpha_and_its_log(reference):
+    path, out = reference
+    info = read_info(path)
+    assert info.complete and info.seed == SEED and info.n_steps_planned == len(out.steps)
+    assert len(out.steps) > len(COARSE)  # designed steps were played too
+    fs = info.sample_rate_hz
+    for step, got in zip(out.steps, info.steps, strict=True):
+        assert got.frequency_hz == step.frequency_hz and got.alpha == step.alpha
+        assert got.n_measure / fs == pytest.approx(step.dwell_s)
+        assert got.n_samples / fs == pytest.approx(step.step_s)
+    assert sum(s.n_samples for s in info.steps) / fs == pytest.approx(out.elapsed_s)
+    record = read_design(path)
+    assert record.settings["target"] == "lfp" and record.settings["budget_s"] == 28.0
+    assert record.settings["stop_reason"] == out.decision.reason == "budget"
+    assert record.settings["stop_message"] == out.decision.message
+    assert sorted(record.log) == list(range(len(out.steps)))
+    for step in out.steps:
+        entry = record.log[step.index]
+        assert entry["phase"] == step.phase and entry["why"] == step.why
+        assert entry["elapsed_s"] == pytest.approx(step.elapsed_s)
+        assert entry.get("width") == step.width and entry.get("low") == step.low
+        if step.phase == "design":
+            assert entry["rate"] > 0 and entry["expected_width"] == step.expected_width
+    # the target's interval after each refit is the one the fit gave
+    last = out.steps[-1]
+    assert last.low < last.value < last.high and last.high - last.low == pytest.approx(last.width)
+
+
+def test_an_archive_of_a_fixed_sweep_is_no_design_and_an_existing_file_is_refused(
+    reference, tmp_path
+):
+    path, _ = reference
+    smoke = ROOT / "data" / "smoke_seed0.h5"
+    if smoke.exists():
+        assert not read_design(smoke).is_design
+    with pytest.raises(ArchiveError, match="already exists"):
+        run_design_loop(PROTOCOL, rigs=simulated_rigs("elbow_mech"), archive=path, **LOOP)
+    other = dict(LOOP, target="ideal_alpha")
+    copy = tmp_path / "copy.h5"
+    copy.write_bytes(path.read_bytes())
+    with h5py.File(copy, "r+") as f:  # an incomplete archive, as a kill leaves it
+        f.attrs["complete"] = False
+    with pytest.raises(ArchiveError, match="another design"):
+        run_design_loop(
+            PROTOCOL, rigs=simulated_rigs("elbow_mech"), archive=copy, resume=True, **other
+        )
+
+
+def _samples(path):
+    """Yield (step index, its channels) of every completed step, reading the file once."""
+    for info, channels in iter_steps(path):
+        yield info.index, channels
+
+
+CHILD = r"""
+import sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[2])
+from test_design_archive import LOOP, PROTOCOL, SEED
+from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
+print("ready", flush=True)
+run_design_loop(PROTOCOL, rigs=simulated_rigs("elbow_mech", seed=SEED, speed=float(sys.argv[3])),
+                archive=Path(sys.argv[1]), seed=SEED, **LOOP)
+"""
+
+
+@pytest.mark.slow
+def test_kill_9_during_a_design_run_then_resume_keeps_every_step_and_completes(reference, tmp_path):
+    """Killed once 5 steps are on disk (the coarse sweep and one designed step), resumed.
+
+    The child plays at 8 times real time, so a step (about 4 s of rig time) lasts
+    0.5 s and the kill lands in step 5's play or the refit before it. Every step
+    recorded before the kill is kept byte for byte, and the resumed loop ends
+    with the uninterrupted loop's archive: the same steps, samples, log and stop.
+    """
+    ref_path, ref = reference
+    out = tmp_path / "design.h5"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-c", CHILD, str(out), str(ROOT / "tests"), "8"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        assert proc.stdout.readline().strip() == b"ready"
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if out.exists() and len(read_info(out).steps) >= 5:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+        proc.stdout.close()
+        proc.stderr.close()
+    killed = read_info(out)
+    assert not killed.complete and killed.abort_reason is None
+    n_killed = len(killed.steps)
+    assert len(COARSE) < n_killed < len(ref.steps)
+    before = dict(_samples(out))
+    resumed = run_design_loop(
+        PROTOCOL,
+        rigs=simulated_rigs("elbow_mech", seed=SEED),
+        archive=out,
+        resume=True,
+        seed=SEED,
+        **LOOP,
+    )
+    info = read_info(out)
+    assert info.complete and [s.to_dict() for s in info.steps] == [
+        s.to_dict() for s in read_info(ref_path).steps
+    ]
+    after, whole = dict(_samples(out)), dict(_samples(ref_path))
+    for index, channels in before.items():  # nothing recorded was lost or rewritten
+        for ch in CHANNELS:
+            assert np.array_equal(after[index][ch], channels[ch])
+    assert sorted(after) == sorted(whole)
+    for index, channels in whole.items():
+        for ch in CHANNELS:
+            assert np.array_equal(after[index][ch], channels[ch])
+    assert resumed.steps == ref.steps and resumed.decision == ref.decision
+    assert read_design(out).log == read_design(ref_path).log
