@@ -175,3 +175,104 @@ def test_kill_9_during_a_design_run_then_resume_keeps_every_step_and_completes(r
             assert np.array_equal(after[index][ch], channels[ch])
     assert resumed.steps == ref.steps and resumed.decision == ref.decision
     assert read_design(out).log == read_design(ref_path).log
+
+
+# -- sysid-jms run with a [design] table ---------------------------------------------------
+
+DESIGN_TABLE = """
+[design]
+target = "lfp"
+budget_s = 20.0
+allow_alpha_change = true
+alphas = [0.0, 1.5]
+coarse_count = 4
+candidates = 4
+dwell_s = [1.0]
+"""
+
+
+def design_protocol(tmp_path, table=DESIGN_TABLE, name="designed"):
+    text = PROTOCOL_FILE.read_text().replace('name = "elbow_fe_decoupled"', f'name = "{name}"')
+    text = text.replace("start_hz = 1.0", "start_hz = 4.0")
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text + table)
+    return path
+
+
+@pytest.mark.slow
+def test_run_plays_a_design_protocol_and_writes_archive_frf_fit_and_report(
+    tmp_path, capsys, monkeypatch
+):
+    """The whole job on a design protocol: 4 coarse steps, designed ones until 20 s."""
+    from helpers import empty_report_figures
+
+    from sysid_jms.cli import main
+
+    empty_report_figures(monkeypatch)
+    from sysid_jms.fit import FitResult
+
+    protocol = design_protocol(tmp_path)
+    out = tmp_path / "run"
+    assert main(["run", str(protocol), "--out", str(out), "--seed", "2"]) == 0
+    said = capsys.readouterr()
+    assert "report:" in said.out
+    assert sorted(p.name for p in out.iterdir()) == [
+        "FIT.json",
+        "designed.h5",
+        "frf.csv",
+        "report.html",
+    ]
+    record = read_design(out / "designed.h5")
+    info = record.info
+    assert info.complete and info.seed == 2 and record.settings["stop_reason"] == "budget"
+    assert {s.alpha for s in info.steps} == {0.0, 1.5}
+    assert [record.log[s.index]["phase"] for s in info.steps][:4] == ["coarse"] * 4
+    assert sum(s.n_samples for s in info.steps) / info.sample_rate_hz <= 20.0
+    result = FitResult.read_json(out / "FIT.json")
+    points = sum(d.n_points for d in result.datasets if d.output == "tension")
+    assert points == len(info.steps)
+    # a resumed run of a complete folder keeps everything
+    stamp = (out / "designed.h5").stat().st_mtime_ns
+    assert main(["run", str(protocol), "--out", str(out), "--resume"]) == 0
+    assert (out / "designed.h5").stat().st_mtime_ns == stamp
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ('[design]\ntarget = "lfx"\nwidth = 1e-3\n', "[design].target must be one of"),
+        ('[design]\ntarget = "lfp"\n', "[design] needs width, budget_s or both"),
+        ('[design]\ntarget = "lfp"\nwidth = -1\n', "[design].width must be > 0"),
+        ('[design]\ntarget = "lfp"\nwidth = 1e-3\nalphas = [0.0]\n', "needs allow_alpha_change"),
+        (
+            '[design]\ntarget = "lfp"\nwidth = 1e-3\nallow_alpha_change = true\n',
+            "needs [design].alphas",
+        ),
+        ('[design]\ntarget = "lfp"\nwidth = 1e-3\nalphas = [0.0, 9.0]\n', "alphas[1] must be"),
+        ('[design]\ntarget = "lfp"\nwidth = 1e-3\ndwell = 2\n', "unknown key [design].dwell"),
+        ('[design]\ntarget = "lfp"\nwidth = 1e-3\ncoarse_count = 1\n', "coarse_count must be"),
+    ],
+)
+def test_a_bad_design_table_is_one_line_and_exit_2(tmp_path, capsys, table, message):
+    from sysid_jms.cli import main
+
+    protocol = design_protocol(tmp_path, table)
+    assert main(["run", str(protocol), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+
+
+def test_a_design_protocol_runs_alone_and_refuses_an_adaptive_dwell(tmp_path, capsys):
+    from sysid_jms.cli import main
+
+    protocol = design_protocol(tmp_path)
+    other = ROOT / "protocols" / "elbow_fe_dedicated.toml"
+    assert main(["run", str(protocol), str(other), "--out", str(tmp_path / "a")]) == 2
+    assert "runs alone" in capsys.readouterr().err
+    adaptive = (ROOT / "protocols" / "elbow_fe_decoupled_adaptive.toml").read_text()
+    path = tmp_path / "adaptive_design.toml"
+    path.write_text(adaptive + DESIGN_TABLE)
+    assert main(["run", str(path), "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "remove [timing].target_sigma_rel" in err and err.count("\n") == 1

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..acquisition import Rig, SimulatedRig
 from ..acquisition.sim import DEFAULT_SPECIMEN, SensorModel
-from ..exceptions import ProtocolError, RigFault, SafetyAbort, SysidError
+from ..exceptions import ArchiveError, ProtocolError, RigFault, SafetyAbort, SysidError
 from ..excitation import Protocol
 from ..fit import FitResult, FitSettings, fit
 from ..fit.design import (
@@ -49,7 +49,14 @@ from ..frf.archive import MEASURED_OUTPUTS
 from ..model import Parameters
 from .design_record import DesignArchive, RecordedStep, settings_attrs
 
-__all__ = ["LoopResult", "LoopStep", "run_design_loop", "simulated_rigs"]
+__all__ = [
+    "SEED_STRIDE",
+    "LoopResult",
+    "LoopStep",
+    "archive_frfs",
+    "run_design_loop",
+    "simulated_rigs",
+]
 
 #: Seeds of the simulated rigs of one loop: ``seed * SEED_STRIDE + step``.
 SEED_STRIDE = 100_000
@@ -140,6 +147,24 @@ def simulated_rigs(
     return lambda k: SimulatedRig(
         specimen=specimen, sensors=sensors, seed=seed * SEED_STRIDE + k, speed=speed
     )
+
+
+def archive_frfs(path: str | Path, protocol: Protocol) -> list[FrequencyResponse]:
+    """Estimate a design archive's FRFs again: one dataset per alpha, as the loop fitted them.
+
+    Raises
+    ------
+    ArchiveError
+        As :func:`~sysid_jms.archive.read_info`, or if it holds no completed step.
+    """
+    from ..archive import iter_steps
+
+    exp = _Experiment(protocol, lambda k: None, None)  # type: ignore[arg-type, return-value]
+    for info, channels in iter_steps(path):
+        exp.replay(RecordedStep(info, channels, {}))
+    if not exp.count:
+        raise ArchiveError(f"{str(path)!r} holds no completed step to estimate")
+    return exp.frfs()
 
 
 def _dataset(alpha: float) -> str:

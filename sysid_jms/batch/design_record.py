@@ -23,7 +23,7 @@ from ..archive import ArchiveWriter, StepInfo, iter_steps, read_design
 from ..exceptions import ArchiveError
 from ..excitation import Protocol, Step
 
-__all__ = ["DesignArchive", "RecordedStep"]
+__all__ = ["DesignArchive", "RecordedStep", "settings_attrs"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

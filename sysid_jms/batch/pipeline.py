@@ -18,7 +18,7 @@ from pathlib import Path
 from .._files import describe_os_error
 from ..acquisition import open_rig
 from ..archive import read_info, record_sweep
-from ..exceptions import ArchiveError, InputFileError, ParameterError
+from ..exceptions import ArchiveError, InputFileError, ParameterError, ProtocolError
 from ..excitation import Protocol, Step, load_protocol
 from ..fit import FitResult, FitSettings
 from ..frf import FrequencyResponse, estimate_archive, write_frf
@@ -119,17 +119,47 @@ def identify(
             f"{str(out)!r} exists and is not empty; choose a new folder, or resume the run in it"
         )
     loaded = [load_protocol(p) for p in protocols]  # every protocol checked before any sweep
+    if any(p.design is not None for p in loaded) and len(loaded) > 1:
+        raise ProtocolError(
+            "a protocol with a [design] table runs alone (it chooses its own steps and "
+            "alphas); give it without the others"
+        )
     names = [p.name for p in loaded]
     if len(set(names)) != len(names):
         raise InputFileError(f"two protocols share a name ({', '.join(names)}); rename one")
     paths = [out / f"{p.name}.h5" for p in loaded]
-    if seed is None:
-        seed = _recorded_seed(paths) if resume else 0
-    _check_seed(seed, len(loaded))
+    if loaded[0].design is None:
+        seed = seed if seed is not None else _recorded_seed(paths) if resume else 0
+        _check_seed(seed, len(loaded))
+    elif seed is not None:
+        _check_seed(seed, 1)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputFileError(f"cannot create {str(out)!r}: {exc.strerror or exc}") from None
+    settings = settings or FitSettings()
+    if loaded[0].design is not None:
+        from .design_loop import archive_frfs
+        from .design_run import run_design_protocol
+
+        frfs, _ = run_design_protocol(
+            loaded[0],
+            paths[0],
+            rig=rig,
+            seed=seed,
+            settings=settings,
+            resume=resume,
+            on_phase=on_phase or (lambda _: None),
+        )
+        return _results(
+            paths,
+            out,
+            settings,
+            on_phase or (lambda _: None),
+            frfs=frfs,
+            estimate=lambda a: archive_frfs(a, loaded[0]),
+        )
+    assert seed is not None
     for i, (protocol, path) in enumerate(zip(loaded, paths, strict=True)):
         state, unreadable = "create", None
         if resume and os.path.lexists(path):
@@ -154,18 +184,28 @@ def identify(
             if unreadable is not None and not _reads(path):
                 raise unreadable from None  # not a stub a new sweep may replace: say why
             raise exc from None
-    return _results(paths, out, settings or FitSettings(), on_phase or (lambda _: None))
+    return _results(paths, out, settings, on_phase or (lambda _: None))
 
 
 def _results(
-    archives: list[Path], out: Path, settings: FitSettings, on_phase: Callable[[str], None]
+    archives: list[Path],
+    out: Path,
+    settings: FitSettings,
+    on_phase: Callable[[str], None],
+    *,
+    frfs: list[FrequencyResponse] | None = None,
+    estimate: Callable[[Path], list[FrequencyResponse]] = estimate_archive,
 ) -> RunOutputs:
-    """Write frf.csv, FIT.json and report.html, each only if it is missing."""
+    """Write frf.csv, FIT.json and report.html, each only if it is missing.
+
+    ``frfs`` are the archives' FRFs when already estimated (a designed run's);
+    otherwise ``estimate`` gives each archive's.
+    """
     frf_path, fit_path, report = out / "frf.csv", out / "FIT.json", out / "report.html"
-    frfs: list[FrequencyResponse] | None = None
-    if not os.path.lexists(frf_path) or not os.path.lexists(fit_path):
+    missing = not os.path.lexists(frf_path) or not os.path.lexists(fit_path)
+    if frfs is None and missing:
         on_phase(f"estimating the frequency responses of {len(archives)} archive(s)")
-        frfs = [frf for a in archives for frf in estimate_archive(a)]
+        frfs = [frf for a in archives for frf in estimate(a)]
     if not os.path.lexists(frf_path):
         write_frf(frfs or [], frf_path)
     if os.path.lexists(fit_path):

@@ -24,6 +24,7 @@ from .._files import open_regular
 from .._toml import tomllib
 from ..exceptions import InputFileError, ParameterError, ProtocolError
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, preset
+from .design_table import DesignSpec, parse_design
 
 __all__ = [
     "Amplitude",
@@ -379,6 +380,8 @@ class Protocol:
         Nominal model, used for the amplitude schedule, auto settling and limit checks.
     source_text : str
         The TOML text the protocol was parsed from (archived verbatim).
+    design : DesignSpec or None
+        A ``[design]`` table: run a sequential design, not the sweep.
     """
 
     name: str
@@ -393,6 +396,7 @@ class Protocol:
     rig: RigSpec
     nominal: Parameters
     source_text: str
+    design: DesignSpec | None = None
 
     @property
     def mode(self) -> Literal["dedicated", "decoupled"]:
@@ -572,6 +576,7 @@ _TOP_LEVEL_KEYS = (
     "limits",
     "rig",
     "nominal",
+    "design",
 )
 #: Upper bounds of forces [N], velocities [m/s] and displacements [m] (docs/protocols.md).
 _MAX_FORCE_N = 1e4
@@ -669,6 +674,15 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
     sec.done()
 
     nominal = _nominal(top.section("nominal"))
+    design = None
+    if "design" in data:
+        design = parse_design(
+            top.section("design"),
+            alpha=alpha,
+            max_alpha=MAX_ALPHA,
+            max_dwell_s=MAX_DWELL_S,
+            adaptive=timing.adaptive,
+        )
     top.done()
     return Protocol(
         name=name,
@@ -683,6 +697,7 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
         rig=rig,
         nominal=nominal,
         source_text=text,
+        design=design,
     )
 
 
