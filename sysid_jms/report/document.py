@@ -227,6 +227,9 @@ def _fit_blocks(title: str, fit: FitResult, *, db: bool, folder: Path | None) ->
             figure=fig,
         )
     )
+    from .plan import plan_blocks  # a designed run's plan (it builds on Block)
+
+    out += plan_blocks(fit, folder)
     out += _measurement_blocks(fit, folder)
     out.append(Block("table", "Data quality per step", QUALITY_HEADER, quality_rows(fit)))
     out.append(Block("table", "Provenance", ["item", "value"], provenance_rows(fit)))
