@@ -24,7 +24,7 @@ from sysid_jms.acquisition import CHANNELS
 from sysid_jms.archive import iter_steps, read_design, read_info
 from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
 from sysid_jms.exceptions import ArchiveError
-from sysid_jms.excitation import load_protocol
+from sysid_jms.excitation import build_sequence, load_protocol
 from sysid_jms.fit.design import CandidateSet, StopRule
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -276,3 +276,39 @@ def test_a_design_protocol_runs_alone_and_refuses_an_adaptive_dwell(tmp_path, ca
     assert main(["run", str(path), "--out", str(tmp_path / "b")]) == 2
     err = capsys.readouterr().err
     assert "remove [timing].target_sigma_rel" in err and err.count("\n") == 1
+
+
+# -- the plan in the report ----------------------------------------------------------------
+
+
+def test_the_report_shows_a_designed_runs_plan_step_by_step_and_none_for_a_fixed_sweep(
+    reference,
+):
+    from types import SimpleNamespace
+
+    from sysid_jms.frf import describe_input
+    from sysid_jms.report.plan import PLAN_HEADER, plan_blocks
+
+    path, out = reference
+    fit = SimpleNamespace(provenance={"inputs": [describe_input(path)]})
+    heading, text, table, figure = plan_blocks(fit, None)
+    assert heading.text == "Measurement plan as it unfolded"
+    used = f"{out.elapsed_s:.1f} s of rig time"
+    assert used in text.text and "stopped (budget)" in text.text
+    fixed = build_sequence(PROTOCOL).total_duration_s  # the protocol's own sweep
+    assert f"against {fixed:.1f} s" in text.text
+    assert table.header == PLAN_HEADER and len(table.rows) == len(out.steps)
+    for row, step in zip(table.rows, out.steps, strict=True):
+        cells = dict(zip(PLAN_HEADER, row, strict=True))
+        assert float(cells["frequency [Hz]"]) == pytest.approx(step.frequency_hz, rel=1e-3)
+        assert float(cells["alpha"]) == step.alpha and cells["phase"] == step.phase
+        assert f"[{step.low:.6g}, {step.high:.6g}]" in cells["target after [95 %]"]
+        assert cells["why chosen"].startswith(step.why)
+    ax = figure.figure.axes[0]
+    assert ax.containers  # the intervals as error bars, one point per refit
+    coarse = sum(s.phase == "coarse" for s in out.steps)
+    assert len(ax.containers[0].lines[0].get_xdata()) == len(out.steps) - coarse + 1
+    example = ROOT / "data" / "elbow_fe_decoupled_example.h5"
+    assert (
+        plan_blocks(SimpleNamespace(provenance={"inputs": [describe_input(example)]}), None) == []
+    )
