@@ -6,6 +6,15 @@ and a longer delay: ideal gain about 0.57, not 0.70) and several seeds:
 
 - fixed: the dedicated and the decoupled elbow protocols played in full
   (their rig time), estimated and fitted jointly;
+- adaptive dwell alone: both protocols' frequencies, alphas and rig seeds,
+  each recorded through :func:`~sysid_jms.archive.record_sweep` with the
+  dwell rule of ``protocols/elbow_fe_decoupled_adaptive.toml`` (a planned
+  window of 4 cycles and >= 0.25 s, then 10 periods at a time until the
+  tension's sigma/|H| reaches a target, at most 8 s). To compare at the same
+  width, each target's sigma_rel is calibrated first on a seed not compared
+  (two pilot runs, interpolated in log width over log sigma_rel) so that the
+  width meets the fixed protocols' median; then its rig time is measured on
+  the seeds compared, with the fraction that reached the width;
 - design: :func:`~sysid_jms.batch.design_loop.run_design_loop` from the
   decoupled protocol (a 6-step coarse sweep, then one designed step per fit;
   alpha allowed among 0, 0.5, 1, 1.5), until the target's 95 % interval is
@@ -16,9 +25,12 @@ time, the ratio design / fixed, the widths and the coverage of the 95 %
 intervals over the seeds, each coverage with its exact binomial
 (Clopper-Pearson) 95 % interval (goal: design <= 50 % of the fixed time,
 coverage 90-99 %), and the wall time spent in fits and in design calls
-beside the rig time. With the default 20 seeds, 18 of 20 covered has a
-Clopper-Pearson interval of 68-99 %: the coverage line says whether the
-intervals are grossly off, not whether they are at 95 % exactly.
+beside the rig time. With 20 seeds, 18 of 20 covered has a Clopper-Pearson
+interval of 68-99 %: the coverage line says whether the intervals are grossly
+off, not whether they are at 95 % exactly. The default is 5 seeds, to keep the
+run near 10 minutes on a 2-core machine: an adaptive run plays two whole
+sweeps and estimates the step's FRF after every chunk, and there are two per
+seed (one per target); ``--seeds 20`` takes about four times as long.
 
 Usage: ``python scripts/bench_design.py [--seeds N] [--first S]``.
 """
@@ -204,7 +216,7 @@ def main() -> None:
                 adaptive_runs[target].append((seconds, ci, time.perf_counter() - t0))
                 print(
                     f"adaptive {target} seed {seed}: {seconds:.1f} s, width {_w(ci):.3g} "
-                    f"(goal {goals[target]:.3g})",
+                    f"(goal {goals[target]:.3g}), wall {adaptive_runs[target][-1][2]:.0f} s",
                     flush=True,
                 )
     rows = []

@@ -672,7 +672,11 @@ def run_command(
     frees: tuple[str, ...],
     tolerances: tuple[tuple[str, float], ...],
 ) -> int:
-    """Sweep each protocol, estimate, fit jointly and report: the main job."""
+    """Sweep each protocol, estimate, fit jointly and report: the main job.
+
+    A protocol with a [design] table runs alone: a sequential design on the
+    rig (docs/design.md) instead of its sweep.
+    """
     with (
         _StepProgress("sweep", out, folder=True) as progress,
         _resume_hint(InputFileError, resume, "use --resume to continue a killed run in it"),

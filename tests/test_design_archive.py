@@ -312,3 +312,14 @@ def test_the_report_shows_a_designed_runs_plan_step_by_step_and_none_for_a_fixed
     assert (
         plan_blocks(SimpleNamespace(provenance={"inputs": [describe_input(example)]}), None) == []
     )
+
+
+def test_a_designed_run_on_a_live_rig_is_refused_before_anything_is_written(tmp_path, capsys):
+    from sysid_jms.cli import main
+
+    protocol = design_protocol(tmp_path)
+    out = tmp_path / "run"
+    assert main(["run", str(protocol), "--out", str(out), "--rig", "lsl:jms"]) == 3
+    err = capsys.readouterr().err
+    assert "simulated rig only" in err and err.count("\n") == 1
+    assert not out.exists() or not any(out.iterdir())

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..acquisition import open_rig
 from ..archive import read_design, read_info
-from ..exceptions import ArchiveError, ParameterError
+from ..exceptions import ArchiveError, ParameterError, RigError
 from ..excitation import Protocol
 from ..fit import FitSettings
 from ..fit.design import CandidateSet, StopRule
@@ -50,6 +50,8 @@ def run_design_protocol(
     ------
     ParameterError
         If the seed is out of range for the loop's per-step seeds.
+    RigError
+        If the rig is not the simulated one (before anything is written).
     ArchiveError
         If the archive cannot be resumed (another protocol, design or seed).
     SysidError
@@ -58,6 +60,12 @@ def run_design_protocol(
     """
     spec = protocol.design
     assert spec is not None
+    kind = (rig or protocol.rig.kind).split(":")[0]
+    if kind != "sim":
+        raise RigError(
+            f"a designed run plays on the simulated rig only in this version, not on the {kind} "
+            "rig (each step is its own one-step sweep; not yet tried on a live rig)"
+        )
     state = "create"
     if resume and os.path.lexists(path):
         info = read_info(path)

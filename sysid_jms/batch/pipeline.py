@@ -139,8 +139,8 @@ def identify(
         raise InputFileError(f"cannot create {str(out)!r}: {exc.strerror or exc}") from None
     settings = settings or FitSettings()
     if loaded[0].design is not None:
-        from .design_loop import archive_frfs
         from .design_run import run_design_protocol
+        from .design_steps import archive_frfs
 
         frfs, _ = run_design_protocol(
             loaded[0],
