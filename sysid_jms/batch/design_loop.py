@@ -276,22 +276,11 @@ def run_design_loop(
         book = DesignArchive(
             archive, protocol, attrs, max_steps=max_steps, seed=seed, resume=resume
         )
+    setup = _Setup(
+        protocol, target, rule, rigs, candidates, plan, dwell0, alpha_t, settings, max_steps
+    )
     try:
-        return _loop(
-            protocol,
-            target,
-            rule,
-            rigs,
-            candidates,
-            plan,
-            dwell0,
-            alpha_t,
-            settings,
-            max_steps,
-            final_checks,
-            on_step,
-            book,
-        )
+        return _loop(setup, final_checks, on_step, book)
     finally:
         if book is not None:
             book.close()
@@ -311,22 +300,32 @@ def _interval(result: FitResult | None, target: Target, alpha_t: float) -> dict[
     }
 
 
+@dataclass(frozen=True, eq=False)
+class _Setup:
+    """What :func:`run_design_loop` was asked, with its defaults filled in."""
+
+    protocol: Protocol
+    target: Target
+    rule: StopRule
+    rigs: Callable[[int], Rig]
+    candidates: CandidateSet
+    plan: list[tuple[float, float]]
+    dwell0: float
+    alpha_t: float
+    settings: FitSettings
+    max_steps: int
+
+
 def _loop(
-    protocol,
-    target,
-    rule,
-    rigs,
-    candidates,
-    plan,
-    dwell0,
-    alpha_t,
-    settings,
-    max_steps,
-    final_checks,
-    on_step,
-    book,
+    setup: _Setup,
+    final_checks: bool,
+    on_step: Callable[[LoopStep], None] | None,
+    book: DesignArchive | None,
 ) -> LoopResult:
     """Run the loop of :func:`run_design_loop`, writing through ``book`` (or not, if None)."""
+    protocol, target, rule, rigs = setup.protocol, setup.target, setup.rule, setup.rigs
+    candidates, plan, dwell0, alpha_t = setup.candidates, setup.plan, setup.dwell0, setup.alpha_t
+    settings, max_steps = setup.settings, setup.max_steps
     exp = Experiment(protocol, rigs, book)
     log: list[LoopStep] = []
 
