@@ -200,20 +200,42 @@ def design_protocol(tmp_path, table=DESIGN_TABLE, name="designed"):
 
 
 @pytest.mark.slow
-def test_run_plays_a_design_protocol_and_writes_archive_frf_fit_and_report(
+def test_run_plays_a_design_protocol_resumes_it_and_writes_archive_frf_fit_and_report(
     tmp_path, capsys, monkeypatch
 ):
-    """The whole job on a design protocol: 4 coarse steps, designed ones until 20 s."""
+    """The whole job on a design protocol: 4 coarse steps, designed ones until 20 s.
+
+    The first run's rig fails to open at step 5 (exit code 3, the 5 steps
+    kept, the archive incomplete); ``run --resume`` keeps them byte for byte,
+    plays on until the budget and writes the outputs.
+    """
     from helpers import empty_report_figures
 
+    from sysid_jms.batch import design_run
     from sysid_jms.cli import main
+    from sysid_jms.exceptions import RigError
+    from sysid_jms.fit import FitResult
 
     empty_report_figures(monkeypatch)
-    from sysid_jms.fit import FitResult
+    real = design_run.open_rig
+
+    def failing(spec, *, override=None, seed=0):
+        if seed % 100_000 == 5:
+            raise RigError("the rig did not answer")
+        return real(spec, override=override, seed=seed)
 
     protocol = design_protocol(tmp_path)
     out = tmp_path / "run"
-    assert main(["run", str(protocol), "--out", str(out), "--seed", "2"]) == 0
+    monkeypatch.setattr(design_run, "open_rig", failing)
+    assert main(["run", str(protocol), "--out", str(out), "--seed", "2"]) == 3
+    assert "the rig did not answer" in capsys.readouterr().err
+    archive = out / "designed.h5"
+    first = read_design(archive)
+    assert not first.info.complete and len(first.info.steps) == 5
+    assert first.settings["stop_reason"] == "error"
+    before = dict(_samples(archive))
+    monkeypatch.setattr(design_run, "open_rig", real)
+    assert main(["run", str(protocol), "--out", str(out), "--resume"]) == 0
     said = capsys.readouterr()
     assert "report:" in said.out
     assert sorted(p.name for p in out.iterdir()) == [
@@ -222,19 +244,27 @@ def test_run_plays_a_design_protocol_and_writes_archive_frf_fit_and_report(
         "frf.csv",
         "report.html",
     ]
-    record = read_design(out / "designed.h5")
+    record = read_design(archive)
     info = record.info
     assert info.complete and info.seed == 2 and record.settings["stop_reason"] == "budget"
+    assert len(info.steps) > 5 and [s.to_dict() for s in info.steps[:5]] == [
+        s.to_dict() for s in first.info.steps
+    ]
+    after = dict(_samples(archive))
+    for index, channels in before.items():
+        for ch in CHANNELS:
+            assert np.array_equal(after[index][ch], channels[ch])
     assert {s.alpha for s in info.steps} == {0.0, 1.5}
     assert [record.log[s.index]["phase"] for s in info.steps][:4] == ["coarse"] * 4
     assert sum(s.n_samples for s in info.steps) / info.sample_rate_hz <= 20.0
     result = FitResult.read_json(out / "FIT.json")
     points = sum(d.n_points for d in result.datasets if d.output == "tension")
     assert points == len(info.steps)
+    assert "Measurement plan as it unfolded" in (out / "report.html").read_text()
     # a resumed run of a complete folder keeps everything
-    stamp = (out / "designed.h5").stat().st_mtime_ns
+    stamp = archive.stat().st_mtime_ns
     assert main(["run", str(protocol), "--out", str(out), "--resume"]) == 0
-    assert (out / "designed.h5").stat().st_mtime_ns == stamp
+    assert archive.stat().st_mtime_ns == stamp
 
 
 @pytest.mark.parametrize(

@@ -531,12 +531,15 @@ class ArchiveWriter:
         """
         self._usable()
         planned = int(self._f.attrs["n_steps_planned"])
+        bound = planned
         if n_steps is not None and self._done == n_steps <= planned:
             planned = n_steps
         if self._done != planned:
             raise ArchiveError(f"cannot mark complete: {self._done} of {planned} steps recorded")
         try:
-            self._f.attrs["n_steps_planned"] = planned
+            if planned != bound:  # a designed experiment's: flushed before it is marked complete
+                self._f.attrs["n_steps_planned"] = planned
+                self._h.flush()
             self._f.attrs["complete"] = True
             self._h.sync()
         except OSError as exc:

@@ -194,7 +194,7 @@ def _blocks(record, path: Path) -> list[Block]:
         f"It played {len(record.info.steps)} steps in {used:.1f} s of rig time"
     )
     if fixed is not None:
-        text += f", against {fixed[0]:.1f} s for {fixed[1]} ({used / fixed[0]:.0%})"
+        text += f", against {fixed[0]:.1f} s for {fixed[1]}: {100 * used / fixed[0]:.0f} % of it"
     stop = s.get("stop_reason")
     text += (
         f". It stopped ({stop}): {s.get('stop_message', '')}." if stop else ". It did not finish."
