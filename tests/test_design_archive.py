@@ -31,10 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PROTOCOL_FILE = ROOT / "protocols" / "elbow_fe_decoupled.toml"
 PROTOCOL = load_protocol(PROTOCOL_FILE)
 COARSE = [(5.0, 0.0), (12.0, 1.5), (30.0, 0.0), (60.0, 1.5)]
-#: A short loop: 4 coarse steps, then designed ones until 28 s of rig time are spent.
+#: A short loop: 4 coarse steps, then designed ones until 23 s of rig time are spent.
 LOOP = dict(
     target="lfp",
-    rule=StopRule(width=1e-9, budget_s=28.0),
+    rule=StopRule(width=1e-9, budget_s=23.0),
     candidates=CandidateSet((4.0, 8.0, 16.0, 40.0), (1.0,), (0.0, 1.5)),
     coarse=COARSE,
     final_checks=False,
@@ -64,7 +64,7 @@ def test_the_loop_archives_every_step_with_its_alpha_and_its_log(reference):
         assert got.n_samples / fs == pytest.approx(step.step_s)
     assert sum(s.n_samples for s in info.steps) / fs == pytest.approx(out.elapsed_s)
     record = read_design(path)
-    assert record.settings["target"] == "lfp" and record.settings["budget_s"] == 28.0
+    assert record.settings["target"] == "lfp" and record.settings["budget_s"] == 23.0
     assert record.settings["stop_reason"] == out.decision.reason == "budget"
     assert record.settings["stop_message"] == out.decision.message
     assert sorted(record.log) == list(range(len(out.steps)))
@@ -112,8 +112,10 @@ from pathlib import Path
 sys.path.insert(0, sys.argv[2])
 from test_design_archive import LOOP, PROTOCOL, SEED
 from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
+fast = simulated_rigs("elbow_mech", seed=SEED, speed=8.0)
+slow = simulated_rigs("elbow_mech", seed=SEED, speed=0.5)  # step 5 on: killed while it plays
 print("ready", flush=True)
-run_design_loop(PROTOCOL, rigs=simulated_rigs("elbow_mech", seed=SEED, speed=float(sys.argv[3])),
+run_design_loop(PROTOCOL, rigs=lambda k: fast(k) if k < 5 else slow(k),
                 archive=Path(sys.argv[1]), seed=SEED, **LOOP)
 """
 
@@ -122,15 +124,16 @@ run_design_loop(PROTOCOL, rigs=simulated_rigs("elbow_mech", seed=SEED, speed=flo
 def test_kill_9_during_a_design_run_then_resume_keeps_every_step_and_completes(reference, tmp_path):
     """Killed once 5 steps are on disk (the coarse sweep and one designed step), resumed.
 
-    The child plays at 8 times real time, so a step (about 4 s of rig time) lasts
-    0.5 s and the kill lands in step 5's play or the refit before it. Every step
+    The child plays its first 5 steps at 8 times real time and the rest at half
+    real time (a step of about 3 s then lasts 6 s), so the kill lands in the
+    refit after step 4 or in step 5's play, even on a loaded machine. Every step
     recorded before the kill is kept byte for byte, and the resumed loop ends
     with the uninterrupted loop's archive: the same steps, samples, log and stop.
     """
     ref_path, ref = reference
     out = tmp_path / "design.h5"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-c", CHILD, str(out), str(ROOT / "tests"), "8"]
+    cmd = [sys.executable, "-c", CHILD, str(out), str(ROOT / "tests")]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         assert proc.stdout.readline().strip() == b"ready"
