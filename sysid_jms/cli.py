@@ -759,6 +759,8 @@ def run_command(
 
     Protocols across angles (angles_deg) are fitted per angle: FIT_<angle>deg.json
     each, frf.csv with the angle columns, and the report of the first angle.
+    A protocol with a [design] table runs alone: a sequential design on the
+    rig (docs/design.md) instead of its sweep.
     """
     with (
         _StepProgress("sweep", out, folder=True) as progress,

@@ -115,6 +115,9 @@ class StepInfo:
         ``angle_deg``, ``rho`` (r_ag / r_ant measured there) and whatever
         else the rig measured (``rho_sigma``, ``r_ant_m``, ...), numbers or
         text; None when the step has none.
+    alpha : float or None
+        The step's own decoupling gain (a designed experiment's steps); None:
+        the archive's ``alpha``.
     """
 
     index: int
@@ -132,6 +135,7 @@ class StepInfo:
     extended_periods: int = 0
     angle_deg: float | None = None
     hold: dict[str, float | str] | None = None
+    alpha: float | None = None
 
     @property
     def planned_window(self) -> tuple[int, int]:
@@ -156,6 +160,7 @@ class StepInfo:
             "extended_periods": self.extended_periods,
             **({} if self.angle_deg is None else {"angle_deg": self.angle_deg}),
             **({} if self.hold is None else {"hold": dict(self.hold)}),
+            **({} if self.alpha is None else {"alpha": self.alpha}),
         }
 
 
@@ -452,6 +457,7 @@ def _step_info(step: Typed, name: str, fs: float) -> StepInfo:
         n_measure=n_measure,
         flags=tuple(flags),
         capped=step.bool("capped", None),
+        alpha=step.float("alpha", None),
         **dwell,
     )
 

@@ -24,6 +24,7 @@ from .._files import open_regular
 from .._toml import tomllib
 from ..exceptions import InputFileError, ParameterError, ProtocolError
 from ..model import PARAMETER_NAMES, PARAMETER_SPECS, Parameters, preset
+from .design_table import DesignSpec, parse_design
 
 __all__ = [
     "ANGLE_RANGE_DEG",
@@ -406,6 +407,8 @@ class Protocol:
         Joint angles [deg] to identify at, in order: the whole frequency list
         is played at each (the rig moves between them); None holds the rig's
         one operating point, as before.
+    design : DesignSpec or None
+        A ``[design]`` table: run a sequential design, not the sweep.
     """
 
     name: str
@@ -421,6 +424,7 @@ class Protocol:
     nominal: Parameters
     source_text: str
     angles_deg: tuple[float, ...] | None = None
+    design: DesignSpec | None = None
 
     @property
     def mode(self) -> Literal["dedicated", "decoupled"]:
@@ -601,6 +605,7 @@ _TOP_LEVEL_KEYS = (
     "rig",
     "nominal",
     "angles_deg",
+    "design",
 )
 #: Upper bounds of forces [N], velocities [m/s] and displacements [m] (docs/protocols.md).
 _MAX_FORCE_N = 1e4
@@ -697,6 +702,15 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
         )
 
     nominal = _nominal(top.section("nominal"))
+    design = None
+    if "design" in data:
+        design = parse_design(
+            top.section("design"),
+            alpha=alpha,
+            max_alpha=MAX_ALPHA,
+            max_dwell_s=MAX_DWELL_S,
+            adaptive=timing.adaptive,
+        )
     top.done()
     return Protocol(
         name=name,
@@ -712,6 +726,7 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
         nominal=nominal,
         source_text=text,
         angles_deg=angles,
+        design=design,
     )
 
 
