@@ -80,6 +80,25 @@ def test_the_loop_archives_every_step_with_its_alpha_and_its_log(reference):
     assert last.low < last.value < last.high and last.high - last.low == pytest.approx(last.width)
 
 
+def test_estimate_gives_a_designed_archive_one_pair_per_alpha_as_the_loop_fitted_them(reference):
+    """`estimate`/`fit` on a design archive: each step at its own alpha, never the archive's one.
+
+    The oracle is the loop's own FRFs (its in-memory estimates, per alpha).
+    """
+    from sysid_jms.frf import estimate_archive
+
+    path, out = reference
+    got = estimate_archive(path)
+    alphas = sorted({s.alpha for s in out.steps})
+    assert sorted({f.alpha for f in got}) == alphas and len(got) == 2 * len(alphas)
+    want = {(f.alpha, f.output): f for f in out.frfs}
+    for f in got:
+        w = want[(f.alpha, f.output)]
+        np.testing.assert_allclose(np.sort(f.frequency_hz), np.sort(w.frequency_hz))
+        order, worder = np.argsort(f.frequency_hz, kind="stable"), np.argsort(w.frequency_hz)
+        np.testing.assert_allclose(f.value[order], w.value[worder], rtol=1e-9)
+
+
 def test_an_archive_of_a_fixed_sweep_is_no_design_and_an_existing_file_is_refused(
     reference, tmp_path
 ):

@@ -95,7 +95,9 @@ def estimate_archive(
     Returns
     -------
     list of FrequencyResponse
-        ``[tension, position]``.
+        ``[tension, position]``; one such pair per angle for a sweep across
+        angles, and per alpha for a designed run's archive (its steps carry
+        their own alpha).
 
     Raises
     ------
@@ -143,6 +145,8 @@ def estimate_archive(
         ) from None
     name = dataset or Path(path).stem
     indices = [step.index for step, _ in steps]
+    if any(step.alpha is not None for step, _ in steps):  # a designed run: alpha per step
+        return _by_step_alpha(path, name, info.alpha, steps, indices, estimates)
     if all(step.angle_deg is None for step, _ in steps):
         return frfs_from_estimates(name, info.alpha, indices, estimates)
     out: list[FrequencyResponse] = []
@@ -157,6 +161,23 @@ def estimate_archive(
             [estimates[i] for i in members],
         )
         out.extend(replace(frf, **point) for frf in frfs)
+    return out
+
+
+def _by_step_alpha(path, name, alpha, steps, indices, estimates) -> list[FrequencyResponse]:
+    """One tension/position pair per alpha, for an archive whose steps carry their own."""
+    from ..exceptions import ArchiveError
+
+    if any(step.angle_deg is not None for step, _ in steps):
+        raise ArchiveError(f"{str(path)!r}: steps with their own alpha and angles together")
+    groups: dict[float, list[int]] = {}
+    for i, (step, _) in enumerate(steps):
+        groups.setdefault(alpha if step.alpha is None else step.alpha, []).append(i)
+    out: list[FrequencyResponse] = []
+    for a, members in sorted(groups.items()):
+        out += frfs_from_estimates(
+            f"{name} alpha={a:g}", a, [indices[i] for i in members], [estimates[i] for i in members]
+        )
     return out
 
 
