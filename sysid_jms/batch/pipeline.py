@@ -29,6 +29,7 @@ from ..exceptions import ArchiveError, FitError, InputFileError, ParameterError,
 from ..excitation import Protocol, Step, load_protocol
 from ..fit import FitResult, FitSettings
 from ..fit.records import HeldAngle
+from ..fit.schedule import physical_gain_line
 from ..frf import FrequencyResponse, estimate_archive, load_frfs, write_frf
 from ..frf.archive import by_angle
 from ..frf.dwell import dwell_rule_for
@@ -143,6 +144,11 @@ def fit_by_angle(
         result = fit_inputs(paths, settings, frfs=used)
         if angle is not None:
             result = dataclasses.replace(result, operating_point=HeldAngle.from_frfs(members))
+            line = physical_gain_line(result)
+            if line is not None:  # the verdict's alpha* is the paper's; say the actuators' too
+                lines = (*result.verdict.lines[:1], line, *result.verdict.lines[1:])
+                verdict = dataclasses.replace(result.verdict, lines=lines)
+                result = dataclasses.replace(result, verdict=verdict)
         out[angle] = result
     return out
 

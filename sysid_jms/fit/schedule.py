@@ -54,6 +54,7 @@ __all__ = [
     "Schedule",
     "SchedulePoint",
     "build_schedule",
+    "physical_gain_line",
     "point_from_fit",
     "schedule_csv",
 ]
@@ -447,4 +448,25 @@ def point_from_fit(fit: FitResult, *, source: str = "") -> SchedulePoint:
         op.rho if op.rho is not None else 1.0,
         op.rho_sigma if op.rho_sigma is not None else 0.0,
         source,
+    )
+
+
+def physical_gain_line(fit: FitResult) -> str | None:
+    """Return the line that gives a fit at one angle's ideal gain in actuator units, or None.
+
+    At an angle the fit's alpha is the paper's tendon-side gain (the physical
+    one over the moment-arm ratio); a controller needs the physical one.
+    None for a fit at one operating point or an undetermined gain.
+    """
+    if fit.operating_point is None or fit.operating_point.rho is None:
+        return None
+    try:
+        point = point_from_fit(fit)
+    except FitError:
+        return None
+    lo, hi = point.interval95()
+    return (
+        f"at {point.angle_deg:g} deg the actuators' ideal gain (agonist over antagonist "
+        f"actuator motion) is {point.alpha:.4g} (95 % interval {lo:.4g} to {hi:.4g}): the "
+        f"paper's tendon-side alpha* times the moment-arm ratio {point.rho:.4g}; set that one"
     )

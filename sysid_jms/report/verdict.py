@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ..fit import FitResult
+from ..fit.schedule import physical_gain_line
 
 __all__ = ["control_gains", "run_alphas", "verdict_lines", "what_was_run"]
 
@@ -127,12 +128,16 @@ def verdict_lines(fit: FitResult) -> list[str]:
             if status == "warnings"
             else ""
         )
+        physical = physical_gain_line(fit)
+        what = "set alpha" if physical is None else "the paper's tendon-side alpha"
         lines.append(
-            f"Recommended decoupling gain: set alpha = {_fmt(exact)} (95 % interval "
+            f"Recommended decoupling gain: {what} = {_fmt(exact)} (95 % interval "
             f"{_fmt(interval[0])} to {_fmt(interval[1])}). {_ran(run_alphas(fit), exact)}"
             + qualifier
         )
         lines.append(_dial(exact, interval, gain.approx.value))
+        if physical is not None:
+            lines.append(f"On the rig: {physical}.")
     elif gain is not None:
         advice = (gain.exact.advice or "not determined from these data").rstrip(".")
         lines.append(f"Recommended decoupling gain: {advice}.")
