@@ -131,3 +131,43 @@ def test_the_csv_is_a_plain_table_a_controller_can_interpolate():
     assert sum(int(r["measured"]) for r in rows) == 5
     for r in rows:
         assert float(r["alpha_lo95"]) < float(r["alpha"]) < float(r["alpha_hi95"])
+
+
+def test_the_moment_arm_ratio_cancels_from_the_physical_gain():
+    """A ratio 5 % off changes the fitted k_ag by 5 % but not the physical ideal gain.
+
+    The truth is written here: the physical gain rho k_lc k_ant / (k_ag (k_lc + k_ant))
+    of the tendon-side truth; its data are the model's FRF at the paper's alpha
+    a / rho (synthetic, seeded), fitted as if the ratio were rho (1 + eps).
+    """
+    import dataclasses
+
+    from sysid_jms.fit import fit
+    from sysid_jms.frf.synthetic import synthetic_frf
+    from sysid_jms.model import preset
+
+    start = preset("damped")
+    rho, a = 2.0, 1.0
+    truth = start.replace(k_ag=9000.0, m_el=4.7)
+    f = np.geomspace(1, 80, 14)
+
+    def physical_gain(rho_hat):
+        rng = np.random.default_rng(11)
+        frfs = [
+            dataclasses.replace(
+                synthetic_frf(truth, f, alpha=al / rho, output=o, rng=rng, dataset=f"{al}{o}"),
+                alpha=al / rho_hat,
+            )
+            for al in (0.0, a)
+            for o in ("tension", "position")
+        ]
+        r = fit(frfs, start=start)
+        return r, SchedulePoint(70.0, r.ideal_gain.value, r.ideal_gain.stderr, rho_hat)
+
+    exact_fit, exact = physical_gain(rho)
+    off_fit, off = physical_gain(rho * 1.05)
+    assert off_fit.values.k_ag == pytest.approx(1.05 * exact_fit.values.k_ag, rel=1e-3)
+    assert off.alpha == pytest.approx(exact.alpha, rel=1e-4)
+    assert off.stderr == pytest.approx(exact.stderr, rel=1e-2)
+    want = rho * truth.k_lc * truth.k_ant / (truth.k_ag * (truth.k_lc + truth.k_ant))
+    assert abs(exact.alpha - want) < 4 * exact.stderr
