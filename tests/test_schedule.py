@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +24,8 @@ from sysid_jms.fit.schedule import (
     build_schedule,
     schedule_csv,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _truth(angle_deg):
@@ -171,3 +174,88 @@ def test_the_moment_arm_ratio_cancels_from_the_physical_gain():
     assert off.stderr == pytest.approx(exact.stderr, rel=1e-2)
     want = rho * truth.k_lc * truth.k_ant / (truth.k_ag * (truth.k_lc + truth.k_ant))
     assert abs(exact.alpha - want) < 4 * exact.stderr
+
+
+# --- the command, on FIT files at angles --------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def angle_fits(tmp_path_factory):
+    """FIT files at three angles: synthetic tension FRFs of a tendon-side truth per angle.
+
+    The truth's ideal gain grows toward small angles as the elbow's does
+    (k_ag = rho^2 k_ag_s); a fourth file is a dedicated sweep alone (undetermined).
+    """
+    import dataclasses
+
+    from sysid_jms.fit import fit
+    from sysid_jms.fit.records import HeldAngle
+    from sysid_jms.frf.synthetic import synthetic_frf
+    from sysid_jms.model import preset
+
+    folder = tmp_path_factory.mktemp("angle_fits")
+    start = preset("damped")
+    f = np.geomspace(1, 80, 12)
+    paths, truths = [], {}
+    for k, (angle, rho) in enumerate([(40.0, 1.0), (70.0, 1.86), (100.0, 2.65)]):
+        truth = start.replace(k_ag=2283.0 * rho**2)
+        rng = np.random.default_rng(k)
+        frfs = [
+            synthetic_frf(truth, f, alpha=a / rho, output="tension", rng=rng, dataset=f"a{a}")
+            for a in (0.0, 1.5)
+        ]
+        held = HeldAngle(angle, rho, 1e-3 * rho, 0.02, (0.0, 1.5))
+        result = dataclasses.replace(fit(frfs, start=start), operating_point=held)
+        paths.append(result.write_json(folder / f"FIT_{angle:g}deg.json"))
+        truths[angle] = rho * truth.k_lc * truth.k_ant / (truth.k_ag * (truth.k_lc + truth.k_ant))
+    rng = np.random.default_rng(9)
+    dedicated = [synthetic_frf(start, f, alpha=0.0, output="tension", rng=rng, dataset="d")]
+    held = HeldAngle(120.0, 2.7, 1e-3, 0.02, (0.0,))
+    lone = dataclasses.replace(fit(dedicated, start=start), operating_point=held)
+    return paths, lone.write_json(folder / "FIT_120deg.json"), truths
+
+
+def test_schedule_command_writes_the_csv_and_json_and_skips_an_undetermined_angle(
+    angle_fits, tmp_path, capsys
+):
+    from sysid_jms.cli import main
+
+    paths, lone, truths = angle_fits
+    out = tmp_path / "schedule.csv"
+    assert main(["schedule", *map(str, paths), str(lone), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "FIT_120deg.json at 120 deg: the ideal gain is not determined" in printed
+    rows = list(csv.DictReader(io.StringIO(out.read_text())))
+    assert float(rows[0]["angle_deg"]) == 40 and float(rows[-1]["angle_deg"]) == 100
+    for angle, want in truths.items():  # the measured angles' rows hold the truth
+        row = next(r for r in rows if float(r["angle_deg"]) == angle)
+        assert float(row["alpha_lo95"]) <= want <= float(row["alpha_hi95"])
+    js = tmp_path / "schedule.json"
+    assert main(["schedule", *map(str, paths), "--out", str(js)]) == 0
+    back = Schedule.from_json(json.loads(js.read_text()))
+    assert [p.angle_deg for p in back.points] == [40.0, 70.0, 100.0]
+
+
+def test_schedule_command_refuses_bad_inputs_in_one_line(angle_fits, tmp_path, capsys):
+    from sysid_jms.cli import main
+
+    def one_error_line(capsys):
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: "), err
+        return err[0]
+
+    paths, lone, _ = angle_fits
+    existing = tmp_path / "s.csv"
+    existing.write_text("keep")
+    assert main(["schedule", str(paths[0]), "--out", str(existing)]) == 2
+    assert "already exists" in one_error_line(capsys) and existing.read_text() == "keep"
+    assert main(["schedule", str(paths[0]), "--out", str(tmp_path / "s.txt")]) == 2
+    assert ".csv or .json" in one_error_line(capsys)
+    assert main(["schedule", str(lone), "--out", str(tmp_path / "t.csv")]) == 2
+    assert "no fit gives a point" in one_error_line(capsys)
+    assert main(["schedule", str(paths[0]), str(paths[0]), "--out", str(tmp_path / "u.csv")]) == 2
+    assert "both at 40 deg" in one_error_line(capsys)
+    single = ROOT / "reports" / "example_FIT.json"  # a fit at one operating point
+    assert main(["schedule", str(single), "--out", str(tmp_path / "v.csv")]) == 2
+    assert "no operating_point" in one_error_line(capsys)
+    assert not any(tmp_path.glob("[tuv].csv"))
