@@ -610,6 +610,7 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(
         ["test.h5", "frf.csv", "FIT_80deg.json", "FIT_40deg.json", "report.html"]
+        + ["schedule.csv", "schedule.json"]
     )
     frfs = read_frf(out / "frf.csv")
     assert [f.angle_deg for f in frfs] == [80.0, 80.0, 40.0, 40.0]
