@@ -116,7 +116,8 @@ class Rig(ABC):
     """A rig that plays the steps of a sweep and records them.
 
     Use it as a context manager; ``close`` releases the hardware (or the
-    stream). Implementations: :class:`~sysid_jms.acquisition.SimulatedRig`.
+    stream). Implementations: :class:`~sysid_jms.acquisition.SimulatedRig`,
+    :class:`~sysid_jms.acquisition.lsl.LslRig`.
     """
 
     #: Short name of the rig kind, e.g. ``"sim"``.
@@ -163,8 +164,12 @@ class Rig(ABC):
         phase-continuous), every sample checked by the guard as a planned one;
         at 0 it ramps down as planned. A rig cuts each request to what the
         protocol's ``max_dwell_s`` allows (:func:`~sysid_jms.excitation.dwell_periods`),
-        whatever ``dwell`` returns. The Recording's ``extended_periods`` says
-        how many periods were added. A rig whose :attr:`extends` is false
+        whatever ``dwell`` returns. A live rig, which cannot wait for an
+        answer, may measure on past what was answered when an answer comes too
+        late to end the window where it was asked (never past ``max_dwell_s``;
+        :mod:`~sysid_jms.acquisition.live_dwell`). The Recording's
+        ``extended_periods`` says how many periods were added. A rig whose
+        :attr:`extends` is false
         raises :class:`~sysid_jms.exceptions.RigError` for a ``dwell``, before
         it sends anything.
         """

@@ -41,6 +41,7 @@ import numpy as np
 from ..exceptions import MissingExtraError, RigError
 from ..excitation import StepSequence, sample_segments
 from .base import DwellCallback, Recording, Rig
+from .live_dwell import GrowingGuard, LiveDwell
 from .safety import SampleGuard, Stop, StreamTolerance, stop_ramp
 
 __all__ = ["DEFAULT_RIG_NAME", "LslRig", "import_pylsl"]
@@ -120,11 +121,16 @@ class LslRig(Rig):
     tolerance : StreamTolerance, optional
         What the rig stream may do before it is a fault: how late a
         measurement may be, the longest gap, the dropped and late fractions.
+    decide_s : float, optional
+        An adaptive dwell's time to answer [s]: the question about a window's
+        end is asked this long (or twice the step's slowest answer, if longer)
+        before the command stream needs the answer (docs/lsl.md).
     pylsl : module, optional
         The LSL binding (default: ``import pylsl``); tests pass a stand-in.
     """
 
     kind = "lsl"
+    extends = True
 
     def __init__(
         self,
@@ -133,6 +139,7 @@ class LslRig(Rig):
         resolve_timeout_s: float = 15.0,
         lead_s: float = 0.25,
         tolerance: StreamTolerance | None = None,
+        decide_s: float = 0.1,
         pylsl: Any = None,
     ) -> None:
         self.pylsl = pylsl if pylsl is not None else import_pylsl()
@@ -140,6 +147,9 @@ class LslRig(Rig):
         self.resolve_timeout_s = resolve_timeout_s
         self.lead_s = lead_s
         self.tolerance = tolerance or StreamTolerance()
+        if not (isinstance(decide_s, (int, float)) and 0.0 <= decide_s <= 10.0):
+            raise ValueError(f"LslRig.decide_s must lie in [0, 10] s, got {decide_s!r}")
+        self.decide_s = float(decide_s)
         self._outlet: Any = None
         self._markers: Any = None
         self._inlet: Any = None
@@ -159,6 +169,7 @@ class LslRig(Rig):
                 f"{self.name}_measurements",
             ],
             "lead_s": self.lead_s,
+            "decide_s": self.decide_s,
             "late_s": t.late_s,
             "max_gap_s": t.max_gap_s,
             "max_dropped_fraction": t.max_dropped_fraction,
@@ -267,26 +278,23 @@ class LslRig(Rig):
         it stops the step (a limit or a fault), the rig is told to hold still,
         the command is ramped to zero, and the Recording carries the cause.
 
-        This rig does not extend a step (:attr:`extends` is false; docs/lsl.md):
-        a ``dwell`` is refused before anything is sent.
+        With ``dwell`` (an adaptive dwell), the step measures on while the
+        callback runs in a worker thread on the measurements received so far,
+        and the command stream never waits for it: an answer that comes too
+        late to end the window where it was asked measures on by one chunk
+        (:mod:`~sysid_jms.acquisition.live_dwell`; docs/lsl.md).
         """
-        if dwell is not None:
-            raise RigError(
-                "the lsl rig cannot extend a step's measurement (an adaptive dwell); "
-                "use a fixed dwell"
-            )
         self._open(sequence)
         lsl = self.pylsl
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
-        n = step.n_samples
-        u = sequence.command(start, n)
-        guard = SampleGuard(
+        live = LiveDwell(sequence, index, dwell, budget_s=self.decide_s)
+        guard = GrowingGuard(
             sequence.protocol.limits,
             alpha=sequence.alpha,
-            command_mps=u,
-            displacement_m=sequence.displacement(start, n),
+            command_mps=live.command(),
+            displacement_m=live.displacement(),
             sample_rate_hz=fs,
             tolerance=self.tolerance,
         )
@@ -303,27 +311,29 @@ class LslRig(Rig):
             self._markers.push_sample([f"step_start {index} {step.frequency_hz:.9g}"])
         except (RuntimeError, OSError) as exc:  # nothing of this step was sent yet
             stop = guard.fault(f"the marker stream {self.name}_markers failed ({exc})")
-            return self._stopped(sequence, index, guard, stop, t0, shifted)
+            return self._stopped(live, guard, stop, t0, shifted)
         try:
-            stop = self._run_step(sequence, guard, u, start, t0, locate)
+            stop = self._run_step(live, guard, t0, locate)
         except BaseException as exc:  # Ctrl-C, or a bug: the rig still stops, then it goes on
             self._send_stop(
-                sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
+                live.sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
             )
             raise
         if stop is not None:
-            return self._stopped(sequence, index, guard, stop, t0, shifted)
+            recording = self._stopped(live, guard, stop, t0, shifted)
+            live.close(None)
+            return recording
         with contextlib.suppress(RuntimeError, OSError):  # the step is recorded; the next start
             self._markers.push_sample([f"step_end {index}"])  # finds a failed marker stream
-        return self._recording(sequence, index, guard, u, t0, shifted)
+        live.close(guard)  # between steps: an outstanding answer, the stop reason at max_dwell_s
+        return self._recording(live, guard, shifted)
 
-    def _run_step(
-        self, sequence, guard: SampleGuard, u, start: int, t0: float, locate
-    ) -> Stop | None:
+    def _run_step(self, live: LiveDwell, guard: GrowingGuard, t0: float, locate) -> Stop | None:
         """Send the step's commands and take its measurements until done or stopped."""
         lsl = self.pylsl
+        sequence = live.sequence
         fs = sequence.sample_rate_hz
-        n = guard.n
+        start = sequence.steps[live.index].start_sample
         stop: Stop | None = None
         while stop is None:
             # what arrived is checked before anything more is sent
@@ -341,17 +351,21 @@ class LslRig(Rig):
             if stop is not None:
                 break
             stop = guard.judge(now_slot)
-            if stop is not None or guard.complete or guard.judged >= n:
+            if stop is not None or (live.final and (guard.complete or guard.judged >= guard.n)):
                 stop = stop or guard.finish()
                 break
-            upto = min(n, int(math.floor((now + self.lead_s - t0) * fs)) + 1)
+            due = int(math.floor((now + self.lead_s - t0) * fs)) + 1
+            if live.update(guard, min(guard.n, due), fs):  # never waits for the dwell's rule
+                guard.grow(live.command(), live.displacement())
+            upto = live.limit(min(guard.n, due))
             if upto > guard.pushed:
                 lo = guard.pushed
                 stop = guard.allow(upto)
                 if stop is not None:
                     break
+                u = guard.command_mps[lo:upto]
                 try:
-                    self._push(sequence, u[lo:upto], start + lo, t0 + np.arange(lo, upto) / fs)
+                    self._push(sequence, u, start + lo, t0 + np.arange(lo, upto) / fs)
                 except (RuntimeError, OSError) as exc:
                     stop = guard.fault(f"the command stream {self.name}_command failed ({exc})")
                     break
@@ -413,8 +427,11 @@ class LslRig(Rig):
             return down, False
         return down, True
 
-    def _stopped(self, sequence, index, guard, stop: Stop, t0: float, shifted: int) -> Recording:
+    def _stopped(
+        self, live: LiveDwell, guard: SampleGuard, stop: Stop, t0: float, shifted: int
+    ) -> Recording:
         """Hold still, ramp the command to zero, record the ramp, and return the stopped step."""
+        sequence, index = live.sequence, live.index
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
@@ -441,7 +458,7 @@ class LslRig(Rig):
             ok = (k >= pushed) & (k < n)
             ten[k[ok]] = arr[ok, 0]
             pos[k[ok]] = arr[ok, 1]
-        stats = self._statistics(guard, start, shifted)
+        stats = self._statistics(guard, start, shifted, live)
         flags = {"aborted", *self._flags(stats)}
         return Recording(
             index,
@@ -456,10 +473,13 @@ class LslRig(Rig):
             stop.index,
             stats,
             stop.kind,
+            live.added,
         )
 
-    def _statistics(self, guard: SampleGuard, start: int, shifted: int) -> dict[str, Any]:
-        """Return the step's timing statistics, for the archive's ``rig_*`` attributes."""
+    def _statistics(
+        self, guard: SampleGuard, start: int, shifted: int, live: LiveDwell
+    ) -> dict[str, Any]:
+        """Return the step's timing (and adaptive dwell) statistics, for ``rig_*`` attributes."""
         got = guard.received
         slot = np.flatnonzero(got)
         latency = (guard.arrival[got] - slot) / guard.sample_rate_hz
@@ -471,6 +491,7 @@ class LslRig(Rig):
             "latency_mean_s": float(latency.mean()) if latency.size else math.nan,
             "latency_max_s": float(latency.max()) if latency.size else math.nan,
             "clock_offset_s": self._correction,
+            **(live.statistics() if live.dwell is not None else {}),
         }
 
     @staticmethod
@@ -482,10 +503,12 @@ class LslRig(Rig):
             flags.add("late")
         return flags
 
-    def _recording(self, sequence, index, guard: SampleGuard, u, t0, shifted) -> Recording:
+    def _recording(self, live: LiveDwell, guard: SampleGuard, shifted: int) -> Recording:
+        sequence, index = live.sequence, live.index
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
-        stats = self._statistics(guard, step.start_sample, shifted)
+        stats = self._statistics(guard, step.start_sample, shifted, live)
+        u = guard.command_mps
         return Recording(
             index,
             fs,
@@ -496,6 +519,7 @@ class LslRig(Rig):
             guard.position_m,
             tuple(sorted(self._flags(stats))),
             extra=stats,
+            extended_periods=live.added,
         )
 
     def close(self) -> None:

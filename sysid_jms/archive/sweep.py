@@ -62,6 +62,32 @@ class _Dwell:
         self.added += more
         return more
 
+    def played(self, rig: Rig, recording: Recording) -> str:
+        """Take the step as the rig played it; return why it stopped (a RigError if disobeyed).
+
+        A live rig may measure on past what was answered, when an answer came
+        too late to end the window where it was asked (never past
+        ``max_dwell_s``, never less than was asked); the plan follows what it
+        played. A step that ended without a stop answer must be at ``max_dwell_s``.
+        """
+        extra = recording.extended_periods - self.added
+        periods, most = dwell_periods(self.sequence, self.index)
+        if extra < 0 or periods + extra > most:
+            raise RigError(
+                f"the {rig.kind} rig added {recording.extended_periods} periods to step "
+                f"{self.index}, where {self.added} were asked for"
+                + ("" if extra < 0 else f" and {most - periods + self.added} are allowed")
+            )
+        self.sequence = extend_step(self.sequence, self.index, extra)
+        if self.reason is None:
+            if periods + extra < most:
+                raise RigError(
+                    f"the {rig.kind} rig played step {self.index} to its end without asking the "
+                    "adaptive dwell whether to stop"
+                )
+            self.reason = "max_dwell"
+        return self.reason
+
 
 def _replay_extensions(writer: ArchiveWriter, sequence: StepSequence, path: str | Path):
     """Extend a resumed sweep's plan as its recorded steps were extended (later steps move).
@@ -187,9 +213,11 @@ def record_sweep(
             if adaptive:
                 dwell = _Dwell(sequence, index, dwell_rule)  # type: ignore[arg-type]
                 recording = rig.play(sequence, index, dwell=dwell)
+                reason = dwell.played(rig, recording) if recording.abort_reason is None else ""
                 sequence = dwell.sequence
             else:
                 recording = rig.play(sequence, index)
+                reason = "fixed"
             step = sequence.steps[index]
             if recording.abort_reason is not None:
                 stopped = RigFault if recording.abort_kind == "fault" else SafetyAbort
@@ -206,24 +234,8 @@ def record_sweep(
                         f"{done}, but could not record the cause ({exc})",
                     ) from None
                 raise stopped(recording.abort_reason, step.index, f"{done} and records the cause")
-            reason = "fixed" if dwell is None else _checked(rig, index, dwell, recording)
             writer.write_step(step, recording, dwell_stop=reason)
             if on_step is not None:
                 on_step(step, recording)
         writer.finish()
     return Path(path)
-
-
-def _checked(rig: Rig, index: int, dwell: _Dwell, recording: Recording) -> str:
-    """Return why an adaptive step stopped; a RigError if the rig did not do as it was told."""
-    if recording.extended_periods != dwell.added:
-        raise RigError(
-            f"the {rig.kind} rig added {recording.extended_periods} periods to step "
-            f"{index}, where {dwell.added} were asked for"
-        )
-    if dwell.reason is None:
-        raise RigError(
-            f"the {rig.kind} rig played step {index} to its end without asking the "
-            "adaptive dwell whether to stop"
-        )
-    return dwell.reason

@@ -1,0 +1,343 @@
+"""An adaptive dwell on a live rig: the window grows while its stopping rule runs beside the stream.
+
+A live rig sends each command ``lead_s`` before it is due and cannot wait: the
+stream must never run dry mid-sine. So the dwell callback (``dwell(step,
+recording) -> periods``, :data:`~sysid_jms.acquisition.base.DwellCallback`)
+runs in a worker thread on the measurements received so far, and its answer
+decides the boundary (the window's end, in whole periods) the question was
+asked about. The send loop asks :meth:`LiveDwell.update` on every pass and
+never waits for the worker:
+
+- **Ask.** A question about the current boundary goes to the worker once the
+  loop is ``budget`` seconds from having to send the boundary's sample, and the
+  window has at least one period of data received. The budget is the rig's
+  ``decide_s``, or twice the longest answer of the step so far if longer.
+- **Answer in time** (before the loop needs the boundary's sample): 0 ramps down
+  at the boundary as planned; ``m`` periods grow the plan to the boundary plus
+  ``m`` (cut to ``max_dwell_s``), phase-continuously
+  (:func:`~sysid_jms.excitation.sequence.extend_step`).
+- **Late** (no answer, or not asked for lack of data, when the loop needs the
+  boundary's sample): the step measures on by one chunk (``chunk_periods``, cut
+  to ``max_dwell_s``); at ``max_dwell_s`` it ramps down. The answer, when it
+  comes, decides the boundary reached by then: stop there, or grow to the asked
+  boundary plus ``m`` if that is further. So a late answer never stops a step
+  before its rule said so, and a rule that is always late measures to
+  ``max_dwell_s`` (never further).
+
+Until a boundary is decided, no command past it is sent, and every command sent
+is checked first by the step's guard, which grows with the plan
+(:class:`GrowingGuard`). The rig waits for an outstanding answer only once the
+step's last sample is in (between steps, the command at rest); a step that
+reached ``max_dwell_s`` without a stop answer is asked once more then, on its
+whole window, so that its stop reason is the rule's (``target``) when the rule
+agrees, as on the simulated rig.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..exceptions import RigError
+from ..excitation import StepSequence
+from ..excitation.sequence import dwell_periods, extend_step
+from .base import DwellCallback, Recording
+from .safety import SampleGuard
+
+__all__ = ["GrowingGuard", "LiveDwell"]
+
+#: Longest wait [s] for an outstanding answer once a step has ended (a rule that hangs).
+ANSWER_TIMEOUT_S = 60.0
+
+
+class GrowingGuard(SampleGuard):
+    """A :class:`SampleGuard` whose step can grow before its commands past the old plan are sent.
+
+    Everything the guard has seen stays: the samples received, the judged
+    range, the counts, the time stamps' order. The tolerated fractions
+    (dropped, late) become those of the longer step, as for a step planned
+    that long.
+    """
+
+    def grow(self, command_mps: np.ndarray, displacement_m: np.ndarray) -> None:
+        """Take the grown plan's command [m/s] and displacement [m], one per sample of the step.
+
+        Raises
+        ------
+        RigError
+            If the new plan is shorter, or differs from the old one on a sample already sent
+            (the guard must have checked every command that went out).
+        """
+        n, old = command_mps.shape[0], self.n
+        if command_mps.shape != (n,) or displacement_m.shape != (n,) or n < old:
+            raise RigError(f"a step's plan may only grow: {n} samples after {old}")
+        sent = self.pushed
+        if not (
+            np.array_equal(command_mps[:sent], self.command_mps[:sent])
+            and np.array_equal(displacement_m[:sent], self.displacement_m[:sent])
+        ):
+            raise RigError("a grown plan changes commands already sent")
+        more = n - old
+        self.tension_n = np.concatenate([self.tension_n, np.full(more, np.nan)])
+        self.position_m = np.concatenate([self.position_m, np.full(more, np.nan)])
+        self.echoed = np.concatenate([self.echoed, np.full(more, -1.0)])
+        self.received = np.concatenate([self.received, np.zeros(more, dtype=bool)])
+        self.late = np.concatenate([self.late, np.zeros(more, dtype=bool)])
+        self.arrival = np.concatenate([self.arrival, np.full(more, np.nan)])
+        self.command_mps = command_mps
+        self.displacement_m = displacement_m
+        self.n = n
+        tol = self.tolerance
+        self.max_missing = int(math.floor(tol.max_dropped_fraction * n + 1e-9))
+        self.max_late = int(math.floor(tol.max_late_fraction * n + 1e-9))
+
+
+@dataclass
+class _Question:
+    """One question in the worker: the boundary it is about (in whole periods) and its answer."""
+
+    periods: int
+    done: threading.Event = field(default_factory=threading.Event)
+    result: Any = None
+    error: BaseException | None = None
+    seconds: float = 0.0
+
+
+class LiveDwell:
+    """One step of a live rig, its plan grown by an adaptive dwell without stalling the stream.
+
+    Parameters
+    ----------
+    sequence : StepSequence
+        The sweep's plan as it stands.
+    index : int
+        The step.
+    dwell : callable or None
+        The sweep's dwell callback; None for a fixed dwell (nothing to decide).
+    budget_s : float
+        Seconds before the boundary's sample must be sent that a question is asked.
+
+    Attributes
+    ----------
+    sequence : StepSequence
+        The plan with the step as grown so far.
+    added : int
+        Whole periods added to the step's measurement.
+    final : bool
+        Whether the step's end is decided (its ramp down may be sent).
+    asked, late : int
+        Questions asked, and boundaries passed without an answer.
+    """
+
+    def __init__(
+        self,
+        sequence: StepSequence,
+        index: int,
+        dwell: DwellCallback | None,
+        *,
+        budget_s: float,
+    ) -> None:
+        self.sequence = sequence
+        self.index = index
+        self.dwell = dwell
+        self.budget_s = budget_s
+        self.chunk = sequence.protocol.timing.chunk_periods
+        self.added = 0
+        self.final = dwell is None
+        self.stopped = False  # the rule (through the callback) said stop
+        self.asked = 0
+        self.late = 0
+        self._question: _Question | None = None
+        self._slowest = 0.0
+        self._start = sequence.steps[index].start_sample
+
+    # -- the plan ------------------------------------------------------------------------------
+
+    @property
+    def boundary(self) -> int:
+        """The measurement window's end as it stands (sample of the step)."""
+        step = self.sequence.steps[self.index]
+        return step.measure_start + step.n_measure
+
+    def command(self) -> np.ndarray:
+        """Return the step's antagonist command [m/s] on the plan as it stands."""
+        return self.sequence.command(self._start, self.sequence.steps[self.index].n_samples)
+
+    def displacement(self) -> np.ndarray:
+        """Return the step's antagonist displacement [m] on the plan as it stands."""
+        n = self.sequence.steps[self.index].n_samples
+        return self.sequence.displacement(self._start, n)
+
+    def limit(self, upto: int) -> int:
+        """Return how many commands may be sent: none past an undecided boundary."""
+        return upto if self.final else min(upto, self.boundary)
+
+    def _periods(self) -> tuple[int, int]:
+        return dwell_periods(self.sequence, self.index)
+
+    def _grow(self, periods: int) -> bool:
+        if periods <= 0:
+            return False
+        self.sequence = extend_step(self.sequence, self.index, periods)
+        self.added += periods
+        return True
+
+    # -- the send loop's question ----------------------------------------------------------------
+
+    def update(self, guard: SampleGuard, want: int, fs: float) -> bool:
+        """Advance the decision, never waiting; return whether the plan grew.
+
+        Parameters
+        ----------
+        guard : SampleGuard
+            The step's guard (what has been received so far).
+        want : int
+            The commands the loop would have sent by now without a boundary.
+        fs : float
+            Sample rate [Hz].
+
+        Raises
+        ------
+        BaseException
+            Whatever the dwell callback raised (the rig then ramps down).
+        """
+        if self.final:
+            return False
+        grew = False
+        q = self._question
+        if q is not None and q.done.is_set():
+            grew = self._apply(q)
+        periods, most = self._periods()
+        if not self.final and periods >= most:
+            self.final = True  # at max_dwell_s: the ramp down follows, whatever the answer
+        if self.final:
+            return grew
+        if self._question is None and want + self._budget() * fs >= self.boundary:
+            self._ask(guard)
+        if want > self.boundary and not (self._question and self._question.done.is_set()):
+            self.late += 1  # no answer in time: one chunk more, within max_dwell_s
+            grew |= self._grow(min(self.chunk, most - periods))
+        elif want > self.boundary:  # answered just now: apply it on the next pass
+            grew |= self._apply(self._question)  # type: ignore[arg-type]
+            if not self.final and self._periods()[0] >= most:
+                self.final = True
+        return grew
+
+    def _budget(self) -> float:
+        return max(self.budget_s, 2.0 * self._slowest)
+
+    def _apply(self, q: _Question) -> bool:
+        """Take an answer: stop at the boundary reached, or grow to the asked one plus ``m``."""
+        self._question = None
+        self._slowest = max(self._slowest, q.seconds)
+        if q.error is not None:
+            raise q.error
+        more = int(q.result)
+        if more <= 0:
+            self.final = self.stopped = True
+            return False
+        periods, most = self._periods()
+        return self._grow(min(q.periods + more, most) - periods)
+
+    def snapshot(self, guard: SampleGuard, *, upto: int | None = None) -> Recording:
+        """Return the samples so far: those judged, then the unbroken run received after them.
+
+        Missing samples in the judged range stay NaN (the rule sees them); samples still
+        on their way are left out. ``upto`` cuts it (e.g. at the window's end).
+        """
+        got = guard.received
+        lo = min(guard.judged, got.size)
+        gaps = np.flatnonzero(~got[lo:])
+        cut = lo + int(gaps[0]) if gaps.size else got.size
+        cut = min(cut, guard.pushed, self.boundary if upto is None else upto)
+        fs = self.sequence.sample_rate_hz
+        u = guard.command_mps[:cut]
+        flags = [
+            name
+            for name, seen in (("dropped", not got[:cut].all()), ("late", guard.late[:cut].any()))
+            if seen
+        ]
+        return Recording(
+            self.index,
+            fs,
+            (self._start + np.arange(cut)) / fs,
+            u.copy(),
+            self.sequence.alpha * u,
+            guard.tension_n[:cut].copy(),
+            guard.position_m[:cut].copy(),
+            tuple(flags),
+            extended_periods=self.added,
+        )
+
+    def _ask(self, guard: SampleGuard) -> None:
+        """Ask the callback about the current boundary in a worker, if a period of data is in."""
+        step = self.sequence.steps[self.index]
+        recording = self.snapshot(guard)
+        if (
+            recording.n_samples - step.measure_start
+            < self.sequence.sample_rate_hz / step.frequency_hz
+        ):
+            return  # not a period of the window yet: asked on a later pass (or late)
+        q = _Question(self._periods()[0])
+        dwell = self.dwell
+        assert dwell is not None
+
+        def work() -> None:
+            began = time.monotonic()
+            try:
+                q.result = dwell(step, recording)
+            except BaseException as exc:  # handed to the send loop, which ramps down
+                q.error = exc
+            finally:
+                q.seconds = time.monotonic() - began
+                q.done.set()
+
+        self._question = q
+        self.asked += 1
+        threading.Thread(target=work, name="sysid-jms-dwell", daemon=True).start()
+
+    # -- after the step ------------------------------------------------------------------------
+
+    def close(self, guard: SampleGuard | None) -> None:
+        """Wait for an outstanding answer; with ``guard`` (a completed step), settle its reason.
+
+        A completed step that reached ``max_dwell_s`` without a stop answer is
+        asked once more, on its whole window, so the callback records why it
+        stopped. Call it once the step's last sample is in.
+
+        Raises
+        ------
+        RigError
+            If the answer does not come within :data:`ANSWER_TIMEOUT_S`.
+        BaseException
+            What the callback raised, for a completed step.
+        """
+        q = self._question
+        if q is not None:
+            if not q.done.wait(ANSWER_TIMEOUT_S):
+                raise RigError(
+                    f"the adaptive dwell's rule did not answer within {ANSWER_TIMEOUT_S:g} s "
+                    f"(step {self.index})"
+                )
+            if guard is None:
+                self._question = None
+                return
+            self._apply(q)
+        if guard is None or self.dwell is None or self.stopped:
+            return
+        step = self.sequence.steps[self.index]
+        self.asked += 1
+        self._apply_now(self.dwell(step, self.snapshot(guard)))
+
+    def _apply_now(self, answer: Any) -> None:
+        q = _Question(self._periods()[0], result=answer)
+        self._apply(q)
+
+    def statistics(self) -> dict[str, int]:
+        """Return the counts for the archive's ``rig_*`` attributes: questions, late boundaries."""
+        return {"dwell_questions": self.asked, "dwell_late": self.late}
