@@ -528,70 +528,7 @@ def test_a_recording_counts_whole_periods():
         Recording(0, 1.0, *(np.zeros(1) for _ in CHANNELS), extended_periods=-1)
 
 
-# -- the LSL rig refuses an adaptive dwell ------------------------------------------------
-
-LSL_PROTOCOL = """
-name = "fake"
-sample_rate_hz = 1000.0
-alpha = 1.5
-pretension_n = 40.0
-
-[frequencies]
-spacing = "list"
-values_hz = [5.0, 12.0]
-
-[timing]
-settle_cycles = 2
-settle_min_s = 0.1
-settle_auto = false
-measure_cycles = 3
-measure_min_s = 0.3
-ramp_s = 0.05
-target_sigma_rel = 0.01
-max_dwell_s = 1.6
-chunk_periods = 2
-
-[amplitude]
-mode = "command"
-command_mps = 0.05
-
-[limits]
-max_tension_n = 100.0
-min_tension_n = 5.0
-max_velocity_mps = 0.3
-max_displacement_m = 0.02
-
-[rig]
-kind = "lsl"
-name = "fake"
-"""
-
-
-def test_the_lsl_rig_refuses_an_adaptive_dwell_before_anything_is_commanded(
-    tmp_path, monkeypatch, capsys
-):
-    """`sweep --rig lsl` of an adaptive protocol: one line, exit 3, no command, no archive."""
-    from fake_lsl import FakeLsl, Script
-
-    import sysid_jms.acquisition.lsl as lsl
-
-    fakes = []
-    monkeypatch.setattr(lsl, "import_pylsl", lambda: fakes.append(FakeLsl(Script())) or fakes[-1])
-    protocol_file = tmp_path / "fake.toml"
-    protocol_file.write_text(LSL_PROTOCOL)
-    out = tmp_path / "lsl.h5"
-    code = main(["sweep", str(protocol_file), "--rig", "lsl:fake", "--out", str(out)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 3 and len(err) == 1 and err[0].startswith("error: "), err
-    assert "cannot extend" in err[0] and "Traceback" not in err[0]
-    assert not out.exists() and sorted(tmp_path.iterdir()) == [protocol_file]
-    assert len(fakes) == 1 and fakes[0].commands == [] and fakes[0].events == []
-    # and the rig itself refuses a dwell callback before it sends anything
-    rig = lsl.LslRig("fake", pylsl=fakes[0])
-    assert rig.extends is False
-    with pytest.raises(RigError, match="cannot extend"):
-        rig.play(build_sequence(parse_protocol(LSL_PROTOCOL)), 0, dwell=lambda s, r: 0)
-    assert fakes[0].events == []
+# -- the LSL rig: an adaptive dwell over LSL is tested in tests/test_lsl_adaptive.py ---------
 
 
 # -- what a stop claims ----------------------------------------------------------------------

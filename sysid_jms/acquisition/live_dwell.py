@@ -11,7 +11,9 @@ never waits for the worker:
 - **Ask.** A question about the current boundary goes to the worker once the
   loop is ``budget`` seconds from having to send the boundary's sample, and the
   window has at least one period of data received. The budget is the rig's
-  ``decide_s``, or twice the longest answer of the step so far if longer.
+  ``decide_s``, or, if longer, twice what the rule is expected to take on the
+  window: its slowest cost per window sample so far in the sweep
+  (:data:`PRIOR_COST_S` before its first answer) times the window's samples.
 - **Answer in time** (before the loop needs the boundary's sample): 0 ramps down
   at the boundary as planned; ``m`` periods grow the plan to the boundary plus
   ``m`` (cut to ``max_dwell_s``), phase-continuously
@@ -49,10 +51,14 @@ from ..excitation.sequence import dwell_periods, extend_step
 from .base import DwellCallback, Recording
 from .safety import SampleGuard
 
-__all__ = ["GrowingGuard", "LiveDwell"]
+__all__ = ["ANSWER_TIMEOUT_S", "PRIOR_COST_S", "GrowingGuard", "LiveDwell"]
 
 #: Longest wait [s] for an outstanding answer once a step has ended (a rule that hangs).
 ANSWER_TIMEOUT_S = 60.0
+#: The rule's expected cost [s per window sample] before it has answered once: the FRF
+#: estimate measured about 3 us a sample on the loaded 2-core test machine (116 ms on an
+#: 8 s window at 5 kHz), so this allows for the first call's plan building too.
+PRIOR_COST_S = 5e-6
 
 
 class GrowingGuard(SampleGuard):
@@ -102,6 +108,7 @@ class _Question:
     """One question in the worker: the boundary it is about (in whole periods) and its answer."""
 
     periods: int
+    samples: int = 1
     done: threading.Event = field(default_factory=threading.Event)
     result: Any = None
     error: BaseException | None = None
@@ -120,7 +127,9 @@ class LiveDwell:
     dwell : callable or None
         The sweep's dwell callback; None for a fixed dwell (nothing to decide).
     budget_s : float
-        Seconds before the boundary's sample must be sent that a question is asked.
+        Seconds before the boundary's sample must be sent that a question is asked, at least.
+    cost_s : float or None
+        The rule's slowest cost so far [s per window sample]; None: not known yet.
 
     Attributes
     ----------
@@ -132,6 +141,10 @@ class LiveDwell:
         Whether the step's end is decided (its ramp down may be sent).
     asked, late : int
         Questions asked, and boundaries passed without an answer.
+    cost_s : float or None
+        The rule's slowest cost [s per window sample], this step's answers included.
+    slowest_s : float
+        This step's slowest answer [s].
     """
 
     def __init__(
@@ -141,6 +154,7 @@ class LiveDwell:
         dwell: DwellCallback | None,
         *,
         budget_s: float,
+        cost_s: float | None = None,
     ) -> None:
         self.sequence = sequence
         self.index = index
@@ -153,7 +167,8 @@ class LiveDwell:
         self.asked = 0
         self.late = 0
         self._question: _Question | None = None
-        self._slowest = 0.0
+        self.cost_s = cost_s
+        self.slowest_s = 0.0
         self._start = sequence.steps[index].start_sample
 
     # -- the plan ------------------------------------------------------------------------------
@@ -219,22 +234,29 @@ class LiveDwell:
             return grew
         if self._question is None and want + self._budget() * fs >= self.boundary:
             self._ask(guard)
-        if want > self.boundary and not (self._question and self._question.done.is_set()):
+        if want <= self.boundary:
+            return grew
+        q = self._question
+        if q is not None and q.done.is_set():  # answered since the pass began
+            grew |= self._apply(q)
+            periods, most = self._periods()
+            self.final = self.final or periods >= most
+        if not self.final and want > self.boundary:
             self.late += 1  # no answer in time: one chunk more, within max_dwell_s
             grew |= self._grow(min(self.chunk, most - periods))
-        elif want > self.boundary:  # answered just now: apply it on the next pass
-            grew |= self._apply(self._question)  # type: ignore[arg-type]
-            if not self.final and self._periods()[0] >= most:
-                self.final = True
         return grew
 
     def _budget(self) -> float:
-        return max(self.budget_s, 2.0 * self._slowest)
+        step = self.sequence.steps[self.index]
+        cost = PRIOR_COST_S if self.cost_s is None else self.cost_s
+        return max(self.budget_s, 2.0 * cost * step.n_measure)
 
     def _apply(self, q: _Question) -> bool:
         """Take an answer: stop at the boundary reached, or grow to the asked one plus ``m``."""
         self._question = None
-        self._slowest = max(self._slowest, q.seconds)
+        self.slowest_s = max(self.slowest_s, q.seconds)
+        cost = q.seconds / max(q.samples, 1)
+        self.cost_s = cost if self.cost_s is None else max(self.cost_s, cost)
         if q.error is not None:
             raise q.error
         more = int(q.result)
@@ -244,22 +266,27 @@ class LiveDwell:
         periods, most = self._periods()
         return self._grow(min(q.periods + more, most) - periods)
 
-    def snapshot(self, guard: SampleGuard, *, upto: int | None = None) -> Recording:
-        """Return the samples so far: those judged, then the unbroken run received after them.
-
-        Missing samples in the judged range stay NaN (the rule sees them); samples still
-        on their way are left out. ``upto`` cuts it (e.g. at the window's end).
-        """
+    def _cut(self, guard: SampleGuard, upto: int) -> int:
+        """Return the end of the samples so far: those judged, then the unbroken run after them."""
         got = guard.received
-        lo = min(guard.judged, got.size)
-        gaps = np.flatnonzero(~got[lo:])
-        cut = lo + int(gaps[0]) if gaps.size else got.size
-        cut = min(cut, guard.pushed, self.boundary if upto is None else upto)
+        lo = min(guard.judged, upto)
+        gaps = np.flatnonzero(~got[lo:upto])
+        return min(lo + int(gaps[0]) if gaps.size else upto, guard.pushed)
+
+    def snapshot(self, guard: SampleGuard, *, upto: int | None = None) -> Recording:
+        """Return the step's samples so far, up to the window's end (or ``upto``).
+
+        The samples judged (due more than ``late_s`` ago; a missing one stays
+        NaN, and the rule sees it), then the unbroken run received after them;
+        samples still on their way are left out.
+        """
+        cut = self._cut(guard, min(self.boundary if upto is None else upto, guard.n))
         fs = self.sequence.sample_rate_hz
         u = guard.command_mps[:cut]
+        got = guard.received[:cut]
         flags = [
             name
-            for name, seen in (("dropped", not got[:cut].all()), ("late", guard.late[:cut].any()))
+            for name, seen in (("dropped", not got.all()), ("late", guard.late[:cut].any()))
             if seen
         ]
         return Recording(
@@ -277,13 +304,11 @@ class LiveDwell:
     def _ask(self, guard: SampleGuard) -> None:
         """Ask the callback about the current boundary in a worker, if a period of data is in."""
         step = self.sequence.steps[self.index]
-        recording = self.snapshot(guard)
-        if (
-            recording.n_samples - step.measure_start
-            < self.sequence.sample_rate_hz / step.frequency_hz
-        ):
+        period = self.sequence.sample_rate_hz / step.frequency_hz
+        if self._cut(guard, self.boundary) - step.measure_start < period:
             return  # not a period of the window yet: asked on a later pass (or late)
-        q = _Question(self._periods()[0])
+        recording = self.snapshot(guard)
+        q = _Question(self._periods()[0], max(recording.n_samples - step.measure_start, 1))
         dwell = self.dwell
         assert dwell is not None
 
@@ -332,12 +357,13 @@ class LiveDwell:
             return
         step = self.sequence.steps[self.index]
         self.asked += 1
-        self._apply_now(self.dwell(step, self.snapshot(guard)))
+        answer = self.dwell(step, self.snapshot(guard))
+        self._apply(_Question(self._periods()[0], result=answer))
 
-    def _apply_now(self, answer: Any) -> None:
-        q = _Question(self._periods()[0], result=answer)
-        self._apply(q)
-
-    def statistics(self) -> dict[str, int]:
-        """Return the counts for the archive's ``rig_*`` attributes: questions, late boundaries."""
-        return {"dwell_questions": self.asked, "dwell_late": self.late}
+    def statistics(self) -> dict[str, int | float]:
+        """Return the archive's ``rig_*`` attributes: questions, late boundaries, slowest answer."""
+        return {
+            "dwell_questions": self.asked,
+            "dwell_late": self.late,
+            "dwell_slowest_s": float(self.slowest_s),
+        }
