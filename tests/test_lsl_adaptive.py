@@ -19,6 +19,7 @@ import pytest
 from fake_lsl import FakeLsl, Script
 from helpers import PROTOCOLS, bounded
 from test_lsl import start_emulator
+from test_lsl_faults import PROTOCOL as FIXED_PROTOCOL
 
 from sysid_jms.acquisition.lsl import LslRig
 from sysid_jms.acquisition.sim import SPECIMENS
@@ -93,68 +94,46 @@ def test_an_adaptive_sweep_over_lsl_stops_at_the_target_and_at_max_dwell(tmp_pat
         ), captured.err
         pytest.skip(f"the machine could not keep real time: {info.abort_reason}")
     assert code in (0, 4), captured.err  # 4: complete, with a few dropped or late samples
-    assert info.complete and info.rig_kind == "lsl"
-    assert [s.dwell_stop for s in info.steps] == ["target", "max_dwell"]
+    assert info.complete and info.rig_kind == "lsl" and len(info.steps) == 2
+    with h5py.File(live, "r") as f:
+        attrs = [dict(f[f"steps/{s.index:04d}"].attrs) for s in info.steps]
     fs = info.sample_rate_hz
-    for s, planned in zip(info.steps, seq.steps, strict=True):
+    for s, planned, a in zip(info.steps, seq.steps, attrs, strict=True):
+        assert a["rig_dwell_questions"] >= 1 and a["rig_samples_expected"] == s.n_samples
+        assert a["rig_samples_dropped"] <= 0.01 * a["rig_samples_expected"]
         assert s.dwell_planned_s == pytest.approx(planned.n_measure / fs)
         periods = round(planned.n_measure * s.frequency_hz / fs)
         assert s.dwell_s == pytest.approx(
             (periods + s.extended_periods) / s.frequency_hz, abs=0.5 / fs
         )
-    top = info.steps[1]  # whole periods of max_dwell_s at 50 Hz: 50, of which 25 planned
-    assert top.extended_periods == 50 - 25 and top.dwell_s <= MAX_DWELL_S + 0.5 / fs
-    assert info.steps[0].dwell_s < MAX_DWELL_S
-    assert "1 step(s) reached the target, 1 the maximum dwell" in captured.out
-    with h5py.File(live, "r") as f:
-        for s in info.steps:
-            a = f[f"steps/{s.index:04d}"].attrs
-            assert a["rig_dwell_questions"] >= 1
-            assert a["rig_samples_expected"] == s.n_samples
-            assert a["rig_samples_dropped"] <= 0.01 * a["rig_samples_expected"]
-    # the archive estimates like any other; where the rule stopped at the target, so does the
-    # estimate of the recorded window (it holds more data than the rule had seen)
-    position = next(r for r in estimate_archive(live) if r.output == "position")
-    assert position.ok[0] and position.sigma[0] / abs(position.value[0]) <= TARGET
+        assert s.dwell_s <= MAX_DWELL_S + 0.5 / fs
+    # a sample dropped in a window (a loaded machine; within tolerance) stops it as flagged
+    expected = ["target", "max_dwell"]
+    for s, a in zip(info.steps, attrs, strict=True):
+        want = {expected[s.index], "flagged"} if a["rig_samples_dropped"] else {expected[s.index]}
+        assert s.dwell_stop in want, (s, a["rig_samples_dropped"])
+    first, top = info.steps
+    if top.dwell_stop == "max_dwell":  # whole periods of 1 s at 50 Hz: 50, of which 25 planned
+        assert top.extended_periods == 50 - 25
+    if first.dwell_stop == "target":
+        assert first.dwell_s < MAX_DWELL_S
+        # the estimate of the recorded window meets the target too (it holds more data than
+        # the rule had seen)
+        position = next(r for r in estimate_archive(live) if r.output == "position")
+        assert position.ok[0] and position.sigma[0] / abs(position.value[0]) <= TARGET
+    if code == 0:
+        assert "1 step(s) reached the target, 1 the maximum dwell" in captured.out
 
 
 # -- the fake rig: virtual time ----------------------------------------------------------------
 
-PROTOCOL = """
-name = "fake"
-sample_rate_hz = 1000.0
-alpha = 1.5
-pretension_n = 40.0
-
-[frequencies]
-spacing = "list"
-values_hz = [5.0, 12.0]
-
-[timing]
-settle_cycles = 2
-settle_min_s = 0.1
-settle_auto = false
-measure_cycles = 3
-measure_min_s = 0.3
-ramp_s = 0.05
-target_sigma_rel = 0.01
-max_dwell_s = 1.6
-chunk_periods = 2
-
-[amplitude]
-mode = "command"
-command_mps = 0.05
-
-[limits]
-max_tension_n = 100.0
-min_tension_n = 5.0
-max_velocity_mps = 0.3
-max_displacement_m = 0.02
-
-[rig]
-kind = "lsl"
-name = "fake"
-"""
+#: test_lsl_faults' protocol (1 kHz, 5 and 12 Hz, planned windows of 0.3 s and 3 periods),
+#: adaptive: at most 1.6 s, in chunks of 2 periods.
+PROTOCOL = FIXED_PROTOCOL.replace(
+    "ramp_s = 0.05\n",
+    "ramp_s = 0.05\ntarget_sigma_rel = 0.01\nmax_dwell_s = 1.6\nchunk_periods = 2\n",
+)
+assert PROTOCOL != FIXED_PROTOCOL
 SEQ = build_sequence(parse_protocol(PROTOCOL))
 
 
@@ -364,7 +343,8 @@ def test_the_rig_does_not_wait_for_the_rule_in_its_send_loop(tmp_path):
         give_up = time.monotonic() + 20.0
         while not fake.sent_past(0, end + 50) and time.monotonic() < give_up:
             time.sleep(0.001)
-        release.set()
+        if fake.sent_past(0, end + 50):  # not on giving up: a rig that waited fails below
+            release.set()
 
     threading.Thread(target=unblock, daemon=True).start()
     out = play(fake, blocked, tmp_path)

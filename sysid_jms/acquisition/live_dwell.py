@@ -24,7 +24,8 @@ never waits for the worker:
   comes, decides the boundary reached by then: stop there, or grow to the asked
   boundary plus ``m`` if that is further. So a late answer never stops a step
   before its rule said so, and a rule that is always late measures to
-  ``max_dwell_s`` (never further).
+  ``max_dwell_s`` (never further). The worker runs at a lower priority (Linux),
+  so that a busy machine serves the stream first.
 
 Until a boundary is decided, no command past it is sent, and every command sent
 is checked first by the step's guard, which grows with the plan
@@ -37,7 +38,10 @@ agrees, as on the simulated rig.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -101,6 +105,19 @@ class GrowingGuard(SampleGuard):
         tol = self.tolerance
         self.max_missing = int(math.floor(tol.max_dropped_fraction * n + 1e-9))
         self.max_late = int(math.floor(tol.max_late_fraction * n + 1e-9))
+
+
+def _yield_cpu() -> None:
+    """Lower this thread's priority (Linux: a thread's nice value), so a busy CPU serves the stream.
+
+    Best effort: where it cannot be done, the thread runs as it is (a late answer is
+    handled; a stalled stream would not be).
+    """
+    native = getattr(threading, "get_native_id", None)
+    setter = getattr(os, "setpriority", None)
+    if native is not None and setter is not None and sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):
+            setter(os.PRIO_PROCESS, native(), min(os.getpriority(os.PRIO_PROCESS, 0) + 10, 19))
 
 
 @dataclass
@@ -313,6 +330,7 @@ class LiveDwell:
         assert dwell is not None
 
         def work() -> None:
+            _yield_cpu()
             began = time.monotonic()
             try:
                 q.result = dwell(step, recording)

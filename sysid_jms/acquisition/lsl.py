@@ -122,9 +122,10 @@ class LslRig(Rig):
         What the rig stream may do before it is a fault: how late a
         measurement may be, the longest gap, the dropped and late fractions.
     decide_s : float, optional
-        An adaptive dwell's time to answer [s]: the question about a window's
-        end is asked this long (or twice the step's slowest answer, if longer)
-        before the command stream needs the answer (docs/lsl.md).
+        An adaptive dwell's least time to answer [s]: the question about a
+        window's end is asked this long (or twice the rule's expected time on
+        the window, if longer) before the command stream needs the answer
+        (docs/lsl.md).
     pylsl : module, optional
         The LSL binding (default: ``import pylsl``); tests pass a stand-in.
     """
