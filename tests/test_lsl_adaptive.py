@@ -140,16 +140,18 @@ SEQ = build_sequence(parse_protocol(PROTOCOL))
 class Recorder(FakeLsl):
     """The fake rig, also noting each command's due time and which step it belongs to.
 
-    With ``nan_at=(step, k)``, the measurement of the step's sample ``k`` is a NaN.
+    With ``nan_at=(step, k)``, the measurement of the step's sample ``k`` is a NaN; with
+    ``interrupt_at=(step, k)``, Ctrl-C comes once that sample is commanded.
     """
 
-    def __init__(self, script=None, nan_at=None):
+    def __init__(self, script=None, nan_at=None, interrupt_at=None):
         super().__init__(script or Script())
         self.due: dict[int, float] = {}
         self.step_of: dict[int, int] = {}
         self.first: dict[int, int] = {}
         self.last: dict[int, int] = {}
         self.nan_at = nan_at
+        self.interrupt_at = interrupt_at
 
     def _command(self, row, due):
         g = int(row[2])
@@ -162,6 +164,8 @@ class Recorder(FakeLsl):
             self.last[step] = g
             if self.nan_at == (step, g - self.first[step]):
                 self.script.nan[g] = 0
+            if self.interrupt_at == (step, g - self.first[step]):
+                self.script.interrupt_from = g  # Ctrl-C at the next pull
         self.due[g] = due
         super()._command(row, due)
 
@@ -189,8 +193,8 @@ class SlowRule:
         ended = f"step_end {step.index}"
         give_up = time.monotonic() + 20.0  # a bound, should the rig stall (it must not)
         while not self.fake.sent_past(step.index, end) and time.monotonic() < give_up:
-            if any(m == ended for _, m in self.fake.markers):
-                break  # asked after the step's end (at max_dwell_s): nothing left to miss
+            if any(m == ended or m.startswith("abort") for _, m in self.fake.markers):
+                break  # asked after the step's end (at max_dwell_s), or stopped: nothing to miss
             time.sleep(0.001)
         return self.answers[step.index]
 
@@ -311,6 +315,33 @@ def test_an_adaptive_protocol_runs_on_the_lsl_rig_through_the_cli(tmp_path, monk
     info = read_info(out)  # the fake's stream has no noise: the target is met at the first look
     assert info.complete and [s.dwell_stop for s in info.steps] == ["target", "target"]
     assert "adaptive dwell: measured" in captured.out
+
+
+def test_ctrl_c_then_resume_replans_from_what_the_live_rig_played(tmp_path):
+    """A late target leaves the rig ahead of the answers; a resume re-plans from the archive.
+
+    Step 0 ends past what its rule answered (a late "target"): the archive's
+    ``extended_periods`` is what was played, and it reads (the reader checks it
+    against ``dwell_s``). Ctrl-C in step 1, then ``resume``: the plan is
+    extended as recorded, and the sweep completes with step 0 unchanged.
+    """
+    fake = Recorder(interrupt_at=(1, 200))
+    out = tmp_path / "a.h5"
+    with pytest.raises(KeyboardInterrupt):
+        play(fake, SlowRule(fake, {0: "target", 1: None}), tmp_path)
+    kept = read_info(out).steps
+    assert len(kept) == 1 and kept[0].dwell_stop == "target" and kept[0].extended_periods >= 2
+    again = Recorder()
+    with bounded(60), LslRig("fake", pylsl=again) as rig:
+        record_sweep(
+            parse_protocol(PROTOCOL), out, rig=rig, dwell_rule=lambda s, r: "target", resume=True
+        )
+    info = read_info(out)
+    assert info.complete and info.steps[0] == kept[0] and len(info.steps) == 2
+    assert info.steps[1].dwell_stop == "target"
+    # step 1 starts later by what step 0 added, in the interrupted sweep and the resumed one
+    moved = SEQ.steps[1].start_sample + kept[0].n_samples - SEQ.steps[0].n_samples
+    assert fake.first[1] == again.first[1] == moved
 
 
 def test_a_rule_that_raises_ends_the_sweep_with_the_command_at_rest(tmp_path):
