@@ -385,3 +385,44 @@ def test_the_rig_does_not_wait_for_the_rule_in_its_send_loop(tmp_path):
 
 if sys.platform == "win32":  # pragma: no cover - LSL tests run on Linux
     pytestmark = pytest.mark.skip
+
+
+def test_a_grown_guard_keeps_what_it_saw_and_refuses_to_change_what_was_sent():
+    """A gap that spans the old plan's end is one gap; a growth before a sent sample is refused."""
+    from sysid_jms.acquisition import StreamTolerance
+    from sysid_jms.acquisition.live_dwell import GrowingGuard
+    from sysid_jms.exceptions import RigError
+
+    def guard_of(n):
+        return GrowingGuard(
+            SEQ.protocol.limits,
+            alpha=1.5,
+            command_mps=np.full(n, 0.01),
+            displacement_m=np.zeros(n),
+            sample_rate_hz=1000.0,
+            tolerance=StreamTolerance(max_dropped_fraction=0.5),  # gaps, not drops, here
+        )
+
+    guard = guard_of(100)
+
+    def receive(slots, now):
+        rows = [[40.0, 0.0, float(k)] for k in slots]
+        stamps = [k / 1000.0 for k in slots]
+        return guard.receive(rows, stamps, now_slot=now, locate=lambda t, i: i.astype(int))
+
+    assert guard.sent(50) is None and receive(range(45), 50.0) is None
+    assert guard.judge(550.0) is None  # samples 45-49 missing so far: a run of 5 (max 10)
+    with pytest.raises(RigError, match="only grow past the commands sent"):
+        guard.grow(40, np.zeros(120), np.zeros(120))
+    guard.grow(50, np.full(100, 0.02), np.zeros(100))
+    assert guard.n == 150 and guard.received[:45].all() and not guard.received[45:].any()
+    assert np.all(guard.tension_n[:45] == 40.0) and np.isnan(guard.tension_n[45:]).all()
+    assert np.array_equal(guard.command_mps, np.r_[np.full(50, 0.01), np.full(100, 0.02)])
+    assert guard.sent(60) is None and receive(range(56, 60), 60.0) is None
+    stop = guard.judge(560.0)  # 45-55 missing: one run of 11 across the old end
+    assert stop is not None and stop.kind == "fault" and "11 consecutive samples" in stop.reason
+    # an added command over a limit is refused before it is sent, as a planned one
+    fast = guard_of(10)
+    fast.grow(10, np.full(10, 1.0), np.zeros(10))
+    stop = fast.allow(20)
+    assert stop is not None and stop.kind == "limit" and stop.index == 10

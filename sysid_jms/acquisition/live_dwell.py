@@ -65,42 +65,60 @@ ANSWER_TIMEOUT_S = 60.0
 PRIOR_COST_S = 5e-6
 
 
+#: The guard's per-sample arrays and what an unseen sample holds in each.
+_FILLS = (
+    ("tension_n", np.nan),
+    ("position_m", np.nan),
+    ("echoed", -1.0),
+    ("received", False),
+    ("late", False),
+    ("arrival", np.nan),
+    ("command_mps", 0.0),
+    ("displacement_m", 0.0),
+)
+
+
 class GrowingGuard(SampleGuard):
     """A :class:`SampleGuard` whose step can grow before its commands past the old plan are sent.
 
     Everything the guard has seen stays: the samples received, the judged
     range, the counts, the time stamps' order. The tolerated fractions
     (dropped, late) become those of the longer step, as for a step planned
-    that long.
+    that long. The arrays are views of buffers that double as they fill, so a
+    growth costs the new samples, not the step's (a long dwell grows by many
+    chunks).
     """
 
-    def grow(self, command_mps: np.ndarray, displacement_m: np.ndarray) -> None:
-        """Take the grown plan's command [m/s] and displacement [m], one per sample of the step.
+    def grow(self, start: int, command_mps: np.ndarray, displacement_m: np.ndarray) -> None:
+        """Replace the plan from sample ``start`` on: its command [m/s] and displacement [m].
 
         Raises
         ------
         RigError
-            If the new plan is shorter, or differs from the old one on a sample already sent
-            (the guard must have checked every command that went out).
+            If the new plan would change a command already sent (``start`` before
+            the samples sent), or be shorter than the old one.
         """
-        n, old = command_mps.shape[0], self.n
-        if command_mps.shape != (n,) or displacement_m.shape != (n,) or n < old:
-            raise RigError(f"a step's plan may only grow: {n} samples after {old}")
-        sent = self.pushed
-        if not (
-            np.array_equal(command_mps[:sent], self.command_mps[:sent])
-            and np.array_equal(displacement_m[:sent], self.displacement_m[:sent])
-        ):
-            raise RigError("a grown plan changes commands already sent")
-        more = n - old
-        self.tension_n = np.concatenate([self.tension_n, np.full(more, np.nan)])
-        self.position_m = np.concatenate([self.position_m, np.full(more, np.nan)])
-        self.echoed = np.concatenate([self.echoed, np.full(more, -1.0)])
-        self.received = np.concatenate([self.received, np.zeros(more, dtype=bool)])
-        self.late = np.concatenate([self.late, np.zeros(more, dtype=bool)])
-        self.arrival = np.concatenate([self.arrival, np.full(more, np.nan)])
-        self.command_mps = command_mps
-        self.displacement_m = displacement_m
+        n = start + command_mps.shape[0]
+        if command_mps.ndim != 1 or displacement_m.shape != command_mps.shape:
+            raise RigError("a grown plan needs one command and one displacement per sample")
+        if not self.pushed <= start <= self.n <= n:
+            raise RigError(
+                f"a step's plan may only grow past the commands sent: from sample {start} to "
+                f"{n}, with {self.pushed} sent of {self.n}"
+            )
+        buffers: dict[str, np.ndarray] = getattr(self, "_buffers", {})
+        if not buffers or n > buffers["tension_n"].size:
+            size = max(n, 2 * self.n)
+            for name, fill in _FILLS:
+                old = getattr(self, name)
+                buffer = np.full(size, fill, dtype=old.dtype)
+                buffer[: self.n] = old
+                buffers[name] = buffer
+            self._buffers = buffers
+        for name, _ in _FILLS:  # a buffer past n holds its fill: the guard writes below n only
+            setattr(self, name, buffers[name][:n])
+        self.command_mps[start:] = command_mps
+        self.displacement_m[start:] = displacement_m
         self.n = n
         tol = self.tolerance
         self.max_missing = int(math.floor(tol.max_dropped_fraction * n + 1e-9))
@@ -187,6 +205,7 @@ class LiveDwell:
         self.cost_s = cost_s
         self.slowest_s = 0.0
         self._start = sequence.steps[index].start_sample
+        self._changed = sequence.steps[index].n_samples  # where the plan changed: nowhere
 
     # -- the plan ------------------------------------------------------------------------------
 
@@ -215,9 +234,21 @@ class LiveDwell:
     def _grow(self, periods: int) -> bool:
         if periods <= 0:
             return False
+        self._changed = min(self._changed, self.boundary)  # the plan differs from here on
         self.sequence = extend_step(self.sequence, self.index, periods)
         self.added += periods
         return True
+
+    def grown(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """Return where the plan changed since the last call, and its command and displacement.
+
+        For :meth:`GrowingGuard.grow`: the step's sample, then the command [m/s]
+        and displacement [m] from it to the step's new end.
+        """
+        n = self.sequence.steps[self.index].n_samples
+        at, self._changed = self._changed, n
+        first = self._start + at
+        return at, self.sequence.command(first, n - at), self.sequence.displacement(first, n - at)
 
     # -- the send loop's question ----------------------------------------------------------------
 

@@ -360,7 +360,7 @@ class LslRig(Rig):
                 break
             due = int(math.floor((now + self.lead_s - t0) * fs)) + 1
             if live.update(guard, min(guard.n, due), fs):  # never waits for the dwell's rule
-                guard.grow(live.command(), live.displacement())
+                guard.grow(*live.grown())
             upto = live.limit(min(guard.n, due))
             if upto > guard.pushed:
                 lo = guard.pushed
