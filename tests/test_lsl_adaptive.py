@@ -152,6 +152,11 @@ class Recorder(FakeLsl):
         self.last: dict[int, int] = {}
         self.nan_at = nan_at
         self.interrupt_at = interrupt_at
+        self.outlets = 0
+
+    def StreamOutlet(self, info, chunk_size=0, max_buffered=0):  # noqa: N802 - pylsl's name
+        self.outlets += 1
+        return super().StreamOutlet(info, chunk_size, max_buffered)
 
     def _command(self, row, due):
         g = int(row[2])
@@ -244,6 +249,10 @@ def test_a_slow_rule_never_stalls_the_command_stream(tmp_path):
             np.testing.assert_allclose(basis @ c, u[k], atol=1e-9)
             assert s.n_measure > planned.n_measure
     assert [i for i, _ in rule.asked].count(1) >= 1
+    # the streams stay open across the sweep, though the plan changes with each extension (a
+    # reopened stream costs the next step its first samples on a live rig)
+    markers = [m for _, m in fake.markers]
+    assert fake.outlets == 2 and markers.count("sweep_end") == 1 and markers[-1] == "sweep_end"
 
 
 def test_a_rule_that_answers_in_time_ends_the_step_at_the_target(tmp_path):

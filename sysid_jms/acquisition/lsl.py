@@ -154,7 +154,7 @@ class LslRig(Rig):
         self._outlet: Any = None
         self._markers: Any = None
         self._inlet: Any = None
-        self._sequence_id: int | None = None
+        self._opened_for: Any = None  # the protocol the streams were opened for
         self._correction = 0.0
         self._correction_at = -math.inf
         self._rule_cost: float | None = None  # an adaptive dwell's rule [s per window sample]
@@ -183,7 +183,9 @@ class LslRig(Rig):
         self._open(sequence)
 
     def _open(self, sequence: StepSequence) -> None:
-        if self._sequence_id == id(sequence):
+        # the same sweep keeps its streams: an adaptive dwell's extended plan is a new
+        # StepSequence of the same protocol (reopening would cost the next step its start)
+        if self._opened_for is sequence.protocol:
             return
         self.close()
         lsl = self.pylsl
@@ -235,7 +237,7 @@ class LslRig(Rig):
                 f"{self.resolve_timeout_s:g} s ({type(exc).__name__}); nothing was commanded"
             ) from None
         self._time_correction(force=True)
-        self._sequence_id = id(sequence)
+        self._opened_for = sequence.protocol
 
     def _check_form(self, info: Any, fs: float) -> None:
         """Refuse, before anything is commanded, a measurement stream of the wrong form."""
@@ -536,4 +538,4 @@ class LslRig(Rig):
             with contextlib.suppress(RuntimeError, OSError):
                 self._inlet.close_stream()
         self._inlet = self._outlet = self._markers = None
-        self._sequence_id = None
+        self._opened_for = None

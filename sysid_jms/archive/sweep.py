@@ -167,8 +167,9 @@ def record_sweep(
         If the rig cannot play the sweep (an adaptive dwell on a rig that
         cannot extend a step included); raised before the archive is touched.
         Also if a rig played an adaptive step without asking the rule, or
-        added other periods than it answered (after the completed steps are
-        flushed, and after an aborted step's cause is recorded).
+        added fewer periods than it was answered or more than ``max_dwell_s``
+        allows (a live rig may add more after a late answer), after the
+        completed steps are flushed.
     SafetyAbort
         If a limit was reached; the command was ramped down, the completed
         steps are kept and the archive records the cause.
