@@ -11,9 +11,9 @@ never waits for the worker:
 - **Ask.** A question about the current boundary goes to the worker once the
   loop is ``budget`` seconds from having to send the boundary's sample, and the
   window has at least one period of data received. The budget is the rig's
-  ``decide_s``, or, if longer, twice what the rule is expected to take on the
-  window: its slowest cost per window sample so far in the sweep
-  (:data:`PRIOR_COST_S` before its first answer) times the window's samples.
+  ``decide_s``, or, if longer, twice what the rule may take: the step's
+  slowest answer so far, or :data:`COST_S` per sample of the window (the
+  rule's time grows with the window).
 - **Answer in time** (before the loop needs the boundary's sample): 0 ramps down
   at the boundary as planned; ``m`` periods grow the plan to the boundary plus
   ``m`` (cut to ``max_dwell_s``), phase-continuously
@@ -55,14 +55,16 @@ from ..excitation.sequence import dwell_periods, extend_step
 from .base import DwellCallback, Recording
 from .safety import SampleGuard
 
-__all__ = ["ANSWER_TIMEOUT_S", "PRIOR_COST_S", "GrowingGuard", "LiveDwell"]
+__all__ = ["ANSWER_TIMEOUT_S", "COST_S", "GrowingGuard", "LiveDwell"]
 
 #: Longest wait [s] for an outstanding answer once a step has ended (a rule that hangs).
 ANSWER_TIMEOUT_S = 60.0
-#: The rule's expected cost [s per window sample] before it has answered once: the FRF
-#: estimate measured about 3 us a sample on the loaded 2-core test machine (116 ms on an
-#: 8 s window at 5 kHz), so this allows for the first call's plan building too.
-PRIOR_COST_S = 5e-6
+#: What the rule may take [s per sample of the window]: the FRF estimate measured about
+#: 3 us a sample on long windows on the loaded 2-core test machine (116 ms on an 8 s window
+#: at 5 kHz), and up to 4.4 us in a live sweep (176 ms on 8 s at 80 Hz), the first call at a
+#: window length (which builds the estimator's plan) included. Not taken from the answers
+#: themselves: a short window's time is mostly fixed overhead, which does not scale.
+COST_S = 5e-6
 
 
 #: The guard's per-sample arrays and what an unseen sample holds in each.
@@ -143,7 +145,6 @@ class _Question:
     """One question in the worker: the boundary it is about (in whole periods) and its answer."""
 
     periods: int
-    samples: int = 1
     done: threading.Event = field(default_factory=threading.Event)
     result: Any = None
     error: BaseException | None = None
@@ -163,8 +164,6 @@ class LiveDwell:
         The sweep's dwell callback; None for a fixed dwell (nothing to decide).
     budget_s : float
         Seconds before the boundary's sample must be sent that a question is asked, at least.
-    cost_s : float or None
-        The rule's slowest cost so far [s per window sample]; None: not known yet.
 
     Attributes
     ----------
@@ -176,8 +175,6 @@ class LiveDwell:
         Whether the step's end is decided (its ramp down may be sent).
     asked, late : int
         Questions asked, and boundaries passed without an answer.
-    cost_s : float or None
-        The rule's slowest cost [s per window sample], this step's answers included.
     slowest_s : float
         This step's slowest answer [s].
     """
@@ -189,7 +186,6 @@ class LiveDwell:
         dwell: DwellCallback | None,
         *,
         budget_s: float,
-        cost_s: float | None = None,
     ) -> None:
         self.sequence = sequence
         self.index = index
@@ -202,7 +198,6 @@ class LiveDwell:
         self.asked = 0
         self.late = 0
         self._question: _Question | None = None
-        self.cost_s = cost_s
         self.slowest_s = 0.0
         self._start = sequence.steps[index].start_sample
         self._changed = sequence.steps[index].n_samples  # where the plan changed: nowhere
@@ -295,16 +290,13 @@ class LiveDwell:
         return grew
 
     def _budget(self) -> float:
-        step = self.sequence.steps[self.index]
-        cost = PRIOR_COST_S if self.cost_s is None else self.cost_s
-        return max(self.budget_s, 2.0 * cost * step.n_measure)
+        n = self.sequence.steps[self.index].n_measure
+        return max(self.budget_s, 2.0 * self.slowest_s, 2.0 * COST_S * n)
 
     def _apply(self, q: _Question) -> bool:
         """Take an answer: stop at the boundary reached, or grow to the asked one plus ``m``."""
         self._question = None
         self.slowest_s = max(self.slowest_s, q.seconds)
-        cost = q.seconds / max(q.samples, 1)
-        self.cost_s = cost if self.cost_s is None else max(self.cost_s, cost)
         if q.error is not None:
             raise q.error
         more = int(q.result)
@@ -356,7 +348,7 @@ class LiveDwell:
         if self._cut(guard, self.boundary) - step.measure_start < period:
             return  # not a period of the window yet: asked on a later pass (or late)
         recording = self.snapshot(guard)
-        q = _Question(self._periods()[0], max(recording.n_samples - step.measure_start, 1))
+        q = _Question(self._periods()[0])
         dwell = self.dwell
         assert dwell is not None
 

@@ -123,7 +123,7 @@ class LslRig(Rig):
         measurement may be, the longest gap, the dropped and late fractions.
     decide_s : float, optional
         An adaptive dwell's least time to answer [s]: the question about a
-        window's end is asked this long (or twice the rule's expected time on
+        window's end is asked this long (or twice what the rule may take on
         the window, if longer) before the command stream needs the answer
         (docs/lsl.md).
     pylsl : module, optional
@@ -157,7 +157,6 @@ class LslRig(Rig):
         self._opened_for: Any = None  # the protocol the streams were opened for
         self._correction = 0.0
         self._correction_at = -math.inf
-        self._rule_cost: float | None = None  # an adaptive dwell's rule [s per window sample]
 
     def describe(self) -> dict[str, Any]:
         """Return the rig's description (stream names and timing settings)."""
@@ -293,7 +292,7 @@ class LslRig(Rig):
         step = sequence.steps[index]
         fs = sequence.sample_rate_hz
         start = step.start_sample
-        live = LiveDwell(sequence, index, dwell, budget_s=self.decide_s, cost_s=self._rule_cost)
+        live = LiveDwell(sequence, index, dwell, budget_s=self.decide_s)
         guard = GrowingGuard(
             sequence.protocol.limits,
             alpha=sequence.alpha,
@@ -326,12 +325,10 @@ class LslRig(Rig):
         if stop is not None:
             recording = self._stopped(live, guard, stop, t0, shifted)
             live.close(None)
-            self._rule_cost = live.cost_s
             return recording
         with contextlib.suppress(RuntimeError, OSError):  # the step is recorded; the next start
             self._markers.push_sample([f"step_end {index}"])  # finds a failed marker stream
         live.close(guard)  # between steps: an outstanding answer, the stop reason at max_dwell_s
-        self._rule_cost = live.cost_s
         return self._recording(live, guard, shifted)
 
     def _run_step(self, live: LiveDwell, guard: GrowingGuard, t0: float, locate) -> Stop | None:
