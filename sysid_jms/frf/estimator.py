@@ -33,7 +33,7 @@ from . import steady
 from .depletion import kept_exact, kept_uniform
 from .flags import clipped_rows, distortion
 from .noise import local_noise, noise_band_hz, phasor_covariance, weights_gram
-from .regression import fit, make_basis, phasors
+from .regression import fit, make_basis, phasors, residual
 from .settings import EstimatorSettings
 from .transient import ringing_start
 
@@ -243,13 +243,13 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             coefs = steady.nested_fits(p, y)
             last = p.bounds[p.last]
             x = p.basis.x[:, last:]
-            residual = y[:, last:] - coefs[p.last].T @ x
+            resid = residual(y[:, last:], coefs[p.last], x)
             power = 0.5 * abs(complex(phasors(p.basis, coefs[p.last])[0, 0])) ** 2
-            quiet = _quiet(residual, power)
+            quiet = _quiet(resid, power)
             kept = _uniform_kept(p, step, s, p.last)
-            band = _band(step, s, residual.shape[1])
+            band = _band(step, s, resid.shape[1])
             (noise,) = local_noise(
-                residual, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet, band_hz=band
+                resid, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet, band_hz=band
             )
             first, settled = steady.steady_start(p, coefs, noise.spectrum, s, noise.dof)
             first, ringing = ringing_start(
@@ -277,10 +277,10 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             inverse = p.inverse[0]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
-        residual = y[:, start:] - coef.T @ x
+        resid = residual(y[:, start:], coef, x)
         gram = _memo(p, ("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
         kept = _uniform_kept(p, step, s, first)
-        return p.basis, coef, inverse, start, x, residual, 1.0, kept, gram, ar, band
+        return p.basis, coef, inverse, start, x, resid, 1.0, kept, gram, ar, band
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -299,15 +299,15 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     coef, inverse, residual_f = fit(basis, yf)
     at = grid - grid[0]
     n_grid = int(at[-1]) + 1
-    residual = np.zeros((y.shape[0], n_grid))
-    residual[:, at] = residual_f
+    resid = np.zeros((y.shape[0], n_grid))
+    resid[:, at] = residual_f
     x = np.zeros((basis.x.shape[0], n_grid))
     x[:, at] = basis.x
     step.t, step.rows = tf, list(yf)
     kept = functools.partial(kept_exact, x, inverse)
     gram = _fundamental_gram(basis, inverse, x)
     band = _band(step, s, n_grid)
-    return basis, coef, inverse, 0, x, residual, grid.size / n_grid, kept, gram, (None, None), band
+    return basis, coef, inverse, 0, x, resid, grid.size / n_grid, kept, gram, (None, None), band
 
 
 def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:

@@ -58,6 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
+from scipy.linalg.lapack import dtrtrs as _trtrs
 from numpy.typing import NDArray
 
 __all__ = ["LocalNoise", "local_noise", "noise_band_hz", "phasor_covariance", "weights_gram"]
@@ -511,36 +512,36 @@ def _not_skirts(
 
 
 def _ar_fit(
-    power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int
+    power: NDArray[np.float64], fill, order_max: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Fit a broad shape ``1 / |A|^2`` per row to a corrected periodogram.
 
     The bins left out (the fit's notches, lines) are filled by interpolation
-    between their neighbours (:func:`_gap_fill`); the autocovariance of that
-    spectrum is solved for the AR filters, each row taking AIC's order (at
-    most ``order_max``): (rows, ``order_max + 1``), and that AIC (rows,).
+    between their neighbours (``fill``: :func:`_gap_fill` of the valid bins);
+    the autocovariance of that spectrum is solved for the AR filters, each
+    row taking AIC's order (at most ``order_max``): (rows, ``order_max +
+    1``), and that AIC (rows,).
     """
     bins = power.shape[1]
-    valid = np.flatnonzero(ok)
-    gaps, lo, hi, w = _gap_fill(ok)
+    gaps, below, above, w = fill
     filled = power.copy()
-    filled[:, gaps] = power[:, valid[lo]] * (1.0 - w) + power[:, valid[hi]] * w
+    filled[:, gaps] = power[:, below] * (1.0 - w) + power[:, above] * w
     n = 2 * (bins - 1)
     acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
     return _levinson_aic(acov, n)
 
 
 def _gap_fill(ok: NDArray[np.bool_]):
-    """Give the invalid bins and, for each, its valid neighbours (indices among the valid), weight.
+    """Give the invalid bins and, for each, its valid neighbours (bins), weight.
 
-    A gap is ``(1 - w)`` times the valid bin ``lo`` below plus ``w`` times
-    the valid bin ``hi`` above (held beyond the ends).
+    A gap is ``(1 - w)`` times the valid bin ``below`` plus ``w`` times the
+    valid bin ``above`` (held beyond the ends).
     """
     valid = np.flatnonzero(ok)
     gaps = np.flatnonzero(~ok)
     above = np.searchsorted(valid, gaps)
-    lo, hi = np.maximum(above - 1, 0), np.minimum(above, valid.size - 1)
-    w = np.clip((gaps - valid[lo]) / np.maximum(valid[hi] - valid[lo], 1), 0.0, 1.0)
+    lo, hi = valid[np.maximum(above - 1, 0)], valid[np.minimum(above, valid.size - 1)]
+    w = np.clip((gaps - lo) / np.maximum(hi - lo, 1), 0.0, 1.0)
     return gaps, lo, hi, w
 
 
@@ -558,7 +559,7 @@ def _log_sine(bins: int) -> NDArray[np.float64]:
     return out
 
 
-def _memory_fits(power, d, ok, order_max):
+def _memory_fits(power, d, fill, order_max):
     """AR filters of ``power * |2 sin|^(2 d)`` per row, and the AIC of each row's whole shape.
 
     ``d`` (rows,): each row's long memory. The AIC is Whittle's, from the AR
@@ -569,8 +570,10 @@ def _memory_fits(power, d, ok, order_max):
     per AR coefficient and two for a long memory.
     """
     lg = _log_sine(power.shape[1])
-    whitened = power * np.exp((2.0 * d)[:, None] * lg)  # the long memory taken out
-    filters, aic = _ar_fit(whitened, ok, order_max)
+    # the long memory taken out (one factor per distinct d)
+    memories, which = np.unique(d, return_inverse=True)
+    whitened = power * np.exp((2.0 * memories)[:, None] * lg)[which]
+    filters, aic = _ar_fit(whitened, fill, order_max)
     return filters, aic - 4.0 * d * float(lg[1:].sum()) + 2.0 * (d > 0.0)
 
 
@@ -595,8 +598,9 @@ def _shape_fit(
     """
     channels = power.shape[0]
     grid = np.asarray(MEMORY_GRID)
+    fill = _gap_fill(ok)
     filters, aic = _memory_fits(
-        np.tile(power, (grid.size, 1)), np.repeat(grid, channels), ok, order_max
+        np.tile(power, (grid.size, 1)), np.repeat(grid, channels), fill, order_max
     )
     aic = aic.reshape(grid.size, channels)
     filters = filters.reshape(grid.size, channels, -1)
@@ -611,7 +615,7 @@ def _shape_fit(
     d, chosen = grid[best], filters[best, rows]
     moved = np.abs(vertex - d) > 1e-3 * step
     if moved.any():
-        refit, aic_v = _memory_fits(power[moved], vertex[moved], ok, order_max)
+        refit, aic_v = _memory_fits(power[moved], vertex[moved], fill, order_max)
         better = aic_v < aic[best[moved], rows[moved]]
         idx = rows[moved][better]
         d = d.copy()
@@ -681,21 +685,21 @@ def _levinson_aic(
         return _levinson(r, n)
     pivot = np.diagonal(factor, axis1=1, axis2=2)
     aic = n * np.log(np.maximum(pivot * pivot, 1e-300)) + 2.0 * np.arange(orders)
-    best = np.argmin(aic, axis=1)
     if not np.isfinite(aic).all():
         return _levinson(r, n)
-    # row k of L^-1 is the same in the inverse of L and of its leading block: one
-    # batched inverse serves every row's order
-    rows = np.arange(channels)
-    inverse = np.linalg.inv(factor)[rows, best]  # (channels, orders)
-    if not np.isfinite(inverse).all():
-        return _levinson(r, n)
-    upto = np.arange(orders)[None, :] <= best[:, None]
+    best = np.argmin(aic, axis=1)
+    # row k of L^-1 (zero beyond k) solves L_k' v = e_k on the leading block: one
+    # triangular solve per row (quicker than the batched inverse of every L)
     out = np.zeros((channels, orders))
-    # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
-    taps = np.where(upto, best[:, None] - np.arange(orders)[None, :], 0)
-    out[upto] = (inverse[rows[:, None], taps] * pivot[rows, best][:, None])[upto]
-    return out, aic[rows, best]
+    for i, k in enumerate(best.tolist()):
+        unit = np.zeros(k + 1)
+        unit[k] = pivot[i, k]
+        row, info = _trtrs(factor[i, : k + 1, : k + 1], unit, lower=1, trans=1)
+        if info != 0 or not np.isfinite(row).all():
+            return _levinson(r, n)
+        # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
+        out[i, : k + 1] = row[::-1]
+    return out, aic[np.arange(channels), best]
 
 
 def _levinson(r: NDArray[np.float64], n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

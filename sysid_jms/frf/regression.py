@@ -21,7 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Basis", "fit", "make_basis", "phasors", "spd_inverse"]
+__all__ = ["SINGLE_THREAD", "Basis", "fit", "make_basis", "phasors", "residual", "spd_inverse"]
+
+#: Largest real product (rows x columns x inner) handed to BLAS at once: OpenBLAS threads
+#: larger ones (from 4 x 65 536), which on a loaded machine is slower by orders of magnitude
+#: (a step's residual of 40 000 samples: 8 ms threaded against 0.7 ms on one thread).
+SINGLE_THREAD = 4 * 65_536
 
 
 @dataclass(frozen=True)
@@ -129,7 +134,21 @@ def fit(
     x = basis.x[:, start:]
     inverse = spd_inverse(x @ x.T)
     coef = inverse @ (x @ y[:, start:].T)
-    return coef, inverse, y[:, start:] - coef.T @ x
+    return coef, inverse, residual(y[:, start:], coef, x)
+
+
+def residual(y: NDArray[np.float64], coef: NDArray[np.float64], x: NDArray[np.float64]):
+    """Give ``y - coef.T @ x``: (channels, samples) of ``y`` less the fit ``coef`` on the basis ``x``.
+
+    The product is taken in blocks of samples, each small enough
+    (:data:`SINGLE_THREAD`) for BLAS to keep on one thread; every sample's
+    sum is the same as in one product.
+    """
+    out = np.empty(y.shape)
+    block = max(1, SINGLE_THREAD // max(coef.size, 1))
+    for a in range(0, y.shape[1], block):
+        np.matmul(coef.T, x[:, a : a + block], out=out[:, a : a + block])
+    return np.subtract(y, out, out=out)
 
 
 def phasors(basis: Basis, coef: NDArray[np.float64]) -> NDArray[np.complex128]:
