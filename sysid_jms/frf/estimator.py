@@ -99,12 +99,13 @@ class _Step:
         t_all = np.asarray(time_s, dtype=float)
         a, b = planned if planned is not None else (0, t_all.size)
         self.t = t = t_all[a:b]
-        self.rows = [
+        rows = [
             np.asarray(v, dtype=float)[a:b] for v in (command, *(outputs[k] for k in self.names))
         ]
         n = t.size
-        if any(row.shape != t.shape for row in self.rows):
+        if any(row.shape != t.shape for row in rows):
             raise ValueError("estimate_step: the command and outputs need a sample per time stamp")
+        self.rows = np.stack(rows)  # (channels, samples)
         # the rate from the first and last finite stamps (a stamp may be missing)
         stamped = np.flatnonzero(np.isfinite(t))
         span = float(t[stamped[-1]] - t[stamped[0]]) if stamped.size > 1 else 0.0
@@ -233,11 +234,10 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     None where none is fitted); and the band its noise is judged in
     (:func:`.noise.noise_band_hz`, the same for every window of the step).
     """
-    y = np.stack(step.rows)
+    y = step.rows
     omega = 2.0 * math.pi * step.f
     t = step.t
-    finite = np.isfinite(y) & np.isfinite(t)
-    if finite.all() and step.uniform:
+    if step.uniform and np.isfinite(y).all():  # (a uniform grid has finite stamps)
         p = steady.plan(t.size, step.fs_key, step.f, s)
         if p.testable:
             coefs = steady.nested_fits(p, y)
@@ -281,6 +281,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
         gram = _memo(p, ("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
         kept = _uniform_kept(p, step, s, first)
         return p.basis, coef, inverse, start, x, resid, 1.0, kept, gram, ar, band
+    finite = np.isfinite(y) & np.isfinite(t)
     every = finite.all(axis=0)
     if not every.all():
         bad_rows = ~finite.all(axis=1)
@@ -303,7 +304,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     resid[:, at] = residual_f
     x = np.zeros((basis.x.shape[0], n_grid))
     x[:, at] = basis.x
-    step.t, step.rows = tf, list(yf)
+    step.t, step.rows = tf, yf
     kept = functools.partial(kept_exact, x, inverse)
     gram = _fundamental_gram(basis, inverse, x)
     band = _band(step, s, n_grid)
@@ -352,7 +353,7 @@ def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> Ste
     distorted, thd = distortion(
         ph[1:top, 1:], harm_var, y_sigma, ph[0, 1:], s.distortion_false_alarm
     )
-    rows = [row[start:] for row in step.rows]
+    rows = step.rows[:, start:]
     t = step.t[start:]
     clipped = clipped_rows(rows, 2.0 * math.pi * step.f, step.fs)
     if "clipped" in step.rig_flags or clipped[0]:

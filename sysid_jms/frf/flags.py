@@ -42,15 +42,20 @@ def _longest_run(at: NDArray[np.intp]) -> int:
 def clipped_rows(rows: Sequence[NDArray[np.float64]], omega: float, fs: float) -> list[bool]:
     """Whether each row has flat tops longer than quantisation of a smooth peak explains.
 
+    ``rows``: a sequence of 1-d arrays, or one 2-d array (rows, samples).
+
     A smooth peak of swing A, quantised with step ``lsb``, stays within one
     step for about ``2 sqrt(2 lsb / (A / 2)) fs / omega`` samples; a run at the
     row's top or bottom more than three times that (plus 3 samples) is a
     flat top. A constant row is clipped.
     """
-    rows = list(rows)
-    if len({row.shape for row in rows}) == 1 and rows and rows[0].ndim == 1 and rows[0].size >= 8:
+    stacked = isinstance(rows, np.ndarray) and rows.ndim == 2
+    rows = rows if stacked else list(rows)
+    if not stacked and len({row.shape for row in rows}) == 1 and rows and rows[0].ndim == 1:
+        rows, stacked = np.stack(rows), True
+    if stacked and rows.shape[1] >= 8:
         # one pass over the rows together: most have a single sample at each extreme
-        y = np.stack(rows)
+        y = rows
         top, bottom = y.max(axis=1), y.min(axis=1)
         at_top = np.count_nonzero(y == top[:, None], axis=1)
         at_bottom = np.count_nonzero(y == bottom[:, None], axis=1)

@@ -570,9 +570,7 @@ def _memory_fits(power, d, fill, order_max):
     per AR coefficient and two for a long memory.
     """
     lg = _log_sine(power.shape[1])
-    # the long memory taken out (one factor per distinct d)
-    memories, which = np.unique(d, return_inverse=True)
-    whitened = power * np.exp((2.0 * memories)[:, None] * lg)[which]
+    whitened = power * np.exp((2.0 * d)[:, None] * lg)  # the long memory taken out
     filters, aic = _ar_fit(whitened, fill, order_max)
     return filters, aic - 4.0 * d * float(lg[1:].sum()) + 2.0 * (d > 0.0)
 
@@ -639,10 +637,10 @@ def _shape_at(
     where ``at`` is None; ``d`` (rows,), or empty for none. Its scale is
     arbitrary: the tests and levels that use it take only its colour. ``A``
     is read exactly at the bins: on all of them by the FFT of the filters
-    (``n = 2 (bins - 1)`` points), at a few hundred from their cosines and
-    sines (no matrix product large enough for BLAS to thread: on a loaded
-    machine a threaded product of this size is slower by orders of
-    magnitude).
+    (``n = 2 (bins - 1)`` points), at a few hundred from the powers of each
+    bin's turn ``e^{j pi k / (bins - 1)}`` (no matrix product large enough
+    for BLAS to thread: on a loaded machine a threaded product of this size
+    is slower by orders of magnitude).
     """
     lg = _log_sine(bins)
     if at is None or np.size(at) > FEW_BINS:
@@ -652,11 +650,14 @@ def _shape_at(
             power, lg = power[..., at], lg[at]
     else:
         at = np.asarray(at)
-        angle = np.multiply.outer(np.arange(a.shape[-1]), (np.pi / (bins - 1)) * at)
-        cos, sin = np.cos(angle), np.sin(angle)
-        re = np.einsum("...j,jk->...k", a, cos.reshape(cos.shape[0], -1))
-        im = np.einsum("...j,jk->...k", a, sin.reshape(sin.shape[0], -1))
-        power = (re * re + im * im).reshape(*a.shape[:-1], *at.shape)
+        # the powers 0..taps-1 of each bin's turn (one complex exponential per bin)
+        turns = np.empty((a.shape[-1], at.size), dtype=complex)
+        turns[0] = 1.0
+        if a.shape[-1] > 1:
+            turn = np.exp((1j * np.pi / (bins - 1)) * at.reshape(-1))
+            np.cumprod(np.broadcast_to(turn, (a.shape[-1] - 1, at.size)), axis=0, out=turns[1:])
+        response = np.einsum("...j,jk->...k", a, turns)
+        power = (response.real**2 + response.imag**2).reshape(*a.shape[:-1], *at.shape)
         lg = lg[at]
     out = 1.0 / np.maximum(power, 1e-300)
     if d.size and np.any(d):
