@@ -527,7 +527,8 @@ def _ar_fit(
     filled = power.copy()
     filled[:, gaps] = power[:, below] * (1.0 - w) + power[:, above] * w
     n = 2 * (bins - 1)
-    acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
+    # the inverse transform of a real, even spectrum: its DCT-I (half an inverse FFT's work)
+    acov = scipy.fft.dct(filled, type=1, axis=1)[:, : order_max + 1] / n
     return _levinson_aic(acov, n)
 
 
