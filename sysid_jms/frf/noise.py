@@ -58,8 +58,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
-from scipy.linalg.lapack import dtrtrs as _trtrs
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dtrtrs as _trtrs
 
 __all__ = ["LocalNoise", "local_noise", "noise_band_hz", "phasor_covariance", "weights_gram"]
 
@@ -321,24 +321,27 @@ def _levels(
         firsts = np.zeros(freqs.size, dtype=np.intp)
     at = valid[firsts[:, None] + np.arange(width)]  # (frequencies, width)
     bins_total = keep.size
-    weight = 1.0 / (shape_of(at) * keep[at])  # whitened, depletion undone
-    near_f = spec[:, at[0]]
-    power_at = spec.real[:, at] ** 2 + spec.imag[:, at] ** 2
+    keep_at = keep[at]
+    weight = 1.0 / (shape_of(at) * keep_at)  # whitened, depletion undone
+    spec_at = spec[:, at]
+    near_f = spec_at[:, 0]
+    power_at = spec_at.real**2 + spec_at.imag**2
     levels = np.einsum("cfb,cfb->cf", power_at, weight) / (m * width)  # (live, frequencies)
     # back to the residual's colour at f (the shape is smooth: read between the bins, in log)
     k = freqs / df
-    lo = np.clip(np.floor(k), 0, bins_total - 2).astype(np.intp)
-    frac = np.clip(k - lo, 0.0, 1.0)
+    lo = np.minimum(np.maximum(np.floor(k), 0), bins_total - 2).astype(np.intp)
+    frac = np.minimum(np.maximum(k - lo, 0.0), 1.0)
     logs = np.log(np.maximum(shape_of(np.concatenate([lo, lo + 1])), 1e-300))
     gain2 = np.exp(logs[:, : freqs.size] * (1.0 - frac) + logs[:, freqs.size :] * frac)
     # each bin holds 2 dof, less what the fit took; at f, the shape's own
     # uncertainty and a long memory's spread the level too (the harmonics, for
     # the distortion test, keep the bins' count); at most the residual's
-    var_log = np.repeat((1.0 / keep[at].sum(axis=1))[None, :], live.size, axis=0)
+    var_log = np.repeat((1.0 / keep_at.sum(axis=1))[None, :], live.size, axis=0)
     if models is not None:
         f0 = slice(0, 1)
+        chosen = (gain2 * levels)[:, f0]
         var_log[:, 0] += _model_spread(
-            models, power_at[:, f0], keep, at[f0], lo[f0], frac[f0], m, (gain2 * levels)[:, f0]
+            models, power_at[:, f0], keep, keep_at[f0], at[f0], lo[f0], frac[f0], m, chosen
         )[:, 0]
         var_log[:, 0] += _memory_variance(keep, ok, at[f0], lo[f0], frac[f0])[0] * (memory > 0.0)
     dof_c = np.minimum(2.0 / var_log, residual_dof)  # (live, frequencies)
@@ -376,7 +379,7 @@ def _levels(
     return out
 
 
-def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np.float64]:
+def _model_spread(models, power_at, keep, keep_at, at, lo, frac, m, chosen) -> NDArray[np.float64]:
     """Give the Akaike-weighted mean square of the log of the shapes' levels about the chosen.
 
     Which long memory is right is itself uncertain (Burnham and Anderson,
@@ -384,7 +387,7 @@ def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np
     estimate): where the shapes with and without a long memory fit about
     as well but read different levels at f (1/f noise at a low f on a short
     step), the level is less certain than any one of them says.
-    ``chosen``: the chosen shape's levels (live, frequencies).
+    ``chosen``: the chosen shape's levels (live, frequencies); ``keep_at``: ``keep[at]``.
     """
     filters, memory, weights = models
     grid, live, taps = filters.shape
@@ -394,7 +397,7 @@ def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np
     shapes = shapes.reshape(grid, live, -1)
     # a residual of exact zeros (a forged or constant recording) gives 0/0 here: no spread
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep[at].reshape(-1))
+        whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep_at.reshape(-1))
         level = whitened.reshape(grid, live, nf, width).sum(axis=3) / (m * width)
         logs = np.log(np.maximum(shapes[:, :, nf * width :], 1e-300))
         level = level * np.exp(logs[:, :, :nf] * (1.0 - frac) + logs[:, :, nf:] * frac)
@@ -503,7 +506,8 @@ def _not_skirts(
         return out
     skirt = np.convolve(hot.astype(float), np.ones(width), mode="same") > 0.5
     # each run of skirt bins, kept whole if it comes near f
-    step = np.diff(np.concatenate([[0], skirt.astype(np.int8), [0]]))
+    edge = np.concatenate([[0], skirt.astype(np.int8), [0]])
+    step = edge[1:] - edge[:-1]
     a, b = np.flatnonzero(step == 1), np.flatnonzero(step == -1)
     near = (valid[a] - SKIRT_GUARD <= k_f) & (k_f <= valid[b - 1] + SKIRT_GUARD)
     run_of = np.cumsum(step[:-1] == 1) - 1  # the run each skirt bin is in
@@ -542,7 +546,7 @@ def _gap_fill(ok: NDArray[np.bool_]):
     gaps = np.flatnonzero(~ok)
     above = np.searchsorted(valid, gaps)
     lo, hi = valid[np.maximum(above - 1, 0)], valid[np.minimum(above, valid.size - 1)]
-    w = np.clip((gaps - lo) / np.maximum(hi - lo, 1), 0.0, 1.0)
+    w = np.minimum(np.maximum((gaps - lo) / np.maximum(hi - lo, 1), 0.0), 1.0)
     return gaps, lo, hi, w
 
 
@@ -605,12 +609,12 @@ def _shape_fit(
     filters = filters.reshape(grid.size, channels, -1)
     rows = np.arange(channels)
     best = np.argmin(aic, axis=0)
-    mid = np.clip(best, 1, grid.size - 2)
+    mid = np.minimum(np.maximum(best, 1), grid.size - 2)
     y0, y1, y2 = aic[mid - 1, rows], aic[mid, rows], aic[mid + 1, rows]
     curve = y0 - 2.0 * y1 + y2
     step = grid[1] - grid[0]
     shift = np.where(curve > 0.0, 0.5 * step * (y0 - y2) / np.where(curve > 0.0, curve, 1.0), 0.0)
-    vertex = np.clip(grid[mid] + shift, grid[0], grid[-1])
+    vertex = np.minimum(np.maximum(grid[mid] + shift, grid[0]), grid[-1])
     d, chosen = grid[best], filters[best, rows]
     moved = np.abs(vertex - d) > 1e-3 * step
     if moved.any():

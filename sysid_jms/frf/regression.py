@@ -137,8 +137,10 @@ def fit(
     return coef, inverse, residual(y[:, start:], coef, x)
 
 
-def residual(y: NDArray[np.float64], coef: NDArray[np.float64], x: NDArray[np.float64]):
-    """Give ``y - coef.T @ x``: (channels, samples) of ``y`` less the fit ``coef`` on the basis ``x``.
+def residual(
+    y: NDArray[np.float64], coef: NDArray[np.float64], x: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Give ``y - coef.T @ x``: the channels ``y`` less their fit ``coef`` on the basis ``x``.
 
     The product is taken in blocks of samples, each small enough
     (:data:`SINGLE_THREAD`) for BLAS to keep on one thread; every sample's
