@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .regression import Basis, make_basis, spd_inverse
+from .regression import SINGLE_THREAD, Basis, make_basis, spd_inverse
 from .settings import EstimatorSettings
 
 __all__ = [
@@ -156,14 +156,21 @@ def clear() -> None:
 
 
 def _segment_sums(x: NDArray[np.float64], bounds, y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``x_j @ y_j'`` over each segment j: (segments, rows of x, rows of y)."""
+    """``x_j @ y_j'`` over each segment j: (segments, rows of x, rows of y).
+
+    Each product is summed over blocks of samples small enough for BLAS to
+    keep on one thread (:data:`.regression.SINGLE_THREAD`).
+    """
     first, length = bounds[1], bounds[2] - bounds[1]
     k = len(bounds) - 1
-    out = np.empty((k, x.shape[0], y.shape[0]))
-    out[0] = x[:, :first] @ y[:, :first].T
+    block = max(1, SINGLE_THREAD // (x.shape[0] * y.shape[0]))
+    out = np.zeros((k, x.shape[0], y.shape[0]))
+    for a in range(0, first, block):
+        out[0] += x[:, a : min(a + block, first)] @ y[:, a : min(a + block, first)].T
     xs = x[:, first:].reshape(x.shape[0], k - 1, length).transpose(1, 0, 2)
     ys = y[:, first:].reshape(y.shape[0], k - 1, length).transpose(1, 2, 0)
-    np.matmul(xs, ys, out=out[1:])
+    for a in range(0, length, block):
+        out[1:] += np.matmul(xs[:, :, a : a + block], ys[:, a : a + block])
     return out
 
 
