@@ -1,0 +1,135 @@
+"""The FRF stage's numerical kernels against plain references written here.
+
+Each kernel was made quicker (a triangular solve per row, a DCT-I for the
+autocovariance, the powers of a bin's turn, products in blocks that BLAS
+keeps on one thread); each reference is the textbook form, sharing no code
+with the kernel: Yule-Walker solved by ``numpy.linalg.solve`` at every
+order, the inverse FFT of the gap-filled spectrum, the filter's frequency
+response summed term by term, one matrix product.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sysid_jms.frf import noise, regression, steady
+from sysid_jms.frf.flags import clipped_rows
+
+
+def _ar_spectrum(rng, bins: int, poles: list[float]) -> np.ndarray:
+    """A periodogram-like spectrum of an AR process (exponential scatter), ``bins`` bins."""
+    w = np.pi * np.arange(bins) / (bins - 1)
+    a = np.atleast_1d(np.poly(poles))  # 1, a_1, ...
+    response = np.polyval(a[::-1], np.exp(-1j * w))  # sum a_j e^{-i j w}
+    return rng.exponential(size=bins) / np.abs(response) ** 2
+
+
+def _yule_walker_aic(acov: np.ndarray, n: int):
+    """Every order's Yule-Walker filter by a dense solve; the order of least ``n log e + 2 k``."""
+    best = None
+    for k in range(acov.size):
+        if k == 0:
+            a, err = np.ones(1), acov[0]
+        else:
+            toeplitz = acov[np.abs(np.subtract.outer(np.arange(k), np.arange(k)))]
+            coef = np.linalg.solve(toeplitz, -acov[1 : k + 1])
+            a = np.concatenate([[1.0], coef])
+            err = float(a @ acov[: k + 1])
+        aic = n * math.log(err) + 2 * k
+        if best is None or aic < best[0]:
+            best = (aic, a)
+    return best[1], best[0]
+
+
+def test_the_ar_filters_equal_yule_walker_at_the_aic_order():
+    """The Cholesky pivots and one triangular solve per row give the textbook filters.
+
+    Three spectra (an AR(2), an AR(4), white) at the band sizes the bench
+    uses; the gaps are filled here by linear interpolation, the
+    autocovariance is the inverse FFT of that spectrum. A wrong row of
+    ``L^-1`` (another order's), an unreversed filter, or the DCT-I's scale
+    off by the length's factor fails it.
+    """
+    rng = np.random.default_rng(3)
+    for bins, poles in ((2049, [0.9, 0.5]), (2501, [0.95, -0.6, 0.3j, -0.3j]), (811, [])):
+        power = np.stack([_ar_spectrum(rng, bins, poles), _ar_spectrum(rng, bins, poles)])
+        ok = np.ones(bins, dtype=bool)
+        ok[0] = ok[-1] = False
+        ok[rng.choice(np.arange(1, bins - 1), 40, replace=False)] = False
+        filters, aic = noise._ar_fit(power, noise._gap_fill(ok), 20)
+        idx = np.arange(bins)
+        for row in range(2):
+            filled = np.interp(idx, idx[ok], power[row, ok])
+            n = 2 * (bins - 1)
+            acov = np.fft.irfft(filled, n)[:21]
+            want, want_aic = _yule_walker_aic(acov, n)
+            got = filters[row]
+            assert np.count_nonzero(got) == want.size  # the same order
+            np.testing.assert_allclose(got[: want.size], want, rtol=1e-9, atol=1e-12)
+            assert aic[row] == pytest.approx(want_aic, abs=1e-10 * n)  # n log e: e to 1e-10
+
+
+def test_the_shape_at_a_few_bins_equals_the_filter_response_summed_term_by_term():
+    """``_shape_at`` at chosen bins (powers of the bin's turn) and on all bins (FFT).
+
+    The reference sums ``a_j e^{-i j theta}`` term by term in plain Python
+    complex arithmetic and applies the long memory's ``|2 sin|^(-2 d)``.
+    """
+    rng = np.random.default_rng(5)
+    bins = 1201
+    a = np.concatenate([[1.0], 0.3 * rng.standard_normal(12)])[None, :].repeat(2, axis=0)
+    a[1, 5:] = 0.0
+    d = np.array([0.0, 0.5])
+    at = np.array([1, 2, 3, 40, 41, 300, 599, 1199, 1200])
+
+    def reference(row, k):
+        theta = math.pi * k / (bins - 1)
+        response = sum(
+            c * complex(math.cos(j * theta), -math.sin(j * theta)) for j, c in enumerate(a[row])
+        )
+        sine = (
+            abs(2.0 * math.sin(theta / 2.0))
+            if k
+            else abs(2.0 * math.sin(math.pi / (2 * (bins - 1))))
+        )
+        return sine ** (-2.0 * d[row]) / abs(response) ** 2
+
+    want = np.array([[reference(r, k) for k in at] for r in range(2)])
+    np.testing.assert_allclose(noise._shape_at(a, d, bins, at), want, rtol=1e-11)
+    np.testing.assert_allclose(noise._shape_at(a, d, bins, None)[:, at], want, rtol=1e-11)
+
+
+def test_a_residual_in_blocks_equals_one_product():
+    """Blocks of samples (several, the last one short) give the single product's residual."""
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((14, 20_011))
+    coef = rng.standard_normal((14, 3))
+    y = rng.standard_normal((3, x.shape[1]))
+    assert x.shape[1] > 2 * regression.SINGLE_THREAD // coef.size  # at least three blocks
+    np.testing.assert_allclose(regression.residual(y, coef, x), y - coef.T @ x, rtol=0, atol=1e-12)
+
+
+def test_segment_sums_in_blocks_equal_each_segments_product():
+    """Segments longer than a block (a plan's Gram of a long step) sum to each segment's product."""
+    rng = np.random.default_rng(2)
+    x = rng.standard_normal((14, 3_500 + 4 * 3_000))
+    bounds = [0, 3_500, 6_500, 9_500, 12_500, 15_500]
+    assert 3_000 > regression.SINGLE_THREAD // (14 * 14)  # each segment takes several blocks
+    got = steady._segment_sums(x, bounds, x)
+    for j in range(len(bounds) - 1):
+        part = x[:, bounds[j] : bounds[j + 1]]
+        np.testing.assert_allclose(got[j], part @ part.T, rtol=1e-12, atol=1e-9)
+
+
+def test_clipped_rows_reads_a_stacked_array_as_its_rows():
+    """A 2-d array of rows is judged as the list of those rows (one flat-topped, one smooth)."""
+    t = np.arange(4000) / 2000.0
+    smooth = np.sin(2 * np.pi * 5 * t)
+    flat = np.clip(1.2 * smooth, -1.0, 1.0)
+    rows = [smooth, flat, smooth + 0.5]
+    want = clipped_rows(rows, 2 * np.pi * 5, 2000.0)
+    assert want == [False, True, False]
+    assert clipped_rows(np.stack(rows), 2 * np.pi * 5, 2000.0) == want
