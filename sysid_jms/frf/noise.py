@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dtrtrs as _trtrs
 
 __all__ = ["LocalNoise", "local_noise", "noise_band_hz", "phasor_covariance", "weights_gram"]
 
@@ -320,24 +321,27 @@ def _levels(
         firsts = np.zeros(freqs.size, dtype=np.intp)
     at = valid[firsts[:, None] + np.arange(width)]  # (frequencies, width)
     bins_total = keep.size
-    weight = 1.0 / (shape_of(at) * keep[at])  # whitened, depletion undone
-    near_f = spec[:, at[0]]
-    power_at = spec.real[:, at] ** 2 + spec.imag[:, at] ** 2
+    keep_at = keep[at]
+    weight = 1.0 / (shape_of(at) * keep_at)  # whitened, depletion undone
+    spec_at = spec[:, at]
+    near_f = spec_at[:, 0]
+    power_at = spec_at.real**2 + spec_at.imag**2
     levels = np.einsum("cfb,cfb->cf", power_at, weight) / (m * width)  # (live, frequencies)
     # back to the residual's colour at f (the shape is smooth: read between the bins, in log)
     k = freqs / df
-    lo = np.clip(np.floor(k), 0, bins_total - 2).astype(np.intp)
-    frac = np.clip(k - lo, 0.0, 1.0)
+    lo = np.minimum(np.maximum(np.floor(k), 0), bins_total - 2).astype(np.intp)
+    frac = np.minimum(np.maximum(k - lo, 0.0), 1.0)
     logs = np.log(np.maximum(shape_of(np.concatenate([lo, lo + 1])), 1e-300))
     gain2 = np.exp(logs[:, : freqs.size] * (1.0 - frac) + logs[:, freqs.size :] * frac)
     # each bin holds 2 dof, less what the fit took; at f, the shape's own
     # uncertainty and a long memory's spread the level too (the harmonics, for
     # the distortion test, keep the bins' count); at most the residual's
-    var_log = np.repeat((1.0 / keep[at].sum(axis=1))[None, :], live.size, axis=0)
+    var_log = np.repeat((1.0 / keep_at.sum(axis=1))[None, :], live.size, axis=0)
     if models is not None:
         f0 = slice(0, 1)
+        chosen = (gain2 * levels)[:, f0]
         var_log[:, 0] += _model_spread(
-            models, power_at[:, f0], keep, at[f0], lo[f0], frac[f0], m, (gain2 * levels)[:, f0]
+            models, power_at[:, f0], keep, keep_at[f0], at[f0], lo[f0], frac[f0], m, chosen
         )[:, 0]
         var_log[:, 0] += _memory_variance(keep, ok, at[f0], lo[f0], frac[f0])[0] * (memory > 0.0)
     dof_c = np.minimum(2.0 / var_log, residual_dof)  # (live, frequencies)
@@ -375,7 +379,7 @@ def _levels(
     return out
 
 
-def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np.float64]:
+def _model_spread(models, power_at, keep, keep_at, at, lo, frac, m, chosen) -> NDArray[np.float64]:
     """Give the Akaike-weighted mean square of the log of the shapes' levels about the chosen.
 
     Which long memory is right is itself uncertain (Burnham and Anderson,
@@ -383,7 +387,7 @@ def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np
     estimate): where the shapes with and without a long memory fit about
     as well but read different levels at f (1/f noise at a low f on a short
     step), the level is less certain than any one of them says.
-    ``chosen``: the chosen shape's levels (live, frequencies).
+    ``chosen``: the chosen shape's levels (live, frequencies); ``keep_at``: ``keep[at]``.
     """
     filters, memory, weights = models
     grid, live, taps = filters.shape
@@ -393,7 +397,7 @@ def _model_spread(models, power_at, keep, at, lo, frac, m, chosen) -> NDArray[np
     shapes = shapes.reshape(grid, live, -1)
     # a residual of exact zeros (a forged or constant recording) gives 0/0 here: no spread
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep[at].reshape(-1))
+        whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep_at.reshape(-1))
         level = whitened.reshape(grid, live, nf, width).sum(axis=3) / (m * width)
         logs = np.log(np.maximum(shapes[:, :, nf * width :], 1e-300))
         level = level * np.exp(logs[:, :, :nf] * (1.0 - frac) + logs[:, :, nf:] * frac)
@@ -502,7 +506,8 @@ def _not_skirts(
         return out
     skirt = np.convolve(hot.astype(float), np.ones(width), mode="same") > 0.5
     # each run of skirt bins, kept whole if it comes near f
-    step = np.diff(np.concatenate([[0], skirt.astype(np.int8), [0]]))
+    edge = np.concatenate([[0], skirt.astype(np.int8), [0]])
+    step = edge[1:] - edge[:-1]
     a, b = np.flatnonzero(step == 1), np.flatnonzero(step == -1)
     near = (valid[a] - SKIRT_GUARD <= k_f) & (k_f <= valid[b - 1] + SKIRT_GUARD)
     run_of = np.cumsum(step[:-1] == 1) - 1  # the run each skirt bin is in
@@ -511,36 +516,37 @@ def _not_skirts(
 
 
 def _ar_fit(
-    power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int
+    power: NDArray[np.float64], fill, order_max: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Fit a broad shape ``1 / |A|^2`` per row to a corrected periodogram.
 
     The bins left out (the fit's notches, lines) are filled by interpolation
-    between their neighbours (:func:`_gap_fill`); the autocovariance of that
-    spectrum is solved for the AR filters, each row taking AIC's order (at
-    most ``order_max``): (rows, ``order_max + 1``), and that AIC (rows,).
+    between their neighbours (``fill``: :func:`_gap_fill` of the valid bins);
+    the autocovariance of that spectrum is solved for the AR filters, each
+    row taking AIC's order (at most ``order_max``): (rows, ``order_max +
+    1``), and that AIC (rows,).
     """
     bins = power.shape[1]
-    valid = np.flatnonzero(ok)
-    gaps, lo, hi, w = _gap_fill(ok)
+    gaps, below, above, w = fill
     filled = power.copy()
-    filled[:, gaps] = power[:, valid[lo]] * (1.0 - w) + power[:, valid[hi]] * w
+    filled[:, gaps] = power[:, below] * (1.0 - w) + power[:, above] * w
     n = 2 * (bins - 1)
-    acov = scipy.fft.irfft(filled, n, axis=1)[:, : order_max + 1]
+    # the inverse transform of a real, even spectrum: its DCT-I (half an inverse FFT's work)
+    acov = scipy.fft.dct(filled, type=1, axis=1)[:, : order_max + 1] / n
     return _levinson_aic(acov, n)
 
 
 def _gap_fill(ok: NDArray[np.bool_]):
-    """Give the invalid bins and, for each, its valid neighbours (indices among the valid), weight.
+    """Give the invalid bins and, for each, its valid neighbours (bins), weight.
 
-    A gap is ``(1 - w)`` times the valid bin ``lo`` below plus ``w`` times
-    the valid bin ``hi`` above (held beyond the ends).
+    A gap is ``(1 - w)`` times the valid bin ``below`` plus ``w`` times the
+    valid bin ``above`` (held beyond the ends).
     """
     valid = np.flatnonzero(ok)
     gaps = np.flatnonzero(~ok)
     above = np.searchsorted(valid, gaps)
-    lo, hi = np.maximum(above - 1, 0), np.minimum(above, valid.size - 1)
-    w = np.clip((gaps - valid[lo]) / np.maximum(valid[hi] - valid[lo], 1), 0.0, 1.0)
+    lo, hi = valid[np.maximum(above - 1, 0)], valid[np.minimum(above, valid.size - 1)]
+    w = np.minimum(np.maximum((gaps - lo) / np.maximum(hi - lo, 1), 0.0), 1.0)
     return gaps, lo, hi, w
 
 
@@ -558,7 +564,7 @@ def _log_sine(bins: int) -> NDArray[np.float64]:
     return out
 
 
-def _memory_fits(power, d, ok, order_max):
+def _memory_fits(power, d, fill, order_max):
     """AR filters of ``power * |2 sin|^(2 d)`` per row, and the AIC of each row's whole shape.
 
     ``d`` (rows,): each row's long memory. The AIC is Whittle's, from the AR
@@ -570,7 +576,7 @@ def _memory_fits(power, d, ok, order_max):
     """
     lg = _log_sine(power.shape[1])
     whitened = power * np.exp((2.0 * d)[:, None] * lg)  # the long memory taken out
-    filters, aic = _ar_fit(whitened, ok, order_max)
+    filters, aic = _ar_fit(whitened, fill, order_max)
     return filters, aic - 4.0 * d * float(lg[1:].sum()) + 2.0 * (d > 0.0)
 
 
@@ -595,23 +601,24 @@ def _shape_fit(
     """
     channels = power.shape[0]
     grid = np.asarray(MEMORY_GRID)
+    fill = _gap_fill(ok)
     filters, aic = _memory_fits(
-        np.tile(power, (grid.size, 1)), np.repeat(grid, channels), ok, order_max
+        np.tile(power, (grid.size, 1)), np.repeat(grid, channels), fill, order_max
     )
     aic = aic.reshape(grid.size, channels)
     filters = filters.reshape(grid.size, channels, -1)
     rows = np.arange(channels)
     best = np.argmin(aic, axis=0)
-    mid = np.clip(best, 1, grid.size - 2)
+    mid = np.minimum(np.maximum(best, 1), grid.size - 2)
     y0, y1, y2 = aic[mid - 1, rows], aic[mid, rows], aic[mid + 1, rows]
     curve = y0 - 2.0 * y1 + y2
     step = grid[1] - grid[0]
     shift = np.where(curve > 0.0, 0.5 * step * (y0 - y2) / np.where(curve > 0.0, curve, 1.0), 0.0)
-    vertex = np.clip(grid[mid] + shift, grid[0], grid[-1])
+    vertex = np.minimum(np.maximum(grid[mid] + shift, grid[0]), grid[-1])
     d, chosen = grid[best], filters[best, rows]
     moved = np.abs(vertex - d) > 1e-3 * step
     if moved.any():
-        refit, aic_v = _memory_fits(power[moved], vertex[moved], ok, order_max)
+        refit, aic_v = _memory_fits(power[moved], vertex[moved], fill, order_max)
         better = aic_v < aic[best[moved], rows[moved]]
         idx = rows[moved][better]
         d = d.copy()
@@ -635,10 +642,10 @@ def _shape_at(
     where ``at`` is None; ``d`` (rows,), or empty for none. Its scale is
     arbitrary: the tests and levels that use it take only its colour. ``A``
     is read exactly at the bins: on all of them by the FFT of the filters
-    (``n = 2 (bins - 1)`` points), at a few hundred from their cosines and
-    sines (no matrix product large enough for BLAS to thread: on a loaded
-    machine a threaded product of this size is slower by orders of
-    magnitude).
+    (``n = 2 (bins - 1)`` points), at a few hundred from the powers of each
+    bin's turn ``e^{j pi k / (bins - 1)}`` (no matrix product large enough
+    for BLAS to thread: on a loaded machine a threaded product of this size
+    is slower by orders of magnitude).
     """
     lg = _log_sine(bins)
     if at is None or np.size(at) > FEW_BINS:
@@ -648,11 +655,14 @@ def _shape_at(
             power, lg = power[..., at], lg[at]
     else:
         at = np.asarray(at)
-        angle = np.multiply.outer(np.arange(a.shape[-1]), (np.pi / (bins - 1)) * at)
-        cos, sin = np.cos(angle), np.sin(angle)
-        re = np.einsum("...j,jk->...k", a, cos.reshape(cos.shape[0], -1))
-        im = np.einsum("...j,jk->...k", a, sin.reshape(sin.shape[0], -1))
-        power = (re * re + im * im).reshape(*a.shape[:-1], *at.shape)
+        # the powers 0..taps-1 of each bin's turn (one complex exponential per bin)
+        turns = np.empty((a.shape[-1], at.size), dtype=complex)
+        turns[0] = 1.0
+        if a.shape[-1] > 1:
+            turn = np.exp((1j * np.pi / (bins - 1)) * at.reshape(-1))
+            np.cumprod(np.broadcast_to(turn, (a.shape[-1] - 1, at.size)), axis=0, out=turns[1:])
+        response = np.einsum("...j,jk->...k", a, turns)
+        power = (response.real**2 + response.imag**2).reshape(*a.shape[:-1], *at.shape)
         lg = lg[at]
     out = 1.0 / np.maximum(power, 1e-300)
     if d.size and np.any(d):
@@ -681,21 +691,21 @@ def _levinson_aic(
         return _levinson(r, n)
     pivot = np.diagonal(factor, axis1=1, axis2=2)
     aic = n * np.log(np.maximum(pivot * pivot, 1e-300)) + 2.0 * np.arange(orders)
-    best = np.argmin(aic, axis=1)
     if not np.isfinite(aic).all():
         return _levinson(r, n)
-    # row k of L^-1 is the same in the inverse of L and of its leading block: one
-    # batched inverse serves every row's order
-    rows = np.arange(channels)
-    inverse = np.linalg.inv(factor)[rows, best]  # (channels, orders)
-    if not np.isfinite(inverse).all():
-        return _levinson(r, n)
-    upto = np.arange(orders)[None, :] <= best[:, None]
+    best = np.argmin(aic, axis=1)
+    # row k of L^-1 (zero beyond k) solves L_k' v = e_k on the leading block: one
+    # triangular solve per row (quicker than the batched inverse of every L)
     out = np.zeros((channels, orders))
-    # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
-    taps = np.where(upto, best[:, None] - np.arange(orders)[None, :], 0)
-    out[upto] = (inverse[rows[:, None], taps] * pivot[rows, best][:, None])[upto]
-    return out, aic[rows, best]
+    for i, k in enumerate(best.tolist()):
+        unit = np.zeros(k + 1)
+        unit[k] = pivot[i, k]
+        row, info = _trtrs(factor[i, : k + 1, : k + 1], unit, lower=1, trans=1)
+        if info != 0 or not np.isfinite(row).all():
+            return _levinson(r, n)
+        # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
+        out[i, : k + 1] = row[::-1]
+    return out, aic[np.arange(channels), best]
 
 
 def _levinson(r: NDArray[np.float64], n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
