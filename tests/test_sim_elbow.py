@@ -56,7 +56,7 @@ def test_steps_at_a_held_angle_follow_the_linearisation_with_alpha_over_rho(sequ
         # the position sensor reads r_ant_hat d theta: the measured arm's error, and no more
         assert position == pytest.approx(truth.position[k] * hold.r_ant_m / op.r_ant_m, rel=2e-4)
         np.testing.assert_array_equal(rec.agonist_command_mps, sequence.alpha * rec.command_mps)
-        assert rec.extra["hold_angle_deg"] == 65.0
+        assert rec.hold["angle_deg"] == 65.0 and rec.hold["rho"] == hold.rho
         assert rig.holds[step.index] is hold
 
 
