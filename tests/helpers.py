@@ -126,12 +126,14 @@ def empty_report_figures(monkeypatch, figsize: tuple[float, float] = (7.5, 3)) -
 
     from sysid_jms.report import render
 
-    real = render.build_document
+    def emptied(real):
+        def empty(*args, **kw):
+            return [
+                dataclasses.replace(b, figure=Figure(figsize=figsize)) if b.figure else b
+                for b in real(*args, **kw)
+            ]
 
-    def empty(fits, **kw):
-        return [
-            dataclasses.replace(b, figure=Figure(figsize=figsize)) if b.figure else b
-            for b in real(fits, **kw)
-        ]
+        return empty
 
-    monkeypatch.setattr(render, "build_document", empty)
+    monkeypatch.setattr(render, "build_document", emptied(render.build_document))
+    monkeypatch.setattr(render, "angle_blocks", emptied(render.angle_blocks))

@@ -22,6 +22,7 @@ from .._files import write_text, write_with
 from ..exceptions import FitError, InputFileError
 from ..fit import FitResult
 from ..fit.schedule_files import read_schedule_inputs
+from .angles import angle_blocks
 from .document import Block, build_document
 
 __all__ = [
@@ -277,8 +278,6 @@ def write_angles_report(
     InputFileError, FitError
         As :func:`write_report`; FitError also when no fit gives a point of the schedule.
     """
-    from .angles import angle_blocks
-
     out = Path(out)
     fmt = REPORT_SUFFIXES.get(out.suffix.lower())
     if fmt is None:
