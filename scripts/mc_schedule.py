@@ -62,6 +62,7 @@ def trial(seed: int):
     from sysid_jms.acquisition.sim_elbow import SimElbowRig
     from sysid_jms.archive.sweep import record_sweep
     from sysid_jms.batch.pipeline import fit_by_angle
+    from sysid_jms.exceptions import SysidError
     from sysid_jms.excitation import load_protocol
     from sysid_jms.fit import FitSettings
     from sysid_jms.fit.schedule import build_schedule, point_from_fit
@@ -70,13 +71,16 @@ def trial(seed: int):
     geom = draw_geometry(np.random.default_rng([2026, seed]))
     with tempfile.TemporaryDirectory() as tmp:
         paths = []
-        for i, name in enumerate(PROTOCOLS):
-            protocol = load_protocol(ROOT / "protocols" / name)
-            path = Path(tmp) / f"{protocol.name}.h5"
-            rig = SimElbowRig(geom, seed=1000 * seed + i)
-            record_sweep(protocol, path, rig=rig, seed=1000 * seed + i)
-            paths.append(path)
-        fits = fit_by_angle(paths, FitSettings())
+        try:
+            for i, name in enumerate(PROTOCOLS):
+                protocol = load_protocol(ROOT / "protocols" / name)
+                path = Path(tmp) / f"{protocol.name}.h5"
+                rig = SimElbowRig(geom, seed=1000 * seed + i)
+                record_sweep(protocol, path, rig=rig, seed=1000 * seed + i)
+                paths.append(path)
+            fits = fit_by_angle(paths, FitSettings())
+        except SysidError as exc:  # a sweep the rig stopped (a limit): counted and said
+            return seed, [], 0, None, f"{type(exc).__name__}: {exc}"
     points, skipped = [], 0
     for fit in fits.values():
         try:
@@ -129,11 +133,18 @@ def main() -> None:
     args = ap.parse_args()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         results = list(pool.map(trial, range(args.trials)))
+    stopped = [r for r in results if r[3] is None]
+    results = [r for r in results if r[3] is not None]
+    for r in stopped:
+        print(f"trial {r[0]}: the sweep stopped: {r[4]}")
     z = np.concatenate([r[1] for r in results])
     n, k = z.size, int(np.sum(np.abs(z) <= 1.959964))
     lo, hi = clopper_pearson(k, n)
     skipped = sum(r[2] for r in results)
-    print(f"{args.trials} hidden geometries, {n} measured angles ({skipped} undetermined, skipped)")
+    print(
+        f"{args.trials} hidden geometries ({len(stopped)} stopped by a limit), {n} measured "
+        f"angles ({skipped} undetermined, skipped)"
+    )
     print(
         f"points' 95 % intervals cover the true alpha_phys*: {k}/{n} = {k / n:.3f} "
         f"(Clopper-Pearson 95 %: {lo:.3f}-{hi:.3f}; goal 0.90-0.99)"
