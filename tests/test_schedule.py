@@ -22,6 +22,7 @@ from sysid_jms.fit.schedule import (
     Schedule,
     SchedulePoint,
     build_schedule,
+    point_from_fit,
     schedule_csv,
 )
 
@@ -259,3 +260,55 @@ def test_schedule_command_refuses_bad_inputs_in_one_line(angle_fits, tmp_path, c
     assert main(["schedule", str(single), "--out", str(tmp_path / "v.csv")]) == 2
     assert "no operating_point" in one_error_line(capsys)
     assert not any(tmp_path.glob("[tuv].csv"))
+
+
+def test_a_hidden_elbow_geometry_gives_its_ideal_gains_at_five_angles():
+    """Identification at 5 angles of a drawn (hidden) geometry recovers alpha_phys*(theta).
+
+    Each angle's data are the linearisation's tension FRFs (dedicated and a
+    physical gain of 1.5, seeded noise), fitted from the nominal start as `run`
+    fits an angle. The truth is the geometry's own statics, computed here:
+    r_ant k_ant_s k_lc / (r_ag k_ag_s (k_lc + k_ant_s)), the moment arms from
+    the geometry's coefficients by this test's own Horner loop. Each point must
+    lie within 4 standard errors: that catches a gain in the wrong units (the
+    paper's alpha for the actuators', off by rho = 0.7-2.7, i.e. hundreds of
+    standard errors) or a fit that ignores the ratio, with probability ~1, and
+    a calibrated point fails it with probability 6e-5 per angle. The coverage
+    itself over many geometries is scripts/mc_schedule.py's.
+    """
+    import dataclasses
+
+    from sysid_jms.fit import fit
+    from sysid_jms.fit.records import HeldAngle
+    from sysid_jms.frf.synthetic import synthetic_frf
+    from sysid_jms.model import preset
+    from sysid_jms.model.elbow import draw_geometry, linearise
+
+    geom = draw_geometry(np.random.default_rng(20261217))
+
+    def horner(c, x):
+        out = 0.0
+        for a in reversed(c):
+            out = out * x + a
+        return out
+
+    f = np.array([1.5, 3.0, 6.0, 10.0, 15.0, 22.0, 35.0, 60.0])
+    points = []
+    for k, angle in enumerate([30.0, 50.0, 70.0, 90.0, 110.0]):
+        p, op = linearise(geom, angle, 40.0)
+        rng = np.random.default_rng(k)
+        frfs = [
+            synthetic_frf(p, f, alpha=a / op.rho, output="tension", rng=rng, dataset=f"{a}")
+            for a in (0.0, 1.5)
+        ]
+        result = fit(frfs, start=preset("damped"))
+        held = HeldAngle(angle, op.rho, 0.0, op.r_ant_m, (0.0, 1.5))
+        point = point_from_fit(dataclasses.replace(result, operating_point=held))
+        th = np.radians(angle)
+        r_ant = horner(geom.arm_ant.coefficients_m, th)
+        r_ag = horner(geom.arm_ag.coefficients_m, th)
+        want = r_ant * geom.k_ant_s * geom.k_lc / (r_ag * geom.k_ag_s * (geom.k_lc + geom.k_ant_s))
+        assert abs(point.alpha - want) < 4 * point.stderr, (angle, point.alpha, want)
+        points.append(point)
+    schedule = build_schedule(points)
+    assert schedule.points[0].alpha > 2 * schedule.points[-1].alpha  # it does vary with angle
