@@ -25,7 +25,7 @@ from sysid_jms.acquisition.sim import SensorModel
 from sysid_jms.archive import iter_steps, read_info, record_sweep
 from sysid_jms.batch.pipeline import fit_by_angle, fit_file_name
 from sysid_jms.cli import main
-from sysid_jms.exceptions import RigError
+from sysid_jms.exceptions import ProtocolError, RigError
 from sysid_jms.excitation import build_sequence, parse_protocol
 from sysid_jms.fit import FitResult, FitSettings
 from sysid_jms.fit.records import HeldAngle
@@ -622,3 +622,12 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
     with bounded(300):
         assert main(["run", str(protocol), "--out", str(out), "--resume", *QUICK]) == 0
     assert (out / "FIT_40deg.json").exists() and (out / "report.html").exists()
+
+
+def test_angles_that_share_a_file_name_or_a_design_table_are_refused(tmp_path):
+    """Angles whose FIT file names collide (%g) would leave one unfitted: refused at parse."""
+    with pytest.raises(ProtocolError, match="too close to 90.0"):
+        parse_protocol(angle_protocol("[90.0, 90.00001]"))
+    designed = angle_protocol("[40, 80]") + '\n[design]\ntarget = "lfp"\nwidth = 1e-3\n'
+    with pytest.raises(ProtocolError, match="cannot be combined"):
+        parse_protocol(designed)

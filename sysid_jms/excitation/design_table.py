@@ -132,7 +132,9 @@ def parse_design(
         target_alpha=sec.number("target_alpha", None, minimum=0.0, maximum=max_alpha),
         alphas=alphas or (float(alpha),),
         allow_alpha_change=allow,
-        coarse_count=sec.number("coarse_count", 6, minimum=2, maximum=64, integer=True),
+        # each coarse step gives two complex points (tension, position): four real numbers;
+        # fewer than 4 steps left the nine default free parameters undetermined or absurd
+        coarse_count=sec.number("coarse_count", 6, minimum=4, maximum=64, integer=True),
         coarse_dwell_s=sec.number("coarse_dwell_s", None, above=0.0, maximum=max_dwell_s),
         candidates=sec.number("candidates", 32, minimum=2, maximum=256, integer=True),
         dwell_s=_numbers(sec, "dwell_s", above=0.0, maximum=max_dwell_s) or (1.0, 2.0, 4.0, 8.0),

@@ -704,6 +704,11 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
     nominal = _nominal(top.section("nominal"))
     design = None
     if "design" in data:
+        if angles is not None:
+            raise ProtocolError(
+                "[design] and angles_deg cannot be combined: a designed run plays at one "
+                "operating point"
+            )
         design = parse_design(
             top.section("design"),
             alpha=alpha,
@@ -780,6 +785,12 @@ def _angles(top: _Section) -> tuple[float, ...] | None:
             )
         if float(v) in out:
             raise ProtocolError(f"angles_deg[{i}] repeats the angle {float(v):g} deg")
+        named = [a for a in out if f"{a:g}" == f"{float(v):g}"]
+        if named:  # files are named by angle (FIT_<angle>deg.json): they must differ there
+            raise ProtocolError(
+                f"angles_deg[{i}] = {_show(v)} is too close to {named[0]!r}: both read "
+                f"{float(v):g} deg, the name of their files"
+            )
         out.append(float(v))
     return tuple(out)
 
