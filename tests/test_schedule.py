@@ -54,34 +54,35 @@ def test_a_point_is_the_model_gain_times_the_moment_arm_ratio():
         SchedulePoint(70.0, 0.5, 0.005, rho=0.0)
 
 
-def _coverage(schedules, angles):
+def _hits(schedules, angles):
+    """Per seed and grid angle: whether the band holds the true curve."""
     grid = np.linspace(angles[0], angles[-1], 41)
-    hits = [np.mean((lo <= _truth(grid)) & (_truth(grid) <= hi)) for _, lo, hi in schedules]
-    return float(np.mean(hits))
+    return np.array([(lo <= _truth(grid)) & (_truth(grid) <= hi) for _, lo, hi in schedules])
 
 
-def test_the_band_covers_the_true_curve_between_five_angles():
-    """The band holds the true curve at >= 93 % of angles over 100 seeded sweeps.
+def test_the_band_covers_the_true_curve_at_every_angle_between_five():
+    """At every one of 41 angles the band holds the true curve in >= 90 % of 100 seeded sets.
 
-    It covers 98.6 % in scripts' 300-seed runs (docs/schedule.md); the mutation
-    below, a band without the interpolation-error term, covers 83 %, and this
-    test fails it: the two differ by more than 20 standard errors of the mean
-    coverage over 100 seeds (about 0.5 %), so the test catches that
-    miscalibration with probability ~1. The points' own intervals cover at the
-    nominal 95 % (checked at the measured angles).
+    Scripts' 300-seed runs (docs/schedule.md) give 100 % at every angle here.
+    Two mutations fail it: a band without the interpolation-error term covers
+    83 % on average (and far less at some angles); one whose error term is the
+    pointwise gap between the two interpolants, which vanishes where they
+    cross, covered only 76 % at its worst angle (0.5 % points). With 100 seeds
+    the worst angle's coverage has a standard error of about 3 % near 90 %, so
+    a band that covers 76 % there fails with probability ~1.
     """
     rng = np.random.default_rng(7)
     angles = [30, 50, 70, 90, 110]
     built = [build_schedule(_points(rng, angles, 0.005)) for _ in range(100)]
     grid = np.linspace(30, 110, 41)
-    bands = [s.evaluate(grid) for s in built]
-    assert _coverage(bands, angles) >= 0.93
+    hits = _hits([s.evaluate(grid) for s in built], angles)
+    assert hits.mean(axis=0).min() >= 0.9
 
     def without_error_term(s):
         return Schedule(s.points, s.degree, s.coefficients, s.covariance, s.chi2, s.dof)
 
-    mutated = [without_error_term(s).evaluate(grid) for s in built]
-    assert _coverage(mutated, angles) < 0.9
+    mutated = _hits([without_error_term(s).evaluate(grid) for s in built], angles)
+    assert mutated.mean() < 0.9
 
 
 def test_the_interpolant_passes_near_precise_points_and_never_extrapolates():

@@ -374,32 +374,40 @@ class LiveDwell:
 
         A completed step that reached ``max_dwell_s`` without a stop answer is
         asked once more, on its whole window, so the callback records why it
-        stopped. Call it once the step's last sample is in.
-
-        Raises
-        ------
-        RigError
-            If the answer does not come within :data:`ANSWER_TIMEOUT_S`.
-        BaseException
-            What the callback raised, for a completed step.
+        stopped. Call it once the step's last sample is in. It never raises and
+        waits at most :data:`ANSWER_TIMEOUT_S` for each answer: the step's
+        samples are in, and a rule that hangs or fails then must not lose them
+        (or, for a stopped step, the stop's cause). Without an answer a
+        completed step keeps no stop reason of the rule's, and the sweep
+        records it as ``max_dwell``, where it ended.
         """
         q = self._question
         if q is not None:
-            if not q.done.wait(ANSWER_TIMEOUT_S):
-                raise RigError(
-                    f"the adaptive dwell's rule did not answer within {ANSWER_TIMEOUT_S:g} s "
-                    f"(step {self.index})"
-                )
-            if guard is None:
-                self._question = None
+            self._question = None
+            if not q.done.wait(ANSWER_TIMEOUT_S) or guard is None:
+                return  # a stopped step: its cause is what matters, not the rule's answer
+            try:
+                self._apply(q)
+            except Exception:  # noqa: BLE001 - the step is complete: keep it, reason max_dwell
                 return
-            self._apply(q)
         if guard is None or self.dwell is None or self.stopped:
             return
         step = self.sequence.steps[self.index]
+        window = self.snapshot(guard)
         self.asked += 1
-        answer = self.dwell(step, self.snapshot(guard))
-        self._apply(_Question(self._periods()[0], result=answer))
+        box: dict[str, Any] = {}
+
+        def ask() -> None:
+            try:
+                box["answer"] = self.dwell(step, window)  # type: ignore[misc]
+            except Exception as exc:  # noqa: BLE001 - recorded as max_dwell, below
+                box["error"] = exc
+
+        worker = threading.Thread(target=ask, name="sysid-jms-dwell", daemon=True)
+        worker.start()
+        worker.join(ANSWER_TIMEOUT_S)
+        if "answer" in box:
+            self._apply(_Question(self._periods()[0], result=box["answer"]))
 
     def statistics(self) -> dict[str, int | float]:
         """Return the archive's ``rig_*`` attributes: questions, late boundaries, slowest answer."""

@@ -379,9 +379,9 @@ def _schedule(
 
     try:
         schedule = read_schedule_inputs(fit_paths).schedule()
-    except FitError:
+    except FitError as exc:
         if not os.path.lexists(report):
-            on_phase(f"writing {report.name} (no angle determines the ideal gain)")
+            on_phase(f"writing {report.name} (no schedule: {exc})")
             write_report([fit_paths[0]], report)
         return ()
     written = []
@@ -391,7 +391,8 @@ def _schedule(
         written.append(out / name)
     if not os.path.lexists(report):
         check = ()
-        if geometry is not None:
+        lo, hi = schedule.angle_range_deg
+        if geometry is not None and hi - lo >= 10:  # a motion across the measured range
             from ..report.angles import check_rows
 
             on_phase("checking the schedule on the simulated elbow's nonlinear model")

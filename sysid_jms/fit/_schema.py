@@ -507,10 +507,23 @@ def _derived(v: Any, where: str) -> dict[str, Any]:
     return out
 
 
+def _within(lo: float, hi: float, *, null: bool = False) -> Any:
+    """Return a check of a finite number within [lo, hi] (optionally null)."""
+
+    def check(x: Any, w: str) -> float | None:
+        value = _num(x, w, null=null)
+        if value is not None and not lo <= value <= hi:
+            raise _bad(w, f"a number from {lo:g} to {hi:g}" + (" or null" if null else ""), x)
+        return value
+
+    return check
+
+
 def _operating_point(v: Any, where: str) -> dict[str, Any]:
     out = dict(_obj(v, where))
-    _req(out, "angle_deg", where, lambda x, w: _num(x, w))
-    _opt(out, "rho", where, lambda x, w: _num(x, w, positive=True, null=True))
+    # an elbow angle and a moment-arm ratio; far beyond these no rig is meant
+    _req(out, "angle_deg", where, _within(-360.0, 360.0))
+    _opt(out, "rho", where, _within(1e-3, 1e3, null=True))
     for key in ("rho_sigma", "r_ant_m"):
         _opt(out, key, where, _stderr)
     _opt(out, "alpha_physical", where, lambda x, w: _list(x, w, _non_negative))

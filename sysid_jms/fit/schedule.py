@@ -24,13 +24,14 @@ degree of freedom to check it by; when even degree n - 2 is rejected (the
 points are precise and the curve is not that smooth), it is the polynomial
 through every point. Where the degree is capped below that and rejected,
 the covariance of its coefficients is inflated by the reduced chi-square. The
-band adds, in quadrature to the propagated covariance, the difference
+band adds, in quadrature to the propagated covariance, the largest
+difference, over each interval between neighbouring measured angles,
 between this interpolant and the one a degree lower: an embedded estimate of
 the interpolation error, as a Runge-Kutta pair estimates its step's error.
 Without it the band covered the true curve at only about 83 % of angles
-between five measured points (the lowest accepted degree is biased); with it,
-96-99 % (docs/schedule.md). The schedule is never extrapolated beyond the
-measured angles. See docs/schedule.md.
+between five measured points (the lowest accepted degree is biased); with
+it, 96-100 % at every angle (docs/schedule.md). The schedule is never
+extrapolated beyond the measured angles. See docs/schedule.md.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -255,10 +257,34 @@ class Schedule:
         v = np.vander(self._x(a), self.degree + 1, increasing=True)
         y = v @ np.asarray(self.coefficients)
         var = np.einsum("ij,jk,ik->i", v, np.asarray(self.covariance), v)
-        if self.lower:
-            var = var + (y - v[:, :-1] @ np.asarray(self.lower)) ** 2
+        var = var + self._interpolation_error(a) ** 2
         half = Z95 * np.sqrt(np.maximum(var, 0.0))
         return np.exp(y), np.exp(y - half), np.exp(y + half)
+
+    def _gap(self, angles: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the interpolant minus the one a degree lower, in log alpha."""
+        v = np.vander(self._x(angles), self.degree + 1, increasing=True)
+        return v @ np.asarray(self.coefficients) - v[:, :-1] @ np.asarray(self.lower)
+
+    def _interpolation_error(self, angles: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Return the embedded error estimate: the largest gap over each angle's interval.
+
+        The gap between the two interpolants is zero wherever they cross, which
+        happens between measured angles; pointwise, the band pinched there and
+        missed the true curve at some angles in every trial. Over each interval
+        between neighbouring measured angles the largest gap stands for the
+        whole interval (at a measured angle, the larger of its two intervals').
+        """
+        nodes = np.array([p.angle_deg for p in self.points])
+        if not self.lower or nodes.size < 2:
+            return np.zeros(angles.shape)
+        worst = np.array(
+            [np.max(np.abs(self._gap(np.linspace(lo, hi, 65)))) for lo, hi in pairwise(nodes)]
+        )
+        last = nodes.size - 2
+        left = np.clip(np.searchsorted(nodes, angles, side="left") - 1, 0, last)
+        right = np.clip(np.searchsorted(nodes, angles, side="right") - 1, 0, last)
+        return np.maximum(worst[left], worst[right])
 
     def grid_deg(self, step_deg: float = 1.0) -> NDArray[np.float64]:
         """Angles of the CSV table: every ``step_deg`` across the range, and the measured ones."""
@@ -274,7 +300,7 @@ class Schedule:
         return {
             "schema_version": SCHEDULE_SCHEMA_VERSION,
             "kind": "sysid_jms gain schedule",
-            "quantity": "ideal decoupling gain, agonist over antagonist actuator velocity",
+            "quantity": "ideal decoupling gain: agonist over antagonist actuator displacement",
             "angle_range_deg": [lo, hi],
             "points": [p.to_json() for p in self.points],
             "interpolant": {
@@ -317,8 +343,11 @@ class Schedule:
 def _wls(x, y, w, degree):
     v = np.vander(x, degree + 1, increasing=True)
     q, r = np.linalg.qr(v * w[:, None])
-    coef = np.linalg.solve(r, q.T @ (y * w))
-    rinv = np.linalg.inv(r)
+    try:
+        coef = np.linalg.solve(r, q.T @ (y * w))
+        rinv = np.linalg.inv(r)
+    except np.linalg.LinAlgError:
+        raise FitError("schedule: the points' angles and errors give no interpolant") from None
     resid = (y - v @ coef) * w
     return coef, rinv @ rinv.T, float(resid @ resid)
 
@@ -351,8 +380,12 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
     if len(set(angles)) != len(angles):
         raise FitError(f"schedule: an angle appears twice in {angles}")
     rel = np.array([p.relative_stderr for p in pts])
-    if np.any(rel <= 0):
-        raise FitError("schedule: every point needs a standard error > 0")
+    if np.any(rel <= 0) or not np.all(np.isfinite(rel)):
+        raise FitError("schedule: every point needs a finite standard error > 0")
+    if not all(math.isfinite(p.alpha) for p in pts):
+        raise FitError("schedule: a point's physical gain is not finite")
+    if angles[-1] - angles[0] > 720:
+        raise FitError(f"schedule: the angles span more than 720 deg, {angles[0]:g}-{angles[-1]:g}")
     n = len(pts)
     lo, hi = angles[0], angles[-1]
     half = (hi - lo) / 2 or 1.0
@@ -370,12 +403,22 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
     coef, cov, chi2 = _wls(x, y, w, degree)
     dof = n - degree - 1
     inflation = 1.0
+    if dof > 0 and chi2_dist.sf(chi2, dof) < P_ACCEPT and degree > lowest:
+        # the degree above the lowest accepted is itself rejected (odd points): keep that one
+        degree = lowest
+        coef, cov, chi2 = _wls(x, y, w, degree)
+        dof = n - degree - 1
     if dof > 0 and chi2_dist.sf(chi2, dof) < P_ACCEPT:
         inflation = chi2 / dof
         notes.append(
             f"no polynomial up to degree {degree} fits the points within their errors "
             f"(chi-square {chi2:.3g} on {dof}); the band is widened {math.sqrt(inflation):.2f} "
             "times to carry the interpolation's error: measure more angles"
+        )
+    if n == 1:
+        notes.append(
+            "one angle: the schedule is that angle's gain alone, and says nothing about the "
+            "rest of the range; measure at least 3 angles"
         )
     if dof == 0 and 1 < n < 3:
         notes.append(

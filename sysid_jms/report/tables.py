@@ -6,8 +6,10 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from ..exceptions import FitError
 from ..fit import FitResult, measured_dynamics
 from ..fit.records import MeasuredRoot, Root
+from ..fit.schedule import point_from_fit
 from ..model import PARAMETER_SPECS, analyse
 from ..model.bandwidth import ControlMetrics, control_metrics
 from .bands import DRAWS, metric_intervals
@@ -279,6 +281,14 @@ def _number(x: float) -> float | None:
     return None if math.isnan(x) else float(x)
 
 
+def _actuator_gain(named: tuple[str, FitResult]) -> str:
+    try:
+        p = point_from_fit(named[1])
+    except FitError:
+        return "not determined"
+    return _pm(p.alpha, p.stderr, 4)
+
+
 def comparison_rows(fits: Sequence[tuple[str, FitResult]]) -> list[list[str]]:
     """Rows comparing several fits side by side: verdict, gain, goodness of fit, parameters."""
     rows = [["verdict", *(f.verdict.status for _, f in fits)]]
@@ -288,7 +298,11 @@ def comparison_rows(fits: Sequence[tuple[str, FitResult]]) -> list[list[str]]:
         gains.append(
             _pm(g.value, g.stderr, 4) if g is not None and g.interval95() else "not determined"
         )
-    rows.append(["ideal decoupling gain (± 95 %)", *gains])
+    across = any(f.operating_point is not None for _, f in fits)
+    label = "ideal decoupling gain, the paper's tendon-side (± 95 %)" if across else None
+    rows.append([label or "ideal decoupling gain (± 95 %)", *gains])
+    if across:  # a controller needs the actuators' gain: rho times the paper's
+        rows.append(["ideal gain in actuator units (± 95 %)", *map(_actuator_gain, fits)])
     rows.append(["reduced chi-square", *(_fmt(f.statistics.redchi, 4) for _, f in fits)])
     rows.append(["p-value", *(_fmt(f.statistics.p_value, 2) for _, f in fits)])
     rows.append(["alphas run", *(", ".join(f"{a:g}" for a in run_alphas(f)) for _, f in fits)])
