@@ -313,3 +313,19 @@ def test_a_hidden_elbow_geometry_gives_its_ideal_gains_at_five_angles():
         points.append(point)
     schedule = build_schedule(points)
     assert schedule.points[0].alpha > 2 * schedule.points[-1].alpha  # it does vary with angle
+
+
+def test_report_of_fits_at_angles_opens_with_the_page_across_them(
+    angle_fits, tmp_path, monkeypatch
+):
+    from helpers import empty_report_figures
+
+    from sysid_jms.cli import main
+
+    empty_report_figures(monkeypatch)
+    paths, _, _ = angle_fits
+    out = tmp_path / "r.html"
+    assert main(["report", *map(str, paths), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "Across the range of motion" in text and "ideal alpha (actuators)" in text
+    assert text.index("Across the range of motion") < text.index("Comparison of the fits")

@@ -193,6 +193,10 @@ def write_report(
 ) -> Path:
     """Build the report of the given fits and write it, atomically, as HTML or PDF.
 
+    Fits at the angles of a sweep across angles (each with its operating
+    point) get the report across the range of motion first
+    (:func:`write_angles_report`).
+
     Parameters
     ----------
     sources : sequence of path
@@ -230,6 +234,8 @@ def write_report(
     if not out.parent.is_dir():
         raise InputFileError(f"cannot write {str(out)!r}: no folder {str(out.parent)!r}")
     fits = load_fits(sources)
+    if len(fits) > 1 and all(f.operating_point is not None for _, f in fits):
+        return write_angles_report(sources, out, fmt=fmt)  # one per angle: the page across them
     folders = [Path(src) if Path(src).is_dir() else Path(src).parent for src in sources]
     return _write_blocks(
         lambda: build_document(fits, db=db, folders=folders), out, fmt, [str(s) for s in sources]
@@ -261,6 +267,7 @@ def write_angles_report(
     out: str | Path,
     *,
     check: Sequence[Any] = (),
+    fmt: str | None = None,
 ) -> Path:
     """Write the report of a run across angles: the range-of-motion page, then each angle's fit.
 
@@ -272,6 +279,8 @@ def write_angles_report(
         The report (.html or .pdf; never overwritten).
     check : sequence of MotionCheckRow, optional
         The time-domain check of the schedule (simulated elbow only).
+    fmt : {"html", "pdf"}, optional
+        Default: from the suffix of ``out``.
 
     Raises
     ------
@@ -279,8 +288,8 @@ def write_angles_report(
         As :func:`write_report`; FitError also when no fit gives a point of the schedule.
     """
     out = Path(out)
-    fmt = REPORT_SUFFIXES.get(out.suffix.lower())
-    if fmt is None:
+    fmt = fmt or REPORT_SUFFIXES.get(out.suffix.lower())
+    if fmt not in ("html", "pdf"):
         raise InputFileError(
             f"cannot write a report to {str(out)!r}: its name must end in .html or .pdf"
         )
