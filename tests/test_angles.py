@@ -618,10 +618,10 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
         fit = FitResult.read_json(out / fit_file_name(angle))
         assert fit.operating_point.angle_deg == angle
     (out / "FIT_40deg.json").unlink()
-    (out / "report.html").unlink()
+    (out / "schedule.json").unlink()
     with bounded(300):
         assert main(["run", str(protocol), "--out", str(out), "--resume", *QUICK]) == 0
-    assert (out / "FIT_40deg.json").exists() and (out / "report.html").exists()
+    assert (out / "FIT_40deg.json").exists() and (out / "schedule.json").exists()
 
 
 def test_angles_that_share_a_file_name_or_a_design_table_are_refused(tmp_path):

@@ -321,8 +321,15 @@ def test_report_of_fits_at_angles_opens_with_the_page_across_them(
     from helpers import empty_report_figures
 
     from sysid_jms.cli import main
+    from sysid_jms.report import Block, render
 
     empty_report_figures(monkeypatch)
+    # each fit's own sections are tests/test_report.py's: here only where the page goes
+    monkeypatch.setattr(
+        render,
+        "build_document",
+        lambda fits, **kw: [Block("heading", "title"), Block("heading", "Comparison of the fits")],
+    )
     paths, _, _ = angle_fits
     out = tmp_path / "r.html"
     assert main(["report", *map(str, paths), "--out", str(out)]) == 0
