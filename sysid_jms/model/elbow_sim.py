@@ -36,7 +36,7 @@ __all__ = [
 #: Step of the central difference that gives an actuator velocity when none is given [s].
 VELOCITY_STEP_S = 1e-6
 #: Absolute tolerances of the states: theta [rad], rate [rad/s], f_lc [N], v_lc [m/s].
-ATOL = (1e-10, 1e-8, 1e-6, 1e-9)
+ATOL = (1e-9, 1e-7, 1e-4, 1e-7)
 #: The integrator (scipy.integrate.solve_ivp method).
 METHOD = "Radau"
 
@@ -56,10 +56,12 @@ def _horner(coef: tuple[float, ...], x: float) -> float:
 class _Batch:
     """The equations of motion of ``n`` independent copies (states stacked copy by copy).
 
-    Written on numpy arrays of shape (n,), with the moment-arm polynomials evaluated by
-    Horner's rule: this is what the integrator calls, so it avoids numpy's polynomial
-    machinery. Copies integrated together share their steps, so the difference of two
-    of them carries far less integration error than two separate runs would.
+    Written on numpy arrays of shape (n,), with the six polynomials (moment arms, their
+    slopes and path excursions) evaluated together as one matrix product with the powers
+    of the angle: this is what the integrator calls, so it avoids numpy's polynomial
+    machinery and per-coefficient array operations. Copies integrated together share
+    their steps, so the difference of two of them carries far less integration error
+    than two separate runs would.
     """
 
     def __init__(self, geom: ElbowGeometry) -> None:
@@ -71,6 +73,11 @@ class _Batch:
             p = (0.0, *(c / (k + 1) for k, c in enumerate(r)))
             p = (p[0] - _horner(p, arm.reference_rad), *p[1:])
             self.arms.append((r, dr, p))
+        rows = [c for arm in self.arms for c in arm]  # r_ant, dr_ant, p_ant, r_ag, dr_ag, p_ag
+        self.powers = np.arange(max(len(c) for c in rows))
+        self.matrix = np.zeros((6, self.powers.size))
+        for i, c in enumerate(rows):
+            self.matrix[i, : len(c)] = c
         self.gravity = geom.forearm_mass_kg * geom.gravity_mps2 * geom.com_m
 
     def terms(self, y: Any, u: Any) -> tuple[Any, ...]:
@@ -78,13 +85,14 @@ class _Batch:
         g = self.g
         th, om, f_lc, v_lc = y
         x_ant, v_ant, x_ag, v_ag = u
-        (ra, dra, pa), (rg, drg, pg) = self.arms
-        r_ant, r_ag = _horner(ra, th), _horner(rg, th)
+        r_ant, d_ant, p_ant, r_ag, d_ag, p_ag = self.matrix @ (
+            np.asarray(th)[np.newaxis, ...] ** self.powers.reshape(-1, *np.ones(np.ndim(th), int))
+        )
         f_m = f_lc + g.c_lc * (v_ant - v_lc)
         x_lc = x_ant - f_lc / g.k_lc
-        f_ant = g.k_ant_s * (x_lc + _horner(pa, th)) + g.c_ant_s * (v_lc + r_ant * om)
-        f_ag = g.k_ag_s * (x_ag - _horner(pg, th)) + g.c_ag_s * (v_ag - r_ag * om)
-        return f_m, f_ant, f_ag, r_ant, r_ag, _horner(dra, th), _horner(drg, th)
+        f_ant = g.k_ant_s * (x_lc + p_ant) + g.c_ant_s * (v_lc + r_ant * om)
+        f_ag = g.k_ag_s * (x_ag - p_ag) + g.c_ag_s * (v_ag - r_ag * om)
+        return f_m, f_ant, f_ag, r_ant, r_ag, d_ant, d_ag
 
     def rhs(self, y: Any, u: Any) -> Any:
         """Return dy/dt for states ``y`` (4, n) and inputs ``u`` (4, n)."""
