@@ -17,7 +17,7 @@ from helpers import PROTOCOLS, phasor
 from sysid_jms.acquisition import SensorModel, SimElbowRig
 from sysid_jms.acquisition.sim_elbow import ExcursionSensors
 from sysid_jms.exceptions import SafetyAbort
-from sysid_jms.excitation import build_sequence, load_protocol
+from sysid_jms.excitation import Step, build_sequence, load_protocol
 from sysid_jms.model import draw_geometry, frequency_response, linearise, reference_geometry
 from sysid_jms.model.elbow_sim import simulate_batch
 
@@ -35,11 +35,28 @@ def with_limits(sequence, **limits):
     return dataclasses.replace(sequence, protocol=proto)
 
 
+@dataclasses.dataclass(frozen=True)
+class AngledStep(Step):
+    """A step with the angle field that multi-angle protocols add (helper angles18)."""
+
+    angle_deg: float | None = None
+
+
+def at_angle(sequence, angle_deg):
+    fields = [f.name for f in dataclasses.fields(Step)]
+    steps = tuple(
+        AngledStep(**{k: getattr(s, k) for k in fields}, angle_deg=angle_deg)
+        for s in sequence.steps
+    )
+    return dataclasses.replace(sequence, steps=steps)
+
+
 def test_steps_at_a_held_angle_follow_the_linearisation_with_alpha_over_rho(sequence):
     geom = draw_geometry(np.random.default_rng(5))
     rig = SimElbowRig(geom, sensors=QUIET)
-    rig.start(sequence)
-    hold = rig.move_to(65.0, sequence)
+    rig.start(sequence)  # single-angle: holds 90 deg
+    assert rig.hold.angle_deg == 90.0
+    sequence = at_angle(sequence, 65.0)  # each step asks for 65 deg: the first play moves
     params, op = linearise(geom, 65.0, sequence.protocol.pretension_n)
     steps = [sequence.steps[i] for i in (0, 9, 18)]
     truth = frequency_response(
@@ -47,6 +64,8 @@ def test_steps_at_a_held_angle_follow_the_linearisation_with_alpha_over_rho(sequ
     )
     for k, step in enumerate(steps):
         rec = rig.play(sequence, step.index)
+        hold = rig.hold
+        assert hold.angle_deg == 65.0 and hold.move_duration_s > 0
         sl = slice(step.measure_start, step.measure_start + step.n_measure)
         t = rec.time_s[sl]
         u = phasor(t, rec.command_mps[sl], step.frequency_hz)
