@@ -419,12 +419,19 @@ class SimElbowRig(Rig):
         if angle is not None and not math.isclose(angle, self._op.angle_deg, abs_tol=1e-9):
             self.move_to(angle, sequence, step=index)
         rig = self._rig_at(sequence)
-        rec = rig.play(sequence, index, dwell=dwell)
         hold = self.hold
         scale = hold.r_ant_m / self._op.r_ant_m  # the sensor reads r_ant_hat * d theta
+        extra = {f"hold_{k}": v for k, v in hold.to_dict().items()}
+
+        def sensed(rec: Recording) -> Recording:
+            return dataclasses.replace(
+                rec, position_m=rec.position_m * scale, extra={**rec.extra, **extra}
+            )
+
+        inner = None if dwell is None else (lambda step, rec: dwell(step, sensed(rec)))
+        rec = rig.play(sequence, index, dwell=inner)
         self.holds[index] = hold
-        extra = {**rec.extra, **{f"hold_{k}": v for k, v in hold.to_dict().items()}}
-        return dataclasses.replace(rec, position_m=rec.position_m * scale, extra=extra)
+        return sensed(rec)
 
 
 def _first_angle(sequence: StepSequence) -> float:
