@@ -30,7 +30,7 @@ from ..model.elbow import (
     linearise,
     reference_geometry,
 )
-from ..model.elbow_sim import minimum_jerk, simulate, state_of, tabulated
+from ..model.elbow_sim import QuasiStatic, minimum_jerk, simulate_batch, state_of
 from .base import DwellCallback, Recording, Rig
 from .sim import SensorModel, SimulatedRig, _Modal, _Plan
 
@@ -296,21 +296,22 @@ class SimElbowRig(Rig):
         settle = 0.5
         t_plan = np.linspace(0.0, duration, 401)
         th, om = minimum_jerk(t_plan, start.theta_rad, target.theta_rad, duration)
-        xa, dxa, xg, dxg = hold_positions(geom, th, proto.pretension_n)
-        x_ant, v_ant = tabulated(t_plan, xa, dxa * om)
-        x_ag, v_ag = tabulated(t_plan, xg, dxg * om)
+        _, dxa, _, dxg = hold_positions(geom, th, proto.pretension_n)
+
+        def angle_of_t(ti: float) -> tuple[float, float]:
+            a, rate = minimum_jerk(ti, start.theta_rad, target.theta_rad, duration)
+            return float(a), float(rate)
+
+        commands = QuasiStatic(geom, proto.pretension_n, angle_of_t)
         fs = min(proto.sample_rate_hz, 2000.0)
         t = np.arange(0.0, duration + settle, 1.0 / fs)
-        run = simulate(
+        run = simulate_batch(
             geom,
             t,
-            x_ant,
-            x_ag,
-            state0=state_of(start),
-            v_ant_of_t=v_ant,
-            v_ag_of_t=v_ag,
+            lambda ti: np.array(commands(ti)).reshape(4, 1),
+            states0=[state_of(start)],
             rtol=1e-5,
-        )
+        )[0]
         f_m, f_ag = run["tension_measured_n"], run["tension_ag_n"]
         where = f"moving {start.angle_deg:g} -> {target.angle_deg:g} deg"
         if np.any(run["slack"]) or f_ag.min() < limits.min_tension_n:

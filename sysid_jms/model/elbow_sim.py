@@ -30,7 +30,6 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "state_of",
-    "tabulated",
 ]
 
 #: Step of the central difference that gives an actuator velocity when none is given [s].
@@ -384,37 +383,6 @@ def minimum_jerk(t_s: ArrayLike, start: float, stop: float, duration_s: float) -
     shape = s**3 * (10 - 15 * s + 6 * s**2)
     rate = 30 * s**2 * (1 - s) ** 2 / duration_s
     return start + (stop - start) * shape, (stop - start) * rate
-
-
-def tabulated(t_s: ArrayLike, x: ArrayLike, v: ArrayLike) -> tuple[Trajectory, Trajectory]:
-    """Return a position and a velocity function interpolating samples (cubic Hermite).
-
-    Outside the samples both hold their end values (the velocity: 0 if it was ~0).
-    """
-    import scipy.interpolate
-
-    t = np.asarray(t_s, dtype=float)
-    spline = scipy.interpolate.CubicHermiteSpline(t, x, v, extrapolate=False)
-    rate = spline.derivative()
-    lo, hi = float(t[0]), float(t[-1])
-    x_lo, x_hi = float(np.asarray(x)[0]), float(np.asarray(x)[-1])
-    v_lo, v_hi = float(np.asarray(v)[0]), float(np.asarray(v)[-1])
-
-    def pos(ti: float) -> float:
-        if ti <= lo:
-            return x_lo + v_lo * (ti - lo)
-        if ti >= hi:
-            return x_hi + v_hi * (ti - hi)
-        return float(spline(ti))
-
-    def vel(ti: float) -> float:
-        if ti <= lo:
-            return v_lo
-        if ti >= hi:
-            return v_hi
-        return float(rate(ti))
-
-    return pos, vel
 
 
 class QuasiStatic:
