@@ -17,7 +17,7 @@ from helpers import PROTOCOLS, phasor
 from sysid_jms.acquisition import SensorModel, SimElbowRig
 from sysid_jms.acquisition.sim_elbow import ExcursionSensors
 from sysid_jms.exceptions import SafetyAbort
-from sysid_jms.excitation import Step, build_sequence, load_protocol
+from sysid_jms.excitation import build_sequence, load_protocol
 from sysid_jms.model import draw_geometry, frequency_response, linearise, reference_geometry
 from sysid_jms.model.elbow_sim import simulate_batch
 
@@ -35,19 +35,8 @@ def with_limits(sequence, **limits):
     return dataclasses.replace(sequence, protocol=proto)
 
 
-@dataclasses.dataclass(frozen=True)
-class AngledStep(Step):
-    """A step with the angle field that multi-angle protocols add (helper angles18)."""
-
-    angle_deg: float | None = None
-
-
 def at_angle(sequence, angle_deg):
-    fields = [f.name for f in dataclasses.fields(Step)]
-    steps = tuple(
-        AngledStep(**{k: getattr(s, k) for k in fields}, angle_deg=angle_deg)
-        for s in sequence.steps
-    )
+    steps = tuple(dataclasses.replace(s, angle_deg=angle_deg) for s in sequence.steps)
     return dataclasses.replace(sequence, steps=steps)
 
 
