@@ -299,12 +299,17 @@ class SimulatedRig(Rig):
             "seed": self.seed,
         }
 
+    def _model_alpha(self, sequence: StepSequence) -> float:
+        """Return the decoupling gain the specimen's model sees (the sequence's, here)."""
+        return sequence.alpha
+
     def _plan(self, sequence: StepSequence, segments: tuple[Segment, ...] | None = None) -> _Plan:
+        alpha = self._model_alpha(sequence)
         if segments is not None:
-            return _Plan(_Modal(self.specimen, sequence.alpha), segments, sequence.sample_rate_hz)
+            return _Plan(_Modal(self.specimen, alpha), segments, sequence.sample_rate_hz)
         key = id(sequence)
         if key not in self._plans or self._plans[key][0] is not sequence:
-            modal = _Modal(self.specimen, sequence.alpha)
+            modal = _Modal(self.specimen, alpha)
             while len(self._plans) >= 4:  # an adaptive dwell makes a new plan per extension
                 del self._plans[next(iter(self._plans))]
             self._plans[key] = (sequence, _Plan(modal, sequence.segments, sequence.sample_rate_hz))

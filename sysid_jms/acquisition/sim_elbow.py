@@ -32,7 +32,7 @@ from ..model.elbow import (
 )
 from ..model.elbow_sim import QuasiStatic, minimum_jerk, simulate_batch, state_of
 from .base import DwellCallback, Recording, Rig
-from .sim import SensorModel, SimulatedRig, _Modal, _Plan
+from .sim import SensorModel, SimulatedRig, _Plan
 
 __all__ = ["AngleHold", "ExcursionSensors", "SimElbowRig"]
 
@@ -125,17 +125,8 @@ class _AtAngle(SimulatedRig):
         self.rho = rho
         self.agonist_n = agonist_n
 
-    def _plan(self, sequence: StepSequence, segments: Any = None) -> _Plan:
-        alpha = sequence.alpha / self.rho  # the model's agonist input is x_ag / rho
-        if segments is not None:
-            return _Plan(_Modal(self.specimen, alpha), segments, sequence.sample_rate_hz)
-        key = id(sequence)
-        if key not in self._plans or self._plans[key][0] is not sequence:
-            while len(self._plans) >= 4:
-                del self._plans[next(iter(self._plans))]
-            plan = _Plan(_Modal(self.specimen, alpha), sequence.segments, sequence.sample_rate_hz)
-            self._plans[key] = (sequence, plan)
-        return self._plans[key][1]
+    def _model_alpha(self, sequence: StepSequence) -> float:
+        return sequence.alpha / self.rho  # the model's agonist input is x_ag / rho
 
     def _measure(self, plan: _Plan, sequence: StepSequence, *args: Any, **kwargs: Any) -> Any:
         # The agonist's slack is judged on its own static tension, not the antagonist's.
