@@ -347,7 +347,7 @@ def _results(
         results.append(result)
     schedule: tuple[Path, ...] = ()
     if angles is not None:
-        schedule = _schedule(fit_paths, out, report, geometry, on_phase)
+        schedule = _schedule(fit_paths, results, out, report, geometry, on_phase)
     elif not os.path.lexists(report):
         on_phase(f"writing {report.name}")
         write_report([fit_paths[0]], report)
@@ -364,6 +364,7 @@ def _results(
 
 def _schedule(
     fit_paths: list[Path],
+    results: list[FitResult],
     out: Path,
     report: Path,
     geometry: object | None,
@@ -374,11 +375,12 @@ def _schedule(
     With no angle's fit giving a point, there is no schedule and the report is
     the first angle's (its verdict says why).
     """
-    from ..fit.schedule_files import read_schedule_inputs, write_schedule
+    from ..fit.schedule_files import schedule_inputs, write_schedule
     from ..report.render import write_angles_report
 
     try:
-        schedule = read_schedule_inputs(fit_paths).schedule()
+        named = [(p.name, r) for p, r in zip(fit_paths, results, strict=True)]
+        schedule = schedule_inputs(named).schedule()
     except FitError as exc:
         if not os.path.lexists(report):
             on_phase(f"writing {report.name} (no schedule: {exc})")
@@ -398,7 +400,7 @@ def _schedule(
             on_phase("checking the schedule on the simulated elbow's nonlinear model")
             check = tuple(check_rows(geometry, schedule))
         on_phase(f"writing {report.name}")
-        write_angles_report(fit_paths, report, check=check)
+        write_angles_report(fit_paths, report, check=check, fits=results)
     return tuple(written)
 
 

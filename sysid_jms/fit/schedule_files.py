@@ -16,7 +16,13 @@ from ..exceptions import FitError, InputFileError
 from .result import FitResult
 from .schedule import Schedule, SchedulePoint, build_schedule, point_from_fit, schedule_csv
 
-__all__ = ["SCHEDULE_SUFFIXES", "ScheduleInputs", "read_schedule_inputs", "write_schedule"]
+__all__ = [
+    "SCHEDULE_SUFFIXES",
+    "ScheduleInputs",
+    "read_schedule_inputs",
+    "schedule_inputs",
+    "write_schedule",
+]
 
 #: Output formats of a schedule, by file suffix.
 SCHEDULE_SUFFIXES = (".csv", ".json")
@@ -60,10 +66,19 @@ def read_schedule_inputs(paths: Sequence[str | Path]) -> ScheduleInputs:
         If a file cannot be read, is not a fit at one angle, two are at the
         same angle, or no fit gives a point.
     """
+    return schedule_inputs([(Path(p).name, FitResult.read_json(p)) for p in paths])
+
+
+def schedule_inputs(named: Sequence[tuple[str, FitResult]]) -> ScheduleInputs:
+    """Take each fit's schedule point, as :func:`read_schedule_inputs` does, from fits read.
+
+    Raises
+    ------
+    FitError
+        As :func:`read_schedule_inputs`.
+    """
     entries, skipped, seen = [], [], {}
-    for path in paths:
-        fit = FitResult.read_json(path)
-        name = Path(path).name
+    for name, fit in named:
         if fit.operating_point is None:
             raise FitError(
                 f"{name} is not a fit at one angle of a sweep across angles (it has no "

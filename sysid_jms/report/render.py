@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 from .._files import write_text, write_with
 from ..exceptions import FitError, InputFileError
 from ..fit import FitResult
-from ..fit.schedule_files import read_schedule_inputs
+from ..fit.schedule_files import schedule_inputs
 from .angles import angle_blocks
 from .document import Block, build_document
 
@@ -235,7 +235,8 @@ def write_report(
         raise InputFileError(f"cannot write {str(out)!r}: no folder {str(out.parent)!r}")
     fits = load_fits(sources)
     if len(fits) > 1 and all(f.operating_point is not None for _, f in fits):
-        return write_angles_report(sources, out, fmt=fmt)  # one per angle: the page across them
+        # one per angle: the page across them (from the fits read here)
+        return write_angles_report(sources, out, fmt=fmt, fits=[f for _, f in fits])
     folders = [Path(src) if Path(src).is_dir() else Path(src).parent for src in sources]
     return _write_blocks(
         lambda: build_document(fits, db=db, folders=folders), out, fmt, [str(s) for s in sources]
@@ -268,6 +269,7 @@ def write_angles_report(
     *,
     check: Sequence[Any] = (),
     fmt: str | None = None,
+    fits: Sequence[FitResult] | None = None,
 ) -> Path:
     """Write the report of a run across angles: the range-of-motion page, then each angle's fit.
 
@@ -281,6 +283,8 @@ def write_angles_report(
         The time-domain check of the schedule (simulated elbow only).
     fmt : {"html", "pdf"}, optional
         Default: from the suffix of ``out``.
+    fits : sequence of FitResult, optional
+        The sources, already read (else they are read here).
 
     Raises
     ------
@@ -295,15 +299,16 @@ def write_angles_report(
         )
     if os.path.lexists(out):
         raise InputFileError(f"{str(out)!r} already exists; refusing to overwrite it")
-    inputs = read_schedule_inputs(sources)
+    read = fits if fits is not None else [r for _, r in load_fits(sources)]
+    inputs = schedule_inputs([(Path(src).name, r) for src, r in zip(sources, read, strict=True)])
     schedule = inputs.schedule()
-    fits = [(Path(src).stem, r) for src, (_, r) in zip(sources, load_fits(sources), strict=True)]
+    named = [(Path(src).stem, r) for src, r in zip(sources, read, strict=True)]
     folders = [Path(src).parent for src in sources]
 
     def build() -> list[Block]:
         blocks = [Block("heading", "sysid_jms identification report across angles", level=1)]
         blocks += angle_blocks(inputs.entries, schedule, check=check)
         blocks += [Block("text", f"Not in the schedule: {line}") for line in inputs.skipped]
-        return blocks + build_document(fits, folders=folders)[1:]
+        return blocks + build_document(named, folders=folders)[1:]
 
     return _write_blocks(build, out, fmt, [str(s) for s in sources])
