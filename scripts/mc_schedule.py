@@ -109,19 +109,10 @@ def clopper_pearson(k: int, n: int) -> tuple[float, float]:
 def check(seed: int, sched) -> tuple[float, float, float]:
     """RMS disturbance [deg] over a motion across the measured range: best fixed gain, schedule."""
     from sysid_jms.model.elbow import draw_geometry
-    from sysid_jms.model.elbow_check import Motion, best_fixed_alpha, motion_disturbance
+    from sysid_jms.report.angles import check_rows
 
     geom = draw_geometry(np.random.default_rng([2026, seed]))
-    lo, hi = sched.angle_range_deg
-    motion = Motion(start_deg=lo, stop_deg=hi)
-
-    def scheduled(theta_rad):
-        # a controller holds the end values beyond the measured range
-        a = np.clip(np.degrees(np.asarray(theta_rad, dtype=float)), lo, hi)
-        return sched.evaluate(a.ravel())[0].reshape(a.shape)
-
-    _, fixed = best_fixed_alpha(geom, motion)
-    ours = motion_disturbance(geom, scheduled, motion)
+    _, fixed, ours = check_rows(geom, sched)  # dedicated, best fixed gain, the schedule
     return fixed.rms_deg, ours.rms_deg, fixed.rms_deg / ours.rms_deg
 
 

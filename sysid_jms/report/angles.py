@@ -20,9 +20,11 @@ import numpy as np
 
 from ..fit import FitResult
 from ..fit.schedule import Schedule, SchedulePoint
+from ..fit.solve import Z95
 from ..model.bandwidth import control_metrics
 from .bands import metric_intervals
 from .document import Block, _figure
+from .figures import _legend
 
 __all__ = ["MotionCheckRow", "angle_blocks", "check_rows", "mid_range_alpha"]
 
@@ -102,7 +104,7 @@ def mid_range_alpha(schedule: Schedule) -> tuple[float, float]:
 
 
 def _fmt(v: float, e: float | None = None) -> str:
-    return f"{v:.4g}" if e is None else f"{v:.4g} ± {1.959964 * e:.2g}"
+    return f"{v:.4g}" if e is None else f"{v:.4g} ± {Z95 * e:.2g}"
 
 
 def _parameter_figure(entries: Sequence[tuple[SchedulePoint, FitResult]]) -> Block:
@@ -113,7 +115,7 @@ def _parameter_figure(entries: Sequence[tuple[SchedulePoint, FitResult]]) -> Blo
         for _, fit in entries:
             est = fit.parameters[name]
             values.append(est.value)
-            bars.append(1.959964 * est.stderr if est.stderr is not None else 0.0)
+            bars.append(Z95 * est.stderr if est.stderr is not None else 0.0)
             fixed.append(not est.vary)
         ax.errorbar(angles, values, yerr=bars, fmt="o-", ms=4, lw=1, capsize=2)
         label = f"{name} [{_UNITS[name]}]" + (" (fixed)" if all(fixed) else "")
@@ -141,7 +143,7 @@ def _schedule_figure(schedule: Schedule, fixed: tuple[float, float]) -> Block:
     ax.plot(grid, alpha, "-", color="tab:blue", lw=1.3, label="schedule")
     a = [p.angle_deg for p in schedule.points]
     v = [p.alpha for p in schedule.points]
-    e = [1.959964 * p.stderr for p in schedule.points]
+    e = [Z95 * p.stderr for p in schedule.points]
     ax.errorbar(a, v, yerr=e, fmt="o", color="k", ms=4, capsize=2, label="measured (95 %)")
     ax.axhline(
         fixed[1], color="tab:orange", ls="--", lw=1, label=f"fixed, tuned at {fixed[0]:g} deg"
@@ -149,7 +151,7 @@ def _schedule_figure(schedule: Schedule, fixed: tuple[float, float]) -> Block:
     ax.set_xlabel("elbow angle [deg]")
     ax.set_ylabel("ideal alpha (actuator units)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7.5, borderaxespad=0)
+    _legend(ax)
     return Block(
         "figure",
         "The ideal decoupling gain alpha*(theta): agonist over antagonist actuator motion, "
@@ -204,7 +206,7 @@ def _coupling_figure(couplings) -> Block:
     ax.set_xlabel("elbow angle [deg]")
     ax.set_ylabel("|s X_EL / U_F| at 1 Hz")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7.5, borderaxespad=0)
+    _legend(ax)
     return Block(
         "figure",
         "Coupling of tension control to joint position at 1 Hz (the paper's Fig. 7 metric, "
