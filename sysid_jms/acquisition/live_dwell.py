@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from ..exceptions import RigError
-from ..excitation import StepSequence
+from ..excitation import Step, StepSequence
 from ..excitation.sequence import dwell_periods, extend_step
 from .base import DwellCallback, Recording
 from .safety import SampleGuard
@@ -167,8 +167,9 @@ class LiveDwell:
 
     Attributes
     ----------
-    sequence : StepSequence
-        The plan with the step as grown so far.
+    view : StepSequence
+        The step alone as grown so far (the sweep's plan grown by :attr:`added`
+        periods at the step holds the same step: :func:`extend_step`).
     added : int
         Whole periods added to the step's measurement.
     final : bool
@@ -187,7 +188,14 @@ class LiveDwell:
         *,
         budget_s: float,
     ) -> None:
-        self.sequence = sequence
+        # The step alone, its segments kept where they are in the sweep: the decisions and
+        # growths work on it, so a growth costs the same in a sweep of 10 steps or 10 000
+        # (growing the whole plan rebuilds every later step: 0.46 s at 10 000 steps).
+        self._view = StepSequence(
+            sequence.protocol,
+            (sequence.steps[index],),
+            sequence.segments[3 * index : 3 * index + 3],
+        )
         self.index = index
         self.dwell = dwell
         self.budget_s = budget_s
@@ -205,32 +213,42 @@ class LiveDwell:
     # -- the plan ------------------------------------------------------------------------------
 
     @property
+    def view(self) -> StepSequence:
+        """The step alone as grown so far: a plan of one step, its samples where they are."""
+        return self._view
+
+    @property
+    def step(self) -> Step:
+        """The step as grown so far."""
+        return self._view.steps[0]
+
+    @property
     def boundary(self) -> int:
         """The measurement window's end as it stands (sample of the step)."""
-        step = self.sequence.steps[self.index]
+        step = self.step
         return step.measure_start + step.n_measure
 
     def command(self) -> np.ndarray:
         """Return the step's antagonist command [m/s] on the plan as it stands."""
-        return self.sequence.command(self._start, self.sequence.steps[self.index].n_samples)
+        return self._view.command(self._start, self.step.n_samples)
 
     def displacement(self) -> np.ndarray:
         """Return the step's antagonist displacement [m] on the plan as it stands."""
-        n = self.sequence.steps[self.index].n_samples
-        return self.sequence.displacement(self._start, n)
+        return self._view.displacement(self._start, self.step.n_samples)
 
     def limit(self, upto: int) -> int:
         """Return how many commands may be sent: none past an undecided boundary."""
         return upto if self.final else min(upto, self.boundary)
 
     def _periods(self) -> tuple[int, int]:
-        return dwell_periods(self.sequence, self.index)
+        return dwell_periods(self._view, 0)
 
     def _grow(self, periods: int) -> bool:
         if periods <= 0:
             return False
         self._changed = min(self._changed, self.boundary)  # the plan differs from here on
-        self.sequence = extend_step(self.sequence, self.index, periods)
+        # (the window's end is an absolute target: growing by 2 then 3 periods is growing by 5)
+        self._view = extend_step(self._view, 0, periods)
         self.added += periods
         return True
 
@@ -240,10 +258,10 @@ class LiveDwell:
         For :meth:`GrowingGuard.grow`: the step's sample, then the command [m/s]
         and displacement [m] from it to the step's new end.
         """
-        n = self.sequence.steps[self.index].n_samples
+        n = self.step.n_samples
         at, self._changed = self._changed, n
         first = self._start + at
-        return at, self.sequence.command(first, n - at), self.sequence.displacement(first, n - at)
+        return at, self._view.command(first, n - at), self._view.displacement(first, n - at)
 
     # -- the send loop's question ----------------------------------------------------------------
 
@@ -290,7 +308,7 @@ class LiveDwell:
         return grew
 
     def _budget(self) -> float:
-        n = self.sequence.steps[self.index].n_measure
+        n = self.step.n_measure
         return max(self.budget_s, 2.0 * self.slowest_s, 2.0 * COST_S * n)
 
     def _apply(self, q: _Question) -> bool:
@@ -321,7 +339,7 @@ class LiveDwell:
         samples still on their way are left out.
         """
         cut = self._cut(guard, min(self.boundary if upto is None else upto, guard.n))
-        fs = self.sequence.sample_rate_hz
+        fs = self._view.sample_rate_hz
         u = guard.command_mps[:cut]
         got = guard.received[:cut]
         flags = [
@@ -334,7 +352,7 @@ class LiveDwell:
             fs,
             (self._start + np.arange(cut)) / fs,
             u.copy(),
-            self.sequence.alpha * u,
+            self._view.alpha * u,
             guard.tension_n[:cut].copy(),
             guard.position_m[:cut].copy(),
             tuple(flags),
@@ -343,8 +361,8 @@ class LiveDwell:
 
     def _ask(self, guard: SampleGuard) -> None:
         """Ask the callback about the current boundary in a worker, if a period of data is in."""
-        step = self.sequence.steps[self.index]
-        period = self.sequence.sample_rate_hz / step.frequency_hz
+        step = self.step
+        period = self._view.sample_rate_hz / step.frequency_hz
         if self._cut(guard, self.boundary) - step.measure_start < period:
             return  # not a period of the window yet: asked on a later pass (or late)
         recording = self.snapshot(guard)
@@ -392,7 +410,7 @@ class LiveDwell:
                 return
         if guard is None or self.dwell is None or self.stopped:
             return
-        step = self.sequence.steps[self.index]
+        step = self.step
         window = self.snapshot(guard)
         self.asked += 1
         box: dict[str, Any] = {}

@@ -318,9 +318,7 @@ class LslRig(Rig):
         try:
             stop = self._run_step(live, guard, t0, locate)
         except BaseException as exc:  # Ctrl-C, or a bug: the rig still stops, then it goes on
-            self._send_stop(
-                live.sequence, index, guard.pushed, t0, f"interrupted ({type(exc).__name__})"
-            )
+            self._send_stop(live.view, 0, guard.pushed, t0, f"interrupted ({type(exc).__name__})")
             raise
         if stop is not None:
             recording = self._stopped(live, guard, stop, t0, shifted)
@@ -334,9 +332,9 @@ class LslRig(Rig):
     def _run_step(self, live: LiveDwell, guard: GrowingGuard, t0: float, locate) -> Stop | None:
         """Send the step's commands and take its measurements until done or stopped."""
         lsl = self.pylsl
-        sequence = live.sequence
+        sequence = live.view  # the step alone: what the loop reads does not grow with the sweep
         fs = sequence.sample_rate_hz
-        start = sequence.steps[live.index].start_sample
+        start = live.step.start_sample
         stop: Stop | None = None
         while stop is None:
             # what arrived is checked before anything more is sent
@@ -434,13 +432,13 @@ class LslRig(Rig):
         self, live: LiveDwell, guard: SampleGuard, stop: Stop, t0: float, shifted: int
     ) -> Recording:
         """Hold still, ramp the command to zero, record the ramp, and return the stopped step."""
-        sequence, index = live.sequence, live.index
-        step = sequence.steps[index]
+        # the step alone (the sweep's plan is not rebuilt before the ramp down is sent)
+        sequence, index, step = live.view, live.index, live.step
         fs = sequence.sample_rate_hz
         start = step.start_sample
         pushed = guard.pushed
         lsl = self.pylsl
-        cmd_down, alive = self._send_stop(sequence, index, pushed, t0, stop.reason)
+        cmd_down, alive = self._send_stop(sequence, 0, pushed, t0, stop.reason)
         last_due = t0 + (pushed - 1) / fs
         u = np.concatenate([sequence.command(start, pushed), cmd_down])
         n = u.size
@@ -507,8 +505,7 @@ class LslRig(Rig):
         return flags
 
     def _recording(self, live: LiveDwell, guard: SampleGuard, shifted: int) -> Recording:
-        sequence, index = live.sequence, live.index
-        step = sequence.steps[index]
+        sequence, index, step = live.view, live.index, live.step
         fs = sequence.sample_rate_hz
         stats = self._statistics(guard, step.start_sample, shifted, live)
         u = guard.command_mps
