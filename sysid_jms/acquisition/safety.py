@@ -7,8 +7,10 @@ arrived by now (:meth:`SampleGuard.judge`). Each call returns ``None`` or a
 :class:`Stop`, and once the guard has stopped it stays stopped. It stops:
 
 - on a **limit** (``kind="limit"``): any received tension above
-  ``max_tension_n`` or below the slack margin ``min_tension_n``, any commanded
-  actuator velocity or displacement above its limit. Every row of every chunk
+  ``max_tension_n`` or below the slack margin ``min_tension_n``, any agonist
+  tension above ``max_agonist_tension_n`` (from a rig that knows it: the
+  simulated rigs), any commanded actuator velocity or displacement above its
+  limit. Every row of every chunk
   is checked, wherever it lands (before the step, after it, on a slot already
   filled), and no earlier NaN, gap or disorder can switch the check off;
 - on a **fault** (``kind="fault"``), when the stream no longer lets the limits
@@ -223,6 +225,7 @@ class SampleGuard:
         *,
         now_slot: float | NDArray[np.float64],
         locate: Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.int64]],
+        agonist_n: NDArray[np.float64] | None = None,
     ) -> Stop | None:
         """Take one chunk of measurements as it arrived.
 
@@ -238,6 +241,11 @@ class SampleGuard:
         locate : callable
             ``locate(stamps, echoed) -> slots``: the step sample of each row
             (any integer; outside ``[0, n)`` is outside the step).
+        agonist_n : ndarray, optional
+            (m,): the agonist's tension [N] at each row, from a rig that knows it
+            (a simulated one; a live rig's stream carries the antagonist's only).
+            Checked with the measured tension, row by row, against
+            ``max_agonist_tension_n``; a value that is not finite is a limit too.
 
         Returns
         -------
@@ -255,20 +263,9 @@ class SampleGuard:
         slots = np.asarray(locate(times, values[:, 2]))
         near = np.clip(slots, 0, max(self.n - 1, 0)).astype(int)
         # limits first, on every row, wherever it lands
-        lim = self.limits
-        high = np.flatnonzero(tension > lim.max_tension_n)
-        low = np.flatnonzero(tension < lim.min_tension_n)
-        if high.size or low.size:
-            first = min(high[:1].tolist() + low[:1].tolist())
-            value = float(tension[first])
-            if value > lim.max_tension_n:
-                why = f"tension {value:.4g} N above max_tension_n {lim.max_tension_n:g} N"
-            else:
-                why = (
-                    f"tension {value:.4g} N below the slack margin min_tension_n "
-                    f"{lim.min_tension_n:g} N"
-                )
-            return self._halt("limit", int(near[first]), why)
+        stop = self._limits(tension, near, agonist_n)
+        if stop is not None:
+            return stop
         # a measurement of a command not sent yet: the stream's clock or indices are wrong (a
         # sample of jitter is allowed, and counts as stray)
         future = np.flatnonzero(slots >= self.pushed + _JITTER)
@@ -378,6 +375,43 @@ class SampleGuard:
         }
 
     # -- internals -----------------------------------------------------------------------------
+
+    def _limits(
+        self,
+        tension: NDArray[np.float64],
+        near: NDArray[np.int64],
+        agonist_n: NDArray[np.float64] | None,
+    ) -> Stop | None:
+        """Stop at the first row whose tension, or agonist tension, breaks a limit."""
+        lim = self.limits
+        high = np.flatnonzero(tension > lim.max_tension_n)
+        low = np.flatnonzero(tension < lim.min_tension_n)
+        agonist = np.empty(0, dtype=np.int64)
+        if agonist_n is not None:
+            agonist_n = np.asarray(agonist_n, dtype=float)
+            if agonist_n.shape != tension.shape:
+                raise ValueError(
+                    f"SampleGuard: {agonist_n.shape} agonist tensions for {tension.size} rows"
+                )
+            agonist = np.flatnonzero(~(agonist_n <= lim.agonist_max_n))
+        if not (high.size or low.size or agonist.size):
+            return None
+        first = min(high[:1].tolist() + low[:1].tolist() + agonist[:1].tolist())
+        value = float(tension[first])
+        if value > lim.max_tension_n:
+            why = f"tension {value:.4g} N above max_tension_n {lim.max_tension_n:g} N"
+        elif value < lim.min_tension_n:
+            why = (
+                f"tension {value:.4g} N below the slack margin min_tension_n "
+                f"{lim.min_tension_n:g} N"
+            )
+        else:
+            assert agonist_n is not None
+            why = (
+                f"agonist tension {float(agonist_n[first]):.4g} N above "
+                f"max_agonist_tension_n {lim.agonist_max_n:g} N"
+            )
+        return self._halt("limit", int(near[first]), why)
 
     def _horizon(self, now_slot: float) -> int:
         """Return the first sample not yet due more than ``late_s`` before ``now_slot``."""

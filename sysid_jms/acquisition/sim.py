@@ -9,6 +9,9 @@ the exact sample times, the delay shifting them by a fraction of a sample where
 needed, so no zero-order-hold staircase ever drives the stiff load-cell mode.
 Sensors add white noise, ADC quantisation and clipping, and slow load-cell
 drift; a tendon whose tension would fall below zero goes slack (flagged).
+The agonist's tension, which the rig knows but does not record as a channel
+(the paper's rig measures the antagonist's only), is checked on every sample
+against ``max_agonist_tension_n`` with the measured one (:attr:`SimulatedRig.agonist_tension_n`).
 """
 
 from __future__ import annotations
@@ -50,6 +53,9 @@ SPECIMENS: dict[str, Parameters] = {
     **PRESETS,
 }
 DEFAULT_SPECIMEN = "elbow_mech"
+#: The key of the agonist's true tension among :meth:`SimulatedRig._measure`'s samples (not a
+#: channel of the Recording: it goes to the guard and to ``agonist_tension_n``).
+_AGONIST = "agonist_tension_n"
 
 
 @dataclass(frozen=True)
@@ -254,6 +260,16 @@ class SimulatedRig(Rig):
     speed : float or None, optional
         Play at most this many times real time (for demos and crash tests);
         None plays as fast as possible.
+
+    Attributes
+    ----------
+    agonist_tension_n : ndarray or None
+        The agonist's true tension [N] on each sample of the last step played (the
+        pretension plus the model's F_AG; a stopped step's up to the stop and its ramp
+        down), as the guard checked it against ``max_agonist_tension_n``. It is not a
+        recorded channel: the paper's rig measures the antagonist's tension only.
+    agonist_step : int or None
+        The step ``agonist_tension_n`` belongs to.
     """
 
     kind = "sim"
@@ -286,6 +302,8 @@ class SimulatedRig(Rig):
         self.speed = speed
         self._plans: dict[int, tuple[StepSequence, _Plan]] = {}
         self._drift_phase = float(np.random.default_rng([seed, 2**31]).uniform(0, 2 * np.pi))
+        self.agonist_tension_n: NDArray[np.float64] | None = None
+        self.agonist_step: int | None = None
 
     def describe(self) -> dict[str, Any]:
         """Return the rig, specimen and sensor description (plain JSON)."""
@@ -343,6 +361,7 @@ class SimulatedRig(Rig):
                 "agonist_command_mps": sequence.alpha * u,
                 "tension_n": tension,
                 "position_m": position,
+                _AGONIST: sequence.protocol.pretension_n + outputs[3],
             },
             flags,
         )
@@ -419,6 +438,7 @@ class SimulatedRig(Rig):
         n = stop.index + n_down + int(np.ceil(self.specimen.tau * fs))
         rng = _Streams(self.seed, index) if parted else None  # the samples the guard saw
         data, flags = self._measure(plan, sequence, step.start_sample, n, index, rng=rng)
+        self.agonist_tension_n, self.agonist_step = data.pop(_AGONIST), index
         return Recording(
             index,
             fs,
@@ -478,6 +498,7 @@ class _Parts:
         plan = rig._plan(sequence)
         first = self.start + self.done
         data, flags = rig._measure(plan, sequence, first, n, self.index, rng=self.rng)
+        agonist = data[_AGONIST]
         guard = SampleGuard(
             sequence.protocol.limits,
             alpha=sequence.alpha,
@@ -489,7 +510,9 @@ class _Parts:
         rows = np.column_stack([data["tension_n"], data["position_m"], slots])
         stop = (
             guard.sent(n)
-            or guard.receive(rows, data["time_s"], now_slot=slots, locate=lambda t, i: slots)
+            or guard.receive(
+                rows, data["time_s"], now_slot=slots, locate=lambda t, i: slots, agonist_n=agonist
+            )
             or guard.finish()
         )
         if stop is not None:
@@ -503,6 +526,7 @@ class _Parts:
     def recording(self, extended: int) -> Recording:
         """Return the samples measured so far as a Recording."""
         data = {name: np.concatenate(parts) for name, parts in self.data.items()}
+        self.rig.agonist_tension_n, self.rig.agonist_step = data.pop(_AGONIST), self.index
         return Recording(
             self.index,
             self.fs,

@@ -170,6 +170,11 @@ class SimElbowRig(Rig):
         The hold under which each step played was recorded, by step index.
     hold : AngleHold or None
         The current hold.
+    agonist_tension_n : ndarray or None
+        The agonist's true tension [N] on each sample of the last step played, as the
+        guard checked it against ``max_agonist_tension_n`` (not a recorded channel).
+    agonist_step : int or None
+        The step ``agonist_tension_n`` belongs to.
     """
 
     kind = "sim-elbow"
@@ -199,6 +204,8 @@ class SimElbowRig(Rig):
         self._op: OperatingPoint | None = None
         self._rigs: dict[float, _AtAngle] = {}
         self._moves = 0
+        self.agonist_tension_n: NDArray[np.float64] | None = None
+        self.agonist_step: int | None = None
 
     def describe(self) -> dict[str, Any]:
         """Return the rig, its true geometry and sensors (plain JSON)."""
@@ -230,7 +237,8 @@ class SimElbowRig(Rig):
         ------
         SafetyAbort
             If the angle cannot be held within the protocol's limits: outside the range
-            of motion, a slack agonist or one below the slack margin, or unstable.
+            of motion, a slack agonist or one below the slack margin, an agonist tension
+            above ``max_agonist_tension_n``, or unstable.
         """
         limits = sequence.protocol.limits
         pretension = sequence.protocol.pretension_n
@@ -244,6 +252,12 @@ class SimElbowRig(Rig):
                 f"would be below the slack margin {limits.min_tension_n:g} N",
                 step,
             )
+        if not op.tension_ag_n <= limits.agonist_max_n:
+            raise SafetyAbort(
+                f"cannot hold {angle_deg:g} deg: agonist tension {op.tension_ag_n:.4g} N "
+                f"would be above max_agonist_tension_n {limits.agonist_max_n:g} N",
+                step,
+            )
         return op
 
     def move_to(self, angle_deg: float, sequence: StepSequence, *, step: int = 0) -> AngleHold:
@@ -253,8 +267,8 @@ class SimElbowRig(Rig):
         path at the protocol's pretension, slow enough that each actuator's commanded
         velocity stays below half the protocol's ``max_velocity_mps``. It is simulated
         with the nonlinear model first (and settles for 0.5 s); it is made only if the
-        measured tension stays within ``[min_tension_n, max_tension_n]`` and the agonist
-        above ``min_tension_n`` on every sample.
+        measured tension stays within ``[min_tension_n, max_tension_n]`` and the agonist's
+        within ``[min_tension_n, max_agonist_tension_n]`` on every sample.
 
         Raises
         ------
@@ -308,6 +322,12 @@ class SimElbowRig(Rig):
         where = f"moving {start.angle_deg:g} -> {target.angle_deg:g} deg"
         if np.any(run["slack"]) or f_ag.min() < limits.min_tension_n:
             raise SafetyAbort(f"{where}: agonist tension would fall to {f_ag.min():.3g} N", step)
+        if not f_ag.max() <= limits.agonist_max_n:
+            raise SafetyAbort(
+                f"{where}: agonist tension would rise to {f_ag.max():.4g} N, above "
+                f"max_agonist_tension_n {limits.agonist_max_n:g} N",
+                step,
+            )
         if f_m.min() < limits.min_tension_n or f_m.max() > limits.max_tension_n:
             raise SafetyAbort(
                 f"{where}: measured tension would leave {limits.min_tension_n:g}-"
@@ -422,6 +442,7 @@ class SimElbowRig(Rig):
 
         inner = None if dwell is None else (lambda step, rec: dwell(step, sensed(rec)))
         rec = rig.play(sequence, index, dwell=inner)
+        self.agonist_tension_n, self.agonist_step = rig.agonist_tension_n, index
         self.holds[index] = hold
         return sensed(rec)
 

@@ -188,6 +188,12 @@ class ArchiveInfo:
     abort_kind : {"limit", "fault"} or None
         Why the sweep was stopped, when it was ("limit" for archives written
         before the kind was recorded).
+    abort_step : int or None
+        The step at which the sweep was stopped (``/abort``'s ``step``; None when
+        it was not, or the archive does not say).
+    abort_refused : bool
+        The rig refused that step before playing any of it (a move to its angle, or
+        the angle, would have broken a limit): ``/abort`` holds no samples.
     being_written : bool
         Another process held the archive's write lock when it was read: the
         steps listed are those complete at that moment.
@@ -214,6 +220,8 @@ class ArchiveInfo:
     abort_kind: str | None = None
     being_written: bool = False
     specimen_name: str | None = None
+    abort_step: int | None = None
+    abort_refused: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """Return a plain-JSON dict."""
@@ -223,6 +231,8 @@ class ArchiveInfo:
             "complete": self.complete,
             "abort_reason": self.abort_reason,
             "abort_kind": self.abort_kind,
+            "abort_step": self.abort_step,
+            "abort_refused": self.abort_refused,
             "being_written": self.being_written,
             "alpha": self.alpha,
             "sample_rate_hz": self.sample_rate_hz,
@@ -346,12 +356,14 @@ def _read(f: h5py.File, path: str | Path) -> _Contents:
             steps.append(_step_info(step, name, fs))
             groups[steps[-1].index] = node
     reason = root.str("abort_reason", "")
-    kind = None
+    kind, abort_step, refused = None, None, False
     if "abort" in f:
         abort = Typed(root.member("abort", h5py.Group, "a group"), f"{label}: /abort", ArchiveError)
         kind = abort.str("kind", "limit")
         if kind not in ABORT_KINDS:
             raise abort.fail(f"attribute 'kind' must be 'limit' or 'fault', got {kind!r}")
+        abort_step = abort.int("step", None, minimum=0, maximum=MAX_STEPS)
+        refused = abort.bool("refused", False)  # absent before refusals were recorded
     elif reason:
         kind = "limit"
     seed = root.int("seed", -1, minimum=-1, maximum=2**64 - 1)
@@ -374,6 +386,8 @@ def _read(f: h5py.File, path: str | Path) -> _Contents:
         imported=root.bool("imported", False),
         seed=None if seed < 0 else seed,
         abort_kind=kind,
+        abort_step=abort_step,
+        abort_refused=refused,
     )
     return _Contents(info, groups, partial)
 

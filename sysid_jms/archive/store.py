@@ -12,7 +12,9 @@ Layout (schema version 2, see docs/archive-format.md)::
                           flags, dwell_planned_s, dwell_s, dwell_stop, extended_periods,
                           complete) and the channel datasets (float64, units attr)
     /abort                present after a stop: the partial step and the ramp down;
-                          attrs step, abort_index, reason, flags, kind ("limit" or "fault")
+                          attrs step, abort_index, reason, flags, kind ("limit" or "fault"),
+                          refused (optional: the rig refused the step before playing it,
+                          the channels are empty)
 
 Schema 2 added each step's dwell (planned, achieved, why it stopped); a
 schema 1 archive still reads (its steps were measured as planned), and one
@@ -480,6 +482,33 @@ class ArchiveWriter:
         ArchiveError
             If the file cannot be written (the steps completed before stay readable).
         """
+        self._abort(step, recording, refused=False)
+
+    def write_refused(self, step: Step, reason: str, *, kind: str = "limit") -> None:
+        """Record a step the rig refused before playing any of it: the cause, no samples.
+
+        The rig refused to move to the step's angle, or to hold it, because a limit
+        would break on the way. ``/abort`` gets empty channels, ``abort_index`` -1
+        and ``refused`` true.
+
+        Raises
+        ------
+        ArchiveError
+            If the file cannot be written (the steps completed before stay readable).
+        """
+        if kind not in ABORT_KINDS:
+            raise ValueError(f"kind must be one of {', '.join(ABORT_KINDS)}, not {kind!r}")
+        empty = np.empty(0)
+        recording = Recording(
+            step.index,
+            float(self._f.attrs["sample_rate_hz"]),
+            **{name: empty for name in CHANNELS},
+            abort_reason=reason,
+            abort_kind=kind,  # type: ignore[arg-type]
+        )
+        self._abort(step, recording, refused=True)
+
+    def _abort(self, step: Step, recording: Recording, *, refused: bool) -> None:
         self._usable()
         kind = recording.abort_kind or "limit"
         try:
@@ -492,6 +521,8 @@ class ArchiveWriter:
             group.attrs["reason"] = recording.abort_reason or ""
             group.attrs["flags"] = json.dumps(list(recording.flags))
             group.attrs["kind"] = kind
+            if refused:  # absent otherwise: archives written before it read as played
+                group.attrs["refused"] = True
             self._f.attrs["abort_reason"] = f"step {step.index}: {recording.abort_reason}"
             self._h.flush()
         except OSError as exc:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 from ..acquisition import Recording, Rig
 from ..exceptions import ArchiveError, ProtocolError, RigError, RigFault, SafetyAbort
@@ -183,7 +184,10 @@ def record_sweep(
         completed steps are flushed.
     SafetyAbort
         If a limit was reached; the command was ramped down, the completed
-        steps are kept and the archive records the cause.
+        steps are kept and the archive records the cause. Also if the rig
+        refused a step before playing any of it (a move to the step's angle,
+        or the angle, would break a limit): ``/abort`` then records the cause
+        and the step, and no samples.
     RigFault
         If the rig's stream misbehaved (NaN, gap, wrong shape, time running
         backwards, flood, silence, timing beyond tolerance); handled likewise.
@@ -235,36 +239,57 @@ def record_sweep(
             on_start(first, len(sequence.steps))
         for index in range(first, len(sequence.steps)):
             dwell: _Dwell | None = None
-            if adaptive:
-                dwell = _Dwell(sequence, index, dwell_rule)  # type: ignore[arg-type]
-                recording = rig.play(sequence, index, dwell=dwell)
-                reason = dwell.played(rig, recording) if recording.abort_reason is None else ""
-                sequence = dwell.sequence
-            else:
-                recording = rig.play(sequence, index)
-                reason = "fixed"
+            try:
+                if adaptive:
+                    dwell = _Dwell(sequence, index, dwell_rule)  # type: ignore[arg-type]
+                    recording = rig.play(sequence, index, dwell=dwell)
+                    reason = dwell.played(rig, recording) if recording.abort_reason is None else ""
+                    sequence = dwell.sequence
+                else:
+                    recording = rig.play(sequence, index)
+                    reason = "fixed"
+            except SafetyAbort as exc:  # refused before any of the step was played (a move)
+                _stop(writer, path, sequence.steps[index], exc)
             step = sequence.steps[index]
             if recording.abort_reason is not None:
-                stopped = RigFault if recording.abort_kind == "fault" else SafetyAbort
-                done = (
-                    f"the command was ramped down to zero; {path} keeps {step.index} "
-                    "completed steps"
-                )
-                try:
-                    writer.write_abort(step, recording)
-                except ArchiveError as exc:  # a full disk must not hide why the rig stopped
-                    raise stopped(
-                        recording.abort_reason,
-                        step.index,
-                        f"{done}, but could not record the cause ({exc})",
-                    ) from None
-                raise stopped(recording.abort_reason, step.index, f"{done} and records the cause")
+                _stop(writer, path, step, recording)
             _check_hold(rig, step, recording)
             writer.write_step(step, recording, dwell_stop=reason)
             if on_step is not None:
                 on_step(step, recording)
         writer.finish()
     return Path(path)
+
+
+def _stop(
+    writer: ArchiveWriter,
+    path: str | Path,
+    step: Step,
+    cause: Recording | SafetyAbort,
+) -> NoReturn:
+    """Record why the rig stopped at ``step`` in ``/abort``, then raise the stop.
+
+    ``cause`` is a stopped step's Recording (the command was ramped down), or the
+    SafetyAbort with which the rig refused the step before playing any of it (a move
+    to its angle, or the angle itself, would break a limit): then ``/abort`` holds no
+    samples and says ``refused``.
+    """
+    if isinstance(cause, Recording):
+        why, fault = cause.abort_reason or "", cause.abort_kind == "fault"
+        done = "the command was ramped down to zero"
+    else:
+        why, fault = cause.reason, isinstance(cause, RigFault)
+        done = "nothing of the step was played"
+    stopped = RigFault if fault else SafetyAbort
+    done += f"; {path} keeps {step.index} completed steps"
+    try:
+        if isinstance(cause, Recording):
+            writer.write_abort(step, cause)
+        else:
+            writer.write_refused(step, why, kind="fault" if fault else "limit")
+    except ArchiveError as exc:  # a full disk must not hide why the rig stopped
+        raise stopped(why, step.index, f"{done}, but could not record the cause ({exc})") from None
+    raise stopped(why, step.index, f"{done} and records the cause")
 
 
 def _check_hold(rig: Rig, step: Step, recording: Recording) -> None:

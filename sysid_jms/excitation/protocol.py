@@ -338,12 +338,26 @@ class Limits:
         Maximum actuator velocity [m/s] (either actuator).
     max_displacement_m : float
         Maximum actuator displacement from the start position [m] (either actuator).
+    max_agonist_tension_n : float or None
+        Maximum agonist tension [N], where a rig knows it (the simulated rigs); None
+        (absent from the protocol) gives ``max_tension_n``, the conservative choice.
     """
 
     max_tension_n: float
     min_tension_n: float
     max_velocity_mps: float
     max_displacement_m: float
+    max_agonist_tension_n: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_agonist_tension_n is None:
+            object.__setattr__(self, "max_agonist_tension_n", self.max_tension_n)
+
+    @property
+    def agonist_max_n(self) -> float:
+        """Return the agonist's tension limit [N] (``max_agonist_tension_n``, always set)."""
+        assert self.max_agonist_tension_n is not None
+        return self.max_agonist_tension_n
 
 
 @dataclass(frozen=True)
@@ -683,10 +697,18 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
         min_tension_n=sec.number("min_tension_n", above=0.0, maximum=_MAX_FORCE_N),
         max_velocity_mps=sec.number("max_velocity_mps", above=0.0, maximum=_MAX_VELOCITY_MPS),
         max_displacement_m=sec.number("max_displacement_m", above=0.0, maximum=_MAX_DISPLACEMENT_M),
+        max_agonist_tension_n=sec.number(
+            "max_agonist_tension_n", None, above=0.0, maximum=_MAX_FORCE_N
+        ),
     )
     sec.done()
     if limits.min_tension_n >= limits.max_tension_n:
         raise ProtocolError("[limits].min_tension_n must be below max_tension_n")
+    if limits.min_tension_n >= limits.agonist_max_n:
+        raise ProtocolError(
+            f"[limits].max_agonist_tension_n must be above min_tension_n "
+            f"{limits.min_tension_n:g} N, got {limits.agonist_max_n:g}"
+        )
     if not limits.min_tension_n < pretension < limits.max_tension_n:
         raise ProtocolError(
             f"pretension_n {pretension:g} N must lie between [limits].min_tension_n "
