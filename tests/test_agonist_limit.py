@@ -15,7 +15,7 @@ import pytest
 from helpers import PROTOCOLS, phasor, protocol_text
 from oracles import direct_solve
 
-from sysid_jms.acquisition import SensorModel, SimElbowRig, SimulatedRig
+from sysid_jms.acquisition import SampleGuard, SensorModel, SimElbowRig, SimulatedRig
 from sysid_jms.acquisition.sim import SPECIMENS
 from sysid_jms.cli import main
 from sysid_jms.exceptions import SafetyAbort
@@ -226,3 +226,60 @@ def test_replacing_limits_keeps_the_resolved_agonist_limit():
     """dataclasses.replace passes the resolved value on: set both to change both."""
     limits = Limits(90.0, 5.0, 0.1, 0.01)
     assert dataclasses.replace(limits, max_tension_n=50.0).max_agonist_tension_n == 90.0
+
+
+# --- the guard ----------------------------------------------------------------------------------
+
+
+def first_breach(tension, agonist, limits):
+    """Oracle: the first row, in plain Python, whose tension or agonist tension breaks a limit."""
+    for k, (t, a) in enumerate(zip(tension, agonist, strict=True)):
+        if (
+            t > limits.max_tension_n
+            or t < limits.min_tension_n
+            or not a <= limits.max_agonist_tension_n
+        ):
+            return k
+    return None
+
+
+@pytest.mark.parametrize(
+    "tension_at, agonist_at, agonist_value",
+    [(None, 7, 150.5), (12, 7, 151.0), (3, 7, 160.0), (None, 5, float("nan")), (None, None, 0)],
+)
+def test_the_guard_stops_at_the_first_row_breaking_either_tension(
+    tension_at, agonist_at, agonist_value
+):
+    limits = Limits(100.0, 5.0, 0.3, 0.02, max_agonist_tension_n=150.0)
+    n = 20
+    tension, agonist = np.full(n, 40.0), np.full(n, 150.0)  # at the limit is within it
+    if tension_at is not None:
+        tension[tension_at] = 100.5
+    if agonist_at is not None:
+        agonist[agonist_at] = agonist_value
+    expected = first_breach(tension, agonist, limits)
+    slots = np.arange(n)
+    rows = np.column_stack([tension, np.zeros(n), slots])
+    u = np.full(n, 0.01)
+    stops = []
+    for given in (agonist, None):
+        guard = SampleGuard(
+            limits, alpha=0.0, command_mps=u, displacement_m=u / 50, sample_rate_hz=1000.0
+        )
+        guard.sent(n)
+        stops.append(
+            guard.receive(
+                rows, slots / 1000.0, now_slot=slots, locate=lambda t, i: slots, agonist_n=given
+            )
+        )
+    with_agonist, without = stops
+    if expected is None:
+        assert with_agonist is None
+    else:
+        assert with_agonist.kind == "limit" and with_agonist.index == expected
+        what = "agonist tension" if expected == agonist_at else "tension 100.5 N"
+        assert with_agonist.reason.startswith(what)
+    # a rig that gives no agonist tension (a live stream): the measured tension alone
+    assert (without is None) == (tension_at is None)
+    if tension_at is not None:
+        assert without.index == tension_at

@@ -341,6 +341,8 @@ class Limits:
     max_agonist_tension_n : float or None
         Maximum agonist tension [N], where a rig knows it (the simulated rigs); None
         (absent from the protocol) gives ``max_tension_n``, the conservative choice.
+        It is resolved when the record is made: ``dataclasses.replace`` of another
+        field keeps the value, so set both to change both.
     """
 
     max_tension_n: float
