@@ -16,11 +16,12 @@ import h5py
 import numpy as np
 from helpers import bounded, protocol_text
 
-from sysid_jms.acquisition import CHANNELS, SensorModel, SimulatedRig
+from sysid_jms.acquisition import CHANNELS, SensorModel, SimElbowRig, SimulatedRig
 from sysid_jms.archive import iter_steps, read_info, record_sweep
 from sysid_jms.cli import main
 from sysid_jms.exceptions import SafetyAbort
 from sysid_jms.excitation import parse_protocol
+from sysid_jms.model import linearise, reference_geometry
 
 FREQS = "[10.0, 30.0]"  # two steps at each angle: steps 2 and 3 at 110 deg
 LIMIT_N = 175.0
@@ -99,3 +100,22 @@ def test_a_step_stopped_while_playing_is_not_a_refusal(tmp_path):
     assert info.abort_step == 0 and not info.abort_refused and info.steps == ()
     with h5py.File(path, "r") as f:
         assert "refused" not in f["abort"].attrs and f["abort/tension_n"].shape[0] > 0
+
+
+def test_a_move_refused_on_its_samples_is_recorded_as_refused(tmp_path):
+    """A heavy forearm overshoots the limit during the move only (tests/test_agonist_limit.py)."""
+    geom = reference_geometry()
+    heavy = geom.replace(inertia_kgm2=30 * geom.inertia_kgm2)
+    limit = round(linearise(geom, 110.0, 40.0)[1].tension_ag_n + 5.0, 1)  # above every angle
+    text = two_angle_protocol(tmp_path).read_text().replace(f"= {LIMIT_N}", f"= {limit}")
+    path = tmp_path / "a.h5"
+    try:
+        with bounded(60):
+            record_sweep(parse_protocol(text), path, rig=SimElbowRig(heavy), seed=0)
+    except SafetyAbort as exc:
+        assert exc.step == 2 and "nothing of the step was played" in str(exc)
+    else:
+        raise AssertionError("the move was not refused")
+    info = read_info(path)
+    assert [s.index for s in info.steps] == [0, 1] and info.abort_refused
+    assert info.abort_reason.startswith("step 2: moving 90 -> 110 deg: agonist tension would rise")
