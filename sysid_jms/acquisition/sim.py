@@ -371,17 +371,18 @@ class SimulatedRig(Rig):
     ) -> Recording:
         """Simulate step ``index`` (from the exact state at its start) and record it.
 
-        The samples go through the same safety guard as a live rig's stream: a
-        limit (or a non-finite reading) replays the step up to that sample and
-        ramps the command to zero from there. Without ``dwell`` the step is one
-        chunk; with it, the step is played in parts: to the end of the planned
-        measurement window, then each extension ``dwell`` asks for (every
-        sample of it checked as a planned one; a request is cut to what
-        ``max_dwell_s`` allows, :func:`~sysid_jms.excitation.dwell_periods`),
-        then the ramp down. With a ``speed``, each part is paced as it is
-        measured. Its noise
-        comes from the step's own streams (one per sensor), so neither the
-        parts nor a resumed sweep change a sample.
+        The samples go through the same safety guard as a live rig's stream,
+        with the agonist's tension, which the simulation knows (against
+        ``max_agonist_tension_n``): a limit (or a non-finite reading) replays
+        the step up to that sample and ramps the command to zero from there.
+        Without ``dwell`` the step is one chunk; with it, the step is played
+        in parts: to the end of the planned measurement window, then each
+        extension ``dwell`` asks for (every sample of it checked as a planned
+        one; a request is cut to what ``max_dwell_s`` allows,
+        :func:`~sysid_jms.excitation.dwell_periods`), then the ramp down. With
+        a ``speed``, each part is paced as it is measured. Its noise comes
+        from the step's own streams (one per sensor), so neither the parts nor
+        a resumed sweep change a sample.
         """
         started = time.monotonic()
         if dwell is None:
