@@ -220,6 +220,13 @@ class Rig(ABC):
         :attr:`extends` is false
         raises :class:`~sysid_jms.exceptions.RigError` for a ``dwell``, before
         it sends anything.
+
+        Raises
+        ------
+        SafetyAbort
+            If the rig refuses the step before playing any of it (a rig that
+            moves, when the move or the angle would break a limit); the sweep
+            records it in ``/abort``, with no samples.
         """
 
     @abstractmethod
