@@ -59,6 +59,8 @@ class _Finite(click.FloatRange):
 
     def convert(self, value: Any, param: Any, ctx: Any) -> Any:
         """Return the value as a float, or fail (exit 2) naming the range."""
+        if isinstance(value, str) and "_" in value:  # float() takes 1_0: a typo must not pass
+            self.fail(f"{value!r} is not a number", param, ctx)
         number = click.FloatRange.convert(self, value, param, ctx)
         if not math.isfinite(number):
             self.fail(f"{number!r} is not a finite number", param, ctx)
@@ -691,7 +693,7 @@ def _fit_and_write(
     out_dir: str | None,
 ) -> None:
     """Fit (each angle separately, for data across angles), write and print the FIT file(s)."""
-    from .batch.pipeline import fit_by_angle, fit_file_name
+    from .batch.pipeline import check_fit_file_names, fit_by_angle, fit_file_name
     from .frf import load_frfs
     from .frf.archive import by_angle
 
@@ -706,6 +708,13 @@ def _fit_and_write(
     if out_dir is not None and not measured:
         raise click.UsageError("--out-dir is for data measured across angles; give --out")
     angles = None if angle is None else [angle]
+    targets: dict[float, Path] = {}
+    if out_dir is not None:  # every name checked before the first fit is written
+        check_fit_file_names(angles or measured)
+        targets = {a: Path(out_dir) / fit_file_name(a) for a in angles or measured}
+        taken = [str(p) for p in targets.values() if os.path.lexists(p)]
+        if taken:
+            raise InputFileError(f"{taken[0]!r} already exists; refusing to overwrite it")
     results = fit_by_angle(inputs, settings, frfs=frfs, angles=angles)
     if out is not None:
         (result,) = results.values()
@@ -713,10 +722,6 @@ def _fit_and_write(
         _print_fit(result, out)
         return
     folder = Path(out_dir)  # type: ignore[arg-type]
-    targets = {a: folder / fit_file_name(a) for a in results}  # type: ignore[arg-type]
-    taken = [str(p) for p in targets.values() if os.path.lexists(p)]
-    if taken:
-        raise InputFileError(f"{taken[0]!r} already exists; refusing to overwrite it")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import os
 import struct
+import warnings
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +55,12 @@ __all__ = [
 ]
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("time_s", "command_mps", "tension_n", "position_m")
+_COLUMNS = (*REQUIRED_COLUMNS, "frequency_hz")
+#: Longest header line of a CSV recording [bytes], and most columns: a header beyond
+#: them is not a recording's (200 000 columns took pandas over 30 s; 1024 columns of
+#: 5000 rows, 1 s).
+_MAX_HEADER_BYTES = 1 << 20
+_MAX_COLUMNS = 1024
 #: Most values a MAT v7.3 variable may hold (the whole recording, all its steps).
 _MAX_VARIABLE_VALUES = 1 << 27
 #: What a corrupt MAT file makes scipy raise.
@@ -105,12 +112,7 @@ def read_recording(path: str | Path) -> dict[str, np.ndarray]:
         if os.fstat(fh.fileno()).st_size == 0:
             raise RecordingFormatError(f"{path.name}: the file is empty")
         data = _read_csv(fh, path) if suffix == ".csv" else _read_mat(fh, path)
-    missing = [c for c in REQUIRED_COLUMNS if c not in data]
-    if missing:
-        raise RecordingFormatError(
-            f"{path.name}: missing column(s) {', '.join(missing)}; "
-            f"found {', '.join(data) or 'none'}"
-        )
+    _check_columns(path, list(data))
     n = len(data["time_s"])
     if n == 0:
         raise RecordingFormatError(f"{path.name}: the file has a header but no data rows")
@@ -165,19 +167,91 @@ def read_recording(path: str | Path) -> dict[str, np.ndarray]:
     return data
 
 
+def _names(names: list[str]) -> str:
+    """Return column names for a message: the first 8, each shown in at most ~40 characters."""
+    shown = [repr(n) if len(repr(n)) <= 40 else repr(n)[:36] + "..." for n in names[:8]]
+    more = f" and {len(names) - 8} more" if len(names) > 8 else ""
+    return (", ".join(shown) or "none") + more
+
+
+def _check_columns(path: Path, names: list[str]) -> None:
+    """Refuse a recording without the required columns, naming what it has (bounded)."""
+    missing = [c for c in REQUIRED_COLUMNS if c not in names]
+    if not missing:
+        return
+    hint = ""
+    if len(names) == 1 and any(sep in names[0] for sep in ";\t"):
+        sep = "';'" if ";" in names[0] else "tabs"
+        hint = f" (the columns seem separated by {sep}; a recording's CSV is comma-separated)"
+    raise RecordingFormatError(
+        f"{path.name}: missing column(s) {', '.join(missing)}; found {_names(names)}{hint}"
+    )
+
+
+def _csv_header(fh: IO[bytes], path: Path) -> list[str]:
+    """Read the CSV's header line (bounded), its names stripped of blanks and quotes."""
+    import csv
+
+    head = fh.read(_MAX_HEADER_BYTES + 1)
+    fh.seek(0)
+    end = head.find(b"\n")
+    if end < 0 and len(head) > _MAX_HEADER_BYTES:
+        raise RecordingFormatError(
+            f"{path.name}: the header line is longer than {_MAX_HEADER_BYTES >> 20} MiB; "
+            "not a recording"
+        )
+    line = head[: end if end >= 0 else len(head)]
+    try:
+        text = line.decode("utf-8-sig").rstrip("\r")
+    except UnicodeDecodeError as exc:
+        raise RecordingFormatError(
+            f"{path.name}: the header is not UTF-8 text (byte {exc.start})"
+        ) from None
+    names = [n.strip() for n in next(csv.reader([text]), [])]
+    if len(names) > _MAX_COLUMNS:
+        raise RecordingFormatError(
+            f"{path.name}: {len(names)} columns; a recording has at most {_MAX_COLUMNS}"
+        )
+    twice = [n for n in _COLUMNS if names.count(n) > 1]
+    if twice:
+        raise RecordingFormatError(f"{path.name}: column {twice[0]} appears more than once")
+    _check_columns(path, names)
+    return names
+
+
 def _read_csv(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
     import pandas as pd
 
+    names = _csv_header(fh, path)
     try:
-        frame = pd.read_csv(fh)
+        with warnings.catch_warnings():
+            # a row longer than the header is an error, not a warning on stderr; mixed types
+            # are found below, column by column
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            warnings.simplefilter("ignore", pd.errors.DtypeWarning)
+            # index_col=False: a trailing comma on every row is not an index column that
+            # shifts every value one column to the left
+            frame = pd.read_csv(fh, index_col=False)
     except pd.errors.EmptyDataError:
         raise RecordingFormatError(f"{path.name}: the file is empty") from None
-    except (pd.errors.ParserError, UnicodeDecodeError, OSError, ValueError) as exc:
+    except (
+        pd.errors.ParserError,
+        pd.errors.ParserWarning,
+        UnicodeDecodeError,
+        OSError,
+        ValueError,
+    ) as exc:
         reason = " ".join(str(exc).split())[:200]
         raise RecordingFormatError(f"{path.name}: not a readable CSV file ({reason})") from None
+    if len(frame.columns) != len(names):
+        raise RecordingFormatError(
+            f"{path.name}: not a readable CSV file ({len(frame.columns)} columns read, "
+            f"{len(names)} named in the header)"
+        )
+    frame.columns = names
     out = {}
     for name in frame.columns:
-        if name in (*REQUIRED_COLUMNS, "frequency_hz"):
+        if name in _COLUMNS:
             values = pd.to_numeric(frame[name], errors="coerce").to_numpy(dtype=float)
             bad = np.flatnonzero(np.isnan(values) & ~frame[name].isna().to_numpy())
             if bad.size:
@@ -187,8 +261,6 @@ def _read_csv(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
                     f"{text[:40]!r} at data row {bad[0] + 1}"
                 )
             out[name] = values
-    if not out and len(frame.columns):
-        return {str(c): np.array([]) for c in frame.columns}
     return out
 
 
@@ -248,7 +320,7 @@ def _read_mat73(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
             dtype = node.dtype
             if kind not in _MATLAB_NUMERIC or dtype.kind not in "fiu" or dtype.fields:
                 continue  # text, logicals, complex, structs, cells
-            wanted = name in (*REQUIRED_COLUMNS, "frequency_hz")
+            wanted = name in _COLUMNS
             shape = node.shape  # None: a null dataspace (h5py.Empty), no values at all
             if shape is None or len(shape) > 2 or sum(d > 1 for d in shape) > 1:
                 if wanted:

@@ -36,7 +36,14 @@ from ..frf.dwell import dwell_rule_for
 from ..report import write_report
 from .jobs import fit_inputs
 
-__all__ = ["MAX_SEED", "RunOutputs", "fit_by_angle", "fit_file_name", "identify"]
+__all__ = [
+    "MAX_SEED",
+    "RunOutputs",
+    "check_fit_file_names",
+    "fit_by_angle",
+    "fit_file_name",
+    "identify",
+]
 
 #: The largest seed: seeds are stored as int64 archive attributes.
 MAX_SEED = 2**63 - 1
@@ -74,6 +81,25 @@ class RunOutputs:
 def fit_file_name(angle_deg: float) -> str:
     """Return the FIT file name of one angle, e.g. ``FIT_30deg.json``, ``FIT_42.5deg.json``."""
     return f"FIT_{angle_deg:g}deg.json"
+
+
+def check_fit_file_names(angles: Sequence[float]) -> None:
+    """Refuse angles whose FIT files would share a name (:func:`fit_file_name`).
+
+    Raises
+    ------
+    InputFileError
+        Naming the two angles and the file; checked before anything is
+        written, so that neither overwrites nor stands in for the other.
+    """
+    named: dict[str, float] = {}
+    for a in angles:
+        other = named.setdefault(fit_file_name(a), a)
+        if other != a:
+            raise InputFileError(
+                f"the angles {other!r} and {a!r} deg would both be written as "
+                f"{fit_file_name(a)}; measure or fit them separately"
+            )
 
 
 #: Outputs a fit at an angle leaves out: the position channel there is the joint angle
@@ -227,6 +253,9 @@ def identify(
             "a protocol with a [design] table runs alone (it chooses its own steps and "
             "alphas); give it without the others"
         )
+    # across protocols too: FIT_<angle>deg.json of two angles must differ (one protocol's
+    # own angles are checked as it is read)
+    check_fit_file_names(list(dict.fromkeys(a for p in loaded for a in p.angles_deg or ())))
     names = [p.name for p in loaded]
     if len(set(names)) != len(names):
         raise InputFileError(f"two protocols share a name ({', '.join(names)}); rename one")

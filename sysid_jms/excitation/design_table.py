@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from .._json import describe
 from ..exceptions import ProtocolError
 
 __all__ = ["DESIGN_TARGETS", "DesignSpec", "parse_design"]
@@ -76,7 +77,10 @@ class DesignSpec:
             raise ProtocolError("[design].alphas must name at least one alpha")
 
 
-def _numbers(sec: Any, key: str, *, above: float, maximum: float) -> tuple[float, ...] | None:
+def _numbers(
+    sec: Any, key: str, *, maximum: float, above: float | None = None, minimum: float | None = None
+) -> tuple[float, ...] | None:
+    """Read a list of numbers, each > ``above`` (or >= ``minimum``) and <= ``maximum``."""
     raw = sec.get(key, None)
     if raw is None:
         return None
@@ -85,11 +89,15 @@ def _numbers(sec: Any, key: str, *, above: float, maximum: float) -> tuple[float
         raise ProtocolError(f"{name} must be a list of 1 to {_MAX_LIST} numbers")
     out = []
     for i, v in enumerate(raw):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ProtocolError(f"{name}[{i}] must be a number, got {v!r}")
-        if not above < v <= maximum:
-            raise ProtocolError(f"{name}[{i}] must be > {above:g} and <= {maximum:g}, got {v!r}")
-        out.append(float(v))
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ProtocolError(f"{name}[{i}] must be a number, got {describe(v)}")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ProtocolError(f"{name}[{i}] must be finite, got {describe(v)}")
+        low_ok = v >= minimum if minimum is not None else above is None or v > above
+        if not (low_ok and v <= maximum):
+            low = f">= {minimum:g}" if minimum is not None else f"> {above:g}"
+            raise ProtocolError(f"{name}[{i}] must be {low} and <= {maximum:g}, got {describe(v)}")
+        out.append(float(v) + 0.0)  # -0.0 is 0
     if len(set(out)) != len(out):
         raise ProtocolError(f"{name} repeats a value")
     return tuple(out)
@@ -117,7 +125,7 @@ def parse_design(
     if width is None and budget is None:
         raise ProtocolError("[design] needs width, budget_s or both: when to stop")
     allow = sec.boolean("allow_alpha_change", False)
-    alphas = _numbers(sec, "alphas", above=-1e-300, maximum=max_alpha)
+    alphas = _numbers(sec, "alphas", minimum=0.0, maximum=max_alpha)
     if alphas is not None and not allow:
         raise ProtocolError(
             "[design].alphas needs allow_alpha_change = true: a protocol's limits were "

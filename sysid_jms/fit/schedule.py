@@ -52,6 +52,10 @@ if TYPE_CHECKING:
     from .result import FitResult
 
 __all__ = [
+    "MAX_RELATIVE_STDERR",
+    "MAX_ROWS",
+    "MIN_RELATIVE_STDERR",
+    "MIN_SEPARATION_DEG",
     "SCHEDULE_SCHEMA_VERSION",
     "Schedule",
     "SchedulePoint",
@@ -67,6 +71,17 @@ SCHEDULE_SCHEMA_VERSION = 1
 MAX_DEGREE = 6
 #: A degree is kept when the chi-square test's p-value is at least this.
 P_ACCEPT = 0.05
+#: Closest two measured angles may be [deg]: the CSV's finest step. Closer, they are one
+#: angle measured twice, and the polynomial through them takes their difference for a
+#: slope (40 and 40.0000001 deg gave a CSV of alpha = 0 and bands to infinity).
+MIN_SEPARATION_DEG = 0.01
+#: Bounds of a point's relative standard error: below the first it is finer than a fit's
+#: arithmetic (its weight overflowed the solve at 5e-324); above the second (1000 %) the
+#: point is no measurement, and its band overflowed.
+MIN_RELATIVE_STDERR = 1e-12
+MAX_RELATIVE_STDERR = 10.0
+#: Most rows of the CSV table (0.01 deg over 720 deg is 72 001).
+MAX_ROWS = 100_000
 
 
 def _positive(name: str, value: float) -> None:
@@ -116,6 +131,18 @@ class SchedulePoint:
         _nonnegative("the ideal gain's standard error", self.alpha_model_stderr)
         _positive("the moment-arm ratio", self.rho)
         _nonnegative("the moment-arm ratio's standard error", self.rho_stderr)
+        rel = self.alpha_model_stderr / self.alpha_model
+        if not MIN_RELATIVE_STDERR <= rel <= MAX_RELATIVE_STDERR:
+            raise FitError(
+                f"schedule: {self.source or 'a point'} at {self.angle_deg:g} deg: the ideal "
+                f"gain's standard error is {rel:.3g} times the gain; a point's must be from "
+                f"{MIN_RELATIVE_STDERR:g} to {MAX_RELATIVE_STDERR:g} times it"
+            )
+        if not math.isfinite(self.alpha):
+            raise FitError(
+                f"schedule: {self.source or 'a point'} at {self.angle_deg:g} deg: the physical "
+                "gain (the ratio times the fit's) is not finite"
+            )
 
     @property
     def alpha(self) -> float:
@@ -218,6 +245,7 @@ class Schedule:
             raise FitError("schedule: no points")
         if angles != sorted(set(angles)):
             raise FitError(f"schedule: angles must increase, each once, got {angles}")
+        _check_separation(self.points)
         n = self.degree + 1
         if len(self.coefficients) != n or len(self.covariance) != n:
             raise FitError(f"schedule: degree {self.degree} needs {n} coefficients")
@@ -225,6 +253,10 @@ class Schedule:
             raise FitError(f"schedule: degree {self.degree} needs {self.degree} lower coefficients")
         if not all(math.isfinite(c) for c in (*self.coefficients, *self.lower)):
             raise FitError("schedule: a coefficient is not finite")
+        if not all(math.isfinite(c) for row in self.covariance for c in row):
+            raise FitError("schedule: the coefficients' covariance is not finite")
+        if not math.isfinite(self.chi2):
+            raise FitError(f"schedule: chi-square must be finite, got {self.chi2}")
         if not (math.isfinite(self.inflation) and self.inflation >= 1):
             raise FitError(f"schedule: inflation must be >= 1, got {self.inflation}")
 
@@ -255,11 +287,20 @@ class Schedule:
                 f"asked for {a.min():g}-{a.max():g} deg"
             )
         v = np.vander(self._x(a), self.degree + 1, increasing=True)
-        y = v @ np.asarray(self.coefficients)
-        var = np.einsum("ij,jk,ik->i", v, np.asarray(self.covariance), v)
-        var = var + self._interpolation_error(a) ** 2
-        half = Z95 * np.sqrt(np.maximum(var, 0.0))
-        return np.exp(y), np.exp(y - half), np.exp(y + half)
+        with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+            y = v @ np.asarray(self.coefficients)
+            var = np.einsum("ij,jk,ik->i", v, np.asarray(self.covariance), v)
+            var = var + self._interpolation_error(a) ** 2
+            half = Z95 * np.sqrt(np.maximum(var, 0.0))
+            alpha, low, high = np.exp(y), np.exp(y - half), np.exp(y + half)
+        bad = ~(np.isfinite(alpha) & np.isfinite(high) & (alpha > 0))
+        if np.any(bad):
+            raise FitError(
+                f"schedule: the interpolant or its band is beyond the range of a float at "
+                f"{a[np.argmax(bad)]:g} deg (the points disagree far beyond their errors "
+                "between the measured angles): measure again where they disagree"
+            )
+        return alpha, low, high
 
     def _gap(self, angles: NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the interpolant minus the one a degree lower, in log alpha."""
@@ -290,6 +331,12 @@ class Schedule:
         """Angles of the CSV table: every ``step_deg`` across the range, and the measured ones."""
         _positive("the grid step", step_deg)
         lo, hi = self.angle_range_deg
+        rows = math.floor(hi / step_deg) - math.ceil(lo / step_deg) + 1 + len(self.points)
+        if rows > MAX_ROWS:
+            raise FitError(
+                f"schedule: a step of {step_deg:g} deg over {lo:g}-{hi:g} deg gives {rows} rows; "
+                f"at most {MAX_ROWS}"
+            )
         inner = np.arange(math.ceil(lo / step_deg), math.floor(hi / step_deg) + 1) * step_deg
         every = np.concatenate([inner, [p.angle_deg for p in self.points]])
         return np.unique(np.round(every, 9))
@@ -369,7 +416,9 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
     Raises
     ------
     FitError
-        With no points, an angle twice, or a point without a standard error.
+        With no points, an angle twice (or two closer than
+        :data:`MIN_SEPARATION_DEG`), or an interpolant beyond the range of a
+        float between them.
     """
     from scipy.stats import chi2 as chi2_dist
 
@@ -379,11 +428,8 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
     angles = [p.angle_deg for p in pts]
     if len(set(angles)) != len(angles):
         raise FitError(f"schedule: an angle appears twice in {angles}")
+    _check_separation(pts)
     rel = np.array([p.relative_stderr for p in pts])
-    if np.any(rel <= 0) or not np.all(np.isfinite(rel)):
-        raise FitError("schedule: every point needs a finite standard error > 0")
-    if not all(math.isfinite(p.alpha) for p in pts):
-        raise FitError("schedule: a point's physical gain is not finite")
     if angles[-1] - angles[0] > 720:
         raise FitError(f"schedule: the angles span more than 720 deg, {angles[0]:g}-{angles[-1]:g}")
     n = len(pts)
@@ -432,7 +478,7 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
             "embedded error estimate alone: measure more angles where the band is wide"
         )
     lower = _wls(x, y, w, degree - 1)[0] if degree > 0 else np.empty(0)
-    return Schedule(
+    schedule = Schedule(
         pts,
         degree,
         tuple(float(c) for c in coef),
@@ -443,6 +489,20 @@ def build_schedule(points: Sequence[SchedulePoint], *, max_degree: int = MAX_DEG
         tuple(float(c) for c in lower),
         tuple(notes),
     )
+    # every value the table can hold is a float: checked on a fine grid and at the points
+    schedule.evaluate(np.union1d(np.linspace(lo, hi, 2001), angles))
+    return schedule
+
+
+def _check_separation(points: Sequence[SchedulePoint]) -> None:
+    """Refuse neighbouring angles closer than :data:`MIN_SEPARATION_DEG` (points in order)."""
+    for a, b in pairwise(points):
+        if b.angle_deg - a.angle_deg < MIN_SEPARATION_DEG:
+            names = f" ({a.source} and {b.source})" if a.source and b.source else ""
+            raise FitError(
+                f"schedule: the angles {a.angle_deg!r} and {b.angle_deg!r} deg{names} are closer "
+                f"than {MIN_SEPARATION_DEG:g} deg: one angle measured twice; keep one of them"
+            )
 
 
 def schedule_csv(schedule: Schedule, *, step_deg: float = 1.0) -> str:
@@ -459,7 +519,8 @@ def schedule_csv(schedule: Schedule, *, step_deg: float = 1.0) -> str:
     lines = ["schema_version,angle_deg,alpha,alpha_lo95,alpha_hi95,measured"]
     for a, v, lo_, hi_ in zip(grid, alpha, lo, hi, strict=True):
         flag = int(round(float(a), 9) in measured)
-        lines.append(f"{SCHEDULE_SCHEMA_VERSION},{a:.6g},{v:.8g},{lo_:.8g},{hi_:.8g},{flag}")
+        # the angle to 1e-9 deg (the grid's rounding): rows 1e-4 deg apart stay apart
+        lines.append(f"{SCHEDULE_SCHEMA_VERSION},{a:.12g},{v:.8g},{lo_:.8g},{hi_:.8g},{flag}")
     return "\n".join(lines) + "\n"
 
 

@@ -116,5 +116,5 @@ def write_schedule(schedule: Schedule, out: str | Path, *, step_deg: float = 1.0
     if suffix == ".csv":
         text = schedule_csv(schedule, step_deg=step_deg)
     else:
-        text = json.dumps(schedule.to_json(), indent=2) + "\n"
+        text = json.dumps(schedule.to_json(), indent=2, allow_nan=False) + "\n"
     return write_text(target, text, what="schedule")
