@@ -697,6 +697,7 @@ def _fit_and_write(
     from .frf import load_frfs
     from .frf.archive import by_angle
 
+    _distinct_inputs(inputs)
     frfs = [frf for path in inputs for frf in load_frfs(path)]
     measured = [a for a in by_angle(frfs) if a is not None]
     if out is not None and angle is None and len(measured) > 1:
@@ -729,6 +730,22 @@ def _fit_and_write(
     for a, result in results.items():
         result.write_json(targets[a])
         _print_fit(result, str(targets[a]))
+
+
+def _distinct_inputs(inputs: Sequence[str]) -> None:
+    """Refuse one file given twice: its data would count twice, halving every variance."""
+    seen: dict[tuple[int, int], str] = {}
+    for path in inputs:
+        try:
+            st = os.stat(path)
+        except OSError:
+            continue  # missing or unreadable: reading it says so
+        first = seen.setdefault((st.st_dev, st.st_ino), path)
+        if first != path or list(inputs).count(path) > 1:
+            raise InputFileError(
+                f"{path!r} is given twice{'' if first == path else f' (as {first!r})'}: its "
+                "data would count twice; give each input once"
+            )
 
 
 @cli.command("run")
