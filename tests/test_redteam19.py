@@ -141,6 +141,28 @@ def test_defect_a_forged_tiny_standard_error_is_skipped_without_warnings(tmp_pat
     assert [float(r["angle_deg"]) for r in rows if r["measured"] == "1"] == [40.0, 100.0]
 
 
+def test_defect_a_gain_beyond_any_decoupling_gain_is_skipped(tmp_path, fits, capsys):
+    """Before: an ideal gain of 1e300 went into the controller's table (exit 0), and the
+    report across the same files failed on it ('alpha must lie within +-1000')."""
+    bad = write(tmp_path, "huge.json", angle_fit(70.0, 1e300))
+    out = tmp_path / "s.csv"
+    assert main(["schedule", fits[0], str(bad), fits[2], "--out", str(out)]) == 0
+    got = capsys.readouterr()
+    assert got.err == "" and "huge.json at 70 deg" in got.out and "beyond any" in got.out
+    rows = list(csv.DictReader(io.StringIO(out.read_text())))
+    assert max(float(r["alpha_hi95"]) for r in rows) < 10  # not 1.5e300
+
+
+def test_defect_gains_with_and_without_a_moment_arm_ratio_are_not_mixed(tmp_path, fits, capsys):
+    """Before: a fit without rho (its gain in the model's units, taken as rho = 1) went into
+    one curve with the others' actuator-unit gains (1.35, 0.7, 0.75): exit 0."""
+    bare = write(tmp_path, "bare.json", angle_fit(70.0, rho=None))
+    out = tmp_path / "s.csv"
+    assert main(["schedule", fits[0], str(bare), fits[2], "--out", str(out)]) == 2
+    assert "different units" in one_error(capsys)
+    assert not out.exists()
+
+
 def test_defect_csv_rows_a_fraction_of_a_degree_apart_keep_distinct_angles():
     """Before: angles printed to 6 digits: 100.0001 and the 100 deg row both read '100'."""
     s = build_schedule(
@@ -333,6 +355,24 @@ def test_report_reads_a_run_folder_across_angles(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.xfail(
     strict=True,
+    reason="report/render.py write_report: FIT files at angles none of which gives a point "
+    "(a dedicated angles protocol alone) are refused ('no fit gives a point of the "
+    "schedule'): no report at all; it should fall back to the per-fit report, as run does",
+)
+def test_report_of_angle_fits_without_a_schedule_falls_back(tmp_path, capsys, monkeypatch):
+    import sysid_jms.report.render as render
+
+    monkeypatch.setattr(render, "_png", lambda fig: "")
+    paths = []
+    for a in (40.0, 70.0):
+        doc = angle_fit(a)
+        doc["derived"]["ideal_alpha"]["exact"].update(stderr=None, determined=False)
+        paths.append(str(write(tmp_path, f"FIT_{a:g}deg.json", doc)))
+    assert main(["report", *paths, "--out", str(tmp_path / "r.html")]) == 0
+
+
+@pytest.mark.xfail(
+    strict=True,
     reason="fit/design/candidates.py CandidateSet.__post_init__: the alpha bound "
     "'> -1e-300' takes -1e-301; it should be '>= 0'",
 )
@@ -394,7 +434,7 @@ FORGED = [
     ("rho 0", _set((*OP, "rho"), 0), 2),
     ("rho negative", _set((*OP, "rho"), -1.5), 2),
     ("rho huge", _set((*OP, "rho"), 1e6), 2),
-    ("rho null, legit", _set((*OP, "rho"), None), 0),
+    ("rho null beside rhos", _set((*OP, "rho"), None), 2),
     ("rho_sigma negative", _set((*OP, "rho_sigma"), -1), 2),
     ("alpha_physical negative", _set((*OP, "alpha_physical"), [-1.0]), 2),
     ("alpha_physical 5000 items", _set((*OP, "alpha_physical"), [1.0] * 5000), 2),

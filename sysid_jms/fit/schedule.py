@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import FitError
+from ..model.response import MAX_ALPHA_MODEL
 from .solve import Z95
 
 if TYPE_CHECKING:
@@ -138,10 +139,11 @@ class SchedulePoint:
                 f"gain's standard error is {rel:.3g} times the gain; a point's must be from "
                 f"{MIN_RELATIVE_STDERR:g} to {MAX_RELATIVE_STDERR:g} times it"
             )
-        if not math.isfinite(self.alpha):
+        if not max(self.alpha, self.alpha_model) <= MAX_ALPHA_MODEL:
             raise FitError(
-                f"schedule: {self.source or 'a point'} at {self.angle_deg:g} deg: the physical "
-                "gain (the ratio times the fit's) is not finite"
+                f"schedule: {self.source or 'a point'} at {self.angle_deg:g} deg: the ideal gain "
+                f"{self.alpha:.4g} (the ratio times the fit's {self.alpha_model:.4g}) is beyond "
+                f"any decoupling gain the model computes with ({MAX_ALPHA_MODEL:g})"
             )
 
     @property

@@ -95,6 +95,14 @@ def schedule_inputs(named: Sequence[tuple[str, FitResult]]) -> ScheduleInputs:
     if not entries:
         why = "; ".join(skipped) or "no FIT files"
         raise FitError(f"no fit gives a point of the schedule: {why}")
+    with_rho = {p.source: getattr(f.operating_point, "rho", None) is not None for p, f in entries}
+    if len(set(with_rho.values())) > 1:  # actuator units beside the model's: no one curve
+        has = next(n for n, r in with_rho.items() if r)
+        lacks = next(n for n, r in with_rho.items() if not r)
+        raise FitError(
+            f"{has} has a moment-arm ratio and {lacks} has none: their ideal gains are in "
+            "different units (actuators' and the model's); build a schedule of one kind"
+        )
     entries.sort(key=lambda e: e[0].angle_deg)
     return ScheduleInputs(tuple(entries), tuple(skipped))
 
