@@ -721,3 +721,34 @@ def test_import_does_not_touch_an_existing_archive(tmp_path, capsys):
     assert main(["import", str(src), "--alpha", "0", "--out", str(out)]) == 2
     one_error(capsys)
     assert out.read_bytes() == b"recorded"
+
+
+def _sample_columns():
+    rows = [r.split(",") for r in SAMPLE.splitlines()]
+    return {name: np.array([float(r[i]) for r in rows[1:]]) for i, name in enumerate(rows[0])}
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        (lambda c: {**c, "tension_n": c["tension_n"] + 1j}, "tension_n holds complex numbers"),
+        (lambda c: {**c, "time_s": "abc"}, "time_s holds text"),
+        (lambda c: {"rec": c}, "found 'rec'"),
+        (lambda c: {f"v{i}": np.zeros(1) for i in range(3000)}, "and 2992 more"),
+        (lambda c: {**c, "time_s": np.zeros(0)}, "time_s is empty"),
+    ],
+    ids=["complex", "text", "a struct", "3000 variables", "empty time"],
+)
+def test_defect_mat_variables_that_are_there_but_unusable_are_named(
+    tmp_path, capsys, change, needle
+):
+    """Before: a complex or text tension_n/time_s was 'missing', a struct's file 'found none',
+    3000 variables were all listed in the line, and an empty time_s had 'a header'."""
+    import scipy.io
+
+    src = tmp_path / "r.mat"
+    scipy.io.savemat(src, change(_sample_columns()))
+    out = tmp_path / "a.h5"
+    assert main(["import", str(src), "--alpha", "0", "--out", str(out)]) == 2
+    assert needle in one_error(capsys)
+    assert not out.exists()

@@ -115,7 +115,8 @@ def read_recording(path: str | Path) -> dict[str, np.ndarray]:
     _check_columns(path, list(data))
     n = len(data["time_s"])
     if n == 0:
-        raise RecordingFormatError(f"{path.name}: the file has a header but no data rows")
+        what = "the file has a header but no data rows" if suffix == ".csv" else "time_s is empty"
+        raise RecordingFormatError(f"{path.name}: {what}")
     for name, values in data.items():
         if values.shape != (n,):
             raise RecordingFormatError(
@@ -281,8 +282,16 @@ def _read_mat(fh: IO[bytes], path: Path) -> dict[str, np.ndarray]:
             continue
         arr = np.atleast_1d(np.asarray(value))
         if arr.dtype.kind not in "fiu":
+            if name in _COLUMNS:  # not "missing": it is there, but not as real numbers
+                kind = {"c": "complex numbers", "U": "text", "S": "text"}.get(
+                    arr.dtype.kind, "no real numbers"
+                )
+                raise RecordingFormatError(
+                    f"{path.name}: variable {name} holds {kind}, not real numbers"
+                )
             continue
         out[name] = arr.astype(float).ravel()
+    _check_columns(path, [n for n in mat if not n.startswith("__")])  # name every variable
     return out
 
 
