@@ -1267,6 +1267,12 @@ def design_command(
     from .fit.solve import Z95
 
     protocol = load_protocol(protocol_file)
+    if protocol.angles_deg is not None:  # as a [design] table: one operating point
+        raise ProtocolError(
+            f"{protocol_file}: a design proposes a step at one operating point, and this "
+            f"protocol is across {len(protocol.angles_deg)} angle(s) (angles_deg); give a "
+            "protocol of one operating point"
+        )
     other = [a for a in alphas if a != protocol.alpha]
     if other and not allow_alpha_change:
         raise click.UsageError(

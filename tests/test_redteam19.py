@@ -752,3 +752,37 @@ def test_defect_mat_variables_that_are_there_but_unusable_are_named(
     assert main(["import", str(src), "--alpha", "0", "--out", str(out)]) == 2
     assert needle in one_error(capsys)
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "angles, name, doc",
+    [([40.0], "FIT_40deg.json", angle_fit(41.0)), (None, "FIT.json", angle_fit(40.0))],
+    ids=["FIT_40deg.json at 41 deg", "FIT.json at an angle"],
+)
+def test_defect_a_resumed_run_checks_the_fit_files_it_keeps(
+    tmp_path, monkeypatch, angles, name, doc
+):
+    """Before: a resumed run took any FIT_40deg.json in its folder for the fit at 40 deg (a
+    fit at 41 deg, or a FIT.json at an angle in a run of one operating point) and built
+    the schedule and report from it. Now one line says which file, and nothing is written."""
+    import sysid_jms.batch.pipeline as pipeline
+    from sysid_jms.exceptions import InputFileError
+    from sysid_jms.fit import FitSettings
+
+    monkeypatch.setattr(pipeline, "_run_angles", lambda archives: angles)
+    write(tmp_path, "frf.csv", "kept")
+    write(tmp_path, name, doc)
+    before = listing(tmp_path)
+    with bounded(30), pytest.raises(InputFileError, match="remove it to fit again"):
+        pipeline._results([], tmp_path, FitSettings(), lambda _: None)
+    assert listing(tmp_path) == before
+
+
+def test_defect_design_refuses_a_protocol_across_angles(tmp_path, capsys):
+    """Before: `design FIT.json --protocol <angles protocol>` proposed a step, silently
+    ignoring the angles (a design is of one operating point, as [design] is)."""
+    path = write(tmp_path, "p.toml", "angles_deg = [40, 80]\n" + protocol_text() + ELBOW_RIG)
+    example = str(ROOT / "reports" / "example_FIT.json")
+    with bounded(60):
+        assert main(["design", example, "--protocol", str(path)]) == 2
+    assert "across 2 angle(s)" in one_error(capsys)

@@ -362,8 +362,16 @@ def _results(
         write_frf(frfs or [], frf_path)
     results: list[FitResult] = []
     for i, fit_path in enumerate(fit_paths):
-        if os.path.lexists(fit_path):
-            results.append(FitResult.read_json(fit_path))
+        if os.path.lexists(fit_path):  # resumed: kept, if it is the fit this file is named for
+            kept = FitResult.read_json(fit_path)
+            held = None if kept.operating_point is None else kept.operating_point.angle_deg
+            if held != (None if angles is None else angles[i]):
+                at = "one operating point" if held is None else f"{held!r} deg"
+                raise InputFileError(
+                    f"{str(fit_path)!r} holds a fit at {at}, not of this run's "
+                    f"{'data' if angles is None else f'{angles[i]!r} deg'}; remove it to fit again"
+                )
+            results.append(kept)
             continue
         subset = frfs or []
         where = ""
