@@ -1154,6 +1154,16 @@ def schedule_command(fits: tuple[str, ...], out: str, step_deg: float) -> None:
     click.echo(f"wrote {out}")
 
 
+def _one_line(text: str) -> str:
+    """Return a message as one line, its control characters escaped as repr shows them.
+
+    A file's name may hold a newline; the error must still be one line.
+    """
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI in-process and return its exit code.
 
@@ -1176,16 +1186,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = cli.main(args=args or ["--help"], prog_name="sysid-jms", standalone_mode=False)
     except RigError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {_one_line(str(exc))}", err=True)
         return 3
     except SysidError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {_one_line(str(exc))}", err=True)
         return 2
     except _Interrupted as exc:
-        click.echo(exc.format_message(), err=True)
+        click.echo(_one_line(exc.format_message()), err=True)
         return EXIT_INTERRUPTED
     except click.ClickException as exc:
-        click.echo(f"error: {exc.format_message()}", err=True)
+        click.echo(f"error: {_one_line(exc.format_message())}", err=True)
         return exc.exit_code
     except click.exceptions.Abort:  # Ctrl-C in a command that keeps nothing half-done
         click.echo("interrupted: nothing half-written is left; run the command again", err=True)

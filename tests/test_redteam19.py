@@ -184,6 +184,17 @@ def test_defect_a_grid_too_fine_is_one_error_not_a_memory_blowup():
         schedule_csv(s, step_deg=1e-9)
 
 
+@pytest.mark.parametrize("name", ["x\ny.json", "x\ry.json"])
+def test_defect_a_file_name_with_a_control_character_leaves_one_error_line(
+    tmp_path, fits, capsys, name
+):
+    """Before: 'x\\ny.json and FIT_40deg.json are both at 40 deg' was two lines on stderr."""
+    twin = write(tmp_path, name, Path(fits[0]).read_bytes())
+    assert main(["schedule", fits[0], str(twin), "--out", str(tmp_path / "s.csv")]) == 2
+    line = one_error(capsys)
+    assert "both at 40 deg" in line and line.isprintable()
+
+
 def test_defect_a_float_option_refuses_underscores(tmp_path, fits, capsys):
     """Before: --step-deg 1_0 was read as 10 (Python's float takes digit separators)."""
     out = tmp_path / "s.csv"
@@ -228,6 +239,16 @@ def test_defect_fit_out_dir_refuses_two_angles_of_one_file_name_before_writing(t
     with bounded(30):
         assert main(["fit", str(data), "--out-dir", str(out)]) == 2
     assert "both be written as FIT_40deg.json" in one_error(capsys)
+    assert not out.exists()
+
+
+def test_defect_fit_angle_names_an_angle_that_differs_beyond_six_digits(tmp_path, capsys):
+    """Before: --angle 40.0000000001 on data at 40 and 70 said 'no data at 40 deg; the
+    inputs hold 40, 70 deg', a contradiction on its face."""
+    data = frf_file(tmp_path, [40.0, 70.0])
+    out = tmp_path / "FIT.json"
+    assert main(["fit", str(data), "--angle", "40.0000000001", "--out", str(out)]) == 2
+    assert "no data at 40.0000000001 deg; the inputs hold 40.0, 70.0 deg" in one_error(capsys)
     assert not out.exists()
 
 

@@ -154,9 +154,12 @@ def fit_by_angle(
             raise FitError("the inputs were measured at one operating point, not at angles")
         missing = [a for a in angles if a not in groups]
         if missing:
+            # %g unless it hides the difference (40 asked, 40.0000001 measured)
+            near = any(f"{a:g}" == f"{missing[0]:g}" for a in measured)
+            show = repr if near else (lambda a: f"{a:g}")
             raise FitError(
-                f"no data at {missing[0]:g} deg; the inputs hold "
-                f"{', '.join(f'{a:g}' for a in measured)} deg"
+                f"no data at {show(missing[0])} deg; the inputs hold "
+                f"{', '.join(show(a) for a in measured)} deg"
             )
         groups = {a: groups[a] for a in angles}
     out: dict[float | None, FitResult] = {}
