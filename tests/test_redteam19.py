@@ -276,6 +276,20 @@ def test_defect_run_refuses_protocols_whose_angles_share_a_fit_file_name(tmp_pat
     assert not out.exists()
 
 
+def test_defect_run_refuses_protocols_at_angles_beside_one_at_one_point_before_sweeping(
+    tmp_path, capsys
+):
+    """Before: both were swept (minutes of rig time), then the fit refused the mix."""
+    first = write(tmp_path, "a.toml", "angles_deg = [40.0]\n" + protocol_text() + ELBOW_RIG)
+    text = protocol_text(alpha=0.0).replace('name = "test"', 'name = "other"')
+    second = write(tmp_path, "b.toml", text)
+    out = tmp_path / "run"
+    with bounded(30):
+        assert main(["run", str(first), str(second), "--out", str(out)]) == 2
+    assert "run them separately" in one_error(capsys)
+    assert not out.exists()
+
+
 # --- defects: protocols ([design]) ---------------------------------------------------------
 
 DESIGN = '\n[design]\ntarget = "lfp"\nwidth = 1e-3\nallow_alpha_change = true\n'

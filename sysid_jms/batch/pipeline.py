@@ -256,6 +256,11 @@ def identify(
             "a protocol with a [design] table runs alone (it chooses its own steps and "
             "alphas); give it without the others"
         )
+    if len({p.angles_deg is None for p in loaded}) > 1:  # checked again on the archives
+        raise ProtocolError(
+            "some protocols are across angles (angles_deg) and others at one operating "
+            "point; run them separately"
+        )
     # across protocols too: FIT_<angle>deg.json of two angles must differ (one protocol's
     # own angles are checked as it is read)
     check_fit_file_names(list(dict.fromkeys(a for p in loaded for a in p.angles_deg or ())))
