@@ -574,6 +574,23 @@ def test_schedule_of_64_angles_across_the_range(tmp_path, capsys):
     assert all(math.isfinite(float(r["alpha_hi95"])) for r in rows)
 
 
+def test_a_schedule_of_10000_angles_is_a_finite_table_in_bounded_time():
+    """10 000 points over 718 deg (0.072 deg apart), 0.1 % errors about a smooth curve."""
+    rng = np.random.default_rng(5)
+    angles = np.linspace(-359, 359, 10_000)
+    truth = np.exp(0.3 * np.sin(np.radians(angles)))
+    noisy = truth * (1 + 1e-3 * rng.standard_normal(angles.size))
+    pts = [
+        SchedulePoint(float(a), float(v), 1e-3 * float(t))
+        for a, v, t in zip(angles, noisy, truth, strict=True)
+    ]
+    with bounded(30):
+        table = schedule_csv(build_schedule(pts), step_deg=0.1)
+    rows = list(csv.DictReader(io.StringIO(table)))
+    assert len(rows) == len({r["angle_deg"] for r in rows}) >= 7181
+    assert all(math.isfinite(float(r["alpha_hi95"])) and float(r["alpha"]) > 0 for r in rows)
+
+
 @pytest.mark.parametrize(
     "step, code",
     [("0", 2), ("-1", 2), ("nan", 2), ("inf", 2), ("1e-9", 2), ("1e9", 2), ("abc", 2),

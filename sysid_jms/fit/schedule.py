@@ -99,6 +99,11 @@ def _nonnegative(name: str, value: float) -> None:
 class SchedulePoint:
     """The ideal gain measured at one angle.
 
+    A point's relative standard error is from :data:`MIN_RELATIVE_STDERR` to
+    :data:`MAX_RELATIVE_STDERR`, and its gains at most the model's largest
+    alpha (1000); anything else raises :class:`~sysid_jms.exceptions.FitError`
+    (a FIT file's such point is skipped, with the reason).
+
     Attributes
     ----------
     angle_deg : float
