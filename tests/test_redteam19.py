@@ -747,6 +747,8 @@ IMPORTS = [
     ("hex", lambda t: _rows(t, lambda r: [*r[:100], "0x10,0,40,0,2", *r[101:]]), 2),
     ("a 3-period step", lambda t: _rows(t, lambda r: r[:30] + r[2000:]), 2),
     ("BOM, legit", lambda t: "\ufeff" + t, 0),
+    ("blank lines first, legit", lambda t: "\n\r\n" + t, 0),
+    ("BOM and a blank line, legit", lambda t: "\ufeff\n" + t, 0),
     ("CRLF, legit", lambda t: t.replace("\n", "\r\n"), 0),
     ("quoted, legit", lambda t: "\n".join('"' + r.replace(",", '","') + '"'
                                           for r in t.splitlines()) + "\n", 0),

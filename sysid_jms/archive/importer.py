@@ -195,8 +195,12 @@ def _csv_header(fh: IO[bytes], path: Path) -> list[str]:
 
     head = fh.read(_MAX_HEADER_BYTES + 1)
     fh.seek(0)
+    start = 3 if head.startswith(b"\xef\xbb\xbf") else 0  # a UTF-8 byte-order mark
+    while head.startswith((b"\n", b"\r\n"), start):  # blank lines before it (pandas skips them)
+        start = head.index(b"\n", start) + 1
+    head = head[start:]
     end = head.find(b"\n")
-    if end < 0 and len(head) > _MAX_HEADER_BYTES:
+    if end < 0 and len(head) > _MAX_HEADER_BYTES - start:
         raise RecordingFormatError(
             f"{path.name}: the header line is longer than {_MAX_HEADER_BYTES >> 20} MiB; "
             "not a recording"
