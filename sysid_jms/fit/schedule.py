@@ -326,9 +326,10 @@ class Schedule:
         nodes = np.array([p.angle_deg for p in self.points])
         if not self.lower or nodes.size < 2:
             return np.zeros(angles.shape)
-        worst = np.array(
-            [np.max(np.abs(self._gap(np.linspace(lo, hi, 65)))) for lo, hi in pairwise(nodes)]
-        )
+        # 65 samples over each interval, every interval at once (10 000 angles: one call)
+        lo, hi = nodes[:-1, None], nodes[1:, None]
+        samples = lo + (hi - lo) * np.linspace(0.0, 1.0, 65)[None, :]
+        worst = np.abs(self._gap(samples.ravel())).reshape(samples.shape).max(axis=1)
         last = nodes.size - 2
         left = np.clip(np.searchsorted(nodes, angles, side="left") - 1, 0, last)
         right = np.clip(np.searchsorted(nodes, angles, side="right") - 1, 0, last)
