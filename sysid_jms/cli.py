@@ -59,6 +59,8 @@ class _Finite(click.FloatRange):
 
     def convert(self, value: Any, param: Any, ctx: Any) -> Any:
         """Return the value as a float, or fail (exit 2) naming the range."""
+        if isinstance(value, str) and "_" in value:  # float() takes 1_0: a typo must not pass
+            self.fail(f"{value!r} is not a number", param, ctx)
         number = click.FloatRange.convert(self, value, param, ctx)
         if not math.isfinite(number):
             self.fail(f"{number!r} is not a finite number", param, ctx)
@@ -691,10 +693,11 @@ def _fit_and_write(
     out_dir: str | None,
 ) -> None:
     """Fit (each angle separately, for data across angles), write and print the FIT file(s)."""
-    from .batch.pipeline import fit_by_angle, fit_file_name
+    from .batch.pipeline import check_fit_file_names, fit_by_angle, fit_file_name
     from .frf import load_frfs
     from .frf.archive import by_angle
 
+    _distinct_inputs(inputs)
     frfs = [frf for path in inputs for frf in load_frfs(path)]
     measured = [a for a in by_angle(frfs) if a is not None]
     if out is not None and angle is None and len(measured) > 1:
@@ -706,6 +709,13 @@ def _fit_and_write(
     if out_dir is not None and not measured:
         raise click.UsageError("--out-dir is for data measured across angles; give --out")
     angles = None if angle is None else [angle]
+    targets: dict[float, Path] = {}
+    if out_dir is not None:  # every name checked before the first fit is written
+        check_fit_file_names(angles or measured)
+        targets = {a: Path(out_dir) / fit_file_name(a) for a in angles or measured}
+        taken = [str(p) for p in targets.values() if os.path.lexists(p)]
+        if taken:
+            raise InputFileError(f"{taken[0]!r} already exists; refusing to overwrite it")
     results = fit_by_angle(inputs, settings, frfs=frfs, angles=angles)
     if out is not None:
         (result,) = results.values()
@@ -713,10 +723,6 @@ def _fit_and_write(
         _print_fit(result, out)
         return
     folder = Path(out_dir)  # type: ignore[arg-type]
-    targets = {a: folder / fit_file_name(a) for a in results}  # type: ignore[arg-type]
-    taken = [str(p) for p in targets.values() if os.path.lexists(p)]
-    if taken:
-        raise InputFileError(f"{taken[0]!r} already exists; refusing to overwrite it")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -724,6 +730,22 @@ def _fit_and_write(
     for a, result in results.items():
         result.write_json(targets[a])
         _print_fit(result, str(targets[a]))
+
+
+def _distinct_inputs(inputs: Sequence[str]) -> None:
+    """Refuse one file given twice: its data would count twice, halving every variance."""
+    seen: dict[tuple[int, int], str] = {}
+    for path in inputs:
+        try:
+            st = os.stat(path)
+        except OSError:
+            continue  # missing or unreadable: reading it says so
+        first = seen.setdefault((st.st_dev, st.st_ino), path)
+        if first != path or list(inputs).count(path) > 1:
+            raise InputFileError(
+                f"{path!r} is given twice{'' if first == path else f' (as {first!r})'}: its "
+                "data would count twice; give each input once"
+            )
 
 
 @cli.command("run")
@@ -1132,6 +1154,16 @@ def schedule_command(fits: tuple[str, ...], out: str, step_deg: float) -> None:
     click.echo(f"wrote {out}")
 
 
+def _one_line(text: str) -> str:
+    """Return a message as one line, its control characters escaped as repr shows them.
+
+    A file's name may hold a newline; the error must still be one line.
+    """
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI in-process and return its exit code.
 
@@ -1154,16 +1186,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = cli.main(args=args or ["--help"], prog_name="sysid-jms", standalone_mode=False)
     except RigError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {_one_line(str(exc))}", err=True)
         return 3
     except SysidError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {_one_line(str(exc))}", err=True)
         return 2
     except _Interrupted as exc:
-        click.echo(exc.format_message(), err=True)
+        click.echo(_one_line(exc.format_message()), err=True)
         return EXIT_INTERRUPTED
     except click.ClickException as exc:
-        click.echo(f"error: {exc.format_message()}", err=True)
+        click.echo(f"error: {_one_line(exc.format_message())}", err=True)
         return exc.exit_code
     except click.exceptions.Abort:  # Ctrl-C in a command that keeps nothing half-done
         click.echo("interrupted: nothing half-written is left; run the command again", err=True)
@@ -1245,6 +1277,12 @@ def design_command(
     from .fit.solve import Z95
 
     protocol = load_protocol(protocol_file)
+    if protocol.angles_deg is not None:  # as a [design] table: one operating point
+        raise ProtocolError(
+            f"{protocol_file}: a design proposes a step at one operating point, and this "
+            f"protocol is across {len(protocol.angles_deg)} angle(s) (angles_deg); give a "
+            "protocol of one operating point"
+        )
     other = [a for a in alphas if a != protocol.alpha]
     if other and not allow_alpha_change:
         raise click.UsageError(

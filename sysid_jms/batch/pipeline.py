@@ -36,7 +36,14 @@ from ..frf.dwell import dwell_rule_for
 from ..report import write_report
 from .jobs import fit_inputs
 
-__all__ = ["MAX_SEED", "RunOutputs", "fit_by_angle", "fit_file_name", "identify"]
+__all__ = [
+    "MAX_SEED",
+    "RunOutputs",
+    "check_fit_file_names",
+    "fit_by_angle",
+    "fit_file_name",
+    "identify",
+]
 
 #: The largest seed: seeds are stored as int64 archive attributes.
 MAX_SEED = 2**63 - 1
@@ -74,6 +81,25 @@ class RunOutputs:
 def fit_file_name(angle_deg: float) -> str:
     """Return the FIT file name of one angle, e.g. ``FIT_30deg.json``, ``FIT_42.5deg.json``."""
     return f"FIT_{angle_deg:g}deg.json"
+
+
+def check_fit_file_names(angles: Sequence[float]) -> None:
+    """Refuse angles whose FIT files would share a name (:func:`fit_file_name`).
+
+    Raises
+    ------
+    InputFileError
+        Naming the two angles and the file; checked before anything is
+        written, so that neither overwrites nor stands in for the other.
+    """
+    named: dict[str, float] = {}
+    for a in angles:
+        other = named.setdefault(fit_file_name(a), a)
+        if other != a:
+            raise InputFileError(
+                f"the angles {other!r} and {a!r} deg would both be written as "
+                f"{fit_file_name(a)}; measure or fit them separately"
+            )
 
 
 #: Outputs a fit at an angle leaves out: the position channel there is the joint angle
@@ -128,9 +154,12 @@ def fit_by_angle(
             raise FitError("the inputs were measured at one operating point, not at angles")
         missing = [a for a in angles if a not in groups]
         if missing:
+            # %g unless it hides the difference (40 asked, 40.0000001 measured)
+            near = any(f"{a:g}" == f"{missing[0]:g}" for a in measured)
+            show = repr if near else (lambda a: f"{a:g}")
             raise FitError(
-                f"no data at {missing[0]:g} deg; the inputs hold "
-                f"{', '.join(f'{a:g}' for a in measured)} deg"
+                f"no data at {show(missing[0])} deg; the inputs hold "
+                f"{', '.join(show(a) for a in measured)} deg"
             )
         groups = {a: groups[a] for a in angles}
     out: dict[float | None, FitResult] = {}
@@ -227,6 +256,14 @@ def identify(
             "a protocol with a [design] table runs alone (it chooses its own steps and "
             "alphas); give it without the others"
         )
+    if len({p.angles_deg is None for p in loaded}) > 1:  # checked again on the archives
+        raise ProtocolError(
+            "some protocols are across angles (angles_deg) and others at one operating "
+            "point; run them separately"
+        )
+    # across protocols too: FIT_<angle>deg.json of two angles must differ (one protocol's
+    # own angles are checked as it is read)
+    check_fit_file_names(list(dict.fromkeys(a for p in loaded for a in p.angles_deg or ())))
     names = [p.name for p in loaded]
     if len(set(names)) != len(names):
         raise InputFileError(f"two protocols share a name ({', '.join(names)}); rename one")
@@ -333,8 +370,16 @@ def _results(
         write_frf(frfs or [], frf_path)
     results: list[FitResult] = []
     for i, fit_path in enumerate(fit_paths):
-        if os.path.lexists(fit_path):
-            results.append(FitResult.read_json(fit_path))
+        if os.path.lexists(fit_path):  # resumed: kept, if it is the fit this file is named for
+            kept = FitResult.read_json(fit_path)
+            held = None if kept.operating_point is None else kept.operating_point.angle_deg
+            if held != (None if angles is None else angles[i]):
+                at = "one operating point" if held is None else f"{held!r} deg"
+                raise InputFileError(
+                    f"{str(fit_path)!r} holds a fit at {at}, not of this run's "
+                    f"{'data' if angles is None else f'{angles[i]!r} deg'}; remove it to fit again"
+                )
+            results.append(kept)
             continue
         subset = frfs or []
         where = ""
