@@ -4,8 +4,7 @@ Each ``test_defect_*`` failed before its fix (the docstring says what happened).
 The sweeps at the end feed hostile inputs to the CLI in-process and check
 the product rule: exit 2 (0 where the input is legitimately fine), exactly
 one ``error:`` line on stderr, no traceback, nothing written on error, and no
-existing file changed. The ``xfail(strict=True)`` tests are defects in files
-this change does not own; each reason names the file and the fix.
+existing file changed.
 
 The FIT files at angles are forged from ``reports/example_FIT.json`` (schema
 3, an operating point and an ideal gain per angle), so no fit runs here.
@@ -368,14 +367,9 @@ def test_defect_semicolons_are_named(tmp_path, capsys):
     assert "separated by ';'" in one_error(capsys)
 
 
-# --- defects in files this change does not own ------------------------------------------------
+# --- defects in the report, the design candidates and the protocol --------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report/render.py load_fits: a run folder across angles holds FIT_<angle>deg.json, "
-    "not FIT.json, and is refused ('holds no FIT.json'); it should take those files",
-)
 def test_report_reads_a_run_folder_across_angles(tmp_path, capsys, monkeypatch):
     import sysid_jms.report.render as render
 
@@ -388,12 +382,6 @@ def test_report_reads_a_run_folder_across_angles(tmp_path, capsys, monkeypatch):
     assert main(["report", str(folder), "--out", str(out)]) == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="report/render.py write_report: FIT files at angles none of which gives a point "
-    "(a dedicated angles protocol alone) are refused ('no fit gives a point of the "
-    "schedule'): no report at all; it should fall back to the per-fit report, as run does",
-)
 def test_report_of_angle_fits_without_a_schedule_falls_back(tmp_path, capsys, monkeypatch):
     import sysid_jms.report.render as render
 
@@ -406,11 +394,6 @@ def test_report_of_angle_fits_without_a_schedule_falls_back(tmp_path, capsys, mo
     assert main(["report", *paths, "--out", str(tmp_path / "r.html")]) == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="fit/design/candidates.py CandidateSet.__post_init__: the alpha bound "
-    "'> -1e-300' takes -1e-301; it should be '>= 0'",
-)
 def test_candidate_alphas_refuse_a_tiny_negative_gain():
     from sysid_jms.fit.design.candidates import CandidateSet
 
@@ -418,12 +401,6 @@ def test_candidate_alphas_refuse_a_tiny_negative_gain():
         CandidateSet(frequency_hz=(1.0,), dwell_s=(1.0,), alpha=(-1e-301,))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="excitation/protocol.py _angles: 40 and 40.0001 deg pass (their %g names differ) "
-    "but the schedule refuses angles closer than 0.01 deg, after the whole run; refuse them "
-    "at parse (a shared constant, e.g. ANGLE_RESOLUTION_DEG = 0.01, in excitation)",
-)
 def test_protocol_refuses_angles_the_schedule_cannot_tell_apart():
     from sysid_jms.excitation.protocol import parse_protocol
 

@@ -28,6 +28,7 @@ from .design_table import DesignSpec, parse_design
 
 __all__ = [
     "ANGLE_RANGE_DEG",
+    "ANGLE_RESOLUTION_DEG",
     "Amplitude",
     "DWELL_OUTPUTS",
     "FrequencyGrid",
@@ -77,6 +78,9 @@ _MAX_CHUNK_PERIODS = 1000
 ANGLE_RANGE_DEG = (0.0, 150.0)
 #: The most angles in one protocol.
 MAX_ANGLES = 64
+#: Closest two angles of a protocol may be [deg]: the schedule takes closer ones for one angle
+#: measured twice (:data:`sysid_jms.fit.schedule.MIN_SEPARATION_DEG`).
+ANGLE_RESOLUTION_DEG = 0.01
 #: The rig kinds that move between angles (``angles_deg`` needs one of them).
 MOVING_RIGS = ("sim-elbow",)
 #: The largest protocol file read.
@@ -809,12 +813,12 @@ def _angles(top: _Section) -> tuple[float, ...] | None:
             )
         if float(v) in out:
             raise ProtocolError(f"angles_deg[{i}] repeats the angle {float(v):g} deg")
-        named = [a for a in out if f"{a:g}" == f"{float(v):g}"]
-        if named:  # files are named by angle (FIT_<angle>deg.json): they must differ there
+        near = [a for a in out if abs(a - float(v)) < ANGLE_RESOLUTION_DEG]
+        if near:
             raise ProtocolError(
-                f"angles_deg[{i}] = {_show(v)} is too close to {named[0]!r}: both read "
-                f"{float(v):g} deg, the name of their files"
-            )
+                f"angles_deg[{i}] = {_show(v)} is within {ANGLE_RESOLUTION_DEG:g} deg of "
+                f"{near[0]!r}: the schedule cannot tell them apart; keep one of them"
+            )  # (farther apart, their files' names FIT_<angle>deg.json differ too)
         out.append(float(v))
     return tuple(out)
 

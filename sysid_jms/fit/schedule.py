@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import FitError
+from ..excitation.protocol import ANGLE_RESOLUTION_DEG
 from ..model.response import MAX_ALPHA_MODEL
 from .solve import Z95
 
@@ -72,10 +73,11 @@ SCHEDULE_SCHEMA_VERSION = 1
 MAX_DEGREE = 6
 #: A degree is kept when the chi-square test's p-value is at least this.
 P_ACCEPT = 0.05
-#: Closest two measured angles may be [deg]: the CSV's finest step. Closer, they are one
+#: Closest two measured angles may be [deg]: the CSV's finest step, and a protocol's
+#: (:data:`~sysid_jms.excitation.protocol.ANGLE_RESOLUTION_DEG`). Closer, they are one
 #: angle measured twice, and the polynomial through them takes their difference for a
 #: slope (40 and 40.0000001 deg gave a CSV of alpha = 0 and bands to infinity).
-MIN_SEPARATION_DEG = 0.01
+MIN_SEPARATION_DEG = ANGLE_RESOLUTION_DEG
 #: Bounds of a point's relative standard error: below the first it is finer than a fit's
 #: arithmetic (its weight overflowed the solve at 5e-324); above the second (1000 %) the
 #: point is no measurement, and its band overflowed.

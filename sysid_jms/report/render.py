@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import math
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,6 +28,7 @@ from .document import Block, build_document
 
 __all__ = [
     "REPORT_SUFFIXES",
+    "fit_paths",
     "load_fits",
     "render_html",
     "write_angles_report",
@@ -76,8 +78,44 @@ caption { text-align: left; font-weight: bold; padding: .3rem 0; caption-side: t
 """
 
 
+def fit_paths(sources: Sequence[str | Path]) -> list[Path]:
+    """Give the FIT files of the sources: files, and run folders' FIT files.
+
+    A run folder gives its FIT.json or, a run across angles, its
+    ``FIT_<angle>deg.json`` files in the order of angle.
+
+    Raises
+    ------
+    InputFileError
+        If a folder holds neither.
+    """
+    out: list[Path] = []
+    for src in sources:
+        path = Path(src)
+        if not path.is_dir():
+            out.append(path)
+            continue
+        if os.path.lexists(path / "FIT.json"):
+            out.append(path / "FIT.json")
+            continue
+        angles = sorted(path.glob("FIT_*deg.json"), key=_angle_of_name)
+        if not angles:
+            raise InputFileError(f"{str(src)!r} holds no FIT.json and no FIT_<angle>deg.json")
+        out.extend(angles)
+    return out
+
+
+def _angle_of_name(path: Path) -> tuple[float, str]:
+    """Sort key of a ``FIT_<angle>deg.json``: its angle, then its name."""
+    try:
+        angle = float(path.name[len("FIT_") : -len("deg.json")])
+    except ValueError:
+        angle = math.inf
+    return (angle if math.isfinite(angle) else math.inf, path.name)
+
+
 def load_fits(sources: Sequence[str | Path]) -> list[tuple[str, FitResult]]:
-    """Read the fits to report: FIT.json files, or run folders that hold one.
+    """Read the fits to report: FIT files, or run folders that hold them (:func:`fit_paths`).
 
     Each is read with :meth:`FitResult.read_json`: a regular file of at most
     64 MiB, strict JSON, every key the report uses checked.
@@ -90,12 +128,7 @@ def load_fits(sources: Sequence[str | Path]) -> list[tuple[str, FitResult]]:
         If a FIT.json is not valid (the message names the file and key path).
     """
     fits = []
-    for src in sources:
-        path = Path(src)
-        if path.is_dir():
-            path = path / "FIT.json"
-            if not os.path.lexists(path):
-                raise InputFileError(f"{str(src)!r} holds no FIT.json")
+    for path in fit_paths(sources):
         if path.name == "FIT.json":
             title = path.absolute().parent.name or "FIT.json"
         else:
@@ -200,7 +233,7 @@ def write_report(
     Parameters
     ----------
     sources : sequence of path
-        FIT.json files, or run folders holding one.
+        FIT files, or run folders holding them (:func:`fit_paths`).
     out : path
         The report to write (never overwritten).
     fmt : {"html", "pdf"}, optional
@@ -233,13 +266,21 @@ def write_report(
         raise InputFileError(f"{str(out)!r} already exists; refusing to overwrite it")
     if not out.parent.is_dir():
         raise InputFileError(f"cannot write {str(out)!r}: no folder {str(out.parent)!r}")
-    fits = load_fits(sources)
+    paths = fit_paths(sources)
+    fits = load_fits(paths)
     if len(fits) > 1 and all(f.operating_point is not None for _, f in fits):
-        # one per angle: the page across them (from the fits read here)
-        return write_angles_report(sources, out, fmt=fmt, fits=[f for _, f in fits])
-    folders = [Path(src) if Path(src).is_dir() else Path(src).parent for src in sources]
+        # one per angle: the page across them (from the fits read here); with no fit
+        # giving a point of the schedule, each fit's report, whose verdict says why (as run)
+        read = [f for _, f in fits]
+        try:
+            schedule_inputs([(p.name, r) for p, r in zip(paths, read, strict=True)]).schedule()
+        except FitError:
+            pass
+        else:
+            return write_angles_report(paths, out, fmt=fmt, fits=read)
+    folders = [p.parent for p in paths]
     return _write_blocks(
-        lambda: build_document(fits, db=db, folders=folders), out, fmt, [str(s) for s in sources]
+        lambda: build_document(fits, db=db, folders=folders), out, fmt, [str(p) for p in paths]
     )
 
 

@@ -67,18 +67,23 @@ class CandidateSet:
     alpha: tuple[float, ...]
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (
-            ("frequency_hz", 0.0, math.inf),
-            ("dwell_s", 0.0, MAX_DWELL_S),
-            ("alpha", -1e-300, MAX_ALPHA),
+        for name, lo, hi, closed in (
+            ("frequency_hz", 0.0, math.inf, False),
+            ("dwell_s", 0.0, MAX_DWELL_S, False),
+            ("alpha", 0.0, MAX_ALPHA, True),  # alpha 0 (dedicated control) is a gain
         ):
             raw = getattr(self, name)
             values = tuple(float(v) for v in raw)
             if not values:
                 raise FitError(f"CandidateSet.{name}: at least one value")
-            bad = [v for v in values if not (math.isfinite(v) and lo < v <= hi)]
+            bad = [
+                v
+                for v in values
+                if not (math.isfinite(v) and (lo <= v if closed else lo < v) and v <= hi)
+            ]
             if bad:
-                raise FitError(f"CandidateSet.{name}: {bad[0]!r} is outside ({lo:g}, {hi:g}]")
+                interval = f"{'[' if closed else '('}{lo:g}, {hi:g}]"
+                raise FitError(f"CandidateSet.{name}: {bad[0]!r} is outside {interval}")
             object.__setattr__(self, name, tuple(dict.fromkeys(values)))
 
     @classmethod
