@@ -261,6 +261,13 @@ def fit(
             best = rescue
     _, result, guess = best
     values = {k: float(result.params[k].value) for k in PARAMETER_NAMES}
+    try:
+        Parameters(**values)
+    except ParameterError as exc:  # beyond the model's range: the data do not hold it there
+        raise FitError(
+            f"the fit diverged ({exc}): these points do not determine the model; check "
+            "the FRF's points and flags, fix that parameter, or measure more"
+        ) from None
     chi2 = float(result.chisqr)
     redchi = chi2 / dof
 
