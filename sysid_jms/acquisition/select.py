@@ -43,7 +43,14 @@ def open_rig(
     """
     kind = spec.kind
     if override is not None:
-        kind = override.split(":", 1)[0]
+        kind, colon, name = override.partition(":")
+        if colon and kind != "lsl":
+            raise ParameterError(
+                f"unknown rig {override!r}: only lsl takes a name (lsl:NAME); known: sim, "
+                "sim-elbow, lsl[:NAME]"
+            )
+        if colon and not name:
+            raise ParameterError(f"rig {override!r}: the LSL rig's name after 'lsl:' is empty")
     if kind == "sim":
         return SimulatedRig(specimen=spec.specimen or DEFAULT_SPECIMEN, seed=seed, speed=speed)
     if kind == "sim-elbow":
