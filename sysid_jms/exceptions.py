@@ -38,6 +38,7 @@ __all__ = [
     "RigError",
     "RigFault",
     "SafetyAbort",
+    "StepRefused",
     "SysidError",
 ]
 
@@ -87,6 +88,16 @@ class SafetyAbort(RigError):
         self.reason = reason
         self.step = step
         self.detail = detail
+
+
+class StepRefused(SafetyAbort):
+    """The rig refused a step before playing any of it: nothing was sent, nothing to ramp down.
+
+    A rig that moves raises it when the move to the step's angle, or the angle
+    itself, would break a limit; the sweep records it in ``/abort`` with no
+    samples. Any other :class:`SafetyAbort` from a rig's ``play`` may come after
+    samples were sent.
+    """
 
 
 class RigFault(SafetyAbort):

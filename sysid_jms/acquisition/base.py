@@ -223,7 +223,7 @@ class Rig(ABC):
 
         Raises
         ------
-        SafetyAbort
+        StepRefused
             If the rig refuses the step before playing any of it (a rig that
             moves, when the move or the angle would break a limit); the sweep
             records it in ``/abort``, with no samples.

@@ -332,7 +332,7 @@ class LslRig(Rig):
     def _run_step(self, live: LiveDwell, guard: GrowingGuard, t0: float, locate) -> Stop | None:
         """Send the step's commands and take its measurements until done or stopped."""
         lsl = self.pylsl
-        sequence = live.view  # the step alone: what the loop reads does not grow with the sweep
+        sequence = live.view  # its rate and gain only (the step itself: live.step, live.grown)
         fs = sequence.sample_rate_hz
         start = live.step.start_sample
         stop: Stop | None = None

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..exceptions import ParameterError, SafetyAbort
+from ..exceptions import ParameterError, StepRefused
 from ..excitation import StepSequence
 from ..model import Parameters
 from ..model.elbow import (
@@ -235,7 +235,7 @@ class SimElbowRig(Rig):
 
         Raises
         ------
-        SafetyAbort
+        StepRefused
             If the angle cannot be held within the protocol's limits: outside the range
             of motion, a slack agonist or one below the slack margin, an agonist tension
             above ``max_agonist_tension_n``, or unstable.
@@ -245,15 +245,15 @@ class SimElbowRig(Rig):
         try:
             _, op = linearise(self.geometry, angle_deg, pretension)
         except ParameterError as exc:
-            raise SafetyAbort(f"cannot hold {angle_deg:g} deg: {exc}", step) from None
+            raise StepRefused(f"cannot hold {angle_deg:g} deg: {exc}", step) from None
         if op.tension_ag_n < limits.min_tension_n:
-            raise SafetyAbort(
+            raise StepRefused(
                 f"cannot hold {angle_deg:g} deg: agonist tension {op.tension_ag_n:.3g} N "
                 f"would be below the slack margin {limits.min_tension_n:g} N",
                 step,
             )
         if not op.tension_ag_n <= limits.agonist_max_n:
-            raise SafetyAbort(
+            raise StepRefused(
                 f"cannot hold {angle_deg:g} deg: agonist tension {op.tension_ag_n:.4g} N "
                 f"would be above max_agonist_tension_n {limits.agonist_max_n:g} N",
                 step,
@@ -272,7 +272,7 @@ class SimElbowRig(Rig):
 
         Raises
         ------
-        SafetyAbort
+        StepRefused
             If the target or the move would break a limit; the rig stays where it was.
         """
         if self.hold is None:
@@ -321,22 +321,22 @@ class SimElbowRig(Rig):
         f_m, f_ag = run["tension_measured_n"], run["tension_ag_n"]
         where = f"moving {start.angle_deg:g} -> {target.angle_deg:g} deg"
         if np.any(run["slack"]) or f_ag.min() < limits.min_tension_n:
-            raise SafetyAbort(f"{where}: agonist tension would fall to {f_ag.min():.3g} N", step)
+            raise StepRefused(f"{where}: agonist tension would fall to {f_ag.min():.3g} N", step)
         if not f_ag.max() <= limits.agonist_max_n:
-            raise SafetyAbort(
+            raise StepRefused(
                 f"{where}: agonist tension would rise to {f_ag.max():.4g} N, above "
                 f"max_agonist_tension_n {limits.agonist_max_n:g} N",
                 step,
             )
         if f_m.min() < limits.min_tension_n or f_m.max() > limits.max_tension_n:
-            raise SafetyAbort(
+            raise StepRefused(
                 f"{where}: measured tension would leave {limits.min_tension_n:g}-"
                 f"{limits.max_tension_n:g} N ({f_m.min():.3g}-{f_m.max():.3g} N)",
                 step,
             )
         peak = max(float(np.abs(dxa * om).max()), float(np.abs(dxg * om).max()))
         if peak > limits.max_velocity_mps:  # not reached by construction; checked all the same
-            raise SafetyAbort(f"{where}: actuator velocity {peak:.3g} m/s above the limit", step)
+            raise StepRefused(f"{where}: actuator velocity {peak:.3g} m/s above the limit", step)
         run["duration_s"] = duration
         return run
 
@@ -423,7 +423,7 @@ class SimElbowRig(Rig):
 
         Raises
         ------
-        SafetyAbort
+        StepRefused
             If the step's angle cannot be reached safely (nothing of the step is played).
         """
         angle = getattr(sequence.steps[index], "angle_deg", None)

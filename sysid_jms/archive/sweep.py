@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import NoReturn
 
 from ..acquisition import Recording, Rig
-from ..exceptions import ArchiveError, ProtocolError, RigError, RigFault, SafetyAbort
+from ..exceptions import ArchiveError, ProtocolError, RigError, RigFault, SafetyAbort, StepRefused
 from ..excitation import Protocol, Step, StepSequence, build_sequence
 from ..excitation.sequence import dwell_periods, extend_step
 from .reader import DWELL_STOPS
@@ -248,7 +248,7 @@ def record_sweep(
                 else:
                     recording = rig.play(sequence, index)
                     reason = "fixed"
-            except SafetyAbort as exc:  # refused before any of the step was played (a move)
+            except StepRefused as exc:  # refused before any of the step was played (a move)
                 _stop(writer, path, sequence.steps[index], exc)
             step = sequence.steps[index]
             if recording.abort_reason is not None:
@@ -265,12 +265,12 @@ def _stop(
     writer: ArchiveWriter,
     path: str | Path,
     step: Step,
-    cause: Recording | SafetyAbort,
+    cause: Recording | StepRefused,
 ) -> NoReturn:
     """Record why the rig stopped at ``step`` in ``/abort``, then raise the stop.
 
     ``cause`` is a stopped step's Recording (the command was ramped down), or the
-    SafetyAbort with which the rig refused the step before playing any of it (a move
+    StepRefused with which the rig refused the step before playing any of it (a move
     to its angle, or the angle itself, would break a limit): then ``/abort`` holds no
     samples and says ``refused``.
     """
@@ -278,7 +278,7 @@ def _stop(
         why, fault = cause.abort_reason or "", cause.abort_kind == "fault"
         done = "the command was ramped down to zero"
     else:
-        why, fault = cause.reason, isinstance(cause, RigFault)
+        why, fault = cause.reason, False
         done = "nothing of the step was played"
     stopped = RigFault if fault else SafetyAbort
     done += f"; {path} keeps {step.index} completed steps"

@@ -720,6 +720,11 @@ def _parse(data: dict[str, Any], text: str) -> Protocol:
             f"pretension_n {pretension:g} N must lie between [limits].min_tension_n "
             f"{limits.min_tension_n:g} N and max_tension_n {limits.max_tension_n:g} N"
         )
+    if not pretension < limits.agonist_max_n:  # the agonist at rest carries the pretension
+        raise ProtocolError(
+            f"[limits].max_agonist_tension_n {limits.agonist_max_n:g} N must be above "
+            f"pretension_n {pretension:g} N"
+        )
 
     rig = _rig(top.section("rig"))
     angles = _angles(top)
