@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 # CI machines have 2 cores and may be loaded: no per-example deadlines. The
@@ -18,3 +19,13 @@ settings.register_profile(
     "explore", deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "sysid"))
+
+
+@pytest.fixture(scope="session")
+def forker(tmp_path_factory):
+    """The interpreter that forks the crash tests' children (tests/forker.py), one per process."""
+    from forker import Forker
+
+    f = Forker(tmp_path_factory.mktemp("forker"))
+    yield f
+    f.close()

@@ -1,10 +1,10 @@
 """The HDF5 archive: schema, plain content, refusal to overwrite, resume, kill -9, full disks.
 
 Crash tests run sweeps in children forked from one prepared interpreter (the
-``forker`` fixture: importing sysid_jms takes seconds, forking a millisecond),
-each running ``sysid_jms.cli.main`` as ``python -m sysid_jms`` would, killed with
-SIGKILL at random moments, or under RLIMIT_FSIZE (CPython ignores SIGXFSZ, so
-writes beyond the limit fail with EFBIG, as on a full disk).
+``forker`` fixture, tests/forker.py: importing sysid_jms takes seconds, forking a
+millisecond), each running ``sysid_jms.cli.main`` as ``python -m sysid_jms``
+would, killed with SIGKILL at random moments, or under RLIMIT_FSIZE (CPython
+ignores SIGXFSZ, so writes beyond the limit fail with EFBIG, as on a full disk).
 """
 
 from __future__ import annotations
@@ -13,10 +13,7 @@ import contextlib
 import json
 import os
 import random
-import select
 import signal
-import subprocess
-import sys
 import time
 
 import h5py
@@ -158,23 +155,24 @@ def snapshot(path):
     return out
 
 
-def test_kill_9_mid_sweep_then_info_and_resume(tmp_path):
+def _at_1khz(path, folder):
+    """The protocol at ``path`` sampled at 1 kHz (the same steps, a fifth of the samples)."""
+    text = path.read_text()
+    assert "sample_rate_hz = 5000.0" in text
+    out = folder / path.name
+    out.write_text(text.replace("sample_rate_hz = 5000.0", "sample_rate_hz = 1000.0"))
+    return out
+
+
+def test_kill_9_mid_sweep_then_info_and_resume(forker, tmp_path):
+    """A sweep process killed after a few of its 24 steps, read while it writes, resumed.
+
+    The sweep runs in a child forked from the prepared interpreter (``forker``),
+    as ``python -m sysid_jms sweep`` would run it, at 40 times real time.
+    """
     out = tmp_path / "run.h5"
-    protocol = PROTOCOLS / "elbow_fe_decoupled.toml"
-    cmd = [
-        sys.executable,
-        "-m",
-        "sysid_jms",
-        "sweep",
-        str(protocol),
-        "--out",
-        str(out),
-        "--seed",
-        "11",
-        "--speed",
-        "40",
-    ]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    protocol = _at_1khz(PROTOCOLS / "elbow_fe_decoupled.toml", tmp_path)
+    pid = forker.start(["sweep", protocol, "--out", out, "--seed", "11", "--speed", "40"])
     seen = []
     try:
         deadline = time.monotonic() + 120
@@ -184,14 +182,13 @@ def test_kill_9_mid_sweep_then_info_and_resume(tmp_path):
                 seen.append((len(live.steps), live.being_written))
                 if len(live.steps) >= 3:
                     break
-            assert proc.poll() is None, "sweep ended before it could be killed"
+            assert not forker.ended(), "sweep ended before it could be killed"
             time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=30)
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        code, _ = forker.wait()
+    assert code == -signal.SIGKILL  # killed, not ended
     assert seen and all(busy for _, busy in seen), "a sweep holds its archive's write lock"
     assert [n for n, _ in seen] == sorted(n for n, _ in seen)
     info = read_info(out)  # the killed file opens
@@ -401,97 +398,6 @@ def test_a_stub_that_changes_while_being_replaced_is_put_back(tmp_path, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.h5"]
 
 
-# -- a prepared interpreter that forks sweeps to kill them or fill their disk ---------------------
-
-FORKER = r"""
-import json, os, resource, sys
-from sysid_jms.cli import main
-# what a command imports lazily, imported once here so that each forked child runs the
-# command itself (and a kill at a random moment lands in the work, not in imports)
-import scipy.signal, scipy.io, pandas, sysid_jms.acquisition, sysid_jms.archive, sysid_jms.frf
-import sysid_jms.fit, sysid_jms.batch
-print("ready", flush=True)
-for line in sys.stdin:
-    job = json.loads(line)
-    pid = os.fork()
-    if pid == 0:
-        log = os.open(job["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.dup2(log, 1)
-        os.dup2(log, 2)
-        if job["fsize"]:
-            resource.setrlimit(resource.RLIMIT_FSIZE, (job["fsize"], job["fsize"]))
-        try:
-            code = main(job["argv"])
-        except BaseException:
-            import traceback
-            traceback.print_exc()
-            code = 99
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)  # a forked child leaves without the parent's clean-up
-    print(pid, flush=True)
-    print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
-"""
-
-
-class Forker:
-    """One interpreter with sysid_jms imported, forking a child per command."""
-
-    def __init__(self, folder):
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-        self.folder = folder
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", FORKER],
-            cwd=ROOT,
-            env=env,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-        )
-        self._buffer = b""
-        assert self._line(120) == "ready"
-
-    def _line(self, timeout):
-        deadline = time.monotonic() + timeout
-        while b"\n" not in self._buffer:
-            left = deadline - time.monotonic()
-            ready, _, _ = select.select([self.proc.stdout], [], [], max(left, 0))
-            assert ready, "the forked sweep did not answer in time"
-            chunk = os.read(self.proc.stdout.fileno(), 4096)
-            assert chunk, "the forking interpreter died"
-            self._buffer += chunk
-        line, self._buffer = self._buffer.split(b"\n", 1)
-        return line.decode()
-
-    def start(self, argv, *, fsize=None):
-        """Start ``sysid-jms ARGV`` in a child; return its pid."""
-        self.log = self.folder / f"log{time.monotonic_ns()}.txt"
-        job = {"argv": [str(a) for a in argv], "log": str(self.log), "fsize": fsize}
-        self.proc.stdin.write((json.dumps(job) + "\n").encode())
-        self.proc.stdin.flush()
-        return int(self._line(60))
-
-    def wait(self):
-        """Return the child's exit code (negative: the signal that ended it) and its output."""
-        code = int(self._line(120))
-        return code, self.log.read_text(errors="replace")
-
-    def run(self, argv, *, fsize=None):
-        self.start(argv, fsize=fsize)
-        return self.wait()
-
-    def close(self):
-        self.proc.stdin.close()
-        self.proc.wait(timeout=30)
-        self.proc.stdout.close()
-
-
-@pytest.fixture(scope="module")
-def forker(tmp_path_factory):
-    f = Forker(tmp_path_factory.mktemp("logs"))
-    yield f
-    f.close()
-
-
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted sweep of seed 3, and its channels."""
@@ -510,10 +416,18 @@ def same_as(path, reference):
 
 
 @pytest.mark.slow
-def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(
-    forker, reference, tmp_path, capsys
-):
-    sweep = ["sweep", SMOKE, "--seed", "3", "--speed", "40", "--out"]
+def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(forker, tmp_path, capsys):
+    """15 sweeps of the smoke protocol at 1 kHz, each killed at a moment drawn with a fixed seed.
+
+    Every third within milliseconds of the archive's creation, the others
+    anywhere in a whole sweep's duration; each archive left opens, and a resume
+    (or, for a stub, a new sweep) ends with the uninterrupted sweep's samples.
+    """
+    smoke = _at_1khz(SMOKE, tmp_path)
+    reference = tmp_path / "reference.h5"
+    record_sweep(load_protocol(smoke), reference, rig=SimulatedRig(seed=3), seed=3)
+    reference = {s.index: read_step(reference, s.index) for s in read_info(reference).steps}
+    sweep = ["sweep", smoke, "--seed", "3", "--speed", "40", "--out"]
     began = time.monotonic()
     code, log = forker.run([*sweep, tmp_path / "whole.h5"])
     length = time.monotonic() - began
@@ -544,10 +458,10 @@ def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(
         if info.complete:
             outcomes.append("complete")
         elif not info.steps and trial % 2:  # a stub: a new sweep replaces it
-            record_sweep(load_protocol(SMOKE), out, rig=SimulatedRig(seed=3), seed=3)
+            record_sweep(load_protocol(smoke), out, rig=SimulatedRig(seed=3), seed=3)
             outcomes.append("replaced")
         else:
-            assert main(["sweep", str(SMOKE), "--out", str(out), "--resume"]) == 0
+            assert main(["sweep", str(smoke), "--out", str(out), "--resume"]) == 0
             outcomes.append(f"resumed from {len(info.steps)}")
         same_as(out, reference)
     capsys.readouterr()

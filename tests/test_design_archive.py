@@ -9,10 +9,9 @@ same samples and make the very same choices.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -128,48 +127,44 @@ def _samples(path):
 CHILD = r"""
 import sys
 from pathlib import Path
-sys.path.insert(0, sys.argv[2])
+sys.path.insert(0, ARGS[1])
 from test_design_archive import LOOP, PROTOCOL, SEED
 from sysid_jms.batch.design_loop import run_design_loop, simulated_rigs
 fast = simulated_rigs("elbow_mech", seed=SEED, speed=8.0)
 slow = simulated_rigs("elbow_mech", seed=SEED, speed=0.5)  # step 5 on: killed while it plays
-print("ready", flush=True)
 run_design_loop(PROTOCOL, rigs=lambda k: fast(k) if k < 5 else slow(k),
-                archive=Path(sys.argv[1]), seed=SEED, **LOOP)
+                archive=Path(ARGS[0]), seed=SEED, **LOOP)
 """
 
 
 @pytest.mark.slow
-def test_kill_9_during_a_design_run_then_resume_keeps_every_step_and_completes(reference, tmp_path):
+def test_kill_9_during_a_design_run_then_resume_keeps_every_step_and_completes(
+    forker, reference, tmp_path
+):
     """Killed once 5 steps are on disk (the coarse sweep and one designed step), resumed.
 
-    The child plays its first 5 steps at 8 times real time and the rest at half
-    real time (a step of about 3 s then lasts 6 s), so the kill lands in the
-    refit after step 4 or in step 5's play, even on a loaded machine. Every step
-    recorded before the kill is kept byte for byte, and the resumed loop ends
-    with the uninterrupted loop's archive: the same steps, samples, log and stop.
+    The child (forked from the prepared interpreter, tests/forker.py) plays its
+    first 5 steps at 8 times real time and the rest at half real time (a step
+    of about 3 s then lasts 6 s), so the kill lands in the refit after step 4
+    or in step 5's play, even on a loaded machine. Every step recorded before
+    the kill is kept byte for byte, and the resumed loop ends with the
+    uninterrupted loop's archive: the same steps, samples, log and stop.
     """
     ref_path, ref = reference
     out = tmp_path / "design.h5"
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-c", CHILD, str(out), str(ROOT / "tests")]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    pid = forker.start([out, ROOT / "tests"], code=CHILD)
     try:
-        assert proc.stdout.readline().strip() == b"ready"
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
             if out.exists() and len(read_info(out).steps) >= 5:
                 break
-            assert proc.poll() is None, proc.stderr.read().decode()
+            assert not forker.ended(), forker.log.read_text()
             time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=30)
-        proc.stdout.close()
-        proc.stderr.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        code, log = forker.wait()
+    assert code == -signal.SIGKILL, log
     killed = read_info(out)
     assert not killed.complete and killed.abort_reason is None
     n_killed = len(killed.steps)

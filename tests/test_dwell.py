@@ -10,14 +10,13 @@ specimen's model).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
 import os
 import signal
-import subprocess
-import sys
 import time
 
 import h5py
@@ -391,7 +390,7 @@ def test_schema_1_archives_read_as_fixed_and_resume_in_schema_1(tmp_path):
 
 
 def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_archive(
-    tmp_path, capsys
+    forker, tmp_path, capsys
 ):
     """Killed while step 1 dwells beyond its plan, resumed: every step as an uninterrupted sweep's.
 
@@ -420,29 +419,23 @@ def test_kill_9_during_an_adaptive_sweep_then_resume_gives_the_uninterrupted_arc
     extension = (s1.dwell_s - s1.dwell_planned_s) / speed
     assert extension > 0.6  # room for a late poll on a loaded machine
     out = tmp_path / "run.h5"
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "sysid_jms", "sweep", str(protocol_file), "--out", str(out)]
-    cmd += ["--seed", "5", "--speed", str(speed)]
-    proc = subprocess.Popen(
-        cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-    )
+    cmd = ["sweep", protocol_file, "--out", out, "--seed", "5", "--speed", speed]
+    pid = forker.start(cmd)  # `python -m sysid_jms sweep ...`, forked ready (tests/forker.py)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:  # step 0 on disk: step 1 has started
             if out.exists() and len(read_info(out).steps) >= 1:
                 break
-            assert proc.poll() is None, proc.stderr.read().decode()
+            assert not forker.ended(), forker.log.read_text()
             time.sleep(0.02)
         seen = time.monotonic()
         time.sleep(planned_end + 0.2 * extension)
         killed_at = time.monotonic() - seen
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=30)
-        proc.stderr.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+        code, log = forker.wait()
+    assert code == -signal.SIGKILL, log  # killed, not ended
     assert killed_at > planned_end  # into step 1, past its planned window's end
     killed = read_info(out)
     assert not killed.complete and killed.abort_reason is None and len(killed.steps) == 1

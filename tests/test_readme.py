@@ -7,7 +7,7 @@ Every ```bash block of README.md is marked by the comment line before it:
   ``sysid-jms ...`` lines through the CLI's ``main`` in-process (the console
   script is ``main`` too; tests/test_package.py starts it as a process);
 - ``<!-- example: setup -->``: the install, the main job and the tests. They
-  are what ``.ci/run`` and tests/test_batch.py's ``run_dir`` fixture run, so
+  are what ``.ci/run`` and tests/test_batch_run.py's ``run_dir`` fixture run, so
   here they are only checked to be those commands;
 - ``<!-- example: live -->``: a sweep over LSL in real time, which
   tests/test_lsl.py runs against the emulator; here its command lines are
@@ -137,7 +137,7 @@ def test_the_setup_examples_are_what_ci_and_the_run_test_run():
     assert run == (
         ".venv/bin/sysid-jms run protocols/elbow_fe_dedicated.toml "
         "protocols/elbow_fe_decoupled.toml --out runs/elbow"
-    )  # tests/test_batch.py's run_dir fixture runs exactly this job
+    )  # tests/test_batch_run.py's run_dir fixture runs exactly this job
     assert "/runs/" in (ROOT / ".gitignore").read_text().split()
 
 
