@@ -6,6 +6,7 @@ import csv
 import fcntl
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -109,11 +110,20 @@ def test_refit_mixed_folder_fails_bad_files_with_reasons(mixed):
     assert not list(out.glob(".*partial"))
 
 
-def test_refit_is_idempotent_and_force_refits(shelf, tmp_path, capsys):
-    root, good = shelf
+def _done_before(mixed, tmp_path, names):
+    """A copy of the ``mixed`` batch's output folder, and its rows of ``names`` (fitted there)."""
+    done, rows = mixed
     out = tmp_path / "out"
-    first = rows_by_name(refit(good[:2], out, workers=2))
-    stamp = {n: os.stat(Path(r.result_dir) / "FIT.json").st_mtime_ns for n, r in first.items()}
+    shutil.copytree(done, out, symlinks=True)
+    return out, {n: rows[n] for n in names}
+
+
+def test_refit_is_idempotent_and_force_refits(shelf, mixed, tmp_path, capsys):
+    root, good = shelf
+    out, first = _done_before(mixed, tmp_path, ("good0.h5", "good1.h5"))  # fitted by 2 workers
+    stamp = {
+        n: os.stat(out / Path(r.result_dir).name / "FIT.json").st_mtime_ns for n, r in first.items()
+    }
     again = rows_by_name(refit(good[:2], out, workers=1))
     assert {r.status for r in again.values()} == {"skipped"}
     assert {
@@ -448,12 +458,12 @@ def test_an_archive_that_always_kills_its_worker_fails_alone(tmp_path, capsys):
         assert [r["status"] for r in csv.DictReader(fh)] == ["failed", "ok", "ok"]
 
 
-def test_a_forged_fit_json_in_a_result_folder_is_refitted_not_copied(shelf, tmp_path):
+def test_a_forged_fit_json_in_a_result_folder_is_refitted_not_copied(shelf, mixed, tmp_path):
     """Red team: a FIT.json of any types, beside a matching job.json, went into summary.csv."""
     _, good = shelf
-    out = tmp_path / "out"
-    (first,) = refit(good[:1], out, workers=1)
-    fit_json = Path(first.result_dir) / "FIT.json"
+    out, rows = _done_before(mixed, tmp_path, ("good0.h5",))
+    first = rows["good0.h5"]
+    fit_json = out / Path(first.result_dir).name / "FIT.json"
     doc = json.loads(fit_json.read_text())
     doc["parameters"]["k_ant"]["value"] = '=HYPERLINK("http://evil")'
     doc["statistics"]["chi2"] = [1, 2, 3]

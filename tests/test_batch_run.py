@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from batch_common import SHORT
+from browser import CHROMIUM, layout
 from helpers import PROTOCOLS, empty_report_figures
 
 from sysid_jms.acquisition import SimulatedRig
@@ -117,6 +118,20 @@ def test_report_html_is_self_contained_and_complete(run_dir):
     assert quality.count("<tr>") == 1 + 4 * 24
     amplitudes = page.split("<caption>Command and response amplitudes")[1].split("</table>")[0]
     assert amplitudes.count("<tr>") == 1 + 2 * 24 and "CAPPED" in amplitudes
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium (.ci/run installs it)")
+def test_the_report_in_a_browser_shows_its_verdict_and_figures_with_nothing_overlapping(
+    run_dir, tmp_path
+):
+    """The main job's report laid out in Chromium (tests/browser.py).
+
+    That the check can fail is shown in tests/test_report.py.
+    """
+    got = layout((run_dir / "report.html").read_text(), tmp_path)
+    assert got["problems"] == []
+    # tension, position, residuals, family, SNR, the worst steps' traces
+    assert got["boxes"] == 1 and got["figures"] == 6
 
 
 def test_report_command_writes_once_and_needs_a_fit(run_dir, tmp_path, capsys, monkeypatch):

@@ -1,11 +1,13 @@
 """The report as a user sees it: verdict box, figures and tables in a browser and on PDF pages.
 
-The HTML is opened in headless Chromium (Debian's package; ``.ci/run``
-installs it when missing), with a script that measures the laid-out page:
-the verdict box at the top, every figure loaded and shown, nothing wider
-than the window, no two pieces of text on top of each other. The PDF is
-the same HTML printed by WeasyPrint: every page A4, every table within the
-page's content box, headers repeated where a table spans pages.
+The HTML is opened in headless Chromium (tests/browser.py; Debian's package,
+``.ci/run`` installs it when missing), with a script that measures the laid-out
+page: the verdict box at the top, every figure loaded and shown, nothing wider
+than the window, no two pieces of text on top of each other. The main job's
+report is laid out so in tests/test_batch_run.py (one report with real figures
+for both); here the check is shown to fail where it should. The PDF is the same
+HTML printed by WeasyPrint: every page A4, every table within the page's content
+box, headers repeated where a table spans pages.
 """
 
 from __future__ import annotations
@@ -13,13 +15,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
 import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from browser import CHROMIUM, layout
 from helpers import empty_report_figures
 from oracles import direct_solve
 
@@ -29,103 +30,14 @@ from sysid_jms.model import ideal_alpha
 from sysid_jms.model.bandwidth import control_metrics
 from sysid_jms.report import write_report
 from sysid_jms.report.document import build_document
-from sysid_jms.report.render import render_html
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "reports" / "example_FIT.json"
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-_CHECK = r"""
-window.addEventListener("load", function () {
-  const out = {problems: [], figures: 0, boxes: 0};
-  const vw = document.documentElement.clientWidth;
-  if (document.documentElement.scrollWidth > vw + 1)
-    out.problems.push("the page scrolls sideways: " + document.documentElement.scrollWidth);
-  const shown = e => e.checkVisibility() && e.getBoundingClientRect().width > 0;
-  for (const el of document.body.querySelectorAll("*")) {
-    if (shown(el) && el.getBoundingClientRect().right > vw + 1)
-      out.problems.push("wider than the window: " + el.tagName + " " + el.textContent.slice(0, 30));
-  }
-  const box = document.querySelector("section.verdict");
-  out.boxes = document.querySelectorAll("section.verdict").length;
-  if (!box || !shown(box) || box.getBoundingClientRect().top > 400 || box.offsetHeight < 40)
-    out.problems.push("no verdict box at the top");
-  for (const img of document.images) {
-    out.figures += 1;
-    const r = img.getBoundingClientRect();
-    if (!(img.complete && img.naturalWidth > 0 && r.width > 100 && r.height > 100 && shown(img)))
-      out.problems.push("figure not shown: " + img.alt.slice(0, 40));
-  }
-  const tags = "h1,h2,h3,p,caption,figcaption,th,td,summary,img,pre,section";
-  const rects = Array.from(document.body.querySelectorAll(tags)).filter(shown)
-    .map(e => [e, e.getBoundingClientRect()]);
-  for (let i = 0; i < rects.length; i++) {
-    for (let j = i + 1; j < rects.length; j++) {
-      const [a, ra] = rects[i], [b, rb] = rects[j];
-      if (a.contains(b) || b.contains(a)) continue;
-      const ox = Math.min(ra.right, rb.right) - Math.max(ra.left, rb.left);
-      const oy = Math.min(ra.bottom, rb.bottom) - Math.max(ra.top, rb.top);
-      if (ox > 1 && oy > 1)
-        out.problems.push("overlap: " + a.tagName + " '" + a.textContent.slice(0, 30) +
-                          "' / " + b.tagName + " '" + b.textContent.slice(0, 30) + "'");
-    }
-  }
-  const pre = document.createElement("pre");
-  pre.id = "layout-check";
-  pre.textContent = JSON.stringify(out);
-  document.body.appendChild(pre);
-});
-"""
-
-
-def layout(page: str, tmp_path: Path, width: int = 1100) -> dict:
-    """Lay the page out in headless Chromium and return what the check script measured."""
-    path = tmp_path / "page.html"
-    path.write_text(page.replace("</body>", f"<script>{_CHECK}</script></body>"), "utf-8")
-    proc = subprocess.run(
-        [
-            CHROMIUM,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-quic",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            f"--user-data-dir={tmp_path / 'profile'}",
-            f"--window-size={width},900",
-            "--virtual-time-budget=10000",
-            "--dump-dom",
-            path.as_uri(),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    found = re.search(r'<pre id="layout-check">(.*?)</pre>', proc.stdout, re.S)
-    assert found, proc.stderr[-2000:]
-    return json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&"))
 
 
 @pytest.fixture(scope="module")
 def example():
     return FitResult.read_json(EXAMPLE)
-
-
-@pytest.fixture(scope="module")
-def example_html(example):
-    return render_html(build_document([("example", example)]))
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium (.ci/run installs it)")
-def test_the_report_in_a_browser_shows_its_verdict_and_figures_with_nothing_overlapping(
-    example_html, tmp_path
-):
-    got = layout(example_html, tmp_path)
-    assert got["problems"] == []
-    # tension, position, residuals, family, SNR, the worst steps' traces
-    assert got["boxes"] == 1 and got["figures"] == 6
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no chromium (.ci/run installs it)")
