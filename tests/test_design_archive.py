@@ -208,9 +208,10 @@ dwell_s = [1.0]
 """
 
 
-def design_protocol(tmp_path, table=DESIGN_TABLE, name="designed"):
+def design_protocol(tmp_path, table=DESIGN_TABLE, name="designed", sample_rate_hz=5000.0):
     text = PROTOCOL_FILE.read_text().replace('name = "elbow_fe_decoupled"', f'name = "{name}"')
     text = text.replace("start_hz = 1.0", "start_hz = 4.0")
+    text = text.replace("sample_rate_hz = 5000.0", f"sample_rate_hz = {sample_rate_hz}")
     path = tmp_path / f"{name}.toml"
     path.write_text(text + table)
     return path
@@ -224,7 +225,9 @@ def test_run_plays_a_design_protocol_resumes_it_and_writes_archive_frf_fit_and_r
 
     The first run's rig fails to open at step 5 (exit code 3, the 5 steps
     kept, the archive incomplete); ``run --resume`` keeps them byte for byte,
-    plays on until the budget and writes the outputs.
+    plays on until the budget and writes the outputs. Sampled at 1 kHz: the
+    job's files and its resume do not depend on the rate, and it is a fifth of
+    the samples to simulate and estimate.
     """
     from helpers import empty_report_figures
 
@@ -241,7 +244,7 @@ def test_run_plays_a_design_protocol_resumes_it_and_writes_archive_frf_fit_and_r
             raise RigError("the rig did not answer")
         return real(spec, override=override, seed=seed)
 
-    protocol = design_protocol(tmp_path)
+    protocol = design_protocol(tmp_path, sample_rate_hz=1000.0)
     out = tmp_path / "run"
     monkeypatch.setattr(design_run, "open_rig", failing)
     assert main(["run", str(protocol), "--out", str(out), "--seed", "2"]) == 3
