@@ -21,8 +21,18 @@ from sysid_jms.frf import estimate_archive
 
 @pytest.fixture(scope="module")
 def native(tmp_path_factory):
-    path = tmp_path_factory.mktemp("imp") / "native.h5"
-    record_sweep(load_protocol(PROTOCOLS / "smoke.toml"), path, rig=SimulatedRig(seed=8))
+    """A sweep of the smoke protocol recorded here, sampled at 1 kHz.
+
+    What is imported from it does not depend on the rate; at 1 kHz it is a
+    fifth of the rows that each test writes to a CSV or MAT file and reads back.
+    """
+    folder = tmp_path_factory.mktemp("imp")
+    text = (PROTOCOLS / "smoke.toml").read_text()
+    assert "sample_rate_hz = 5000.0" in text
+    protocol = folder / "smoke.toml"
+    protocol.write_text(text.replace("sample_rate_hz = 5000.0", "sample_rate_hz = 1000.0"))
+    path = folder / "native.h5"
+    record_sweep(load_protocol(protocol), path, rig=SimulatedRig(seed=8))
     return path
 
 
