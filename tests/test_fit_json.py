@@ -95,6 +95,18 @@ def no_png(monkeypatch):
     monkeypatch.setattr(render, "_png", lambda fig: "")
 
 
+@pytest.fixture(scope="module")
+def one_blocks():
+    """The report's blocks of ONE, built once (the slow part of a report, seconds)."""
+    return render.build_document([("FIT", FitResult.from_dict(copy.deepcopy(ONE)))])
+
+
+@pytest.fixture
+def built_once(monkeypatch, no_png, one_blocks):
+    """Reports of ONE write the blocks built once: for tests of the files around a report."""
+    monkeypatch.setattr(render, "build_document", lambda fits, **kwargs: one_blocks)
+
+
 # --- version 1 reads, as it is ------------------------------------------------------------
 
 
@@ -564,7 +576,7 @@ def test_write_json_read_only_or_full_disk_gives_one_line(
     ],
 )
 def test_report_read_only_or_full_disk_gives_one_line(
-    capsys, tmp_path, monkeypatch, no_png, suffix, target, patch, needle
+    capsys, tmp_path, monkeypatch, built_once, suffix, target, patch, needle
 ):
     source = tmp_path / "in" / "FIT.json"
     source.parent.mkdir()
@@ -606,7 +618,7 @@ def test_report_never_overwrites_nor_follows_a_symlink(capsys, tmp_path):
     assert "no folder" in one_error_line(capsys)
 
 
-def test_report_file_appearing_meanwhile_is_kept(tmp_path, monkeypatch, no_png):
+def test_report_file_appearing_meanwhile_is_kept(tmp_path, monkeypatch, built_once):
     (tmp_path / "in").mkdir()
     source = dump(tmp_path / "in", ONE)
     out = tmp_path / "r.html"
