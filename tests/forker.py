@@ -112,7 +112,8 @@ class Forker:
         """Return the child's exit code (negative: the signal that ended it) and its output."""
         code = int(self._line(timeout))
         self._running = False
-        return code, self.log.read_text(errors="replace")
+        # a child killed at once may not have opened its log yet
+        return code, self.log.read_text(errors="replace") if self.log.exists() else ""
 
     def ended(self):
         """Whether the child started last has ended (its exit code is waiting to be read)."""

@@ -155,15 +155,6 @@ def snapshot(path):
     return out
 
 
-def _at_1khz(path, folder):
-    """The protocol at ``path`` sampled at 1 kHz (the same steps, a fifth of the samples)."""
-    text = path.read_text()
-    assert "sample_rate_hz = 5000.0" in text
-    out = folder / path.name
-    out.write_text(text.replace("sample_rate_hz = 5000.0", "sample_rate_hz = 1000.0"))
-    return out
-
-
 def test_kill_9_mid_sweep_then_info_and_resume(forker, tmp_path):
     """A sweep process killed after a few of its 24 steps, read while it writes, resumed.
 
@@ -171,7 +162,7 @@ def test_kill_9_mid_sweep_then_info_and_resume(forker, tmp_path):
     as ``python -m sysid_jms sweep`` would run it, at 40 times real time.
     """
     out = tmp_path / "run.h5"
-    protocol = _at_1khz(PROTOCOLS / "elbow_fe_decoupled.toml", tmp_path)
+    protocol = PROTOCOLS / "elbow_fe_decoupled.toml"
     pid = forker.start(["sweep", protocol, "--out", out, "--seed", "11", "--speed", "40"])
     seen = []
     try:
@@ -416,18 +407,10 @@ def same_as(path, reference):
 
 
 @pytest.mark.slow
-def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(forker, tmp_path, capsys):
-    """15 sweeps of the smoke protocol at 1 kHz, each killed at a moment drawn with a fixed seed.
-
-    Every third within milliseconds of the archive's creation, the others
-    anywhere in a whole sweep's duration; each archive left opens, and a resume
-    (or, for a stub, a new sweep) ends with the uninterrupted sweep's samples.
-    """
-    smoke = _at_1khz(SMOKE, tmp_path)
-    reference = tmp_path / "reference.h5"
-    record_sweep(load_protocol(smoke), reference, rig=SimulatedRig(seed=3), seed=3)
-    reference = {s.index: read_step(reference, s.index) for s in read_info(reference).steps}
-    sweep = ["sweep", smoke, "--seed", "3", "--speed", "40", "--out"]
+def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(
+    forker, reference, tmp_path, capsys
+):
+    sweep = ["sweep", SMOKE, "--seed", "3", "--speed", "40", "--out"]
     began = time.monotonic()
     code, log = forker.run([*sweep, tmp_path / "whole.h5"])
     length = time.monotonic() - began
@@ -458,10 +441,10 @@ def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(forker, t
         if info.complete:
             outcomes.append("complete")
         elif not info.steps and trial % 2:  # a stub: a new sweep replaces it
-            record_sweep(load_protocol(smoke), out, rig=SimulatedRig(seed=3), seed=3)
+            record_sweep(load_protocol(SMOKE), out, rig=SimulatedRig(seed=3), seed=3)
             outcomes.append("replaced")
         else:
-            assert main(["sweep", str(smoke), "--out", str(out), "--resume"]) == 0
+            assert main(["sweep", str(SMOKE), "--out", str(out), "--resume"]) == 0
             outcomes.append(f"resumed from {len(info.steps)}")
         same_as(out, reference)
     capsys.readouterr()
