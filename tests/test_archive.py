@@ -105,7 +105,9 @@ def test_info_json(smoke_archive, capsys):
 
 
 def test_safety_abort_is_archived_and_reported(tmp_path, capsys):
-    text = protocol_text(pretension=40.0, tension=10.0, max_tension=55.0)
+    text = protocol_text(pretension=40.0, tension=10.0, max_tension=55.0).replace(
+        "[limits]\n", "[limits]\nmax_agonist_tension_n = 200.0\n"
+    )  # the measured tension's limit is the one tested (the agonist's is its own, above)
     protocol_file = tmp_path / "tight.toml"
     protocol_file.write_text(text)
     rig = SimulatedRig()

@@ -24,15 +24,19 @@ from sysid_jms.model.elbow_sim import simulate_batch
 QUIET = SensorModel.ideal()
 
 
-@pytest.fixture(scope="module")
-def sequence():
-    return build_sequence(load_protocol(PROTOCOLS / "elbow_fe_decoupled.toml"))
-
-
 def with_limits(sequence, **limits):
     proto = sequence.protocol
     proto = dataclasses.replace(proto, limits=dataclasses.replace(proto.limits, **limits))
     return dataclasses.replace(sequence, protocol=proto)
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    # the elbow holds 96-191 N in its agonist over 30-110 deg at 40 N (docs/elbow.md); the
+    # single-angle protocol's default agonist limit, its max_tension_n of 100 N, would refuse
+    # 90 deg
+    seq = build_sequence(load_protocol(PROTOCOLS / "elbow_fe_decoupled.toml"))
+    return with_limits(seq, max_agonist_tension_n=300.0)
 
 
 def at_angle(sequence, angle_deg):
