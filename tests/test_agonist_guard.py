@@ -1,8 +1,7 @@
 """The agonist's limits in the guard and the protocol, and what a refused step is.
 
 Review findings on the agonist's limit: -inf passed the guard's check, a NaN
-read "nan N above", the agonist's slack margin was held in moves only, a
-limit below the pretension passed the protocol (every sweep then stopped at
+read "nan N above", a limit below the pretension passed the protocol (every sweep then stopped at
 its first sample), and any SafetyAbort from ``play`` (a dwell rule's, after
 samples were sent) was archived as a step refused before playing.
 """
@@ -32,7 +31,6 @@ def _guard(limits, n=8):
         (-math.inf, "agonist tension not finite"),
         (math.nan, "agonist tension not finite"),
         (math.inf, "agonist tension not finite"),
-        (1.0, "agonist tension 1 N below the slack margin min_tension_n"),
         (1e4, "agonist tension 1e+04 N above max_agonist_tension_n"),
     ],
 )

@@ -626,7 +626,7 @@ def test_run_across_angles_writes_a_fit_per_angle(tmp_path, monkeypatch, capsys)
 
 def test_angles_that_share_a_file_name_or_a_design_table_are_refused(tmp_path):
     """Angles whose FIT file names collide (%g) would leave one unfitted: refused at parse."""
-    with pytest.raises(ProtocolError, match="too close to 90.0"):
+    with pytest.raises(ProtocolError, match="within 0.01 deg of 90.0"):
         parse_protocol(angle_protocol("[90.0, 90.00001]"))
     designed = angle_protocol("[40, 80]") + '\n[design]\ntarget = "lfp"\nwidth = 1e-3\n'
     with pytest.raises(ProtocolError, match="cannot be combined"):

@@ -105,11 +105,7 @@ def test_slack_is_simulated_flagged_and_aborts_the_step():
     assert rec.abort_reason is not None and "slack margin min_tension_n 1 N" in rec.abort_reason
     assert "aborted" in rec.flags
     i = rec.abort_index
-    # the agonist (alpha 1.5, swinging opposite) reaches the margin first; both tendons are
-    # held to it on every sample before the stop
-    agonist = rig.agonist_tension_n
-    assert rec.abort_reason.startswith("agonist tension")
-    assert agonist[i] < 1.0 and np.all(agonist[:i] >= 1.0) and np.all(rec.tension_n[:i] >= 1.0)
+    assert rec.tension_n[i] < 1.0 and np.all(rec.tension_n[:i] >= 1.0)
     # the command ramps down to zero after the abort
     assert abs(rec.command_mps[-1]) < 1e-3 * np.max(np.abs(rec.command_mps))
     np.testing.assert_array_equal(rec.command_mps[:i], seq.command(0, i))

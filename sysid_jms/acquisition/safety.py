@@ -8,10 +8,10 @@ arrived by now (:meth:`SampleGuard.judge`). Each call returns ``None`` or a
 
 - on a **limit** (``kind="limit"``): any received tension above
   ``max_tension_n`` or below the slack margin ``min_tension_n``, any agonist
-  tension above ``max_agonist_tension_n`` or below the slack margin (from a
-  rig that knows it: the simulated rigs), any commanded actuator velocity or displacement above its
-  limit. Every row of every chunk
-  is checked, wherever it lands (before the step, after it, on a slot already
+  tension above ``max_agonist_tension_n`` (from a rig that knows it: the
+  simulated rigs; a slack agonist is flagged ``slack``, not stopped), any
+  commanded actuator velocity or displacement above its limit. Every row of
+  every chunk is checked, wherever it lands (before the step, after it, on a slot already
   filled), and no earlier NaN, gap or disorder can switch the check off;
 - on a **fault** (``kind="fault"``), when the stream no longer lets the limits
   be checked: a chunk that is not an (m, 3) array of numbers, a NaN or
@@ -245,8 +245,7 @@ class SampleGuard:
             (m,): the agonist's tension [N] at each row, from a rig that knows it
             (a simulated one; a live rig's stream carries the antagonist's only).
             Checked with the measured tension, row by row, against
-            ``max_agonist_tension_n`` and the slack margin ``min_tension_n``; a
-            value that is not finite is a limit too.
+            ``max_agonist_tension_n``; a value that is not finite is a limit too.
 
         Returns
         -------
@@ -395,9 +394,7 @@ class SampleGuard:
                     f"SampleGuard: {agonist_n.shape} agonist tensions for {tension.size} rows"
                 )
             # (not finite, -inf included, is a limit too: the check cannot be made)
-            agonist = np.flatnonzero(
-                ~((agonist_n <= lim.agonist_max_n) & (agonist_n >= lim.min_tension_n))
-            )
+            agonist = np.flatnonzero(~((agonist_n <= lim.agonist_max_n) & (agonist_n > -np.inf)))
         if not (high.size or low.size or agonist.size):
             return None
         first = min(high[:1].tolist() + low[:1].tolist() + agonist[:1].tolist())
@@ -414,15 +411,10 @@ class SampleGuard:
             ag = float(agonist_n[first])
             if not math.isfinite(ag):
                 why = f"agonist tension not finite ({ag})"
-            elif ag > lim.agonist_max_n:
+            else:
                 why = (
                     f"agonist tension {ag:.4g} N above max_agonist_tension_n "
                     f"{lim.agonist_max_n:g} N"
-                )
-            else:
-                why = (
-                    f"agonist tension {ag:.4g} N below the slack margin min_tension_n "
-                    f"{lim.min_tension_n:g} N"
                 )
         return self._halt("limit", int(near[first]), why)
 

@@ -127,8 +127,13 @@ def load_fits(sources: Sequence[str | Path]) -> list[tuple[str, FitResult]]:
     FitError
         If a FIT.json is not valid (the message names the file and key path).
     """
+    return _read_fits(fit_paths(sources))
+
+
+def _read_fits(paths: Sequence[Path]) -> list[tuple[str, FitResult]]:
+    """Read FIT files (:func:`load_fits`, the sources' files already found)."""
     fits = []
-    for path in fit_paths(sources):
+    for path in paths:
         if path.name == "FIT.json":
             title = path.absolute().parent.name or "FIT.json"
         else:
@@ -267,7 +272,7 @@ def write_report(
     if not out.parent.is_dir():
         raise InputFileError(f"cannot write {str(out)!r}: no folder {str(out.parent)!r}")
     paths = fit_paths(sources)
-    fits = load_fits(paths)
+    fits = _read_fits(paths)
     if len(fits) > 1 and all(f.operating_point is not None for _, f in fits):
         # one per angle: the page across them (from the fits read here); with no fit
         # giving a point of the schedule, each fit's report, whose verdict says why (as run)
