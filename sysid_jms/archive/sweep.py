@@ -277,7 +277,7 @@ def _stop(
     if isinstance(cause, Recording):
         why, fault = cause.abort_reason or "", cause.abort_kind == "fault"
         done = "the command was ramped down to zero"
-    else:
+    else:  # a refusal is a safety stop: nothing was sent
         why, fault = cause.reason, False
         done = "nothing of the step was played"
     stopped = RigFault if fault else SafetyAbort
@@ -286,7 +286,7 @@ def _stop(
         if isinstance(cause, Recording):
             writer.write_abort(step, cause)
         else:
-            writer.write_refused(step, why, kind="fault" if fault else "limit")
+            writer.write_refused(step, why, kind="limit")
     except ArchiveError as exc:  # a full disk must not hide why the rig stopped
         raise stopped(why, step.index, f"{done}, but could not record the cause ({exc})") from None
     raise stopped(why, step.index, f"{done} and records the cause")

@@ -276,13 +276,12 @@ def write_report(
     if len(fits) > 1 and all(f.operating_point is not None for _, f in fits):
         # one per angle: the page across them (from the fits read here); with no fit
         # giving a point of the schedule, each fit's report, whose verdict says why (as run)
-        read = [f for _, f in fits]
         try:
-            schedule_inputs([(p.name, r) for p, r in zip(paths, read, strict=True)]).schedule()
+            build = _angles_build(paths, [f for _, f in fits], ())
         except FitError:
             pass
         else:
-            return write_angles_report(paths, out, fmt=fmt, fits=read)
+            return _write_blocks(build, out, fmt, [str(p) for p in paths])
     folders = [p.parent for p in paths]
     return _write_blocks(
         lambda: build_document(fits, db=db, folders=folders), out, fmt, [str(p) for p in paths]
@@ -346,6 +345,14 @@ def write_angles_report(
     if os.path.lexists(out):
         raise InputFileError(f"{str(out)!r} already exists; refusing to overwrite it")
     read = fits if fits is not None else [r for _, r in load_fits(sources)]
+    build = _angles_build(sources, read, check)
+    return _write_blocks(build, out, fmt, [str(s) for s in sources])
+
+
+def _angles_build(
+    sources: Sequence[str | Path], read: Sequence[FitResult], check: Sequence[Any]
+) -> Callable[[], list[Block]]:
+    """Give the builder of the report across angles; FitError if no fit gives a point."""
     inputs = schedule_inputs([(Path(src).name, r) for src, r in zip(sources, read, strict=True)])
     schedule = inputs.schedule()
     named = [(Path(src).stem, r) for src, r in zip(sources, read, strict=True)]
@@ -357,4 +364,4 @@ def write_angles_report(
         blocks += [Block("text", f"Not in the schedule: {line}") for line in inputs.skipped]
         return blocks + build_document(named, folders=folders)[1:]
 
-    return _write_blocks(build, out, fmt, [str(s) for s in sources])
+    return build
