@@ -196,9 +196,8 @@ def open_hdf5_fd(
     """
     if not looks_like_hdf5(fd):
         raise error(f"{label} is not a readable HDF5 file")
-    reader = GuardedFile(fd, read_only=True)
     try:
-        f = h5py.File(reader, "r", locking=False)
+        f = h5py.File(GuardedFile(fd, read_only=True), "r", locking=False)
     except (OSError, RuntimeError, ValueError) as exc:
         raise error(f"{label} is not a readable HDF5 file ({short_reason(exc)})") from None
     try:

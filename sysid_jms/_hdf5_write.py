@@ -1,11 +1,17 @@
-"""Writing HDF5 files so that a failed write (a full or read-only disk) is one error, never a crash.
+"""Writing HDF5 files so that a kill leaves a committed file and a failed write is one error.
 
-HDF5 does not survive a failed write: the dataset or file close that follows
-can crash the process (a full disk ended sweeps with a segmentation fault).
-h5py therefore reads and writes through a :class:`GuardedFile` (a file object
-on a descriptor), which keeps the first failed write from HDF5 and reports it
-afterwards; :class:`HDF5Writer` checks it after each HDF5 call. Readers use a
-read-only :class:`GuardedFile` too (see :func:`sysid_jms._hdf5.open_hdf5_fd`).
+h5py reads and writes through a :class:`GuardedFile` (a file object on a
+descriptor). HDF5's writes stay in memory until :meth:`HDF5Writer.flush`
+commits them through a redo log (:mod:`sysid_jms._wal`), so a process killed
+at any moment leaves the file of its last commit, never a torn one.
+
+HDF5 does not survive a failed write either: the dataset or file close that
+follows can crash the process (a full disk ended sweeps with a segmentation
+fault). A commit that fails (a full or read-only disk) is kept and reported
+once, HDF5 never sees it, and the file keeps the commit before;
+:class:`HDF5Writer` checks it after each HDF5 call. Readers use a read-only
+:class:`GuardedFile` too (see :func:`sysid_jms._hdf5.open_hdf5_fd`), which
+reads through a committed log that a kill left, changing nothing.
 
 :meth:`HDF5Writer.create_new` is the one way a new HDF5 file is created:
 exclusively (``O_EXCL``), never through a symlink (``O_NOFOLLOW``), with the
@@ -23,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import h5py
+
+from . import _wal
 
 __all__ = ["GuardedFile", "HDF5Writer", "lock_exclusive"]
 
@@ -50,13 +58,25 @@ def lock_exclusive(fd: int) -> None:
 
 
 class GuardedFile(io.RawIOBase):
-    """A file object through which h5py writes, that never lets HDF5 see a failed write.
+    """The file object through which h5py reads and writes: commits are atomic, failures kept.
 
-    The first failed write (ENOSPC, EFBIG, EROFS, EIO) is kept in
-    :attr:`error`, and it and every later write and truncate are dropped while
-    reported as done, so HDF5's state stays consistent and closing is safe;
-    the file keeps what was written before the failure. The caller checks
-    :attr:`error` after each HDF5 call (see :class:`HDF5Writer`).
+    Nothing HDF5 writes reaches the file until :meth:`commit`: writes are kept
+    in a :class:`~sysid_jms._wal.Overlay` that reads see, and a commit makes
+    them one transaction through a redo log (see :mod:`sysid_jms._wal`), so a
+    process killed at any moment leaves the file of a commit. Opening a file
+    that ends in a committed log replays it (read-write) or reads through it
+    (read-only, changing nothing).
+
+    The first failed commit (ENOSPC, EFBIG, EROFS, EIO) is kept in
+    :attr:`error`; the writes stay in memory, so HDF5's state stays
+    consistent and closing is safe, and no later commit is tried: the file
+    keeps the last commit before the failure. The caller checks :attr:`error`
+    after each HDF5 call (see :class:`HDF5Writer`).
+
+    Raises
+    ------
+    OSError
+        If a committed log found at opening cannot be replayed.
     """
 
     def __init__(self, fd: int, *, read_only: bool = False) -> None:
@@ -64,10 +84,24 @@ class GuardedFile(io.RawIOBase):
         self._fd = fd
         self._pos = 0
         self._read_only = read_only
-        self._dropped: list[tuple[int, bytes]] = []
         self.error: OSError | None = None
-        #: End of the furthest write so far (where HDF5's next new data goes, roughly).
-        self.high_water = 0
+        log = _wal.find_log(fd)
+        if log is not None and not read_only:
+            _wal.apply(fd, log)  # a kill left a committed log: complete the commit
+        self._overlay = _wal.Overlay(self._read_committed, os.fstat(fd).st_size)
+        if log is not None and read_only:
+            self._overlay.load(log)
+        #: Whether a committed log was found when the file was opened (replayed or read through).
+        self.replayed = log is not None
+
+    def _read_committed(self, view: memoryview, offset: int) -> None:
+        done = 0
+        while done < len(view):
+            n = os.preadv(self._fd, [view[done:]], offset + done)
+            if n == 0:
+                view[done:] = bytes(len(view) - done)
+                return
+            done += n
 
     def readable(self) -> bool:  # noqa: D102
         return True
@@ -81,7 +115,7 @@ class GuardedFile(io.RawIOBase):
         elif whence == os.SEEK_CUR:
             self._pos += offset
         else:
-            self._pos = os.fstat(self._fd).st_size + offset
+            self._pos = self._overlay.size + offset
         return self._pos
 
     def tell(self) -> int:  # noqa: D102
@@ -92,48 +126,45 @@ class GuardedFile(io.RawIOBase):
 
     def readinto(self, buffer: Any) -> int:  # noqa: D102
         view = memoryview(buffer).cast("B")
-        n = os.preadv(self._fd, [view], self._pos)
-        if self._dropped:  # what HDF5 wrote after a failure: it reads back what it wrote
-            view[n:] = bytes(len(view) - n)
-            n = len(view)
-            start, stop = self._pos, self._pos + n
-            for at, data in self._dropped:
-                lo, hi = max(at, start), min(at + len(data), stop)
-                if lo < hi:
-                    view[lo - start : hi - start] = data[lo - at : hi - at]
-        self._pos += n
-        return n
+        self._overlay.read(view, self._pos)  # past the end: zeros, as HDF5's own drivers read
+        self._pos += len(view)
+        return len(view)
 
     def write(self, data: Any) -> int:  # noqa: D102
         if self._read_only:
             raise OSError(errno.EBADF, "file opened read-only")
         view = memoryview(data).cast("B")
-        if self.error is None:
-            try:
-                done = 0
-                while done < len(view):
-                    done += os.pwrite(self._fd, view[done:], self._pos + done)
-            except OSError as exc:
-                self.error = exc
-        if self.error is not None:
-            self._dropped.append((self._pos, bytes(view)))
+        self._overlay.write(view, self._pos)
         self._pos += len(view)
-        self.high_water = max(self.high_water, self._pos)
         return len(view)
 
     def truncate(self, size: int | None = None) -> int:  # noqa: D102
         if self._read_only:
             raise OSError(errno.EBADF, "file opened read-only")
         size = self._pos if size is None else size
-        if self.error is None:
-            try:
-                os.ftruncate(self._fd, size)
-            except OSError as exc:
-                self.error = exc
+        self._overlay.truncate(size)
         return size
 
     def flush(self) -> None:  # noqa: D102
         return None
+
+    def commit(self, *, durable: bool = False) -> None:
+        """Make everything written since the last commit part of the file, atomically.
+
+        After a failure (kept in :attr:`error`, not raised) nothing is committed again.
+        """
+        if self._read_only or self.error is not None:
+            return
+        try:
+            if not self._overlay:
+                if durable:
+                    os.fsync(self._fd)
+                return
+            _wal.commit(self._fd, *self._overlay.transaction(), durable=durable)
+        except OSError as exc:
+            self.error = exc
+            return
+        self._overlay.committed()
 
 
 class HDF5Writer:
@@ -161,8 +192,8 @@ class HDF5Writer:
 
     def __init__(self, fd: int, *, create: bool) -> None:
         self.fd = fd
-        self.guard = GuardedFile(fd)
         try:
+            self.guard = GuardedFile(fd)
             self.file = h5py.File(self.guard, "w" if create else "r+", locking=False)
         except BaseException:
             os.close(fd)
@@ -198,29 +229,16 @@ class HDF5Writer:
             raise self.guard.error
 
     def flush(self) -> None:
-        """Flush HDF5's buffers to the file; raise the OSError of a failed write."""
+        """Flush HDF5's buffers and commit them atomically; raise the OSError of a failed commit."""
         self.file.flush()
+        self.guard.commit()
         self.check()
 
-    def reserve(self, nbytes: int) -> None:
-        """Allocate ``nbytes`` more on disk, so that a full disk fails here, before HDF5 writes.
-
-        Raises
-        ------
-        OSError
-            ENOSPC, EFBIG, ... (a file system that cannot preallocate is not an error).
-        """
-        try:  # from the end of what HDF5 wrote: an earlier reservation's unused tail counts
-            os.posix_fallocate(self.fd, self.guard.high_water, max(int(nbytes), 1))
-        except OSError as exc:
-            if exc.errno in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
-                return
-            raise
-
     def sync(self) -> None:
-        """Flush, then force the file's content to disk (fsync)."""
-        self.flush()
-        os.fsync(self.fd)
+        """Flush, commit, and force the commit to disk (``fdatasync`` and ``fsync``)."""
+        self.file.flush()
+        self.guard.commit(durable=True)
+        self.check()
 
     def close(self) -> OSError | None:
         """Close the file and its descriptor; never raises.
@@ -228,11 +246,12 @@ class HDF5Writer:
         Returns
         -------
         OSError or None
-            The first write that failed (then everything after it was dropped).
+            The first commit that failed (then nothing after it reached the file).
         """
         if self.fd >= 0:
             with contextlib.suppress(Exception):
                 self.file.close()
+            self.guard.commit(durable=True)  # what closing wrote; nothing after a failure
             with contextlib.suppress(Exception):
                 self.guard.close()
             with contextlib.suppress(OSError):

@@ -457,7 +457,7 @@ def test_kill_9_at_random_moments_leaves_archives_that_open_and_resume(
 def test_a_full_disk_ends_a_sweep_with_one_line_and_keeps_its_steps(forker, reference, tmp_path):
     """Red team: ENOSPC during a sweep ended in a segmentation fault (exit 139)."""
     kept = []
-    for limit in (4_000, 300_000, 1_500_000):
+    for limit in (4_000, 600_000, 1_000_000):
         out = tmp_path / f"run{limit}.h5"
         code, log = forker.run(["sweep", SMOKE, "--out", out, "--seed", "3"], fsize=limit)
         errors = [line for line in log.splitlines() if line.startswith("error: ")]
@@ -509,9 +509,6 @@ def test_a_full_disk_fails_imports_and_frf_files_with_one_line(
 
 def test_a_failed_write_breaks_the_writer_once_and_keeps_the_steps(tmp_path, monkeypatch):
     """Any write error (here EBADF from a read-only descriptor, as EROFS would be) is one line."""
-    from sysid_jms._hdf5_write import HDF5Writer
-
-    monkeypatch.setattr(HDF5Writer, "reserve", lambda self, n: None)  # the write itself fails
     path = tmp_path / "run.h5"
     seq = build_sequence(load_protocol(SMOKE))
     rig = SimulatedRig(seed=1)

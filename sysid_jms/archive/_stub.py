@@ -27,6 +27,7 @@ import h5py
 
 from .._files import describe_os_error, open_regular, publish
 from .._hdf5 import HDF5_SIGNATURE
+from .._hdf5_write import GuardedFile
 from ..exceptions import ArchiveError
 from .reader import _label, being_written, read_info
 
@@ -75,7 +76,10 @@ def stub_reason(path: Path) -> str | None:
 def _opens_as_hdf5(path: Path) -> bool:
     """Return whether HDF5 can open the file at all (its superblock and root group)."""
     try:
-        with open_regular(path, error=ArchiveError) as fh, h5py.File(fh, "r", locking=False):
+        with (
+            open_regular(path, error=ArchiveError) as fh,
+            h5py.File(GuardedFile(fh.fileno(), read_only=True), "r", locking=False),
+        ):
             return True
     except (OSError, RuntimeError, ValueError):  # ArchiveError is an OSError
         return False

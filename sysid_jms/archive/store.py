@@ -398,11 +398,6 @@ class ArchiveWriter:
             )
             ds.attrs["units"] = CHANNEL_UNITS[name]
 
-    def _reserve(self, recording: Recording) -> None:
-        """Allocate room for a step first, so that a full disk fails before HDF5 writes it."""
-        raw = 8 * recording.n_samples * len(CHANNELS)
-        self._h.reserve(raw + raw // 64 + (256 << 10))
-
     def write_step(
         self,
         step: Step,
@@ -436,7 +431,6 @@ class ArchiveWriter:
             )
         self._usable()
         try:
-            self._reserve(recording)
             group = self._f["steps"].create_group(f"{step.index:04d}")
             self._write_channels(group, recording)
             a = group.attrs
@@ -512,7 +506,6 @@ class ArchiveWriter:
         self._usable()
         kind = recording.abort_kind or "limit"
         try:
-            self._reserve(recording)
             group = self._f.create_group("abort")
             self._write_channels(group, recording)
             group.attrs["step"] = step.index
