@@ -52,6 +52,7 @@ import numpy as np
 from .._files import describe_os_error, staged_path
 from .._hdf5 import open_hdf5_fd
 from .._hdf5_write import HDF5Writer, lock_exclusive
+from .._wal import Committed
 from ..acquisition import CHANNEL_UNITS, CHANNELS, Recording
 from ..exceptions import ArchiveError
 from ..excitation import Protocol, Step
@@ -463,7 +464,11 @@ class ArchiveWriter:
                     a[f"{HOLD_PREFIX}{key}"] = value
             self._h.flush()
             a["complete"] = True  # last: a reader ignores a step without it
-            self._h.flush()
+            try:
+                self._h.flush()
+            except Committed:  # the step's last commit holds, though it was not applied
+                self._done += 1
+                raise
         except OSError as exc:
             raise self._broken(exc) from None
         self._done += 1
