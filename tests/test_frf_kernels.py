@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from sysid_jms.frf import noise, regression, steady
+from sysid_jms.frf import regression, shape, steady
 from sysid_jms.frf.flags import clipped_rows
 
 
@@ -59,7 +59,7 @@ def test_the_ar_filters_equal_yule_walker_at_the_aic_order():
         ok = np.ones(bins, dtype=bool)
         ok[0] = ok[-1] = False
         ok[rng.choice(np.arange(1, bins - 1), 40, replace=False)] = False
-        filters, aic = noise._ar_fit(power, noise._gap_fill(ok), 20)
+        filters, aic = shape.ar_fit(power, shape.gap_fill(np.broadcast_to(ok, power.shape)), 20)
         idx = np.arange(bins)
         for row in range(2):
             filled = np.interp(idx, idx[ok], power[row, ok])
@@ -98,8 +98,8 @@ def test_the_shape_at_a_few_bins_equals_the_filter_response_summed_term_by_term(
         return sine ** (-2.0 * d[row]) / abs(response) ** 2
 
     want = np.array([[reference(r, k) for k in at] for r in range(2)])
-    np.testing.assert_allclose(noise._shape_at(a, d, bins, at), want, rtol=1e-11)
-    np.testing.assert_allclose(noise._shape_at(a, d, bins, None)[:, at], want, rtol=1e-11)
+    np.testing.assert_allclose(shape.shape_at(a, d, bins, at), want, rtol=1e-11)
+    np.testing.assert_allclose(shape.shape_at(a, d, bins, None)[:, at], want, rtol=1e-11)
 
 
 def test_a_residual_in_blocks_equals_one_product():

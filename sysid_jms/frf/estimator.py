@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Generator, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from . import steady
 from .depletion import kept_exact, kept_uniform
 from .flags import clipped_rows, distortion
-from .noise import local_noise, noise_band_hz, phasor_covariance, weights_gram
+from .noise import NoiseRequest, local_noise_many, noise_band_hz, phasor_covariance, weights_gram
 from .regression import fit, make_basis, phasors, residual
 from .settings import EstimatorSettings
 from .transient import ringing_start
@@ -45,6 +45,14 @@ __all__ = [
     "estimate_steps",
     "prepare_plans",
 ]
+
+
+#: A step's estimate, written as one sequence: it yields each residual whose noise it
+#: needs (:class:`.noise.NoiseRequest`) and is sent back the judgement.
+_Judging = Generator[NoiseRequest, list, "StepEstimate"]
+#: Steps estimated together: their noise judged in one pass (:func:`_drive`); more hold
+#: more residuals in memory at once for little gain.
+BATCH_STEPS = 32
 
 
 @dataclass(frozen=True)
@@ -218,8 +226,8 @@ def _band(step: _Step, s: EstimatorSettings, n: int) -> float:
     return noise_band_hz([max(1, min(5, s.harmonics)) * step.f], n, step.fs, s.noise_bins)
 
 
-def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]]):
-    """Fit the step's window.
+def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]]) -> _Judging:
+    """Fit the step's window (a generator: it yields its noise request, see :func:`_drive`).
 
     On a uniform grid with every sample finite, the steady-state test picks
     the window; else the whole window is fitted at the stamps, missing
@@ -248,7 +256,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             quiet = _quiet(resid, power)
             kept = _uniform_kept(p, step, s, p.last)
             band = _band(step, s, resid.shape[1])
-            (noise,) = local_noise(
+            (noise,) = yield NoiseRequest(
                 resid, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet, band_hz=band
             )
             first, settled = steady.steady_start(p, coefs, noise.spectrum, s, noise.dof)
@@ -311,21 +319,21 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     return basis, coef, inverse, 0, x, resid, grid.size / n_grid, kept, gram, (None, None), band
 
 
-def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> StepEstimate:
-    """Estimate one prepared step."""
+def _estimate(step: _Step, s: EstimatorSettings, tension_key: str | None) -> _Judging:
+    """Estimate one prepared step (a generator: it yields its noise requests, :func:`_drive`)."""
     names = step.names
     out_flags: dict[str, set[str]] = {name: set() for name in names}
     step_flags = set(step.rig_flags)
     if step.t.size < step.needed:
         return _short(step, step.t.size, step_flags)
-    fitted = _fit_window(step, s, out_flags)
+    fitted = yield from _fit_window(step, s, out_flags)
     if isinstance(fitted, int):
         return _short(step, fitted, step_flags | set().union(*out_flags.values()))
     basis, coef, inverse, start, x, residual, fraction, kept, gram, ar, band = fitted
     ph = phasors(basis, coef)  # (harmonics, channels)
     quiet = _quiet(residual, 0.5 * abs(complex(ph[0, 0])) ** 2)
     top = min(5, s.harmonics)
-    noises = local_noise(
+    noises = yield NoiseRequest(
         residual,
         kept,
         x.shape[0],
@@ -415,7 +423,39 @@ def estimate_steps(
         raise ValueError("estimate_steps: every step must have the same outputs")
     if steps and not steps[0].names:
         raise ValueError("estimate_steps: no output to estimate")
-    return [_estimate(step, s, tension_key) for step in steps]
+    out: list[StepEstimate] = []
+    for first in range(0, len(steps), BATCH_STEPS):
+        out += _drive(
+            [_estimate(step, s, tension_key) for step in steps[first : first + BATCH_STEPS]]
+        )
+    return out
+
+
+def _drive(estimates: list[_Judging]) -> list[StepEstimate]:
+    """Run steps' estimates side by side, judging the noise they ask for together.
+
+    Each estimate runs until it needs a residual's noise; the requests of all
+    the steps are judged in one call of :func:`.noise.local_noise_many`
+    (exactly as one by one, in far fewer numpy calls), and each step goes on
+    with its answer, until every step has its estimate.
+    """
+    out: list[StepEstimate | None] = [None] * len(estimates)
+    asked: dict[int, NoiseRequest] = {}
+
+    def advance(i: int, answer: list | None) -> None:
+        try:
+            asked[i] = estimates[i].send(answer)  # type: ignore[arg-type]
+        except StopIteration as done:
+            out[i] = done.value
+
+    for i in range(len(estimates)):
+        advance(i, None)
+    while asked:
+        which, requests = list(asked), list(asked.values())
+        asked.clear()
+        for i, answer in zip(which, local_noise_many(requests), strict=True):
+            advance(i, answer)
+    return out  # type: ignore[return-value]
 
 
 def estimate_step(

@@ -46,25 +46,36 @@ of the outputs' errors, and with a noisy command, is kept. Channels whose
 residual is at rounding level (a command as sent, not measured) have no
 noise. A residual too short for a spectrum (under 16 samples, or under 4
 usable bins) is taken as white.
+
+The shape's fit is in :mod:`.shape`. :func:`local_noise_many` judges many
+residuals (a sweep's windows) together, each exactly as alone: their bands
+are stacked as rows padded to the longest, so each step below is one call
+for all of them (the transforms one per band length).
 """
 
 from __future__ import annotations
 
-import functools
 import math
-import operator
-from collections.abc import Callable
+from collections import defaultdict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
-from scipy.linalg.lapack import dtrtrs as _trtrs
 
-__all__ = ["LocalNoise", "local_noise", "noise_band_hz", "phasor_covariance", "weights_gram"]
+from .shape import MAX_ORDER, log_sines, shape_at, shape_eval, shape_fit
 
-#: Highest order of the AR shape.
-MAX_ORDER = 20
+__all__ = [
+    "LocalNoise",
+    "NoiseRequest",
+    "local_noise",
+    "local_noise_many",
+    "noise_band_hz",
+    "phasor_covariance",
+    "weights_gram",
+]
+
 #: Fewest valid bins an AR shape is fitted to (fewer: the spectrum is taken as flat).
 MIN_SHAPE_BINS = 64
 #: Bins nearest f whose coherence gives the cross terms.
@@ -75,12 +86,6 @@ SKIRT_RUN, SKIRT_BOUND, SKIRT_GUARD = 4, 2.5, 8
 MIN_BAND_BINS = 2048
 #: Bins either side of f whose shape :attr:`LocalNoise.colour` keeps.
 COLOUR_BINS = 16
-#: Fewest bins at which a shape is read through the FFT of its filters, not their cosines.
-FEW_BINS = 512
-#: The long memory ``d`` tried for the shape's factor ``|2 sin(pi k / n)|^(-2 d)`` (the best
-#: refined by a parabola through its neighbours' AIC): 0 is a plain AR shape, 0.5 is 1/f noise
-#: (a grid of 5, steps of 0.25, gave the same calibration in scripts/mc_noise.py, 15 % slower).
-MEMORY_GRID = (0.0, 0.5, 1.0)
 _NO_AR = np.zeros((0, 0))
 _NO_AR.setflags(write=False)
 
@@ -130,6 +135,23 @@ class LocalNoise:
             return np.ones((channels, f_hz.size))
         logs = np.log(np.maximum(self.colour, 1e-300))
         return np.exp(np.stack([np.interp(f_hz, self.colour_hz, row) for row in logs]))
+
+
+@dataclass(frozen=True)
+class NoiseRequest:
+    """One residual to judge: the arguments of :func:`local_noise`, for :func:`local_noise_many`."""
+
+    residual: NDArray[np.float64]
+    kept: Callable[[int], NDArray[np.float64]]
+    columns: int
+    frequencies_hz: Sequence[float]
+    fs: float
+    bins: int
+    quiet: NDArray[np.bool_]
+    finite_fraction: float = 1.0
+    ar: NDArray[np.float64] | None = None
+    memory: NDArray[np.float64] | None = None
+    band_hz: float | None = None
 
 
 def local_noise(
@@ -186,71 +208,177 @@ def local_noise(
         At the first frequency the full cross-spectral matrix; at the others
         (the harmonics, for the distortion test) only its diagonal.
     """
-    channels, n = residual.shape
-    live = np.flatnonzero(~quiet)
-    if live.size == 0:
-        zero = np.zeros((channels, channels), complex)
-        return [LocalNoise(f, zero, math.inf) for f in frequencies_hz]
-    if n < 16:
-        return _white(residual, live, columns, finite_fraction, frequencies_hz)
-    m = scipy.fft.prev_fast_len(n, real=True)
-    spec = scipy.fft.rfft(residual[live, n - m :], axis=1)
-    keep = np.maximum(kept(m), 1e-12)
-    ok = keep > 0.5
-    ok[0] = False
-    ok[m // 2 :] = False
-    if band_hz is not None:
-        top = _band_bins(band_hz * m / fs, ok.size)
-        spec, keep, ok = spec[:, :top], keep[:top], ok[:top]
-    count = np.count_nonzero(ok)
-    if count < 4:  # too few bins: the residual's variance (white)
-        return _white(residual, live, columns, finite_fraction, frequencies_hz)
-    power = (spec.real**2 + spec.imag**2) / (m * keep)  # (live, bins)
-    # the shape, then the lines above it (relative to the shape, so that a
-    # steep spectrum is not taken for lines), then the shape without them; too
-    # few bins to fit a shape to (a short step): flat
-    order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
-    filters, fitted, d, models = _NO_AR, False, np.zeros(0), None
-    reuse = order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1]
-    if reuse:
-        # another window's shape, to find this one's lines
-        d = np.zeros(live.size) if memory is None or memory.size != live.size else memory
-        shape = _shape_eval(ar, d, ok.size)
-    elif order_max:
-        filters, d, models = _shape_fit(power, ok, order_max)
-        fitted = True
-        shape = _shape_eval(filters, d, ok.size)
-    else:
-        shape = np.ones_like(power)
-    ratio = power / shape
-    level = _median_level(ratio, ok, count)
-    clean = ok & _not_lines(ratio, ok, level, count)
-    clean &= _not_skirts(ratio, clean, frequencies_hz[0] * m / fs, level)
-    shape_of = functools.partial(_take, shape)
-    fewer = np.count_nonzero(clean) < count
-    ok = clean
-    if reuse or (fewer and fitted):
-        # the shape without the lines, fitted to this residual (on the band's bins: one
-        # FFT of the filters costs less than reading them at the levels' bins one by one)
-        filters, d, models = _shape_fit(power, ok, order_max)
-        shape_of = functools.partial(_take, _shape_eval(filters, d, power.shape[1]))
-    return _levels(
-        spec,
-        shape_of,
-        keep,
-        ok,
-        m,
+    request = NoiseRequest(
+        residual,
+        kept,
+        columns,
         frequencies_hz,
         fs,
         bins,
-        channels,
-        live,
-        float(n - columns),
+        quiet,
         finite_fraction,
-        filters if order_max else None,
-        d,
-        models,
+        ar,
+        memory,
+        band_hz,
     )
+    return local_noise_many([request])[0]
+
+
+def local_noise_many(requests: Sequence[NoiseRequest]) -> list[list[LocalNoise]]:
+    """Judge many residuals (a sweep's windows) at once: :func:`local_noise` of each.
+
+    Each residual is judged on its own, exactly as alone; the windows with
+    the same live channels and frequencies are computed together, as rows of
+    one array padded to the longest band (one call of each numerical step
+    instead of one per window: the noise model's cost is the number of its
+    numpy calls, not their size; the transforms run once per band length).
+    """
+    out: list[list[LocalNoise] | None] = [None] * len(requests)
+    groups: dict[tuple[int, int], list[tuple[int, _Job]]] = defaultdict(list)
+    for i, request in enumerate(requests):
+        job = _prepare(request)
+        if isinstance(job, list):
+            out[i] = job
+        else:
+            groups[(job.live.size, len(job.freqs))].append((i, job))
+    for members in groups.values():
+        for (i, _), result in zip(members, _judge([job for _, job in members]), strict=True):
+            out[i] = result
+    return out  # type: ignore[return-value]
+
+
+@dataclass
+class _Job:
+    """A residual's spectrum on its band, and what judging it needs."""
+
+    spec: NDArray[np.complex128]  # (live, bins)
+    power: NDArray[np.float64]  # (live, bins): corrected periodogram
+    keep: NDArray[np.float64]  # (bins,)
+    ok: NDArray[np.bool_]  # (bins,)
+    count: int
+    m: int
+    order_max: int
+    reuse: bool
+    request: NoiseRequest
+    live: NDArray[np.intp]
+    freqs: list[float] = field(default_factory=list)
+
+
+def _prepare(q: NoiseRequest) -> _Job | list[LocalNoise]:
+    """Take a residual's spectrum on its band; a residual with no spectrum is judged here."""
+    channels, n = q.residual.shape
+    live = np.flatnonzero(~q.quiet)
+    freqs = [float(f) for f in q.frequencies_hz]
+    if live.size == 0:
+        zero = np.zeros((channels, channels), complex)
+        return [LocalNoise(f, zero, math.inf) for f in freqs]
+    if n < 16:
+        return _white(q.residual, live, q.columns, q.finite_fraction, freqs)
+    m = scipy.fft.prev_fast_len(n, real=True)
+    spec = scipy.fft.rfft(q.residual[live, n - m :], axis=1)
+    keep = np.maximum(q.kept(m), 1e-12)
+    ok = keep > 0.5
+    ok[0] = False
+    ok[m // 2 :] = False
+    if q.band_hz is not None:
+        top = _band_bins(q.band_hz * m / q.fs, ok.size)
+        spec, keep, ok = spec[:, :top], keep[:top], ok[:top]
+    count = int(np.count_nonzero(ok))
+    if count < 4:  # too few bins: the residual's variance (white)
+        return _white(q.residual, live, q.columns, q.finite_fraction, freqs)
+    power = (spec.real**2 + spec.imag**2) / (m * keep)  # (live, bins)
+    # too few bins to fit a shape to (a short step): flat
+    order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
+    ar = q.ar
+    reuse = bool(order_max and ar is not None and ar.shape[0] == live.size and ar.shape[1])
+    return _Job(spec, power, keep, ok, count, m, order_max, reuse, q, live, freqs)
+
+
+def _padded(parts: list[NDArray], width: int, fill) -> NDArray:
+    """Stack arrays along a new first axis, their last axis padded to ``width`` with ``fill``."""
+    out = np.full((len(parts), *parts[0].shape[:-1], width), fill, dtype=parts[0].dtype)
+    for i, part in enumerate(parts):
+        out[i, ..., : part.shape[-1]] = part
+    return out
+
+
+def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
+    """Judge jobs with the same live channels and frequencies together.
+
+    The shape, then the lines above it (relative to the shape, so that a
+    steep spectrum is not taken for lines), then the shape without them.
+    Each job's band is padded to the longest with bins that are not valid.
+    """
+    count, live = len(jobs), jobs[0].live.size
+    lengths = np.array([j.spec.shape[1] for j in jobs])
+    bins = int(lengths.max())
+    power = _padded([j.power for j in jobs], bins, 1.0)  # (jobs, live, bins)
+    ok = _padded([j.ok for j in jobs], bins, False)
+    counts = np.array([j.count for j in jobs])
+    orders = np.array([j.order_max for j in jobs])
+    shape = np.ones_like(power)
+    filters: list[NDArray[np.float64] | None] = [None] * count
+    memory: list[NDArray[np.float64]] = [np.zeros(0)] * count
+    models: list[tuple | None] = [None] * count
+
+    def fit(which: list[int], valid: NDArray[np.bool_]) -> None:
+        rows = power[which].reshape(-1, bins)
+        sizes = np.repeat(lengths[which], live)
+        f, d, grid = shape_fit(
+            rows, np.repeat(valid[which], live, axis=0), np.repeat(orders[which], live), sizes
+        )
+        shape[which] = shape_eval(f, d, sizes, bins).reshape(len(which), live, bins)
+        for k, i in enumerate(which):
+            part = slice(k * live, (k + 1) * live)
+            filters[i], memory[i] = f[part], d[part]
+            models[i] = (grid[0][:, part], grid[1][:, part], grid[2][:, part])
+
+    reuse = [i for i, j in enumerate(jobs) if j.reuse]
+    fresh = [i for i, j in enumerate(jobs) if j.order_max and not j.reuse]
+    if reuse:
+        # another window's shape, to find this one's lines
+        taps = max(jobs[i].request.ar.shape[1] for i in reuse)
+        a = np.zeros((len(reuse), live, taps))
+        d = np.zeros((len(reuse), live))
+        for k, i in enumerate(reuse):
+            q = jobs[i].request
+            a[k, :, : q.ar.shape[1]] = q.ar
+            if q.memory is not None and q.memory.size == live:
+                d[k] = q.memory
+        sizes = np.repeat(lengths[reuse], live)
+        flat = shape_eval(a.reshape(-1, taps), d.reshape(-1), sizes, bins)
+        shape[reuse] = flat.reshape(-1, live, bins)
+    if fresh:
+        fit(fresh, ok)
+    ratio = power / shape
+    level = np.stack([_median_level(ratio[i], ok[i], j.count) for i, j in enumerate(jobs)])
+    bound = level * np.log(10.0 * np.maximum(counts, 1))[:, None, None]
+    clean = ok & np.all(ratio <= bound, axis=1)
+    for i, j in enumerate(jobs):
+        k_f = j.freqs[0] * j.m / j.request.fs
+        clean[i] &= _not_skirts(ratio[i], clean[i], k_f, level[i])
+    fewer = np.count_nonzero(clean, axis=1) < counts
+    # the shape without the lines, fitted to this residual (on the band's bins: one
+    # FFT of the filters costs less than reading them at the levels' bins one by one)
+    again = [i for i, j in enumerate(jobs) if j.reuse or (fewer[i] and i in fresh)]
+    if again:
+        fit(again, clean)
+    out: list[list[LocalNoise]] = [[] for _ in jobs]
+    widths = [min(j.request.bins, int(np.count_nonzero(clean[i]))) for i, j in enumerate(jobs)]
+    for width in set(widths):
+        which = [i for i in range(count) if widths[i] == width]
+        results = _levels(
+            [jobs[i] for i in which],
+            shape[which],
+            clean[which],
+            width,
+            [filters[i] for i in which],
+            [memory[i] for i in which],
+            [models[i] for i in which],
+        )
+        for i, result in zip(which, results, strict=True):
+            out[i] = result
+    return out
 
 
 def noise_band_hz(frequencies_hz: list[float], n: int, fs: float, bins: int) -> float:
@@ -275,82 +403,112 @@ def _band_bins(top_bin: float, bins: int) -> int:
     return min(scipy.fft.next_fast_len(max(want, 8), real=True) + 1, bins)
 
 
-def _take(shape: NDArray[np.float64], at: NDArray[np.intp]) -> NDArray[np.float64]:
-    """Read the shape at bins ``at`` (any shape of index array): (channels, *at.shape)."""
-    return shape[:, at]
+def _levels(jobs, shape, ok, width, filters, memory, models) -> list[list[LocalNoise]]:
+    """Give the level at each frequency from the nearest ``width`` valid whitened bins.
 
-
-def _levels(
-    spec,
-    shape_of,
-    keep,
-    ok,
-    m,
-    frequencies_hz,
-    fs,
-    bins,
-    channels,
-    live,
-    residual_dof,
-    finite_fraction,
-    filters,
-    memory,
-    models,
-) -> list[LocalNoise]:
-    """Give the level at each frequency from the nearest ``bins`` valid whitened bins.
-
-    At the first frequency the full cross-spectral matrix and the colour near
-    it; at the others only the diagonal. ``filters`` None: the spectrum is
-    taken as flat (no colour kept). ``shape_of(at)``: the spectrum's shape
-    at the bins ``at`` (up to a scale). ``memory``: the shape's long memory
-    per channel, whose uncertainty lowers the level's degrees of freedom at f
+    For jobs of the same live channels, frequencies and width: at the first
+    frequency the full cross-spectral matrix and the colour near it; at the
+    others only the diagonal. ``shape`` (jobs, live, bins): the spectrum's
+    shape (up to a scale); ``ok`` (jobs, bins): the valid bins (each job's
+    band padded to the longest).
+    A job's ``filters`` None: the spectrum is taken as flat (no colour
+    kept). ``memory``: the shape's long memory per channel, whose
+    uncertainty lowers the level's degrees of freedom at f
     (:func:`_memory_variance`), and so does the spread of the levels that
     ``models`` (the long memories tried, with their Akaike weights:
-    :func:`_shape_fit`) would give (:func:`_model_spread`).
+    :func:`.shape.shape_fit`) would give (:func:`_model_spread`).
     """
-    valid = np.flatnonzero(ok)
-    df = fs / m
-    freqs = np.asarray(frequencies_hz, dtype=float)
-    width = min(bins, valid.size)
-    if valid.size > bins:
-        # the nearest, ties to the lower bin: a window of consecutive valid bins
-        # moves up while its top neighbour is nearer f than its bottom bin
-        outer = valid[: valid.size - bins] + valid[bins:]  # the windows' outer pairs' sums
-        firsts = np.searchsorted(outer, 2.0 * freqs / df)
-    else:
-        firsts = np.zeros(freqs.size, dtype=np.intp)
-    at = valid[firsts[:, None] + np.arange(width)]  # (frequencies, width)
-    bins_total = keep.size
-    keep_at = keep[at]
-    weight = 1.0 / (shape_of(at) * keep_at)  # whitened, depletion undone
-    spec_at = spec[:, at]
-    near_f = spec_at[:, 0]
+    count, live, bins = shape.shape
+    lengths = np.array([j.spec.shape[1] for j in jobs])  # each band's own bins
+    first = []
+    for i, job in enumerate(jobs):
+        valid = np.flatnonzero(ok[i])
+        df = job.request.fs / job.m
+        freqs = np.asarray(job.freqs)
+        if valid.size > width:
+            # the nearest, ties to the lower bin: a window of consecutive valid bins
+            # moves up while its top neighbour is nearer f than its bottom bin
+            outer = valid[: valid.size - width] + valid[width:]  # the windows' outer pairs' sums
+            firsts = np.searchsorted(outer, 2.0 * freqs / df)
+        else:
+            firsts = np.zeros(freqs.size, dtype=np.intp)
+        first.append(valid[firsts[:, None] + np.arange(width)])
+    at = np.stack(first)  # (jobs, frequencies, width)
+    m = np.array([j.m for j in jobs], dtype=float)
+    df = np.array([j.request.fs for j in jobs]) / m
+    freqs = np.array([j.freqs for j in jobs])  # (jobs, frequencies)
+    keep = _padded([j.keep for j in jobs], bins, 1.0)
+    spec = _padded([j.spec for j in jobs], bins, 0.0)
+    jj, ll = np.arange(count)[:, None, None, None], np.arange(live)[None, :, None, None]
+    keep_at = np.take_along_axis(keep, at.reshape(count, -1), 1).reshape(at.shape)
+    weight = 1.0 / (shape[jj, ll, at[:, None]] * keep_at[:, None])  # whitened, depletion undone
+    spec_at = spec[jj, ll, at[:, None]]  # (jobs, live, frequencies, width)
+    near_f = spec_at[:, :, 0]
     power_at = spec_at.real**2 + spec_at.imag**2
-    levels = np.einsum("cfb,cfb->cf", power_at, weight) / (m * width)  # (live, frequencies)
+    levels = np.einsum("jlfw,jlfw->jlf", power_at, weight) / (m * width)[:, None, None]
     # back to the residual's colour at f (the shape is smooth: read between the bins, in log)
-    k = freqs / df
-    lo = np.minimum(np.maximum(np.floor(k), 0), bins_total - 2).astype(np.intp)
+    k = freqs / df[:, None]
+    lo = np.minimum(np.maximum(np.floor(k), 0), (lengths - 2)[:, None]).astype(np.intp)
     frac = np.minimum(np.maximum(k - lo, 0.0), 1.0)
-    logs = np.log(np.maximum(shape_of(np.concatenate([lo, lo + 1])), 1e-300))
-    gain2 = np.exp(logs[:, : freqs.size] * (1.0 - frac) + logs[:, freqs.size :] * frac)
+    j2, l2 = np.arange(count)[:, None, None], np.arange(live)[None, :, None]
+    log_lo = np.log(np.maximum(shape[j2, l2, lo[:, None]], 1e-300))
+    log_hi = np.log(np.maximum(shape[j2, l2, lo[:, None] + 1], 1e-300))
+    gain2 = np.exp(log_lo * (1.0 - frac[:, None]) + log_hi * frac[:, None])  # (jobs, live, nf)
     # each bin holds 2 dof, less what the fit took; at f, the shape's own
     # uncertainty and a long memory's spread the level too (the harmonics, for
     # the distortion test, keep the bins' count); at most the residual's
-    var_log = np.repeat((1.0 / keep_at.sum(axis=1))[None, :], live.size, axis=0)
-    if models is not None:
-        f0 = slice(0, 1)
-        chosen = (gain2 * levels)[:, f0]
-        var_log[:, 0] += _model_spread(
-            models, power_at[:, f0], keep, keep_at[f0], at[f0], lo[f0], frac[f0], m, chosen
-        )[:, 0]
-        var_log[:, 0] += _memory_variance(keep, ok, at[f0], lo[f0], frac[f0])[0] * (memory > 0.0)
-    dof_c = np.minimum(2.0 / var_log, residual_dof)  # (live, frequencies)
+    var_log = np.repeat((1.0 / keep_at.sum(axis=2))[:, None, :], live, axis=1)
+    spread = [i for i in range(count) if models[i] is not None]
+    if spread:
+        chosen = (gain2 * levels)[spread, :, 0]  # (jobs, live)
+        var_log[spread, :, 0] += _model_spread(
+            [models[i] for i in spread],
+            power_at[spread, :, 0],
+            keep_at[spread, 0],
+            at[spread, 0],
+            lo[spread, 0],
+            frac[spread, 0],
+            m[spread],
+            lengths[spread],
+            chosen,
+        )
+        extra = _memory_variance(
+            keep[spread], ok[spread], at[spread, 0], lo[spread, 0], frac[spread, 0], lengths[spread]
+        )
+        var_log[spread, :, 0] += extra[:, None] * (np.stack([memory[i] for i in spread]) > 0.0)
+    residual_dof = np.array([float(j.request.residual.shape[1] - j.request.columns) for j in jobs])
+    dof_c = np.minimum(2.0 / var_log, residual_dof[:, None, None])  # (jobs, live, frequencies)
     infl = np.where(dof_c > 4.0, dof_c / np.maximum(dof_c - 2.0, 1e-12), 2.0)
-    dofs = dof_c.min(axis=0)
-    scale = gain2 * levels / max(finite_fraction, 1e-12)  # (live, frequencies)
+    dofs = dof_c.min(axis=1)
+    fraction = np.array([max(j.request.finite_fraction, 1e-12) for j in jobs])
+    scale = gain2 * levels / fraction[:, None, None]
+    return [
+        _records(
+            jobs[i],
+            shape[i],
+            at[i],
+            near_f[i],
+            weight[i],
+            scale[i],
+            infl[i],
+            dofs[i],
+            gain2[i],
+            filters[i],
+            memory[i],
+        )
+        for i in range(count)
+    ]
+
+
+def _records(job, shape, at, near_f, weight, scale, infl, dofs, gain2, filters, memory):
+    """One job's LocalNoise at each of its frequencies (see :func:`_levels`)."""
+    channels = job.request.residual.shape[0]
+    live = job.live
+    df = job.request.fs / job.m
+    bins = job.spec.shape[1]
     out = []
-    memory_out = memory if memory is not None and filters is not None else np.zeros(0)
-    for j, (f, dof) in enumerate(zip(frequencies_hz, dofs.tolist(), strict=True)):
+    memory_out = memory if filters is not None else np.zeros(0)
+    for j, (f, dof) in enumerate(zip(job.freqs, dofs.tolist(), strict=True)):
         matrix = np.zeros((channels, channels), dtype=complex)
         if j == 0 and live.size > 1:
             # The cross terms' phase turns across a wide band (a lag between
@@ -372,58 +530,69 @@ def _levels(
             continue
         # the shape near f, relative to f (for tests of tones near f: transient.py)
         kk = int(round(f / df))
-        near = np.arange(max(kk - COLOUR_BINS, 1), min(kk + COLOUR_BINS, bins_total - 1) + 1)
+        near = np.arange(max(kk - COLOUR_BINS, 1), min(kk + COLOUR_BINS, bins - 1) + 1)
         colour = np.ones((channels, near.size))
-        colour[live] = shape_of(near) / gain2[:, :1]
+        colour[live] = shape[:, near] / gain2[:, :1]
         out.append(LocalNoise(f, matrix, dof, near * df, colour, filters, memory_out))
     return out
 
 
-def _model_spread(models, power_at, keep, keep_at, at, lo, frac, m, chosen) -> NDArray[np.float64]:
+def _model_spread(
+    models, power_at, keep_at, at, lo, frac, m, lengths, chosen
+) -> NDArray[np.float64]:
     """Give the Akaike-weighted mean square of the log of the shapes' levels about the chosen.
 
     Which long memory is right is itself uncertain (Burnham and Anderson,
     2002, sec. 4.3: the unconditional variance of a model-averaged
     estimate): where the shapes with and without a long memory fit about
     as well but read different levels at f (1/f noise at a low f on a short
-    step), the level is less certain than any one of them says.
-    ``chosen``: the chosen shape's levels (live, frequencies); ``keep_at``: ``keep[at]``.
+    step), the level is less certain than any one of them says. For jobs
+    (the first axis) at their first frequency: ``power_at`` (jobs, live,
+    width) at the bins ``at`` (jobs, width), ``keep_at`` there, the
+    frequency's bin ``lo + frac``, ``chosen`` the chosen shape's levels
+    (jobs, live), ``lengths`` each job's band bins. Returns (jobs, live).
     """
-    filters, memory, weights = models
-    grid, live, taps = filters.shape
-    nf, width = at.shape
-    points = np.concatenate([at.reshape(-1), lo, lo + 1])  # read every shape at once
-    shapes = _shape_at(filters.reshape(-1, taps), memory.reshape(-1), keep.size, points)
-    shapes = shapes.reshape(grid, live, -1)
+    taps = max(grid[0].shape[-1] for grid in models)
+    filters = np.zeros((len(models), *models[0][0].shape[:2], taps))
+    for k, grid in enumerate(models):
+        filters[k, ..., : grid[0].shape[-1]] = grid[0]
+    memory = np.stack([grid[1] for grid in models])  # (jobs, grid, live)
+    weights = np.stack([grid[2] for grid in models])
+    width = at.shape[1]
+    points = np.concatenate([at, lo[:, None], lo[:, None] + 1], axis=1)  # every shape at once
+    shapes = shape_at(filters, memory, lengths, points)  # (jobs, grid, live, points)
     # a residual of exact zeros (a forged or constant recording) gives 0/0 here: no spread
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        whitened = power_at.reshape(live, -1) / (shapes[:, :, : nf * width] * keep_at.reshape(-1))
-        level = whitened.reshape(grid, live, nf, width).sum(axis=3) / (m * width)
-        logs = np.log(np.maximum(shapes[:, :, nf * width :], 1e-300))
-        level = level * np.exp(logs[:, :, :nf] * (1.0 - frac) + logs[:, :, nf:] * frac)
-        spread = np.einsum("gc,gcf->cf", weights, np.log(level / chosen) ** 2)
+        whitened = power_at[:, None] / (shapes[..., :width] * keep_at[:, None, None])
+        level = whitened.sum(axis=3) / (m * width)[:, None, None]
+        logs = np.log(np.maximum(shapes[..., width:], 1e-300))
+        f = frac[:, None, None]
+        level = level * np.exp(logs[..., 0] * (1.0 - f) + logs[..., 1] * f)
+        spread = np.einsum("jgc,jgc->jc", weights, np.log(level / chosen[:, None]) ** 2)
     return np.where(np.isfinite(spread), spread, 0.0)
 
 
-def _memory_variance(keep, ok, at, lo, frac) -> NDArray[np.float64]:
-    """Give the variance a long memory's estimate adds to the log of the level at each frequency.
+def _memory_variance(keep, ok, at, lo, frac, lengths) -> NDArray[np.float64]:
+    """Give the variance a long memory's estimate adds to the log of the level at f, per job.
 
     The level is the shape at f times the whitened mean over the bins ``at``
-    (frequencies, width): an error ``e`` in ``d`` moves its log by ``2 e``
-    times the mean of ``log |2 sin|`` over those bins less its value at f
-    (bin ``lo + frac``). ``e``'s variance is the inverse of ``d``'s Fisher
-    information in the Whittle likelihood of the valid bins (each of weight
-    ``keep``): ``1 / sum keep (2 log |2 sin| - its mean)^2``.
+    (jobs, width): an error ``e`` in ``d`` moves its log by ``2 e`` times
+    the mean of ``log |2 sin|`` over those bins less its value at f (bin
+    ``lo + frac``). ``e``'s variance is the inverse of ``d``'s Fisher
+    information in the Whittle likelihood of the valid bins ``ok`` (each of
+    weight ``keep``): ``1 / sum keep (2 log |2 sin| - its mean)^2``.
+    ``lengths``: each job's band bins (the rest is padding).
     """
-    lg = _log_sine(keep.size)
-    valid = np.flatnonzero(ok)
-    w = keep[valid]
-    x = 2.0 * lg[valid]
-    xm = float(w @ x) / float(w.sum())
-    info = float(w @ (x - xm) ** 2)
-    at_f = lg[lo] * (1.0 - frac) + lg[np.minimum(lo + 1, keep.size - 1)] * frac
-    lever = 2.0 * (lg[at].mean(axis=1) - at_f)
-    return lever**2 / max(info, 1e-300)
+    lg = log_sines(lengths, keep.shape[1])
+    w = np.where(ok, keep, 0.0)
+    x = 2.0 * lg
+    xm = np.einsum("jb,jb->j", w, x) / w.sum(axis=1)
+    info = np.einsum("jb,jb->j", w, (x - xm[:, None]) ** 2)
+    rows = np.arange(lg.shape[0])
+    upper = np.minimum(lo + 1, lengths - 1)
+    at_f = lg[rows, lo] * (1.0 - frac) + lg[rows, upper] * frac
+    lever = 2.0 * (np.take_along_axis(lg, at, 1).mean(axis=1) - at_f)
+    return lever**2 / np.maximum(info, 1e-300)
 
 
 def _white(
@@ -436,21 +605,6 @@ def _white(
     matrix = np.zeros((channels, channels), dtype=complex)
     matrix[np.ix_(live, live)] = (r @ r.T) / dof * _inflation(dof)
     return [LocalNoise(f, matrix, dof) for f in frequencies_hz]
-
-
-def _not_lines(
-    ratio: NDArray[np.float64], ok: NDArray[np.bool_], level: NDArray[np.float64], count: int
-) -> NDArray[np.bool_]:
-    """Bins that hold no line: ``ratio`` (power over its shape) within its 1 - 0.1 / K bound.
-
-    Under noise the ratio is an exponential variate; the bound is its
-    1 - 0.1 / K quantile at the ratio's median level, so noise alone loses
-    about one bin in ten steps. Lines (a transient's ringing, hum, another
-    tone) are not noise. ``level``: :func:`_median_level` over the ``count``
-    valid bins ``ok``.
-    """
-    bound = level * math.log(10.0 * max(count, 1))
-    return ~ok | np.all(ratio <= bound, axis=0)
 
 
 def _median_level(ratio: NDArray[np.float64], ok: NDArray[np.bool_], count: int):
@@ -513,222 +667,6 @@ def _not_skirts(
     run_of = np.cumsum(step[:-1] == 1) - 1  # the run each skirt bin is in
     out[valid[skirt & ~near[np.maximum(run_of, 0)]]] = False
     return out
-
-
-def _ar_fit(
-    power: NDArray[np.float64], fill, order_max: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Fit a broad shape ``1 / |A|^2`` per row to a corrected periodogram.
-
-    The bins left out (the fit's notches, lines) are filled by interpolation
-    between their neighbours (``fill``: :func:`_gap_fill` of the valid bins);
-    the autocovariance of that spectrum is solved for the AR filters, each
-    row taking AIC's order (at most ``order_max``): (rows, ``order_max +
-    1``), and that AIC (rows,).
-    """
-    bins = power.shape[1]
-    gaps, below, above, w = fill
-    filled = power.copy()
-    filled[:, gaps] = power[:, below] * (1.0 - w) + power[:, above] * w
-    n = 2 * (bins - 1)
-    # the inverse transform of a real, even spectrum: its DCT-I (half an inverse FFT's work)
-    acov = scipy.fft.dct(filled, type=1, axis=1)[:, : order_max + 1] / n
-    return _levinson_aic(acov, n)
-
-
-def _gap_fill(ok: NDArray[np.bool_]):
-    """Give the invalid bins and, for each, its valid neighbours (bins), weight.
-
-    A gap is ``(1 - w)`` times the valid bin ``below`` plus ``w`` times the
-    valid bin ``above`` (held beyond the ends).
-    """
-    valid = np.flatnonzero(ok)
-    gaps = np.flatnonzero(~ok)
-    above = np.searchsorted(valid, gaps)
-    lo, hi = valid[np.maximum(above - 1, 0)], valid[np.minimum(above, valid.size - 1)]
-    w = np.minimum(np.maximum((gaps - lo) / np.maximum(hi - lo, 1), 0.0), 1.0)
-    return gaps, lo, hi, w
-
-
-@functools.lru_cache(maxsize=64)
-def _log_sine(bins: int) -> NDArray[np.float64]:
-    """``log |2 sin(pi k / n)|`` at bins k = 0..``bins - 1`` of a spectrum of ``n = 2 (bins - 1)``.
-
-    The long memory's factor is ``exp(-2 d`` this ``)``; bin 0 (never a valid
-    bin) takes bin 1's value.
-    """
-    k = np.arange(bins)
-    out = np.log(np.maximum(2.0 * np.sin(np.pi * k / (2 * (bins - 1))), 1e-300))
-    out[0] = out[min(1, bins - 1)]
-    out.setflags(write=False)
-    return out
-
-
-def _memory_fits(power, d, fill, order_max):
-    """AR filters of ``power * |2 sin|^(2 d)`` per row, and the AIC of each row's whole shape.
-
-    ``d`` (rows,): each row's long memory. The AIC is Whittle's, from the AR
-    fit's prediction error (Whittle's likelihood of the shape ``e |2
-    sin|^(-2 d) / |A|^2`` is ``n log e`` less ``4 d`` times the sum of ``log
-    |2 sin|`` over the bins, ``log |A|^2`` summing to 0 for a minimum-phase
-    filter: the profile likelihood of ``d`` of Fox and Taqqu, 1986), plus two
-    per AR coefficient and two for a long memory.
-    """
-    lg = _log_sine(power.shape[1])
-    whitened = power * np.exp((2.0 * d)[:, None] * lg)  # the long memory taken out
-    filters, aic = _ar_fit(whitened, fill, order_max)
-    return filters, aic - 4.0 * d * float(lg[1:].sum()) + 2.0 * (d > 0.0)
-
-
-def _shape_fit(
-    power: NDArray[np.float64], ok: NDArray[np.bool_], order_max: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Fit the spectrum's shape ``|2 sin(pi nu / fs)|^(-2 d) / |A|^2`` per channel.
-
-    An AR shape alone (the Yule-Walker fit, :func:`_ar_fit`) cannot follow
-    1/f noise into the few bins near DC a short step's fit leaves: its value
-    at a low f rests on the fill of a handful of bins (under 1/f noise at
-    3 Hz on 1.2 s steps it made the level's median 0.64 of the truth's, and
-    the variance's coefficient of variation 0.7). A fractionally integrated
-    factor (ARFIMA: Granger and Joyeux, 1980; Hosking, 1981) takes the power
-    law: the AR filters are fitted to the periodogram times ``|2 sin|^(2
-    d)``, for each ``d`` of :data:`MEMORY_GRID`, and each channel takes the
-    ``d`` of least AIC (Whittle's likelihood over the valid bins), refined
-    by a parabola through the best and its neighbours (and kept where its
-    fit is better). Returns the filters (channels, taps), ``d`` (channels,)
-    and the alternatives: the grid's filters (grid, channels, taps), their ``d`` and
-    their Akaike weights (grid, channels).
-    """
-    channels = power.shape[0]
-    grid = np.asarray(MEMORY_GRID)
-    fill = _gap_fill(ok)
-    filters, aic = _memory_fits(
-        np.tile(power, (grid.size, 1)), np.repeat(grid, channels), fill, order_max
-    )
-    aic = aic.reshape(grid.size, channels)
-    filters = filters.reshape(grid.size, channels, -1)
-    rows = np.arange(channels)
-    best = np.argmin(aic, axis=0)
-    mid = np.minimum(np.maximum(best, 1), grid.size - 2)
-    y0, y1, y2 = aic[mid - 1, rows], aic[mid, rows], aic[mid + 1, rows]
-    curve = y0 - 2.0 * y1 + y2
-    step = grid[1] - grid[0]
-    shift = np.where(curve > 0.0, 0.5 * step * (y0 - y2) / np.where(curve > 0.0, curve, 1.0), 0.0)
-    vertex = np.minimum(np.maximum(grid[mid] + shift, grid[0]), grid[-1])
-    d, chosen = grid[best], filters[best, rows]
-    moved = np.abs(vertex - d) > 1e-3 * step
-    if moved.any():
-        refit, aic_v = _memory_fits(power[moved], vertex[moved], fill, order_max)
-        better = aic_v < aic[best[moved], rows[moved]]
-        idx = rows[moved][better]
-        d = d.copy()
-        d[idx], chosen[idx] = vertex[idx], refit[better]
-    akaike = np.exp(-0.5 * (aic - aic.min(axis=0)))
-    akaike /= akaike.sum(axis=0)
-    return chosen, d, (filters, np.repeat(grid[:, None], channels, axis=1), akaike)
-
-
-def _shape_eval(a: NDArray[np.float64], d: NDArray[np.float64], bins: int) -> NDArray[np.float64]:
-    """Give the shape ``|2 sin|^(-2 d) / |A|^2`` of filters ``a`` and memories ``d`` on all bins."""
-    return _shape_at(a, d, bins, None)
-
-
-def _shape_at(
-    a: NDArray[np.float64], d: NDArray[np.float64], bins: int, at: NDArray[np.intp] | None
-) -> NDArray[np.float64]:
-    """Give the shape of filters ``a`` (rows, taps) and memories ``d`` at bins ``at``.
-
-    ``|2 sin(pi k / n)|^(-2 d) / |A(pi k / (bins - 1))|^2``, (rows, *at.shape); all bins
-    where ``at`` is None; ``d`` (rows,), or empty for none. Its scale is
-    arbitrary: the tests and levels that use it take only its colour. ``A``
-    is read exactly at the bins: on all of them by the FFT of the filters
-    (``n = 2 (bins - 1)`` points), at a few hundred from the powers of each
-    bin's turn ``e^{j pi k / (bins - 1)}`` (no matrix product large enough
-    for BLAS to thread: on a loaded machine a threaded product of this size
-    is slower by orders of magnitude).
-    """
-    lg = _log_sine(bins)
-    if at is None or np.size(at) > FEW_BINS:
-        spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
-        power = spectrum.real**2 + spectrum.imag**2
-        if at is not None:
-            power, lg = power[..., at], lg[at]
-    else:
-        at = np.asarray(at)
-        # the powers 0..taps-1 of each bin's turn (one complex exponential per bin)
-        turns = np.empty((a.shape[-1], at.size), dtype=complex)
-        turns[0] = 1.0
-        if a.shape[-1] > 1:
-            turn = np.exp((1j * np.pi / (bins - 1)) * at.reshape(-1))
-            np.cumprod(np.broadcast_to(turn, (a.shape[-1] - 1, at.size)), axis=0, out=turns[1:])
-        response = np.einsum("...j,jk->...k", a, turns)
-        power = (response.real**2 + response.imag**2).reshape(*a.shape[:-1], *at.shape)
-        lg = lg[at]
-    out = 1.0 / np.maximum(power, 1e-300)
-    if d.size and np.any(d):
-        out *= np.exp(-2.0 * d.reshape(d.shape + (1,) * lg.ndim) * lg)
-    return out
-
-
-def _levinson_aic(
-    r: NDArray[np.float64], n: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """AR filters (channels, order + 1) from autocovariances ``r``, each of AIC's order.
-
-    The Cholesky factor ``L`` of the Toeplitz autocovariance matrix holds
-    every order's recursion at once: ``L_kk^2`` is the prediction error of
-    order k, and row k of ``L^-1`` times ``L_kk`` is that order's filter,
-    reversed (what Levinson-Durbin finds order by order; one batched call is
-    quicker than its loop). A matrix that is not positive definite at
-    rounding level is left to :func:`_levinson`. The AIC is ``n log e_k + 2
-    k``, ``e_k`` the prediction error of the chosen order k (channels,).
-    """
-    channels, orders = r.shape
-    lags = np.abs(np.arange(orders)[:, None] - np.arange(orders)[None, :])
-    try:
-        factor = np.linalg.cholesky(r[:, lags])
-    except np.linalg.LinAlgError:
-        return _levinson(r, n)
-    pivot = np.diagonal(factor, axis1=1, axis2=2)
-    aic = n * np.log(np.maximum(pivot * pivot, 1e-300)) + 2.0 * np.arange(orders)
-    if not np.isfinite(aic).all():
-        return _levinson(r, n)
-    best = np.argmin(aic, axis=1)
-    # row k of L^-1 (zero beyond k) solves L_k' v = e_k on the leading block: one
-    # triangular solve per row (quicker than the batched inverse of every L)
-    out = np.zeros((channels, orders))
-    for i, k in enumerate(best.tolist()):
-        unit = np.zeros(k + 1)
-        unit[k] = pivot[i, k]
-        row, info = _trtrs(factor[i, : k + 1, : k + 1], unit, lower=1, trans=1)
-        if info != 0 or not np.isfinite(row).all():
-            return _levinson(r, n)
-        # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
-        out[i, : k + 1] = row[::-1]
-    return out, aic[np.arange(channels), best]
-
-
-def _levinson(r: NDArray[np.float64], n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`_levinson_aic` by Levinson-Durbin in plain floats (reflections kept inside 1)."""
-    channels, orders = r.shape
-    best = np.zeros((channels, orders))
-    aics = np.zeros(channels)
-    log, mul = math.log, operator.mul
-    for i, row in enumerate(r.tolist()):
-        err = max(row[0], 1e-300)
-        floor = 1e-300 * err
-        a = [1.0]
-        best_aic, best_a = n * log(err), a
-        for k in range(1, orders):
-            refl = min(max(-sum(map(mul, a, row[k:0:-1])) / err, -0.999999), 0.999999)
-            a = [1.0, *[x + refl * y for x, y in zip(a[1:], a[:0:-1], strict=True)], refl]
-            err = max(err * (1.0 - refl * refl), floor)
-            aic = n * log(err) + 2.0 * k
-            if aic < best_aic:
-                best_aic, best_a = aic, a
-        best[i, : len(best_a)] = best_a
-        aics[i] = best_aic
-    return best, aics
 
 
 def _inflation(dof: float) -> float:

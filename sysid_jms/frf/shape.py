@@ -1,0 +1,425 @@
+"""The noise spectrum's broad shape: an AR model times a long memory's factor (ARFIMA).
+
+The shape is ``|2 sin(pi nu / fs)|^(-2 d) / |A|^2``: ``A`` the AR filter of
+the Yule-Walker equations of the corrected periodogram times ``|2 sin|^(2
+d)`` (gaps filled, order up to :data:`MAX_ORDER` by AIC), ``d`` from
+:data:`MEMORY_GRID` by AIC and refined by a parabola (:func:`shape_fit`).
+Every function works on rows: one row per channel of every window being
+judged, each row with its own valid bins and its own highest order, so the
+windows of a whole sweep are fitted in one pass. See :mod:`.noise` for where
+the shape is used and why.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import operator
+
+import numpy as np
+import scipy.fft
+from numpy.typing import NDArray
+from scipy.linalg.lapack import dtrtrs as _trtrs
+
+__all__ = [
+    "FEW_BINS",
+    "MAX_ORDER",
+    "MEMORY_GRID",
+    "Fill",
+    "ar_fit",
+    "gap_fill",
+    "log_sine",
+    "log_sines",
+    "shape_at",
+    "shape_eval",
+    "shape_fit",
+]
+
+#: Highest order of the AR shape.
+MAX_ORDER = 20
+#: Fewest bins at which a shape is read through the FFT of its filters, not their cosines.
+FEW_BINS = 512
+#: The long memory ``d`` tried for the shape's factor ``|2 sin(pi k / n)|^(-2 d)`` (the best
+#: refined by a parabola through its neighbours' AIC): 0 is a plain AR shape, 0.5 is 1/f noise
+#: (a grid of 5, steps of 0.25, gave the same calibration in scripts/mc_noise.py, 15 % slower).
+MEMORY_GRID = (0.0, 0.5, 1.0)
+
+#: What :func:`gap_fill` gives, as flat indices into the (rows, bins) array: the gaps,
+#: the valid bins below and above each, and the weight of the one above.
+Fill = tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]
+
+
+def gap_fill(ok: NDArray[np.bool_], bins=None) -> Fill:
+    """Give each gap of each row and the valid neighbours that fill it, with their weight.
+
+    ``ok`` (rows, width): the valid bins; ``bins``: each row's length (the
+    rest is padding, not filled), default ``width``. A gap is ``(1 - w)``
+    times the nearest valid bin ``below`` plus ``w`` times the nearest valid
+    bin ``above`` in its row (held beyond the ends: the one valid neighbour,
+    weight 1). Every row holds a valid bin.
+    """
+    ok = np.atleast_2d(ok)
+    rows, width = ok.shape
+    lengths = _lengths(bins, rows, width)
+    valid = np.flatnonzero(ok)
+    outside = ~ok if bins is None else ~ok & (np.arange(width) < lengths[:, None])
+    gaps = np.flatnonzero(outside)
+    above = np.searchsorted(valid, gaps)
+    lo = valid[np.maximum(above - 1, 0)]
+    hi = valid[np.minimum(above, valid.size - 1)]
+    row = gaps // width
+    lo_in, hi_in = lo // width == row, hi // width == row
+    lo, hi = np.where(lo_in, lo, hi), np.where(hi_in, hi, lo)
+    w = np.minimum(np.maximum((gaps - lo) / np.maximum(hi - lo, 1), 0.0), 1.0)
+    return gaps, lo, hi, w
+
+
+def _filled(power: NDArray[np.float64], fill: Fill) -> NDArray[np.float64]:
+    """Return a copy of ``power`` with its gaps filled (:func:`gap_fill`)."""
+    gaps, lo, hi, w = fill
+    out = power.copy()
+    flat = power.reshape(-1)
+    out.reshape(-1)[gaps] = flat[lo] * (1.0 - w) + flat[hi] * w
+    return out
+
+
+def ar_fit(
+    power: NDArray[np.float64], fill: Fill, order_max, bins=None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Fit a broad shape ``1 / |A|^2`` per row to a corrected periodogram.
+
+    The bins left out (the fit's notches, lines) are filled by interpolation
+    between their neighbours (``fill``: :func:`gap_fill` of the rows' valid
+    bins); the autocovariance of that spectrum is solved for the AR filters,
+    each row taking AIC's order (at most its ``order_max``, an int or one per
+    row): (rows, ``max(order_max) + 1``), zero beyond each row's order, and
+    that AIC (rows,). ``bins``: each row's spectrum length (rows,), the rest
+    padding; default all.
+    """
+    return _ar_filled(_filled(power, fill), order_max, bins)
+
+
+def _ar_filled(filled, order_max, bins):
+    rows, width = filled.shape
+    lengths = _lengths(bins, rows, width)
+    limit = np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,))
+    orders = int(limit.max()) + 1
+    # the inverse transform of a real, even spectrum: its DCT-I (half an inverse FFT's work)
+    acov = np.empty((rows, orders))
+    for b, which in _by_length(lengths):
+        acov[which] = scipy.fft.dct(filled[which, :b], type=1, axis=1)[:, :orders] / (2 * (b - 1))
+    return _levinson_aic(acov, 2 * (lengths - 1), limit)
+
+
+def _lengths(bins, rows: int, width: int) -> NDArray[np.intp]:
+    """Each row's spectrum length: ``bins`` (an int or one per row), default ``width``."""
+    return np.broadcast_to(np.asarray(width if bins is None else bins, dtype=np.intp), (rows,))
+
+
+def _by_length(lengths: NDArray[np.intp]):
+    """Yield each distinct length and its rows (an index array, or a slice for all)."""
+    first = int(lengths[0])
+    if (lengths == first).all():
+        yield first, slice(None)
+        return
+    for b in np.unique(lengths).tolist():
+        yield b, np.flatnonzero(lengths == b)
+
+
+def log_sines(lengths: NDArray[np.intp], width: int) -> NDArray[np.float64]:
+    """:func:`log_sine` of each row's length, (rows, ``width``); beyond it, its last value."""
+    out = np.empty((lengths.size, width))
+    for b, which in _by_length(lengths):
+        lg = log_sine(b)
+        out[which, :b] = lg
+        out[which, b:] = lg[-1]
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def log_sine(bins: int) -> NDArray[np.float64]:
+    """``log |2 sin(pi k / n)|`` at bins k = 0..``bins - 1`` of a spectrum of ``n = 2 (bins - 1)``.
+
+    The long memory's factor is ``exp(-2 d`` this ``)``; bin 0 (never a valid
+    bin) takes bin 1's value.
+    """
+    k = np.arange(bins)
+    out = np.log(np.maximum(2.0 * np.sin(np.pi * k / (2 * (bins - 1))), 1e-300))
+    out[0] = out[min(1, bins - 1)]
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _log_sine_sum(bins: int) -> float:
+    return float(log_sine(bins)[1:].sum())
+
+
+def _memory_fits(power, d, fill, order_max, lengths, lg):
+    """AR filters of ``power * |2 sin|^(2 d)`` per row, and the AIC of each row's whole shape.
+
+    ``d`` (rows,): each row's long memory; ``lengths`` (rows,): its spectrum's;
+    ``lg``: :func:`log_sines` of them. The AIC is Whittle's, from the AR
+    fit's prediction error (Whittle's likelihood of the shape ``e |2
+    sin|^(-2 d) / |A|^2`` is ``n log e`` less ``4 d`` times the sum of ``log
+    |2 sin|`` over the bins, ``log |A|^2`` summing to 0 for a minimum-phase
+    filter: the profile likelihood of ``d`` of Fox and Taqqu, 1986), plus two
+    per AR coefficient and two for a long memory.
+    """
+    if np.any(d):
+        power = power * np.exp((2.0 * d)[:, None] * lg)  # the long memory taken out
+    filters, aic = _ar_filled(_filled(power, fill), order_max, lengths)
+    sums = np.array([_log_sine_sum(b) for b in lengths.tolist()])
+    return filters, aic - 4.0 * d * sums + 2.0 * (d > 0.0)
+
+
+def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins=None):
+    """Fit the spectrum's shape ``|2 sin(pi nu / fs)|^(-2 d) / |A|^2`` per row.
+
+    An AR shape alone (the Yule-Walker fit, :func:`ar_fit`) cannot follow
+    1/f noise into the few bins near DC a short step's fit leaves: its value
+    at a low f rests on the fill of a handful of bins (under 1/f noise at
+    3 Hz on 1.2 s steps it made the level's median 0.64 of the truth's, and
+    the variance's coefficient of variation 0.7). A fractionally integrated
+    factor (ARFIMA: Granger and Joyeux, 1980; Hosking, 1981) takes the power
+    law: the AR filters are fitted to the periodogram times ``|2 sin|^(2
+    d)``, for each ``d`` of :data:`MEMORY_GRID`, and each row takes the
+    ``d`` of least AIC (Whittle's likelihood over the valid bins), refined
+    by a parabola through the best and its neighbours (and kept where its
+    fit is better).
+
+    Parameters
+    ----------
+    power : ndarray
+        (rows, bins): corrected periodograms.
+    ok : ndarray of bool
+        (rows, bins): their valid bins.
+    order_max : int or ndarray
+        Each row's highest AR order.
+    bins : int or ndarray, optional
+        Each row's spectrum length (the rest is padding); default all.
+
+    Returns
+    -------
+    filters : ndarray
+        (rows, taps).
+    d : ndarray
+        (rows,).
+    models : tuple
+        The alternatives: the grid's filters (grid, rows, taps), their ``d``
+        (grid, rows) and their Akaike weights (grid, rows).
+    """
+    rows, width = power.shape
+    grid = np.asarray(MEMORY_GRID)
+    ok = np.broadcast_to(ok, power.shape)
+    fill = gap_fill(ok, bins)
+    limit = np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,))
+    lengths = _lengths(bins, rows, width)
+    lg = log_sines(lengths, width)
+    fits = [_memory_fits(power, np.full(rows, g), fill, limit, lengths, lg) for g in grid]
+    aic = np.stack([a for _, a in fits])  # (grid, rows)
+    filters = np.stack([f for f, _ in fits])  # (grid, rows, taps)
+    index = np.arange(rows)
+    best = np.argmin(aic, axis=0)
+    mid = np.minimum(np.maximum(best, 1), grid.size - 2)
+    y0, y1, y2 = aic[mid - 1, index], aic[mid, index], aic[mid + 1, index]
+    curve = y0 - 2.0 * y1 + y2
+    step = grid[1] - grid[0]
+    shift = np.where(curve > 0.0, 0.5 * step * (y0 - y2) / np.where(curve > 0.0, curve, 1.0), 0.0)
+    vertex = np.minimum(np.maximum(grid[mid] + shift, grid[0]), grid[-1])
+    d, chosen = grid[best], filters[best, index]
+    moved = np.abs(vertex - d) > 1e-3 * step
+    if moved.any():
+        sub = np.flatnonzero(moved)
+        refit, aic_v = _memory_fits(
+            power[sub],
+            vertex[sub],
+            gap_fill(ok[sub], lengths[sub]),
+            limit[sub],
+            lengths[sub],
+            lg[sub],
+        )
+        better = aic_v < aic[best[sub], sub]
+        idx = sub[better]
+        d = d.copy()
+        d[idx], chosen[idx] = vertex[idx], refit[better]
+    akaike = np.exp(-0.5 * (aic - aic.min(axis=0)))
+    akaike /= akaike.sum(axis=0)
+    return chosen, d, (filters, np.repeat(grid[:, None], rows, axis=1), akaike)
+
+
+def shape_eval(
+    a: NDArray[np.float64], d: NDArray[np.float64], bins, width: int | None = None
+) -> NDArray[np.float64]:
+    """Give the shape ``|2 sin|^(-2 d) / |A|^2`` of filters ``a`` (rows, taps) on all bins.
+
+    ``bins``: the spectrum's length, or each row's (rows,): then (rows,
+    ``width``, default ``max(bins)``), 1 beyond each row's length.
+    """
+    if np.ndim(bins) == 0:
+        return shape_at(a, d, int(bins), None)
+    lengths = np.asarray(bins, dtype=np.intp)
+    out = np.ones((a.shape[0], int(lengths.max()) if width is None else width))
+    for b, which in _by_length(lengths):
+        out[which, :b] = shape_at(a[which], d[which] if np.size(d) else d, b, None)
+    return out
+
+
+def shape_at(
+    a: NDArray[np.float64], d: NDArray[np.float64], bins, at: NDArray[np.intp] | None
+) -> NDArray[np.float64]:
+    """Give the shape of filters ``a`` (..., taps) and memories ``d`` at bins ``at``.
+
+    ``|2 sin(pi k / n)|^(-2 d) / |A(pi k / (bins - 1))|^2``: all bins where
+    ``at`` is None, (..., bins); the same bins for every row where ``at`` is
+    1-D, (..., *at.shape); where ``at`` is (batch, points) and ``a`` is
+    (batch, ..., taps), each batch at its own bins of its own spectrum
+    length (``bins`` an int or (batch,)), (batch, ..., points). ``d`` has
+    ``a``'s shape without the taps, or is empty for none. Its scale is
+    arbitrary: the tests and levels that use it take only its colour. ``A``
+    is read exactly at the bins: on all of them by the FFT of the filters
+    (``n = 2 (bins - 1)`` points), at a few hundred from the powers of each
+    bin's turn ``e^{j pi k / (bins - 1)}`` (no matrix product large enough
+    for BLAS to thread: on a loaded machine a threaded product of this size
+    is slower by orders of magnitude).
+    """
+    if at is not None and np.ndim(at) == 2 and np.ndim(a) >= 2:
+        return _shape_each(a, d, bins, np.asarray(at))
+    bins = int(bins)
+    lg = log_sine(bins)
+    if at is None or np.size(at) > FEW_BINS:
+        spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
+        power = spectrum.real**2 + spectrum.imag**2
+        if at is not None:
+            power, lg = power[..., at], lg[at]
+    else:
+        at = np.asarray(at)
+        taps = a.shape[-1]
+        # the powers 0..taps-1 of each bin's turn (one complex exponential per bin)
+        turns = np.empty((taps, at.size), dtype=complex)
+        turns[0] = 1.0
+        if taps > 1:
+            turn = np.exp((1j * np.pi / (bins - 1)) * at.reshape(-1))
+            np.cumprod(np.broadcast_to(turn, (taps - 1, at.size)), axis=0, out=turns[1:])
+        response = np.einsum("...j,jk->...k", a, turns)
+        power = (response.real**2 + response.imag**2).reshape(*a.shape[:-1], *at.shape)
+        lg = lg[at]
+    return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
+
+
+def _with_memory(out, d, lg):
+    """Multiply a shape by the long memory's factor ``exp(-2 d lg)``."""
+    if np.size(d) and np.any(d):
+        out *= np.exp(-2.0 * np.reshape(d, np.shape(d) + (1,) * (out.ndim - np.ndim(d))) * lg)
+    return out
+
+
+def _shape_each(a, d, bins, at):
+    """:func:`shape_at` of each batch (``a``'s first axis) at its bins ``at`` (batch, points)."""
+    batch, points = at.shape
+    lengths = _lengths(bins, batch, 0)
+    lead = (batch,) + (1,) * (a.ndim - 2) + (points,)
+    lg = np.take_along_axis(log_sines(lengths, int(lengths.max())), at, 1).reshape(lead)
+    if points > FEW_BINS:
+        power = np.empty(a.shape[:-1] + (points,))
+        for b, which in _by_length(lengths):
+            spectrum = scipy.fft.rfft(a[which], 2 * (b - 1), axis=-1)
+            full = spectrum.real**2 + spectrum.imag**2
+            power[which] = np.take_along_axis(full, at[which].reshape((-1,) + lead[1:]), axis=-1)
+    else:
+        taps = a.shape[-1]
+        turns = np.empty((batch, taps, points), dtype=complex)
+        turns[:, 0] = 1.0
+        if taps > 1:
+            turn = np.exp((1j * np.pi) * at / (lengths[:, None] - 1))[:, None, :]
+            np.cumprod(np.broadcast_to(turn, turns[:, 1:].shape), axis=1, out=turns[:, 1:])
+        flat = a.reshape(batch, -1, taps)
+        response = np.einsum("brj,bjk->brk", flat, turns).reshape(*a.shape[:-1], points)
+        power = response.real**2 + response.imag**2
+    return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
+
+
+def _factors(matrices: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cholesky factors of a stack; a matrix that is not positive definite gives NaN."""
+    try:
+        return np.linalg.cholesky(matrices)
+    except np.linalg.LinAlgError:
+        out = np.full_like(matrices, np.nan)
+        for i, matrix in enumerate(matrices):
+            try:
+                out[i] = np.linalg.cholesky(matrix)
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def _levinson_aic(
+    r: NDArray[np.float64], n: NDArray[np.intp], limit: NDArray[np.intp]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """AR filters (rows, orders) from autocovariances ``r``, each of AIC's order up to ``limit``.
+
+    The Cholesky factor ``L`` of the Toeplitz autocovariance matrix holds
+    every order's recursion at once: ``L_kk^2`` is the prediction error of
+    order k, and row k of ``L^-1`` times ``L_kk`` is that order's filter,
+    reversed (what Levinson-Durbin finds order by order; one batched call is
+    quicker than its loop). A leading block of ``L`` is the factor of the
+    leading block, so one factor serves every row's highest order. A row
+    whose matrix is not positive definite at rounding level is left to
+    :func:`_levinson`. The AIC is ``n log e_k + 2 k``, ``e_k`` the
+    prediction error of the chosen order k (rows,), ``n`` each row's (rows,).
+    """
+    rows, orders = r.shape
+    lags = np.abs(np.arange(orders)[:, None] - np.arange(orders)[None, :])
+    factor = _factors(r[:, lags])
+    pivot = np.diagonal(factor, axis1=1, axis2=2)
+    with np.errstate(invalid="ignore"):
+        aic = n[:, None] * np.log(np.maximum(pivot * pivot, 1e-300)) + 2.0 * np.arange(orders)
+    allowed = np.arange(orders)[None, :] <= limit[:, None]
+    bad = ~np.isfinite(np.where(allowed, aic, 0.0)).all(axis=1)
+    aic = np.where(allowed, aic, np.inf)
+    best = np.argmin(np.where(np.isfinite(aic), aic, np.inf), axis=1)
+    # row k of L^-1 (zero beyond k) solves L_k' v = e_k on the leading block: one
+    # triangular solve per row (quicker than the batched inverse of every L)
+    out = np.zeros((rows, orders))
+    chosen = np.zeros(rows)
+    for i, k in enumerate(best.tolist()):
+        if bad[i]:
+            continue
+        unit = np.zeros(k + 1)
+        unit[k] = pivot[i, k]
+        row, info = _trtrs(factor[i, : k + 1, : k + 1], unit, lower=1, trans=1)
+        if info != 0 or not np.isfinite(row).all():
+            bad[i] = True
+            continue
+        # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
+        out[i, : k + 1] = row[::-1]
+        chosen[i] = aic[i, k]
+    for i in np.flatnonzero(bad).tolist():
+        a, e = _levinson(r[i : i + 1, : int(limit[i]) + 1], int(n[i]))
+        out[i] = 0.0
+        out[i, : a.shape[1]] = a[0]
+        chosen[i] = e[0]
+    return out, chosen
+
+
+def _levinson(r: NDArray[np.float64], n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`_levinson_aic` by Levinson-Durbin in plain floats (reflections kept inside 1)."""
+    rows, orders = r.shape
+    best = np.zeros((rows, orders))
+    aics = np.zeros(rows)
+    log, mul = math.log, operator.mul
+    for i, row in enumerate(r.tolist()):
+        err = max(row[0], 1e-300)
+        floor = 1e-300 * err
+        a = [1.0]
+        best_aic, best_a = n * log(err), a
+        for k in range(1, orders):
+            refl = min(max(-sum(map(mul, a, row[k:0:-1])) / err, -0.999999), 0.999999)
+            a = [1.0, *[x + refl * y for x, y in zip(a[1:], a[:0:-1], strict=True)], refl]
+            err = max(err * (1.0 - refl * refl), floor)
+            aic = n * log(err) + 2.0 * k
+            if aic < best_aic:
+                best_aic, best_a = aic, a
+        best[i, : len(best_a)] = best_a
+        aics[i] = best_aic
+    return best, aics
