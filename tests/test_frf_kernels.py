@@ -133,3 +133,48 @@ def test_clipped_rows_reads_a_stacked_array_as_its_rows():
     want = clipped_rows(rows, 2 * np.pi * 5, 2000.0)
     assert want == [False, True, False]
     assert clipped_rows(np.stack(rows), 2 * np.pi * 5, 2000.0) == want
+
+
+def test_windows_judged_together_equal_each_judged_alone():
+    """The noise model's batch (bands padded to the longest, rows of several AR orders).
+
+    Residuals of 150-4000 samples (highest AR orders 15-20, bands of 76-2049
+    bins), coloured and white, with a shape reused from another window or
+    not, judged in one call of ``local_noise_many`` and one by one. Padding
+    that leaks into a shorter band, or a refit of rows whose order is below
+    the batch's, changes a level or fails; each judged alone is a batch of
+    one, so this checks what the batch shares between windows.
+    """
+    from sysid_jms.frf.noise import NoiseRequest, local_noise, local_noise_many
+
+    rng = np.random.default_rng(11)
+    requests = []
+    for k, n in enumerate((150, 170, 190, 900, 2500, 4000, 1600, 160)):
+        e = rng.standard_normal((3, n + 200))
+        rows = e.copy()
+        for i in range(1, rows.shape[1]):  # AR(0.9) in the second row
+            rows[1, i] = 0.9 * rows[1, i - 1] + e[1, i]
+        rows = rows[:, 200:] * np.array([[1e-3], [2.0], [5e-4]])
+        quiet = np.array([k % 3 == 0, False, False])
+        base = dict(columns=11, fs=1000.0, bins=32, quiet=quiet)
+        freqs = [5.0 + k, 2 * (5.0 + k)] if k % 2 else [5.0 + k]
+        first = local_noise(rows, lambda m: np.ones(m // 2 + 1), frequencies_hz=freqs, **base)
+        ar, memory = (first[0].ar, first[0].memory) if k % 4 == 1 else (None, None)
+        requests.append(
+            NoiseRequest(
+                rows,
+                lambda m: np.ones(m // 2 + 1),
+                frequencies_hz=freqs,
+                ar=ar,
+                memory=memory,
+                **base,
+            )
+        )
+    together = local_noise_many(requests)
+    for q, got in zip(requests, together, strict=True):
+        alone = local_noise_many([q])[0]
+        for a, b in zip(alone, got, strict=True):
+            np.testing.assert_allclose(b.spectrum, a.spectrum, rtol=1e-12, atol=0)
+            assert b.dof == pytest.approx(a.dof, rel=1e-12)
+            np.testing.assert_allclose(b.colour, a.colour, rtol=1e-12)
+            np.testing.assert_allclose(b.ar[:, : a.ar.shape[1]] if b.ar.size else b.ar, a.ar)

@@ -242,7 +242,9 @@ def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins
         better = aic_v < aic[best[sub], sub]
         idx = sub[better]
         d = d.copy()
-        d[idx], chosen[idx] = vertex[idx], refit[better]
+        d[idx] = vertex[idx]
+        chosen[idx] = 0.0  # the refit rows' highest order may be below the others'
+        chosen[idx, : refit.shape[1]] = refit[better]
     akaike = np.exp(-0.5 * (aic - aic.min(axis=0)))
     akaike /= akaike.sum(axis=0)
     return chosen, d, (filters, np.repeat(grid[:, None], rows, axis=1), akaike)
