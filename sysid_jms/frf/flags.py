@@ -25,7 +25,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.stats
+import scipy.special
 from numpy.typing import NDArray
 
 __all__ = ["clipped_rows", "distortion"]
@@ -86,7 +86,8 @@ def _clipped(row: NDArray[np.float64], omega: float, fs: float) -> bool:
 
 @functools.lru_cache(maxsize=64)
 def _chi2_isf(level: float, dof: int) -> float:
-    return float(scipy.stats.chi2.isf(level, dof))
+    # scipy.stats.chi2.isf is this function; importing scipy.stats takes 1.5 s
+    return float(scipy.special.chdtri(dof, level))
 
 
 def distortion(
