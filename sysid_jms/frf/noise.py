@@ -228,19 +228,21 @@ def local_noise_many(requests: Sequence[NoiseRequest]) -> list[list[LocalNoise]]
     """Judge many residuals (a sweep's windows) at once: :func:`local_noise` of each.
 
     Each residual is judged on its own, exactly as alone; the windows with
-    the same live channels and frequencies are computed together, as rows of
-    one array padded to the longest band (one call of each numerical step
-    instead of one per window: the noise model's cost is the number of its
-    numpy calls, not their size; the transforms run once per band length).
+    the same live channels and frequencies, and bands within half an octave,
+    are computed together, as rows of one array padded to the longest band
+    (one call of each numerical step instead of one per window; the
+    transforms run once per band length).
     """
     out: list[list[LocalNoise] | None] = [None] * len(requests)
-    groups: dict[tuple[int, int], list[tuple[int, _Job]]] = defaultdict(list)
+    groups: dict[tuple[int, int, int], list[tuple[int, _Job]]] = defaultdict(list)
     for i, request in enumerate(requests):
         job = _prepare(request)
         if isinstance(job, list):
             out[i] = job
         else:
-            groups[(job.live.size, len(job.freqs))].append((i, job))
+            # bands within half an octave of each other: padding wastes at most 41 %
+            bucket = int(2.0 * math.log2(job.spec.shape[1]))
+            groups[(job.live.size, len(job.freqs), bucket)].append((i, job))
     for members in groups.values():
         for (i, _), result in zip(members, _judge([job for _, job in members]), strict=True):
             out[i] = result

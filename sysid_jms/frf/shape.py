@@ -60,6 +60,8 @@ def gap_fill(ok: NDArray[np.bool_], bins=None) -> Fill:
     """
     ok = np.atleast_2d(ok)
     rows, width = ok.shape
+    if not ok.any(axis=1).all():
+        raise ValueError("gap_fill: a row holds no valid bin")
     lengths = _lengths(bins, rows, width)
     valid = np.flatnonzero(ok)
     outside = ~ok if bins is None else ~ok & (np.arange(width) < lengths[:, None])
@@ -108,7 +110,16 @@ def _ar_filled(filled, order_max, bins):
     acov = np.empty((rows, orders))
     for b, which in _by_length(lengths):
         acov[which] = scipy.fft.dct(filled[which, :b], type=1, axis=1)[:, :orders] / (2 * (b - 1))
-    return _levinson_aic(acov, 2 * (lengths - 1), limit)
+    n = 2 * (lengths - 1)
+    if (limit == orders - 1).all():
+        return _levinson_aic(acov, n, limit)
+    # each row solved at its own highest order, as alone: a larger Toeplitz matrix rounds
+    # its leading block differently, and on an ill-conditioned spectrum that moves the fit
+    filters, aic = np.zeros((rows, orders)), np.empty(rows)
+    for top, which in _by_length(limit):
+        part, aic[which] = _levinson_aic(acov[which, : top + 1], n[which], limit[which])
+        filters[which, : top + 1] = part
+    return filters, aic
 
 
 def _lengths(bins, rows: int, width: int) -> NDArray[np.intp]:
