@@ -342,7 +342,7 @@ def test_a_log_reads_exactly_as_its_replay_leaves_the_file(tmp_path):
 
 
 def test_every_cut_of_a_trailer_is_not_a_log_and_leaves_the_commit_before(sweep, tmp_path):
-    content, log = sweep.pending[(0, 2)]  # step 0's "complete" commit
+    content, log = sweep.pending[(0, 1)]  # step 0's commit
     end = len(content)
     first = end - TRAILER
     prev = tmp_path / "prev.h5"
@@ -373,7 +373,7 @@ def test_the_first_commit_is_made_before_anything_exists_at_the_path(sweep):
 def test_a_file_whose_raw_bytes_are_a_stub_but_whose_log_completes_a_step_is_kept(
     sweep, tmp_path, capsys
 ):
-    content, log = sweep.pending[(0, 2)]
+    content, log = sweep.pending[(0, 1)]
     raw = tmp_path / "raw.h5"
     raw.write_bytes(content[: log.start])
     assert stub_reason(raw) is not None  # without the log: a stub, a sweep would replace it
@@ -391,7 +391,7 @@ def test_a_file_whose_raw_bytes_are_a_stub_but_whose_log_completes_a_step_is_kep
 
 @pytest.mark.parametrize("how", ["pending", "half-applied", "applied-not-truncated"])
 def test_sweep_resume_of_a_file_ending_in_a_committed_log_completes_it(sweep, tmp_path, how):
-    content, log = sweep.pending[(1, 1)]  # step 1's data, step 0 complete
+    content, log = sweep.pending[(1, 1)]  # step 1's commit
     data = bytearray(content)
     if how == "half-applied":
         offset, part = max(log.data, key=lambda r: len(r[1]))
@@ -403,14 +403,14 @@ def test_sweep_resume_of_a_file_ending_in_a_committed_log_completes_it(sweep, tm
             data[offset : offset + n] = bytes(n)
     left = tmp_path / "left.h5"
     left.write_bytes(bytes(data))
-    assert [s.index for s in read_info(left).steps] == [0]
+    assert [s.index for s in read_info(left).steps] == [0, 1]  # the log completes step 1
     if how == "pending":
         assert main(["sweep", str(SMOKE), "--out", str(left), "--resume"]) == 0
         _same_steps_as(sweep.out, left)
     else:
         writer, first = ArchiveWriter.resume(left, protocol=load_protocol(SMOKE))
         writer.close()
-        assert first == 1 and [s.index for s in read_info(left).steps] == [0]
+        assert first == 2 and [s.index for s in read_info(left).steps] == [0, 1]
     with open(left, "rb") as fh:
         assert _wal.find_log(fh.fileno()) is None
 
@@ -583,7 +583,7 @@ def test_a_failed_commit_reports_the_steps_the_archive_really_keeps(tmp_path, mo
 
     def apply(fd, log, **kw):
         calls["n"] += 1
-        if calls["n"] == 2:  # the commit that marks step 1 complete: its log is in the file
+        if calls["n"] == 1:  # step 1's commit: its log is in the file
             raise OSError(errno.EIO, "Input/output error")
         real(fd, log, **kw)
 
@@ -598,7 +598,7 @@ def test_a_failed_commit_reports_the_steps_the_archive_really_keeps(tmp_path, mo
 
 
 def test_a_read_only_descriptor_cannot_replay_and_says_so(sweep, tmp_path):
-    content, _ = sweep.pending[(0, 2)]
+    content, _ = sweep.pending[(0, 1)]
     left = tmp_path / "left.h5"
     left.write_bytes(content)
     digest = _sha(left)

@@ -23,10 +23,12 @@ Schema 3 is written by a sweep across angles only: each step also records
 its ``angle_deg`` and the rig's hold record as ``hold_<name>`` attributes
 (a sweep at one operating point still writes schema 2).
 
-Every completed step is written and then flushed before the next begins; a
-step's ``complete`` attribute is written last, so a reader ignores a step that
-a crash cut short. The file holds only datasets and attributes of numbers and
-strings: nothing pickled, nothing executable.
+Every completed step is written in one commit, forced to disk, before the
+next begins (:mod:`sysid_jms._wal`: a kill or a power cut leaves the whole
+step or none of it); a reader also ignores a step without its ``complete``
+attribute (what a crash left in archives written before the redo log). The
+file holds only datasets and attributes of numbers and strings: nothing
+pickled, nothing executable.
 
 Reading is in :mod:`sysid_jms.archive.reader` (its names are re-exported
 here). Writing goes through :class:`sysid_jms._hdf5_write.HDF5Writer` (a
@@ -462,11 +464,10 @@ class ArchiveWriter:
                 a["angle_deg"] = float(step.angle_deg)
                 for key, value in (recording.hold or {}).items():
                     a[f"{HOLD_PREFIX}{key}"] = value
-            self._h.flush()
-            a["complete"] = True  # last: a reader ignores a step without it
-            try:
-                self._h.flush()
-            except Committed:  # the step's last commit holds, though it was not applied
+            a["complete"] = True  # a reader ignores a step without it (archives before the log)
+            try:  # one commit, forced to disk: the whole step or none of it, even on a power cut
+                self._h.sync()
+            except Committed:  # the commit holds, though it was not applied in place
                 self._done += 1
                 raise
         except OSError as exc:
@@ -522,7 +523,7 @@ class ArchiveWriter:
             if refused:  # absent otherwise: archives written before it read as played
                 group.attrs["refused"] = True
             self._f.attrs["abort_reason"] = f"step {step.index}: {recording.abort_reason}"
-            self._h.flush()
+            self._h.sync()
         except OSError as exc:
             raise self._broken(exc) from None
 
@@ -550,7 +551,7 @@ class ArchiveWriter:
             for key, value in attrs.items():
                 if value is not None:
                     node.attrs[key] = value
-            self._h.flush()
+            self._h.sync()
         except OSError as exc:
             raise self._broken(exc) from None
 
@@ -577,9 +578,8 @@ class ArchiveWriter:
         if self._done != planned:
             raise ArchiveError(f"cannot mark complete: {self._done} of {planned} steps recorded")
         try:
-            if planned != bound:  # a designed experiment's: flushed before it is marked complete
+            if planned != bound:  # a designed experiment's, in the commit that marks it complete
                 self._f.attrs["n_steps_planned"] = planned
-                self._h.flush()
             self._f.attrs["complete"] = True
             self._h.sync()
         except OSError as exc:
