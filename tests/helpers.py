@@ -137,3 +137,23 @@ def empty_report_figures(monkeypatch, figsize: tuple[float, float] = (7.5, 3)) -
 
     monkeypatch.setattr(render, "build_document", emptied(render.build_document))
     monkeypatch.setattr(render, "angle_blocks", emptied(render.angle_blocks))
+
+
+def smoke_writer(path, seed=2):
+    """A new archive of the smoke protocol at ``path``, its first step written.
+
+    Returns (writer, sequence, rig, the first step's recording).
+    """
+    from sysid_jms.acquisition import SimulatedRig
+    from sysid_jms.archive import ArchiveWriter
+    from sysid_jms.excitation import build_sequence, load_protocol
+
+    protocol = load_protocol(PROTOCOLS / "smoke.toml")
+    seq = build_sequence(protocol)
+    rig = SimulatedRig(seed=seed)
+    w = ArchiveWriter.create(
+        path, protocol=protocol, n_steps=len(seq.steps), rig_description={}, seed=seed
+    )
+    first = rig.play(seq, 0)
+    w.write_step(seq.steps[0], first)
+    return w, seq, rig, first

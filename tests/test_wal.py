@@ -22,13 +22,13 @@ import types
 
 import numpy as np
 import pytest
-from helpers import PROTOCOLS
+from helpers import PROTOCOLS, smoke_writer
 
 from sysid_jms import _wal
-from sysid_jms.acquisition import CHANNELS, SimulatedRig
+from sysid_jms.acquisition import CHANNELS
 from sysid_jms.archive import ArchiveWriter, read_info, read_step
 from sysid_jms.exceptions import ArchiveError
-from sysid_jms.excitation import build_sequence, load_protocol
+from sysid_jms.excitation import load_protocol
 
 SMOKE = PROTOCOLS / "smoke.toml"
 
@@ -91,14 +91,9 @@ def _steps_of(path):
 
 def test_a_kill_at_any_point_of_a_commit_leaves_the_commit_before_or_after(tmp_path, recorded):
     protocol = load_protocol(SMOKE)
-    seq = build_sequence(protocol)
-    rig = SimulatedRig(seed=2)
     path = tmp_path / "run.h5"
-    w = ArchiveWriter.create(
-        path, protocol=protocol, n_steps=len(seq.steps), rig_description={}, seed=2
-    )
-    recordings = {i: rig.play(seq, i) for i in (0, 1, 4)}
-    w.write_step(seq.steps[0], recordings[0])
+    w, seq, rig, first = smoke_writer(path)
+    recordings = {0: first}
     checked = replayed = 0
     for index in (1, 2):  # a big step after one, then a short one
         recording = rig.play(seq, index)
@@ -149,14 +144,8 @@ def test_the_same_enumeration_finds_torn_archives_without_the_log(tmp_path, monk
 
     monkeypatch.setattr(_wal.Overlay, "write", write)
     monkeypatch.setattr(_wal.Overlay, "truncate", truncate)
-    protocol = load_protocol(SMOKE)
-    seq = build_sequence(protocol)
-    rig = SimulatedRig(seed=2)
     path = tmp_path / "run.h5"
-    w = ArchiveWriter.create(
-        path, protocol=protocol, n_steps=len(seq.steps), rig_description={}, seed=2
-    )
-    w.write_step(seq.steps[0], rig.play(seq, 0))
+    w, seq, rig, _ = smoke_writer(path)
     before = path.read_bytes()
     raw.clear()
     w.write_step(seq.steps[1], rig.play(seq, 1))

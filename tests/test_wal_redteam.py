@@ -24,17 +24,17 @@ import types
 
 import numpy as np
 import pytest
-from helpers import PROTOCOLS
+from helpers import PROTOCOLS, smoke_writer
 
 from sysid_jms import _wal
 from sysid_jms._hdf5_write import GuardedFile, HDF5Writer
-from sysid_jms.acquisition import CHANNELS, SimulatedRig
+from sysid_jms.acquisition import CHANNELS
 from sysid_jms.archive import ArchiveWriter, read_info, read_step
 from sysid_jms.archive import store as archive_store
 from sysid_jms.archive._stub import stub_reason
 from sysid_jms.cli import main
 from sysid_jms.exceptions import ArchiveError
-from sysid_jms.excitation import build_sequence, load_protocol
+from sysid_jms.excitation import load_protocol
 
 SMOKE = PROTOCOLS / "smoke.toml"
 PAGE = _wal.PAGE
@@ -571,14 +571,8 @@ def test_a_commit_that_cannot_get_room_changes_nothing_and_nothing_later_is_writ
 # DEFECT: when a step's last commit fails after its log is complete (EIO while it is applied),
 # the message says "it keeps 1 completed step" but the archive (read through the log) has 2.
 def test_a_failed_commit_reports_the_steps_the_archive_really_keeps(tmp_path, monkeypatch):
-    protocol = load_protocol(SMOKE)
-    seq = build_sequence(protocol)
-    rig = SimulatedRig(seed=2)
     path = tmp_path / "run.h5"
-    w = ArchiveWriter.create(
-        path, protocol=protocol, n_steps=len(seq.steps), rig_description={}, seed=2
-    )
-    w.write_step(seq.steps[0], rig.play(seq, 0))
+    w, seq, rig, _ = smoke_writer(path)
     real, calls = _wal.apply, {"n": 0}
 
     def apply(fd, log, **kw):
