@@ -9,8 +9,9 @@ is a damaged rate of 0; the script prints the rate with its Clopper-Pearson
 95 % interval, and the damaged trials' kill times and messages.
 
 Measured on 2026-12-17: before the redo log (sysid_jms/_wal.py), 3 damaged of
-400 at 1 kHz (kills at 0.35-0.51 s of a 0.76 s sweep); with it, 0 of 400
-(95 % CI 0-0.0092). tests/test_wal.py checks every kill point of a commit.
+400 at 1 kHz (kills at 0.35-0.51 s of a 0.76 s sweep); with it, 0 of 2000
+(seeds 7-10; 95 % CI 0-0.0018). tests/test_wal.py checks every kill point of
+a commit.
 
 Usage: python scripts/mc_kill9.py [--rate 1000] [--trials 400] [--seed 7]
 The exit code is 0 whatever the result: this is a report.
