@@ -172,7 +172,7 @@ def apply(fd: int, log: Log, *, durable: bool = False) -> None:
         for at in range(offset, offset + length, len(zero)):
             _write_all(fd, memoryview(zero)[: min(len(zero), offset + length - at)], at)
     if durable:
-        os.fdatasync(fd)
+        _datasync(fd)
     os.ftruncate(fd, log.size)
 
 
@@ -235,7 +235,7 @@ def commit(
     try:
         if start + length + len(trailer) > now:
             try:  # the new data and the log: a full disk fails here, before any write
-                os.posix_fallocate(fd, now, start + length + len(trailer) - now)
+                _allocate(fd, now, start + length + len(trailer) - now)
             except OSError as exc:
                 if exc.errno not in _NO_FALLOCATE:
                     raise
@@ -249,12 +249,24 @@ def commit(
         raise
     try:
         if durable:
-            os.fdatasync(fd)
+            _datasync(fd)
         apply(fd, Log(tuple(data), tuple(zeros), size, start), durable=durable)
         if durable:
             os.fsync(fd)
     except OSError as exc:
         raise Committed(exc.errno, exc.strerror) from exc
+
+
+def _datasync(fd: int) -> None:
+    """``fdatasync``, or ``fsync`` where there is none (macOS)."""
+    (getattr(os, "fdatasync", None) or os.fsync)(fd)
+
+
+def _allocate(fd: int, at: int, n: int) -> None:
+    """``posix_fallocate`` where there is one (not on macOS: the write then finds a full disk)."""
+    allocate = getattr(os, "posix_fallocate", None)
+    if allocate is not None:
+        allocate(fd, at, n)
 
 
 def _quietly(action: Callable[[], object]) -> None:
