@@ -91,8 +91,6 @@ class GuardedFile(io.RawIOBase):
         self._overlay = _wal.Overlay(self._read_committed, os.fstat(fd).st_size)
         if log is not None and read_only:
             self._overlay.load(log)
-        #: Whether a committed log was found when the file was opened (replayed or read through).
-        self.replayed = log is not None
 
     def _read_committed(self, view: memoryview, offset: int) -> None:
         done = 0

@@ -31,6 +31,7 @@ are safe against a killed process, not against a lost page cache.
 from __future__ import annotations
 
 import bisect
+import contextlib
 import errno
 import hashlib
 import os
@@ -245,7 +246,8 @@ def commit(
             at += len(part)
         _write_all(fd, trailer, at)  # last: the commit point
     except OSError:
-        _quietly(lambda: os.ftruncate(fd, now))  # the previous commit, without the cut log
+        with contextlib.suppress(OSError):  # the previous commit, without the cut log
+            os.ftruncate(fd, now)
         raise
     try:
         if durable:
@@ -267,13 +269,6 @@ def _allocate(fd: int, at: int, n: int) -> None:
     allocate = getattr(os, "posix_fallocate", None)
     if allocate is not None:
         allocate(fd, at, n)
-
-
-def _quietly(action: Callable[[], object]) -> None:
-    try:
-        action()
-    except OSError:
-        pass
 
 
 class Overlay:

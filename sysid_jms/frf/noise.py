@@ -362,7 +362,7 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
     fewer = np.count_nonzero(clean, axis=1) < counts
     # the shape without the lines, fitted to this residual (on the band's bins: one
     # FFT of the filters costs less than reading them at the levels' bins one by one)
-    again = [i for i, j in enumerate(jobs) if j.reuse or (fewer[i] and i in fresh)]
+    again = [i for i, j in enumerate(jobs) if j.reuse or (fewer[i] and j.order_max)]
     if again:
         fit(again, clean)
     out: list[list[LocalNoise]] = [[] for _ in jobs]
