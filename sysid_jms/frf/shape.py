@@ -21,8 +21,9 @@ import scipy.fft
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dtrtrs as _trtrs
 
+from .regression import SINGLE_THREAD
+
 __all__ = [
-    "FEW_BINS",
     "MAX_ORDER",
     "MEMORY_GRID",
     "Fill",
@@ -37,8 +38,6 @@ __all__ = [
 
 #: Highest order of the AR shape.
 MAX_ORDER = 20
-#: Fewest bins at which a shape is read through the FFT of its filters, not their cosines.
-FEW_BINS = 512
 #: The long memory ``d`` tried for the shape's factor ``|2 sin(pi k / n)|^(-2 d)`` (the best
 #: refined by a parabola through its neighbours' AIC): 0 is a plain AR shape, 0.5 is 1/f noise
 #: (a grid of 5, steps of 0.25, gave the same calibration in scripts/mc_noise.py, 15 % slower).
@@ -109,7 +108,7 @@ def _ar_filled(filled, order_max, bins):
     # the inverse transform of a real, even spectrum: its DCT-I (half an inverse FFT's work)
     acov = np.empty((rows, orders))
     for b, which in _by_length(lengths):
-        acov[which] = scipy.fft.dct(filled[which, :b], type=1, axis=1)[:, :orders] / (2 * (b - 1))
+        acov[which] = _autocovariance(filled[which, :b], orders)
     n = 2 * (lengths - 1)
     if (limit == orders - 1).all():
         return _levinson_aic(acov, n, limit)
@@ -120,6 +119,83 @@ def _ar_filled(filled, order_max, bins):
         part, aic[which] = _levinson_aic(acov[which, : top + 1], n[which], limit[which])
         filters[which, : top + 1] = part
     return filters, aic
+
+
+def _autocovariance(spectrum: NDArray[np.float64], lags: int) -> NDArray[np.float64]:
+    """The first ``lags`` autocovariances of each row's real, even spectrum (rows, bins).
+
+    Its DCT-I over ``2 (bins - 1)``: ``(x_0 + (-1)^k x_last + 2 sum_inner x_j
+    cos(pi j k / (bins - 1))) / (2 (bins - 1))``, summed against a table of
+    the cosines (a product with a few columns is several times quicker than
+    the transform, which computes every lag).
+    """
+    bins = spectrum.shape[1]
+    cos, _ = _turn_table(bins)
+    sums = _product(spectrum, cos[:lags].T)
+    sign = np.where(np.arange(lags) % 2 == 0, 1.0, -1.0)
+    return (2.0 * sums - spectrum[:, :1] - spectrum[:, -1:] * sign) / (2 * (bins - 1))
+
+
+def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.float64]:
+    """``|A|^2`` of filters ``a`` (..., taps) at bins ``at`` (default all) of ``bins``.
+
+    ``A(k) = sum_t a_t e^{-j pi t k / (bins - 1)}``, from a table of the
+    cosines and sines of the bins' turns (quicker than an FFT on
+    ``2 (bins - 1)`` points for filters of at most :data:`MAX_ORDER` taps).
+    """
+    taps = a.shape[-1]
+    if taps > MAX_ORDER + 1:  # a longer filter (given, not fitted): by its FFT
+        spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
+        power = spectrum.real**2 + spectrum.imag**2
+        return power if at is None else power[..., at]
+    cos, sin = _turn_table(bins)
+    cos, sin = cos[:taps], sin[:taps]
+    if at is not None:
+        cos, sin = cos[:, at], sin[:, at]
+    flat = a.reshape(-1, taps)
+    re, im = _product(flat, cos), _product(flat, sin)
+    return (re * re + im * im).reshape(*a.shape[:-1], cos.shape[1])
+
+
+@functools.lru_cache(maxsize=32)
+def _turn_table(bins: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``cos`` and ``sin`` of ``pi t k / (bins - 1)``, t = 0..MAX_ORDER (rows), k = 0..bins - 1."""
+    period = 2 * (bins - 1)
+    turn = np.outer(np.arange(MAX_ORDER + 1), np.arange(bins)) % period  # exact in integers
+    angle = (math.pi / (bins - 1)) * turn
+    cos, sin = np.cos(angle), np.sin(angle)
+    cos.setflags(write=False)
+    sin.setflags(write=False)
+    return cos, sin
+
+
+def _product(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x @ y`` in row blocks small enough for BLAS to keep on one thread.
+
+    (:data:`.regression.SINGLE_THREAD`; a row too large alone is split over
+    ``y``'s columns, or summed over blocks of the inner axis.)
+    """
+    rows, inner = x.shape
+    cols = y.shape[1]
+    per_row = inner * cols
+    if rows * per_row <= SINGLE_THREAD:
+        return x @ y
+    out = np.empty((rows, cols))
+    if per_row <= SINGLE_THREAD:
+        block = SINGLE_THREAD // per_row
+        for r in range(0, rows, block):
+            np.matmul(x[r : r + block], y, out=out[r : r + block])
+        return out
+    if cols > inner:  # each column alone
+        block = max(1, SINGLE_THREAD // inner)
+        for c in range(0, cols, block):
+            out[:, c : c + block] = _product(x, y[:, c : c + block])
+        return out
+    block = max(1, SINGLE_THREAD // cols)
+    out[:] = 0.0
+    for k in range(0, inner, block):
+        out += _product(x[:, k : k + block], y[k : k + block])
+    return out
 
 
 def _lengths(bins, rows: int, width: int) -> NDArray[np.intp]:
@@ -290,32 +366,18 @@ def shape_at(
     length (``bins`` an int or (batch,)), (batch, ..., points). ``d`` has
     ``a``'s shape without the taps, or is empty for none. Its scale is
     arbitrary: the tests and levels that use it take only its colour. ``A``
-    is read exactly at the bins: on all of them by the FFT of the filters
-    (``n = 2 (bins - 1)`` points), at a few hundred from the powers of each
-    bin's turn ``e^{j pi k / (bins - 1)}`` (no matrix product large enough
-    for BLAS to thread: on a loaded machine a threaded product of this size
-    is slower by orders of magnitude).
+    is read exactly at the bins, from a table of their turns' cosines and
+    sines (:func:`_response_power`).
     """
     if at is not None and np.ndim(at) == 2 and np.ndim(a) >= 2:
         return _shape_each(a, d, bins, np.asarray(at))
     bins = int(bins)
     lg = log_sine(bins)
-    if at is None or np.size(at) > FEW_BINS:
-        spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
-        power = spectrum.real**2 + spectrum.imag**2
-        if at is not None:
-            power, lg = power[..., at], lg[at]
+    if at is None:
+        power = _response_power(a, bins)
     else:
         at = np.asarray(at)
-        taps = a.shape[-1]
-        # the powers 0..taps-1 of each bin's turn (one complex exponential per bin)
-        turns = np.empty((taps, at.size), dtype=complex)
-        turns[0] = 1.0
-        if taps > 1:
-            turn = np.exp((1j * np.pi / (bins - 1)) * at.reshape(-1))
-            np.cumprod(np.broadcast_to(turn, (taps - 1, at.size)), axis=0, out=turns[1:])
-        response = np.einsum("...j,jk->...k", a, turns)
-        power = (response.real**2 + response.imag**2).reshape(*a.shape[:-1], *at.shape)
+        power = _response_power(a, bins, at.reshape(-1)).reshape(*a.shape[:-1], *at.shape)
         lg = lg[at]
     return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
 
@@ -333,22 +395,21 @@ def _shape_each(a, d, bins, at):
     lengths = _lengths(bins, batch, 0)
     lead = (batch,) + (1,) * (a.ndim - 2) + (points,)
     lg = np.take_along_axis(log_sines(lengths, int(lengths.max())), at, 1).reshape(lead)
-    if points > FEW_BINS:
-        power = np.empty(a.shape[:-1] + (points,))
-        for b, which in _by_length(lengths):
-            spectrum = scipy.fft.rfft(a[which], 2 * (b - 1), axis=-1)
-            full = spectrum.real**2 + spectrum.imag**2
-            power[which] = np.take_along_axis(full, at[which].reshape((-1,) + lead[1:]), axis=-1)
-    else:
-        taps = a.shape[-1]
-        turns = np.empty((batch, taps, points), dtype=complex)
-        turns[:, 0] = 1.0
-        if taps > 1:
-            turn = np.exp((1j * np.pi) * at / (lengths[:, None] - 1))[:, None, :]
-            np.cumprod(np.broadcast_to(turn, turns[:, 1:].shape), axis=1, out=turns[:, 1:])
-        flat = a.reshape(batch, -1, taps)
-        response = np.einsum("brj,bjk->brk", flat, turns).reshape(*a.shape[:-1], points)
-        power = response.real**2 + response.imag**2
+    taps = a.shape[-1]
+    flat = a.reshape(batch, -1, taps)
+    power = np.empty((batch, flat.shape[1], points))
+    for b, which in _by_length(lengths):
+        if taps > MAX_ORDER + 1:  # a longer filter (given, not fitted): by its FFT
+            full = _response_power(flat[which], b)
+            power[which] = np.take_along_axis(full, at[which][:, None, :], axis=-1)
+            continue
+        cos, sin = _turn_table(b)
+        # each batch's columns of the table: (batch, taps, points), small products
+        cos_at = np.moveaxis(cos[:taps, at[which]], 0, -2)
+        sin_at = np.moveaxis(sin[:taps, at[which]], 0, -2)
+        re, im = np.matmul(flat[which], cos_at), np.matmul(flat[which], sin_at)
+        power[which] = re * re + im * im
+    power = power.reshape(*a.shape[:-1], points)
     return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
 
 
