@@ -122,7 +122,7 @@ def _ar_filled(filled, order_max, bins):
 
 
 def _autocovariance(spectrum: NDArray[np.float64], lags: int) -> NDArray[np.float64]:
-    """The first ``lags`` autocovariances of each row's real, even spectrum (rows, bins).
+    """Give the first ``lags`` autocovariances of each row's real, even spectrum (rows, bins).
 
     Its DCT-I over ``2 (bins - 1)``: ``(x_0 + (-1)^k x_last + 2 sum_inner x_j
     cos(pi j k / (bins - 1))) / (2 (bins - 1))``, summed against a table of
