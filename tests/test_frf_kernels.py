@@ -1,11 +1,13 @@
 """The FRF stage's numerical kernels against plain references written here.
 
-Each kernel was made quicker (a triangular solve per row, a DCT-I for the
-autocovariance, the powers of a bin's turn, products in blocks that BLAS
-keeps on one thread); each reference is the textbook form, sharing no code
-with the kernel: Yule-Walker solved by ``numpy.linalg.solve`` at every
-order, the inverse FFT of the gap-filled spectrum, the filter's frequency
-response summed term by term, one matrix product.
+Each kernel was made quicker (a triangular solve per row, the autocovariance
+and the filters' response from a table of the bins' turns, products in
+blocks that BLAS keeps on one thread, the skirts' test of many windows at
+once); each reference is the textbook form, sharing no code with the
+kernel: Yule-Walker solved by ``numpy.linalg.solve`` at every order, the
+inverse FFT of the gap-filled spectrum, the filter's frequency response
+summed term by term, one matrix product, the skirts' rule bin by bin in
+plain Python.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import math
 import numpy as np
 import pytest
 
-from sysid_jms.frf import regression, shape, steady
+from sysid_jms.frf import noise, regression, shape, steady
 from sysid_jms.frf.flags import clipped_rows
 
 
@@ -100,6 +102,50 @@ def test_the_shape_at_a_few_bins_equals_the_filter_response_summed_term_by_term(
     want = np.array([[reference(r, k) for k in at] for r in range(2)])
     np.testing.assert_allclose(shape.shape_at(a, d, bins, at), want, rtol=1e-11)
     np.testing.assert_allclose(shape.shape_at(a, d, bins, None)[:, at], want, rtol=1e-11)
+    # a filter longer than the table (given, not fitted) takes the FFT, with the same result
+    long = np.concatenate([a, np.zeros((2, 30))], axis=1)
+    np.testing.assert_allclose(shape.shape_at(long, d, bins, at), want, rtol=1e-11)
+
+
+def _response_reference(a, d, bins, k):
+    """The shape of filter ``a`` and memory ``d`` at bin ``k`` of ``bins``, term by term."""
+    theta = math.pi * k / (bins - 1)
+    response = sum(c * complex(math.cos(j * theta), -math.sin(j * theta)) for j, c in enumerate(a))
+    sine = abs(2.0 * math.sin(max(theta, math.pi / (bins - 1)) / 2.0))
+    return sine ** (-2.0 * d) / abs(response) ** 2
+
+
+def test_the_shape_of_each_batch_at_its_own_bins_and_length_equals_the_sum_term_by_term():
+    """Batches of (grid, rows) filters, each at its own bins of its own spectrum length.
+
+    Two batches share a length and one has its own, so the grouping by
+    length and the table's columns taken per batch are both exercised; a
+    batch read at another's bins or length, or its memory applied to
+    another row, fails it.
+    """
+    rng = np.random.default_rng(8)
+    lengths = np.array([1201, 2049, 1201])
+    a = np.concatenate([np.ones((3, 2, 2, 1)), 0.3 * rng.standard_normal((3, 2, 2, 8))], axis=3)
+    d = rng.uniform(0.0, 1.0, (3, 2, 2))
+    at = np.stack([np.sort(rng.choice(np.arange(1, b), 7, replace=False)) for b in lengths])
+    got = shape.shape_at(a, d, lengths, at)
+    assert got.shape == (3, 2, 2, 7)
+    for j, b in enumerate(lengths.tolist()):
+        for g in range(2):
+            for r in range(2):
+                want = [_response_reference(a[j, g, r], d[j, g, r], b, k) for k in at[j]]
+                np.testing.assert_allclose(got[j, g, r], want, rtol=1e-11)
+
+
+@pytest.mark.parametrize("shape_", [(3, 50, 7), (40, 5000, 21), (2, 130_000, 3), (2, 21, 130_000)])
+def test_a_product_in_blocks_equals_one_product(shape_):
+    """Row blocks, column blocks, and a sum over blocks of the inner axis (one row too large)."""
+    rows, inner, cols = shape_
+    rng = np.random.default_rng(rows + cols)
+    x, y = rng.standard_normal((rows, inner)), rng.standard_normal((inner, cols))
+    np.testing.assert_allclose(
+        shape._product(x, y), x @ y, rtol=1e-12, atol=1e-12 * math.sqrt(inner)
+    )
 
 
 def test_a_residual_in_blocks_equals_one_product():
@@ -178,3 +224,62 @@ def test_windows_judged_together_equal_each_judged_alone():
             assert b.dof == pytest.approx(a.dof, rel=1e-12)
             np.testing.assert_allclose(b.colour, a.colour, rtol=1e-12)
             np.testing.assert_allclose(b.ar[:, : a.ar.shape[1]] if b.ar.size else b.ar, a.ar)
+
+
+def _skirts_reference(ratio, ok, k_f, level):
+    """The skirts' rule of one window, bin by bin (see ``noise._not_skirts``)."""
+    run, bound, guard = noise.SKIRT_RUN, noise.SKIRT_BOUND, noise.SKIRT_GUARD
+    out = [True] * ok.size
+    valid = [i for i in range(ok.size) if ok[i]]
+    if len(valid) < 4 * (2 * run + 1) or not all(0.0 < x < math.inf for x in level[:, 0]):
+        return out
+    hot = []
+    for pos in range(len(valid)):
+        near = [valid[q] for q in range(pos - run, pos + run + 1) if 0 <= q < len(valid)]
+        means = [
+            sum(ratio[c, i] for i in near) / (2 * run + 1) / level[c, 0] for c in range(len(level))
+        ]
+        hot.append(max(means) > bound)
+    skirt = [
+        any(hot[q] for q in range(pos - run, pos + run + 1) if 0 <= q < len(valid))
+        for pos in range(len(valid))
+    ]
+    pos = 0
+    while pos < len(valid):
+        if not skirt[pos]:
+            pos += 1
+            continue
+        end = pos
+        while end + 1 < len(valid) and skirt[end + 1]:
+            end += 1
+        if not (valid[pos] - guard <= k_f <= valid[end] + guard):
+            for q in range(pos, end + 1):
+                out[valid[q]] = False
+        pos = end + 1
+    return out
+
+
+def test_the_skirts_of_windows_judged_together_equal_the_rule_bin_by_bin():
+    """Windows of different valid bins, tones near and away from f, too few bins, a zero level.
+
+    The reference applies the rule to each window alone, bin by bin, in
+    plain Python. A window's bins mixed with another's (the padding), a run
+    cut at a row's end, a skirt near f dropped, or a far one kept, fails it.
+    """
+    rng = np.random.default_rng(11)
+    jobs, bins = 7, 400
+    ratio = rng.exponential(size=(jobs, 2, bins))
+    k = np.arange(bins)
+    for j, centre in enumerate([60, 200, 390, 5, 120, 300, 250]):
+        ratio[j, j % 2] += 30.0 / (1.0 + ((k - centre) / 4.0) ** 2)  # a tone's skirt
+    ok = rng.random((jobs, bins)) > 0.15
+    ok[3, 40:] = False  # too few valid bins to judge
+    level = np.full((jobs, 2, 1), math.log(2.0) ** -1)
+    level[5, 1, 0] = 0.0  # a channel at rounding level: nothing judged
+    k_f = np.array([63.0, 80.0, 385.0, 10.0, 20.0, 300.0, 252.0])
+    got = noise._not_skirts(ratio, ok, k_f, level)
+    for j in range(jobs):
+        want = _skirts_reference(ratio[j], ok[j], k_f[j], level[j])
+        np.testing.assert_array_equal(got[j], want, err_msg=f"window {j}")
+    dropped = [int(np.count_nonzero(~got[j])) for j in range(jobs)]
+    assert dropped[1] > 0 and dropped[4] > 0 and dropped[0] == 0 and dropped[3] == 0, dropped

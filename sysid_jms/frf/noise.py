@@ -356,9 +356,8 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
     level = np.stack([_median_level(ratio[i], ok[i], j.count) for i, j in enumerate(jobs)])
     bound = level * np.log(10.0 * np.maximum(counts, 1))[:, None, None]
     clean = ok & np.all(ratio <= bound, axis=1)
-    for i, j in enumerate(jobs):
-        k_f = j.freqs[0] * j.m / j.request.fs
-        clean[i] &= _not_skirts(ratio[i], clean[i], k_f, level[i])
+    k_f = np.array([j.freqs[0] * j.m / j.request.fs for j in jobs])
+    clean &= _not_skirts(ratio, clean, k_f, level)
     fewer = np.count_nonzero(clean, axis=1) < counts
     # the shape without the lines, fitted to this residual (on the band's bins: one
     # FFT of the filters costs less than reading them at the levels' bins one by one)
@@ -625,7 +624,7 @@ def _median_level(ratio: NDArray[np.float64], ok: NDArray[np.bool_], count: int)
 
 
 def _not_skirts(
-    ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: float, level: NDArray[np.float64]
+    ratio: NDArray[np.float64], ok: NDArray[np.bool_], k_f: NDArray[np.float64], level
 ) -> NDArray[np.bool_]:
     """Bins outside the skirts of a strong tone: where the whitened power stays high over a run.
 
@@ -642,32 +641,52 @@ def _not_skirts(
     kept: there it is part of the error at f (a 12 Hz mode with damping 0.05
     leaks into the estimate at 14 Hz), and leaving it out made sigma too
     small.
+
+    For jobs together: ``ratio`` (jobs, channels, bins), ``ok`` (jobs,
+    bins), ``k_f`` (jobs,), ``level`` (jobs, channels, 1); each job's valid
+    bins are taken in order, as a row padded with zeros (the ends of a run
+    are padded with 0 either way). Returns (jobs, bins).
     """
-    out = np.ones(ratio.shape[1], dtype=bool)
-    valid = np.flatnonzero(ok)
+    jobs, _, bins = ratio.shape
+    out = np.ones((jobs, bins), dtype=bool)
     width = 2 * SKIRT_RUN + 1
-    if valid.size < 4 * width:
-        return out
-    p = ratio[:, valid]
-    if not (np.isfinite(level).all() and (level > 0).all()):
-        return out  # a residual at rounding level (or below): nothing to judge
+    sizes = np.count_nonzero(ok, axis=1)
+    judged = (sizes >= 4 * width) & (np.isfinite(level) & (level > 0)).all(axis=(1, 2))
+    if not judged.any():
+        return out  # too few bins, or a residual at rounding level (or below): nothing to judge
+    size = int(sizes.max())
+    valid = np.argsort(~ok, axis=1, kind="stable")[:, :size]  # each job's valid bins in order
+    inside = np.arange(size)[None, :] < sizes[:, None]
+    level = np.where(judged[:, None, None], level, 1.0)
+    p = np.where(inside[:, None], np.take_along_axis(ratio, valid[:, None, :], 2) / level, 0.0)
     # centred means of `width` bins (the ends padded with 0), from cumulative sums
-    channels, size = p.shape
-    sums = np.zeros((channels, size + width))
-    np.cumsum(p / level, axis=1, out=sums[:, SKIRT_RUN + 1 : SKIRT_RUN + 1 + size])
-    sums[:, SKIRT_RUN + 1 + size :] = sums[:, SKIRT_RUN + size : SKIRT_RUN + 1 + size]
-    run = (sums[:, width:] - sums[:, :-width]) / width
-    hot = np.any(run > SKIRT_BOUND, axis=0)
+    sums = np.zeros((*p.shape[:2], size + width))
+    np.cumsum(p, axis=2, out=sums[..., SKIRT_RUN + 1 : SKIRT_RUN + 1 + size])
+    sums[..., SKIRT_RUN + 1 + size :] = sums[..., SKIRT_RUN + size : SKIRT_RUN + 1 + size]
+    run = (sums[..., width:] - sums[..., :-width]) / width
+    hot = np.any(run > SKIRT_BOUND, axis=1) & inside & judged[:, None]
     if not hot.any():
         return out
-    skirt = np.convolve(hot.astype(float), np.ones(width), mode="same") > 0.5
-    # each run of skirt bins, kept whole if it comes near f
-    edge = np.concatenate([[0], skirt.astype(np.int8), [0]])
-    step = edge[1:] - edge[:-1]
-    a, b = np.flatnonzero(step == 1), np.flatnonzero(step == -1)
-    near = (valid[a] - SKIRT_GUARD <= k_f) & (k_f <= valid[b - 1] + SKIRT_GUARD)
-    run_of = np.cumsum(step[:-1] == 1) - 1  # the run each skirt bin is in
-    out[valid[skirt & ~near[np.maximum(run_of, 0)]]] = False
+    # the skirt: every bin within SKIRT_RUN of a hot one
+    count = np.zeros((jobs, size + width))
+    np.cumsum(hot, axis=1, out=count[:, SKIRT_RUN + 1 : SKIRT_RUN + 1 + size])
+    count[:, SKIRT_RUN + 1 + size :] = count[:, SKIRT_RUN + size : SKIRT_RUN + 1 + size]
+    skirt = (count[:, width:] - count[:, :-width] > 0.5) & inside
+    # each run of skirt bins (the rows kept apart by a 0 at either end), kept whole if near f
+    edge = np.zeros((jobs, size + 2), dtype=np.int8)
+    edge[:, 1:-1] = skirt
+    step = np.diff(edge.reshape(-1))
+    a, b = np.flatnonzero(step == 1) + 1, np.flatnonzero(step == -1)  # first and last bins
+    row, first, last = a // (size + 2), a % (size + 2) - 1, b % (size + 2) - 1
+    near = (valid[row, first] - SKIRT_GUARD <= k_f[row]) & (
+        k_f[row] <= valid[row, last] + SKIRT_GUARD
+    )
+    starts = np.zeros(edge.size, dtype=np.intp)
+    starts[a] = 1
+    run_of = (np.cumsum(starts) - 1).reshape(jobs, size + 2)[:, 1:-1]  # the run each bin is in
+    drop = skirt & ~near[np.maximum(run_of, 0)]
+    jj, ii = np.nonzero(drop)
+    out[jj, valid[jj, ii]] = False
     return out
 
 
