@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -93,7 +94,8 @@ class Plan:
     memo : dict
         Data-independent arrays of the tested windows, kept as they are first
         needed: the noise spectra's depletion (:mod:`.depletion`), by window
-        and spectrum length; the fundamental's weights' spectral Gram.
+        and spectrum length; the fundamental's weights' spectral Gram; the
+        ringing test's grid of decaying pairs (:mod:`.transient`), by window.
     """
 
     basis: Basis
@@ -106,9 +108,7 @@ class Plan:
     per_segment: int = 0
     basis_blocks: NDArray[np.complex128] = field(default_factory=lambda: np.zeros((0, 0), complex))
     demod: NDArray[np.complex128] = field(default_factory=lambda: np.zeros(0, complex))
-    memo: dict[tuple[str, int, int], NDArray[np.float64]] = field(
-        default_factory=dict, compare=False, repr=False
-    )
+    memo: dict[tuple[str, int, int], Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def testable(self) -> bool:

@@ -78,42 +78,62 @@ LEVEL = 1e-3
 SINGLE_THREAD = 40_000
 
 
-def _surface(e, w, tb, rates, offsets, sample_var):
-    """Chi-square (2 dof) and correlation of each output's baseband with each decaying pair.
+def _pairs(w, tb, rates, offsets):
+    """Give the decaying pairs' part that depends on the blocks only, not on the data.
 
-    ``e`` (outputs, blocks), ``rates`` (R,) [1/s] and ``offsets`` (D,)
-    [rad/s], evenly spaced, give ``chi`` and ``corr`` (outputs, R, D) and the
-    pairs' norms (R, D), each less its mean over the span (which the
-    fundamental takes). ``sample_var`` (outputs, D): the noise level of one
-    sample at each offset (a coloured spectrum is not flat across them).
+    ``w``, ``tb``: the blocks' lengths (samples) and centres [s]; ``rates``
+    (R,) [1/s] and ``offsets`` (D,) [rad/s], evenly spaced. Returns each
+    rate's decay over the blocks (R, blocks), each offset's turns,
+    conjugated (D, blocks), and the pairs' norms (R, D), less their mean
+    over the span (which the fundamental takes).
     """
     decay = np.exp(-rates[:, None] * tb[None, :])  # (R, blocks)
-    # the turns, conjugated: offset a G + b (G of them a group) as the group's
-    # turn times the offset's within it (a complex exp is slow)
+    # offset a G + b (G of them a group) as the group's turn times the offset's
+    # within it (a complex exp is slow)
     count = offsets.size
     group = max(1, math.isqrt(count))
     step = offsets[1] - offsets[0] if count > 1 else 0.0
     within = np.exp(-1j * (step * np.arange(group))[:, None] * tb[None, :])
     starts = np.exp(-1j * (offsets[0] + step * group * np.arange(-(-count // group)))[:, None] * tb)
     turn = (starts[:, None, :] * within[None, :, :]).reshape(-1, tb.size)[:count]
-    # the data's rows and the weights' row against every pair, in products small
-    # enough that BLAS keeps them on one thread (a threaded call on a busy
-    # machine costs a thousand times these sums: 15 ms against 20 us)
-    rows = np.concatenate([e, w[None, :].astype(complex)])
-    weighted = (rows[:, None, :] * decay[None, :, :]).reshape(-1, tb.size)  # (rows * R, blocks)
-    chunk = max(1, SINGLE_THREAD // (count * tb.size))
-    sums = np.concatenate(
-        [weighted[i : i + chunk] @ turn.T for i in range(0, weighted.shape[0], chunk)]
-    ).reshape(rows.shape[0], rates.size, count)  # (outputs + 1, R, D)
-    corr = sums[:-1]
+    mean = _products(w[None, :] * decay, turn)  # (R, D)
     energy = (decay**2 @ w)[:, None]
-    norm = energy - np.abs(sums[-1]) ** 2 / w.sum()
-    norm = np.maximum(norm, 1e-9 * energy)
+    norm = energy - np.abs(mean) ** 2 / w.sum()
+    return decay, turn, np.maximum(norm, 1e-9 * energy)
+
+
+def _products(weighted, turn):
+    """``weighted @ turn.T`` in products small enough that BLAS keeps them on one thread.
+
+    (A threaded call on a busy machine costs a thousand times these sums:
+    15 ms against 20 us.)
+    """
+    chunk = max(1, SINGLE_THREAD // (turn.size))
+    if weighted.shape[0] <= chunk:
+        return weighted @ turn.T
+    return np.concatenate(
+        [weighted[i : i + chunk] @ turn.T for i in range(0, weighted.shape[0], chunk)]
+    )
+
+
+def _surface(e, pairs, sample_var):
+    """Chi-square (2 dof) and correlation of each output's baseband with each decaying pair.
+
+    ``e`` (outputs, blocks) and the pairs (:func:`_pairs`: R rates, D
+    offsets) give ``chi`` and ``corr`` (outputs, R, D) and the pairs' norms
+    (R, D). ``sample_var`` (outputs, D): the noise level of one sample at
+    each offset (a coloured spectrum is not flat across them).
+    """
+    decay, turn, norm = pairs
+    weighted = (e[:, None, :] * decay[None, :, :]).reshape(
+        -1, decay.shape[1]
+    )  # (outputs R, blocks)
+    corr = _products(weighted, turn).reshape(e.shape[0], *norm.shape)  # (outputs, R, D)
     chi = 2.0 * (corr.real**2 + corr.imag**2) / (norm[None] * sample_var[:, None, :])
     return chi, corr, norm
 
 
-def _best_pair(e, w, tb, span_s, sample_var, critical):
+def _best_pair(e, w, tb, span_s, sample_var, critical, grid=None):
     """Find the best-fitting decaying pair of each output over the grid, from baseband block sums.
 
     The grid's best point is refined on a finer grid around it when it is
@@ -132,6 +152,8 @@ def _best_pair(e, w, tb, span_s, sample_var, critical):
         angular offset [rad/s] from f.
     critical : float
         The significance's bound.
+    grid : tuple, optional
+        The grid's pairs (:func:`_pairs`), if at hand.
 
     Returns
     -------
@@ -142,7 +164,9 @@ def _best_pair(e, w, tb, span_s, sample_var, critical):
     """
     decays, bins = np.array(GRID_DECAYS), np.array(GRID_OFFSETS)
     rates, offsets = decays / span_s, 2.0 * math.pi * bins / span_s
-    chi, corr, norm = _surface(e, w, tb, rates, offsets, sample_var(offsets))
+    chi, corr, norm = _surface(
+        e, grid if grid is not None else _pairs(w, tb, rates, offsets), sample_var(offsets)
+    )
     at = chi.reshape(chi.shape[0], -1).argmax(axis=1)
     ri, di = np.unravel_index(at, chi.shape[1:])
     inner = (decays[ri] <= INNER_DECAY) & (np.abs(bins[di]) <= INNER_OFFSET)
@@ -156,10 +180,24 @@ def _best_pair(e, w, tb, span_s, sample_var, critical):
             continue
         r = rates[ri[i]] * np.exp(step_r * fine)
         d = offsets[di[i]] + step_d * fine
-        c, fc, fn = _surface(e[i : i + 1], w, tb, r, d, sample_var(d)[i : i + 1])
+        c, fc, fn = _surface(e[i : i + 1], _pairs(w, tb, r, d), sample_var(d)[i : i + 1])
         j, k = np.unravel_index(int(c[0].argmax()), fn.shape)
         out[:, i] = c[0, j, k], fc[0, j, k] / fn[j, k], r[j], d[k], inner[i]
     return out[0].real, out[1], out[2].real, out[3].real, out[4].real > 0
+
+
+def _coarse_pairs(p: Plan, k0: int, w, tb, span_s):
+    """Give the grid's pairs (:func:`_pairs`) from segment ``k0`` on, kept in the plan."""
+    key = ("pairs", k0, 0)
+    kept = p.memo.get(key)
+    if kept is None:
+        rates = np.array(GRID_DECAYS) / span_s
+        offsets = 2.0 * math.pi * np.array(GRID_OFFSETS) / span_s
+        kept = _pairs(w, tb, rates, offsets)
+        for a in kept:
+            a.setflags(write=False)
+        p.memo[key] = kept
+    return kept
 
 
 def _shifts(amp, rate, offset, w, tb, starts):
@@ -237,7 +275,10 @@ def ringing_start(
                 return np.repeat(at_f[:, None], offsets.size, axis=1)
             return at_f[:, None] * colour(offsets / (2.0 * math.pi))[1:]
 
-        chi, amp, rate, offset, inner = _best_pair(e, w[b0:], tb, span_s, sample_var, critical)
+        grid = _coarse_pairs(p, k0, w[b0:], tb, span_s)
+        chi, amp, rate, offset, inner = _best_pair(
+            e, w[b0:], tb, span_s, sample_var, critical, grid
+        )
         hit = inner & (chi > critical)
         if not hit.any():
             continue
