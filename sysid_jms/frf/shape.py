@@ -260,6 +260,40 @@ def _memory_fits(power, d, fill, order_max, lengths, lg):
     return filters, aic - 4.0 * d * sums + 2.0 * (d > 0.0)
 
 
+def _grid_fits(power, grid, fill, order_max, lengths, lg):
+    """:func:`_memory_fits` of every ``d`` of ``grid`` at once: filters (grid, rows, taps), AIC.
+
+    The rows of every ``d`` are fitted as one stack; ``|2 sin|^(2 d)`` of
+    the grid's half-integer ``d`` by products of ``|2 sin|`` (one
+    exponential for all of them).
+    """
+    rows, width = power.shape
+    sine = np.exp(lg)
+    stack = np.empty((grid.size, rows, width))
+    for k, d in enumerate(grid.tolist()):
+        twice = 2.0 * d
+        if twice == 0.0:
+            stack[k] = power
+        elif twice == 1.0:
+            np.multiply(power, sine, out=stack[k])
+        elif twice == 2.0:
+            np.multiply(power * sine, sine, out=stack[k])
+        else:
+            np.multiply(power, np.exp(twice * lg), out=stack[k])
+    shift = (np.arange(grid.size) * (rows * width))[:, None]
+    gaps, lo, hi, w = fill
+    every = ((gaps + shift).reshape(-1), (lo + shift).reshape(-1), (hi + shift).reshape(-1))
+    fills = (*every, np.tile(w, grid.size))
+    limit = np.tile(np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,)), grid.size)
+    filters, aic = _ar_filled(
+        _filled(stack.reshape(-1, width), fills), limit, np.tile(lengths, grid.size)
+    )
+    sums = np.array([_log_sine_sum(b) for b in lengths.tolist()])
+    d = grid[:, None]
+    aic = aic.reshape(grid.size, rows) - 4.0 * d * sums + 2.0 * (d > 0.0)
+    return filters.reshape(grid.size, rows, -1), aic
+
+
 def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins=None):
     """Fit the spectrum's shape ``|2 sin(pi nu / fs)|^(-2 d) / |A|^2`` per row.
 
@@ -303,9 +337,9 @@ def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins
     limit = np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,))
     lengths = _lengths(bins, rows, width)
     lg = log_sines(lengths, width)
-    fits = [_memory_fits(power, np.full(rows, g), fill, limit, lengths, lg) for g in grid]
-    aic = np.stack([a for _, a in fits])  # (grid, rows)
-    filters = np.stack([f for f, _ in fits])  # (grid, rows, taps)
+    filters, aic = _grid_fits(
+        power, grid, fill, limit, lengths, lg
+    )  # (grid, rows, taps), (grid, rows)
     index = np.arange(rows)
     best = np.argmin(aic, axis=0)
     mid = np.minimum(np.maximum(best, 1), grid.size - 2)
