@@ -218,8 +218,13 @@ def write_pdf(blocks: Sequence[Block], path: str | Path) -> Path:
 
 def _pdf(page: str, fh: IO[bytes]) -> None:
     import logging
+    import warnings
 
-    import weasyprint
+    with warnings.catch_warnings():
+        # WeasyPrint 70 warns when the system lacks HarfBuzz's subsetter, which it does
+        # not yet need (fonts are then embedded whole): a note on the machine, not ours
+        warnings.filterwarnings("ignore", "HarfBuzz-Subset", DeprecationWarning)
+        import weasyprint
 
     logging.getLogger("weasyprint").setLevel(logging.ERROR)  # its font notes are not ours
     logging.getLogger("fontTools").setLevel(logging.ERROR)
