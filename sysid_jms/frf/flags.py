@@ -35,7 +35,10 @@ def _longest_run(at: NDArray[np.intp]) -> int:
     """Longest run of consecutive integers in the sorted ``at``."""
     if at.size == 0:
         return 0
-    edges = np.flatnonzero(np.diff(at) != 1)
+    step = np.diff(at)
+    if not (step == 1).any():  # the usual case: a smooth peak's repeats, a period apart
+        return 1
+    edges = np.flatnonzero(step != 1)
     return int(np.max(np.diff(edges, prepend=-1, append=at.size - 1)))
 
 
@@ -60,15 +63,18 @@ def clipped_rows(rows: Sequence[NDArray[np.float64]], omega: float, fs: float) -
         at_top = np.count_nonzero(y == top[:, None], axis=1)
         at_bottom = np.count_nonzero(y == bottom[:, None], axis=1)
         flat = (top <= bottom) | (at_top > 3) | (at_bottom > 3)
-        return [bool(f) and _clipped(row, omega, fs) for f, row in zip(flat, rows, strict=True)]
+        return [
+            bool(f) and _clipped(row, omega, fs, (lo, hi))
+            for f, row, lo, hi in zip(flat, rows, bottom.tolist(), top.tolist(), strict=True)
+        ]
     return [_clipped(row, omega, fs) for row in rows]
 
 
-def _clipped(row: NDArray[np.float64], omega: float, fs: float) -> bool:
-    """:func:`clipped_rows` of one row."""
+def _clipped(row: NDArray[np.float64], omega: float, fs: float, extremes=None) -> bool:
+    """:func:`clipped_rows` of one row (``extremes``: its least and greatest, if known)."""
     if row.size < 8:
         return False
-    top, bottom = float(row.max()), float(row.min())
+    bottom, top = (float(row.min()), float(row.max())) if extremes is None else extremes
     if top <= bottom:
         return True
     run = 0

@@ -439,11 +439,10 @@ def _levels(jobs, shape, ok, width, filters, memory, models) -> list[list[LocalN
     df = np.array([j.request.fs for j in jobs]) / m
     freqs = np.array([j.freqs for j in jobs])  # (jobs, frequencies)
     keep = _padded([j.keep for j in jobs], bins, 1.0)
-    spec = _padded([j.spec for j in jobs], bins, 0.0)
     jj, ll = np.arange(count)[:, None, None, None], np.arange(live)[None, :, None, None]
     keep_at = np.take_along_axis(keep, at.reshape(count, -1), 1).reshape(at.shape)
     weight = 1.0 / (shape[jj, ll, at[:, None]] * keep_at[:, None])  # whitened, depletion undone
-    spec_at = spec[jj, ll, at[:, None]]  # (jobs, live, frequencies, width)
+    spec_at = np.stack([j.spec[:, at[i]] for i, j in enumerate(jobs)])  # (jobs, live, nf, width)
     near_f = spec_at[:, :, 0]
     power_at = spec_at.real**2 + spec_at.imag**2
     levels = np.einsum("jlfw,jlfw->jlf", power_at, weight) / (m * width)[:, None, None]
