@@ -481,27 +481,41 @@ def _levels(jobs, shape, ok, width, filters, memory, models) -> list[list[LocalN
     infl = np.where(dof_c > 4.0, dof_c / np.maximum(dof_c - 2.0, 1e-12), 2.0)
     dofs = dof_c.min(axis=1)
     fraction = np.array([max(j.request.finite_fraction, 1e-12) for j in jobs])
-    scale = gain2 * levels / fraction[:, None, None]
+    variance = gain2 * levels / fraction[:, None, None] * infl  # (jobs, live, frequencies)
+    cross = _cross(at[:, 0], df, freqs[:, 0], near_f, weight[:, :, 0], variance[:, :, 0])
     return [
-        _records(
-            jobs[i],
-            shape[i],
-            at[i],
-            near_f[i],
-            weight[i],
-            scale[i],
-            infl[i],
-            dofs[i],
-            gain2[i],
-            filters[i],
-            memory[i],
-        )
+        _records(jobs[i], shape[i], variance[i], cross[i], dofs[i], gain2[i], filters[i], memory[i])
         for i in range(count)
     ]
 
 
-def _records(job, shape, at, near_f, weight, scale, infl, dofs, gain2, filters, memory):
-    """One job's LocalNoise at each of its frequencies (see :func:`_levels`)."""
+def _cross(at, df, f, near_f, weight, variance) -> NDArray[np.complex128]:
+    """Give each job's cross-spectral matrix at f (jobs, live, live) from its levels and coherence.
+
+    The cross terms' phase turns across a wide band (a lag between
+    channels, the plant's phase on the command's noise): the coherence comes
+    from the CROSS_BINS bins nearest f (among the level's bins ``at``, (jobs,
+    width), their whitened spectra ``near_f`` times ``sqrt(weight)``, (jobs,
+    live, width)), the levels (``variance``, (jobs, live)) from all.
+    """
+    pick = np.argsort(np.abs(at * df[:, None] - f[:, None]), axis=1, kind="stable")[:, :CROSS_BINS]
+    take = pick[:, None, :]
+    z = np.take_along_axis(near_f, take, 2) * np.sqrt(np.take_along_axis(weight, take, 2))
+    gram = z @ np.conj(np.swapaxes(z, 1, 2))  # (jobs, live, live)
+    d = np.sqrt(np.maximum(np.diagonal(gram, axis1=1, axis2=2).real, 1e-300))
+    coherence = gram / (d[:, :, None] * d[:, None, :])
+    live = np.arange(gram.shape[1])
+    coherence[:, live, live] = 1.0
+    root = np.sqrt(variance)
+    return coherence * (root[:, :, None] * root[:, None, :])
+
+
+def _records(job, shape, variance, cross, dofs, gain2, filters, memory):
+    """One job's LocalNoise at each of its frequencies (see :func:`_levels`).
+
+    ``variance`` (live, frequencies): the levels; ``cross`` (live, live):
+    the cross-spectral matrix at f (:func:`_cross`).
+    """
     channels = job.request.residual.shape[0]
     live = job.live
     df = job.request.fs / job.m
@@ -511,19 +525,9 @@ def _records(job, shape, at, near_f, weight, scale, infl, dofs, gain2, filters, 
     for j, (f, dof) in enumerate(zip(job.freqs, dofs.tolist(), strict=True)):
         matrix = np.zeros((channels, channels), dtype=complex)
         if j == 0 and live.size > 1:
-            # The cross terms' phase turns across a wide band (a lag between
-            # channels, the plant's phase on the command's noise): the
-            # coherence comes from the CROSS_BINS nearest, the levels from all.
-            pick = np.argsort(np.abs(at[0] * df - f), kind="stable")[:CROSS_BINS]
-            z = near_f[:, pick] * np.sqrt(weight[:, 0, pick])
-            gram = z @ np.conj(z).T
-            d = np.sqrt(np.maximum(gram.diagonal().real, 1e-300))
-            coherence = gram / np.outer(d, d)
-            np.fill_diagonal(coherence, 1.0)
-            root = np.sqrt(scale[:, 0] * infl[:, 0])
-            matrix[live[:, None], live] = coherence * np.outer(root, root)
+            matrix[live[:, None], live] = cross
         else:
-            matrix[live, live] = scale[:, j] * infl[:, j]
+            matrix[live, live] = variance[:, j]
         if j or filters is None:
             ar_out = filters if filters is not None else _NO_AR
             out.append(LocalNoise(f, matrix, dof, ar=ar_out, memory=memory_out))
@@ -646,6 +650,8 @@ def _not_skirts(
     bins are taken in order, as a row padded with zeros (the ends of a run
     are padded with 0 either way). Returns (jobs, bins).
     """
+    from scipy.ndimage import maximum_filter1d, uniform_filter1d
+
     jobs, _, bins = ratio.shape
     out = np.ones((jobs, bins), dtype=bool)
     width = 2 * SKIRT_RUN + 1
@@ -660,19 +666,13 @@ def _not_skirts(
     inside = np.arange(size)[None, :] < sizes[:, None]
     level = np.where(judged[:, None, None], level, 1.0)
     p = np.where(inside[:, None], np.take_along_axis(ratio, valid[:, None, :], 2) / level, 0.0)
-    # centred means of `width` bins (the ends padded with 0), from cumulative sums
-    sums = np.zeros((*p.shape[:2], size + width))
-    np.cumsum(p, axis=2, out=sums[..., SKIRT_RUN + 1 : SKIRT_RUN + 1 + size])
-    sums[..., SKIRT_RUN + 1 + size :] = sums[..., SKIRT_RUN + size : SKIRT_RUN + 1 + size]
-    run = (sums[..., width:] - sums[..., :-width]) / width
+    # centred means of `width` bins (the ends padded with 0), by running sums
+    run = uniform_filter1d(p, width, axis=2, mode="constant", cval=0.0)
     hot = np.any(run > SKIRT_BOUND, axis=1) & inside & judged[:, None]
     if not hot.any():
         return out
     # the skirt: every bin within SKIRT_RUN of a hot one
-    count = np.zeros((jobs, size + width))
-    np.cumsum(hot, axis=1, out=count[:, SKIRT_RUN + 1 : SKIRT_RUN + 1 + size])
-    count[:, SKIRT_RUN + 1 + size :] = count[:, SKIRT_RUN + size : SKIRT_RUN + 1 + size]
-    skirt = (count[:, width:] - count[:, :-width] > 0.5) & inside
+    skirt = maximum_filter1d(hot, width, axis=1, mode="constant", cval=False) & inside
     # each run of skirt bins (the rows kept apart by a 0 at either end), kept whole if near f
     edge = np.zeros((jobs, size + 2), dtype=np.int8)
     edge[:, 1:-1] = skirt
