@@ -660,9 +660,9 @@ def _not_skirts(
     if not judged.any():
         return out  # too few bins, or a residual at rounding level (or below): nothing to judge
     size = int(sizes.max())
-    jj, bb = np.nonzero(ok)  # each job's valid bins in order, as a row padded with bin 0
-    valid = np.zeros((jobs, size), dtype=np.intp)
-    valid[jj, np.arange(jj.size) - (np.cumsum(sizes) - sizes)[jj]] = bb
+    valid = np.zeros((jobs, size), dtype=np.intp)  # each job's valid bins, padded with bin 0
+    for i in range(jobs):
+        valid[i, : sizes[i]] = np.flatnonzero(ok[i])
     inside = np.arange(size)[None, :] < sizes[:, None]
     level = np.where(judged[:, None, None], level, 1.0)
     p = np.where(inside[:, None], np.take_along_axis(ratio, valid[:, None, :], 2) / level, 0.0)
