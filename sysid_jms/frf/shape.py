@@ -424,7 +424,11 @@ def _with_memory(out, d, lg):
 
 
 def _shape_each(a, d, bins, at):
-    """:func:`shape_at` of each batch (``a``'s first axis) at its bins ``at`` (batch, points)."""
+    """:func:`shape_at` of each batch (``a``'s first axis) at its bins ``at`` (batch, points).
+
+    Each batch's bins lie close together (the level's window about f): its
+    response is taken over their span of the table, a slice, and read there.
+    """
     batch, points = at.shape
     lengths = _lengths(bins, batch, 0)
     lead = (batch,) + (1,) * (a.ndim - 2) + (points,)
@@ -432,17 +436,16 @@ def _shape_each(a, d, bins, at):
     taps = a.shape[-1]
     flat = a.reshape(batch, -1, taps)
     power = np.empty((batch, flat.shape[1], points))
-    for b, which in _by_length(lengths):
+    lo, hi = at.min(axis=1).tolist(), (at.max(axis=1) + 1).tolist()
+    for j, b in enumerate(lengths.tolist()):
         if taps > MAX_ORDER + 1:  # a longer filter (given, not fitted): by its FFT
-            full = _response_power(flat[which], b)
-            power[which] = np.take_along_axis(full, at[which][:, None, :], axis=-1)
+            power[j] = _response_power(flat[j], b)[:, at[j]]
             continue
         cos, sin = _turn_table(b)
-        # each batch's columns of the table: (batch, taps, points), small products
-        cos_at = np.moveaxis(cos[:taps, at[which]], 0, -2)
-        sin_at = np.moveaxis(sin[:taps, at[which]], 0, -2)
-        re, im = np.matmul(flat[which], cos_at), np.matmul(flat[which], sin_at)
-        power[which] = re * re + im * im
+        span = slice(lo[j], hi[j])
+        re, im = flat[j] @ cos[:taps, span], flat[j] @ sin[:taps, span]
+        pick = at[j] - lo[j]
+        power[j] = (re * re + im * im)[:, pick]
     power = power.reshape(*a.shape[:-1], points)
     return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
 
