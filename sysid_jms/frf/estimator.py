@@ -115,9 +115,13 @@ class _Step:
             raise ValueError("estimate_step: the command and outputs need a sample per time stamp")
         self.rows = np.stack(rows)  # (channels, samples)
         # the rate from the first and last finite stamps (a stamp may be missing)
-        stamped = np.flatnonzero(np.isfinite(t))
-        span = float(t[stamped[-1]] - t[stamped[0]]) if stamped.size > 1 else 0.0
-        self.fs = fs = (stamped[-1] - stamped[0]) / span if span > 0 else 1.0
+        if n > 1 and math.isfinite(t[0]) and math.isfinite(t[-1]):
+            first, last = 0, n - 1
+        else:
+            stamped = np.flatnonzero(np.isfinite(t))
+            first, last = (stamped[0], stamped[-1]) if stamped.size > 1 else (0, 0)
+        span = float(t[last] - t[first]) if last > first else 0.0
+        self.fs = fs = (last - first) / span if span > 0 else 1.0
         self.fs_key = _rate_key(fs)
         self.f = f = float(frequency_hz)
         self.rig_flags = {fl for fl in rig_flags if fl in ("slack", "clipped")}
@@ -158,7 +162,7 @@ def _short(step: _Step, n_finite: int, flags: set[str]) -> StepEstimate:
 def _quiet(residual: NDArray[np.float64], coef_power: float) -> NDArray[np.bool_]:
     """Channels with no noise: the command's residual at rounding level (a command as sent)."""
     quiet = np.zeros(residual.shape[0], dtype=bool)
-    square = float(np.einsum("i,i->", residual[0], residual[0])) / max(residual.shape[1], 1)
+    square = float(residual[0] @ residual[0]) / max(residual.shape[1], 1)
     quiet[0] = square <= 1e-18 * coef_power
     return quiet
 

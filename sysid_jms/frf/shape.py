@@ -75,12 +75,12 @@ def gap_fill(ok: NDArray[np.bool_], bins=None) -> Fill:
     return gaps, lo, hi, w
 
 
-def _filled(power: NDArray[np.float64], fill: Fill) -> NDArray[np.float64]:
-    """Return a copy of ``power`` with its gaps filled (:func:`gap_fill`)."""
+def _filled(power: NDArray[np.float64], fill: Fill, copy: bool = True) -> NDArray[np.float64]:
+    """Return ``power`` with its gaps filled (:func:`gap_fill`): a copy, or in place."""
     gaps, lo, hi, w = fill
-    out = power.copy()
-    flat = power.reshape(-1)
-    out.reshape(-1)[gaps] = flat[lo] * (1.0 - w) + flat[hi] * w
+    out = power.copy() if copy else power
+    flat = out.reshape(-1)
+    flat[gaps] = flat[lo] * (1.0 - w) + flat[hi] * w
     return out
 
 
@@ -277,7 +277,8 @@ def _grid_fits(power, grid, fill, order_max, lengths, lg):
         elif twice == 1.0:
             np.multiply(power, sine, out=stack[k])
         elif twice == 2.0:
-            np.multiply(power * sine, sine, out=stack[k])
+            np.multiply(power, sine, out=stack[k])
+            stack[k] *= sine
         else:
             np.multiply(power, np.exp(twice * lg), out=stack[k])
     shift = (np.arange(grid.size) * (rows * width))[:, None]
@@ -286,7 +287,7 @@ def _grid_fits(power, grid, fill, order_max, lengths, lg):
     fills = (*every, np.tile(w, grid.size))
     limit = np.tile(np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,)), grid.size)
     filters, aic = _ar_filled(
-        _filled(stack.reshape(-1, width), fills), limit, np.tile(lengths, grid.size)
+        _filled(stack.reshape(-1, width), fills, copy=False), limit, np.tile(lengths, grid.size)
     )
     sums = np.array([_log_sine_sum(b) for b in lengths.tolist()])
     d = grid[:, None]
