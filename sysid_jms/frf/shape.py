@@ -143,6 +143,7 @@ def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.fl
     cosines and sines of the bins' turns (quicker than an FFT on
     ``2 (bins - 1)`` points for filters of at most :data:`MAX_ORDER` taps).
     """
+    a = _trimmed(a)
     taps = a.shape[-1]
     if taps > MAX_ORDER + 1:  # a longer filter (given, not fitted): by its FFT
         spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
@@ -155,6 +156,16 @@ def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.fl
     flat = a.reshape(-1, taps)
     re, im = _product(flat, cos), _product(flat, sin)
     return (re * re + im * im).reshape(*a.shape[:-1], cos.shape[1])
+
+
+def _trimmed(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Drop the taps of filters ``a`` (..., taps) that are 0 in every row.
+
+    A batch's filters are padded to its highest order, and most rows'
+    orders are low; the products skip what adds only zeros.
+    """
+    used = np.flatnonzero(a.reshape(-1, a.shape[-1]).any(axis=0))
+    return a[..., : int(used[-1]) + 1] if used.size else a[..., :1]
 
 
 @functools.lru_cache(maxsize=32)
@@ -434,6 +445,7 @@ def _shape_each(a, d, bins, at):
     lengths = _lengths(bins, batch, 0)
     lead = (batch,) + (1,) * (a.ndim - 2) + (points,)
     lg = np.take_along_axis(log_sines(lengths, int(lengths.max())), at, 1).reshape(lead)
+    a = _trimmed(a)
     taps = a.shape[-1]
     flat = a.reshape(batch, -1, taps)
     power = np.empty((batch, flat.shape[1], points))
