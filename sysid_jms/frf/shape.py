@@ -430,7 +430,7 @@ def shape_at(
 
 def _with_memory(out, d, lg):
     """Multiply a shape by the long memory's factor ``exp(-2 d lg)``."""
-    if np.size(d) and np.any(d):
+    if np.size(d) and np.count_nonzero(d):
         out *= np.exp(-2.0 * np.reshape(d, np.shape(d) + (1,) * (out.ndim - np.ndim(d))) * lg)
     return out
 
@@ -444,7 +444,7 @@ def _shape_each(a, d, bins, at):
     batch, points = at.shape
     lengths = _lengths(bins, batch, 0)
     lead = (batch,) + (1,) * (a.ndim - 2) + (points,)
-    lg = np.take_along_axis(log_sines(lengths, int(lengths.max())), at, 1).reshape(lead)
+    lg = np.stack([log_sine(b)[at[j]] for j, b in enumerate(lengths.tolist())]).reshape(lead)
     a = _trimmed(a)
     taps = a.shape[-1]
     flat = a.reshape(batch, -1, taps)
@@ -512,12 +512,15 @@ def _levinson_aic(
         unit = np.zeros(k + 1)
         unit[k] = pivot[i, k]
         row, info = _trtrs(factor[i, : k + 1, : k + 1], unit, lower=1, trans=1)
-        if info != 0 or not np.isfinite(row).all():
+        if info != 0:
             bad[i] = True
             continue
         # the filter reversed: coefficient l of order k is L^-1[k, k - l] L_kk
         out[i, : k + 1] = row[::-1]
         chosen[i] = aic[i, k]
+    unfinite = ~np.isfinite(out).all(axis=1) & ~bad
+    out[unfinite] = 0.0
+    bad |= unfinite
     for i in np.flatnonzero(bad).tolist():
         a, e = _levinson(r[i : i + 1, : int(limit[i]) + 1], int(n[i]))
         out[i] = 0.0
