@@ -263,7 +263,8 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             (noise,) = yield NoiseRequest(
                 resid, kept, x.shape[0], [step.f], step.fs, s.noise_bins, quiet, band_hz=band
             )
-            first, settled = steady.steady_start(p, coefs, noise.spectrum, s, noise.dof)
+            frf = steady.nested_frf(p, coefs, noise.spectrum)  # both tests read it
+            first, settled = steady.accepted_start(p, frf[0], frf[2], s, noise.dof)
             first, ringing = ringing_start(
                 p,
                 y,
@@ -274,6 +275,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
                 s,
                 lambda d_hz, noise=noise, f=step.f: noise.colour_at(f + d_hz),
                 noise.dof,
+                frf=frf,
             )
             settled &= ~ringing
             ar = noise.ar, noise.memory

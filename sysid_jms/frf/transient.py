@@ -218,6 +218,7 @@ def ringing_start(
     s: EstimatorSettings,
     colour: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
     dof: float = math.inf,
+    frf: tuple | None = None,
 ) -> tuple[int, NDArray[np.bool_]]:
     """Judge the window from segment ``first`` for a lightly damped mode's ringing.
 
@@ -244,6 +245,8 @@ def ringing_start(
         at f is too low for a pair 10 bins below it.
     dof : float, optional
         The spectrum's degrees of freedom (:func:`.steady.critical_value`).
+    frf : tuple, optional
+        :func:`.steady.nested_frf` of ``coefs`` and ``spectrum``, if at hand.
 
     Returns
     -------
@@ -254,7 +257,7 @@ def ringing_start(
         Per output: a material ringing in the window.
     """
     baseband = 2.0 * np.add.reduceat(y * p.demod, p.edges[:-1], axis=1)
-    h, u, var, level = nested_frf(p, coefs, spectrum)
+    h, u, var, level = nested_frf(p, coefs, spectrum) if frf is None else frf
     n_out = h.shape[1]
     w = np.diff(p.edges).astype(float)
     centres = (p.edges[:-1] + p.edges[1:] - 1) / (2.0 * fs)
