@@ -162,7 +162,8 @@ def _short(step: _Step, n_finite: int, flags: set[str]) -> StepEstimate:
 def _quiet(residual: NDArray[np.float64], coef_power: float) -> NDArray[np.bool_]:
     """Channels with no noise: the command's residual at rounding level (a command as sent)."""
     quiet = np.zeros(residual.shape[0], dtype=bool)
-    square = float(residual[0] @ residual[0]) / max(residual.shape[1], 1)
+    # (einsum: BLAS's dot threads a vector this long, which is slower)
+    square = float(np.einsum("i,i->", residual[0], residual[0])) / max(residual.shape[1], 1)
     quiet[0] = square <= 1e-18 * coef_power
     return quiet
 
