@@ -283,3 +283,24 @@ def test_the_skirts_of_windows_judged_together_equal_the_rule_bin_by_bin():
         np.testing.assert_array_equal(got[j], want, err_msg=f"window {j}")
     dropped = [int(np.count_nonzero(~got[j])) for j in range(jobs)]
     assert dropped[1] > 0 and dropped[4] > 0 and dropped[0] == 0 and dropped[3] == 0, dropped
+
+
+def test_the_fill_of_some_rows_taken_from_all_rows_equals_their_own_fill():
+    """A subset of rows (the vertex refit's) keeps its gaps, neighbours and weights, renumbered.
+
+    Rows of their own lengths, some with gaps at an end (held from one side);
+    a row mixed with another, or an index left in the old numbering, fails it.
+    """
+    rng = np.random.default_rng(2)
+    rows, width = 7, 300
+    ok = rng.random((rows, width)) > 0.3
+    ok[:, 0] = False
+    ok[2, :40] = False
+    lengths = rng.integers(200, width + 1, rows)
+    fill = shape.gap_fill(ok, lengths)
+    for sub in (np.array([1, 2, 5]), np.array([6]), np.arange(rows)):
+        got = shape._rows_fill(fill, sub, rows, width)
+        want = shape.gap_fill(ok[sub], lengths[sub])
+        order_g, order_w = np.argsort(got[0]), np.argsort(want[0])
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a[order_g], b[order_w])

@@ -75,6 +75,20 @@ def gap_fill(ok: NDArray[np.bool_], bins=None) -> Fill:
     return gaps, lo, hi, w
 
 
+def _rows_fill(fill: Fill, sub: NDArray[np.intp], rows: int, width: int) -> Fill:
+    """Take the part of ``fill`` (:func:`gap_fill` of (rows, width)) in the rows ``sub``.
+
+    Renumbered: each gap is filled from its own row, so this is ``gap_fill`` of those rows.
+    """
+    gaps, lo, hi, w = fill
+    row = gaps // width
+    at = np.full(rows, -1)
+    at[sub] = np.arange(sub.size)
+    keep = at[row] >= 0
+    shift = (at[row[keep]] - row[keep]) * width
+    return gaps[keep] + shift, lo[keep] + shift, hi[keep] + shift, w[keep]
+
+
 def _filled(power: NDArray[np.float64], fill: Fill, copy: bool = True) -> NDArray[np.float64]:
     """Return ``power`` with its gaps filled (:func:`gap_fill`): a copy, or in place."""
     gaps, lo, hi, w = fill
@@ -367,7 +381,7 @@ def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins
         refit, aic_v = _memory_fits(
             power[sub],
             vertex[sub],
-            gap_fill(ok[sub], lengths[sub]),
+            _rows_fill(fill, sub, rows, width),
             limit[sub],
             lengths[sub],
             lg[sub],
