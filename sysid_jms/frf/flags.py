@@ -60,26 +60,30 @@ def clipped_rows(rows: Sequence[NDArray[np.float64]], omega: float, fs: float) -
         # one pass over the rows together: most have a single sample at each extreme
         y = rows
         top, bottom = y.max(axis=1), y.min(axis=1)
-        at_top = np.count_nonzero(y == top[:, None], axis=1)
-        at_bottom = np.count_nonzero(y == bottom[:, None], axis=1)
+        is_top, is_bottom = y == top[:, None], y == bottom[:, None]
+        at_top, at_bottom = np.count_nonzero(is_top, axis=1), np.count_nonzero(is_bottom, axis=1)
         flat = (top <= bottom) | (at_top > 3) | (at_bottom > 3)
         return [
-            bool(f) and _clipped(row, omega, fs, (lo, hi))
-            for f, row, lo, hi in zip(flat, rows, bottom.tolist(), top.tolist(), strict=True)
+            bool(flat[i]) and _clipped(rows[i], omega, fs, (is_bottom[i], is_top[i]))
+            for i in range(rows.shape[0])
         ]
     return [_clipped(row, omega, fs) for row in rows]
 
 
 def _clipped(row: NDArray[np.float64], omega: float, fs: float, extremes=None) -> bool:
-    """:func:`clipped_rows` of one row (``extremes``: its least and greatest, if known)."""
+    """:func:`clipped_rows` of one row (``extremes``: where it is least and greatest, if known)."""
     if row.size < 8:
         return False
-    bottom, top = (float(row.min()), float(row.max())) if extremes is None else extremes
+    if extremes is None:
+        extremes = row == row.min(), row == row.max()
+    at_bottom, at_top = np.flatnonzero(extremes[0]), np.flatnonzero(extremes[1])
+    if not (at_bottom.size and at_top.size):  # NaN: no extreme
+        return False
+    bottom, top = float(row[at_bottom[0]]), float(row[at_top[0]])
     if top <= bottom:
         return True
     run = 0
-    for level in (bottom, top):
-        at = np.flatnonzero(row == level)
+    for at in (at_bottom, at_top):
         if at.size > 3:
             run = max(run, _longest_run(at))
     if run <= 3:
