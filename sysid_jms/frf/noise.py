@@ -289,7 +289,9 @@ def _prepare(q: NoiseRequest) -> _Job | list[LocalNoise]:
     count = int(np.count_nonzero(ok))
     if count < 4:  # too few bins: the residual's variance (white)
         return _white(q.residual, live, q.columns, q.finite_fraction, freqs)
-    power = (spec.real**2 + spec.imag**2) / (m * keep)  # (live, bins)
+    power = spec.real**2  # (live, bins): the corrected periodogram
+    power += spec.imag**2
+    power /= m * keep
     # too few bins to fit a shape to (a short step): flat
     order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0
     ar = q.ar

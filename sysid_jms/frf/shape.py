@@ -119,7 +119,7 @@ def _ar_filled(filled, order_max, bins):
     lengths = _lengths(bins, rows, width)
     limit = np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,))
     orders = int(limit.max()) + 1
-    # the inverse transform of a real, even spectrum: its DCT-I (half an inverse FFT's work)
+    # the inverse transform of a real, even spectrum (its DCT-I), at the lags the fit needs
     acov = np.empty((rows, orders))
     for b, which in _by_length(lengths):
         acov[which] = _autocovariance(filled[which, :b], orders)
