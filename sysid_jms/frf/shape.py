@@ -240,11 +240,24 @@ def _by_length(lengths: NDArray[np.intp]):
 
 def log_sines(lengths: NDArray[np.intp], width: int) -> NDArray[np.float64]:
     """:func:`log_sine` of each row's length, (rows, ``width``); beyond it, its last value."""
+    return _rows_of(log_sine, lengths, width)
+
+
+def _rows_of(table, lengths: NDArray[np.intp], width: int) -> NDArray[np.float64]:
+    """``table(b)`` of each row's length b, (rows, ``width``); beyond it, its last value."""
     out = np.empty((lengths.size, width))
     for b, which in _by_length(lengths):
-        lg = log_sine(b)
-        out[which, :b] = lg
-        out[which, b:] = lg[-1]
+        row = table(b)
+        out[which, :b] = row
+        out[which, b:] = row[-1]
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _sine(bins: int) -> NDArray[np.float64]:
+    """``|2 sin(pi k / n)|`` as ``exp(`` :func:`log_sine` ``)``, kept (the memory grid's factor)."""
+    out = np.exp(log_sine(bins))
+    out.setflags(write=False)
     return out
 
 
@@ -285,7 +298,7 @@ def _memory_fits(power, d, fill, order_max, lengths, lg):
     return filters, aic - 4.0 * d * sums + 2.0 * (d > 0.0)
 
 
-def _grid_fits(power, grid, fill, order_max, lengths, lg):
+def _grid_fits(power, grid, fill, order_max, lengths):
     """:func:`_memory_fits` of every ``d`` of ``grid`` at once: filters (grid, rows, taps), AIC.
 
     The rows of every ``d`` are fitted as one stack; ``|2 sin|^(2 d)`` of
@@ -293,7 +306,7 @@ def _grid_fits(power, grid, fill, order_max, lengths, lg):
     exponential for all of them).
     """
     rows, width = power.shape
-    sine = np.exp(lg)
+    sine = _rows_of(_sine, lengths, width)
     stack = np.empty((grid.size, rows, width))
     for k, d in enumerate(grid.tolist()):
         twice = 2.0 * d
@@ -305,7 +318,7 @@ def _grid_fits(power, grid, fill, order_max, lengths, lg):
             np.multiply(power, sine, out=stack[k])
             stack[k] *= sine
         else:
-            np.multiply(power, np.exp(twice * lg), out=stack[k])
+            np.multiply(power, np.exp(twice * log_sines(lengths, width)), out=stack[k])
     shift = (np.arange(grid.size) * (rows * width))[:, None]
     gaps, lo, hi, w = fill
     every = ((gaps + shift).reshape(-1), (lo + shift).reshape(-1), (hi + shift).reshape(-1))
@@ -362,10 +375,7 @@ def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins
     fill = gap_fill(ok, bins)
     limit = np.broadcast_to(np.asarray(order_max, dtype=np.intp), (rows,))
     lengths = _lengths(bins, rows, width)
-    lg = log_sines(lengths, width)
-    filters, aic = _grid_fits(
-        power, grid, fill, limit, lengths, lg
-    )  # (grid, rows, taps), (grid, rows)
+    filters, aic = _grid_fits(power, grid, fill, limit, lengths)  # (grid, rows, taps), (grid, rows)
     index = np.arange(rows)
     best = np.argmin(aic, axis=0)
     mid = np.minimum(np.maximum(best, 1), grid.size - 2)
@@ -384,7 +394,7 @@ def shape_fit(power: NDArray[np.float64], ok: NDArray[np.bool_], order_max, bins
             _rows_fill(fill, sub, rows, width),
             limit[sub],
             lengths[sub],
-            lg[sub],
+            log_sines(lengths[sub], width),
         )
         better = aic_v < aic[best[sub], sub]
         idx = sub[better]
