@@ -327,12 +327,13 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
     models: list[tuple | None] = [None] * count
 
     def fit(which: list[int], valid: NDArray[np.bool_]) -> None:
-        rows = power[which].reshape(-1, bins)
-        sizes = np.repeat(lengths[which], live)
+        chosen = slice(None) if len(which) == count else which  # all: a view, not a copy
+        rows = power[chosen].reshape(-1, bins)
+        sizes = np.repeat(lengths[chosen], live)
         f, d, grid = shape_fit(
-            rows, np.repeat(valid[which], live, axis=0), np.repeat(orders[which], live), sizes
+            rows, np.repeat(valid[chosen], live, axis=0), np.repeat(orders[chosen], live), sizes
         )
-        shape[which] = shape_eval(f, d, sizes, bins).reshape(len(which), live, bins)
+        shape[chosen] = shape_eval(f, d, sizes, bins).reshape(len(which), live, bins)
         for k, i in enumerate(which):
             part = slice(k * live, (k + 1) * live)
             filters[i], memory[i] = f[part], d[part]

@@ -418,7 +418,10 @@ def shape_eval(
     if np.ndim(bins) == 0:
         return shape_at(a, d, int(bins), None)
     lengths = np.asarray(bins, dtype=np.intp)
-    out = np.ones((a.shape[0], int(lengths.max()) if width is None else width))
+    width = int(lengths.max()) if width is None else width
+    if (lengths == width).all():  # one length: no padding to copy into
+        return shape_at(a, d, width, None)
+    out = np.ones((a.shape[0], width))
     for b, which in _by_length(lengths):
         out[which, :b] = shape_at(a[which], d[which] if np.size(d) else d, b, None)
     return out
