@@ -304,3 +304,18 @@ def test_the_fill_of_some_rows_taken_from_all_rows_equals_their_own_fill():
         order_g, order_w = np.argsort(got[0]), np.argsort(want[0])
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a[order_g], b[order_w])
+
+
+def test_the_tables_of_turns_are_kept_within_their_memory_bound():
+    """Bands of many lengths keep at most TABLE_BYTES of tables, the most recent among them.
+
+    40 lengths of 3 000-8 000 bins (1-2.7 MB each, about 75 MB in all): a
+    cache without its bound (or one that drops the newest) fails it.
+    """
+    lengths = np.linspace(3_001, shape.TABLE_BINS, 40).astype(int).tolist()
+    for b in lengths:
+        cos, sin = shape._turn_table(b)
+        assert cos.shape == sin.shape == (shape.MAX_ORDER + 1, b)
+    kept = sum(c.nbytes + s.nbytes for c, s in shape._TABLES.values())
+    assert kept <= shape.TABLE_BYTES
+    assert lengths[-1] in shape._TABLES and lengths[0] not in shape._TABLES

@@ -48,9 +48,11 @@ noise. A residual too short for a spectrum (under 16 samples, or under 4
 usable bins) is taken as white.
 
 The shape's fit is in :mod:`.shape`. :func:`local_noise_many` judges many
-residuals (a sweep's windows) together, each exactly as alone: their bands
-are stacked as rows padded to the longest, so each step below is one call
-for all of them (the transforms one per band length).
+residuals (a sweep's windows) together, each as alone: their bands are
+stacked as rows padded to the longest, so each step below is one call for
+all of them (the products with a band's table of turns one per band
+length). As alone to rounding: BLAS may round a row's products differently
+with other rows beside it (by about 1e-16 of the row's scale).
 """
 
 from __future__ import annotations
@@ -227,11 +229,12 @@ def local_noise(
 def local_noise_many(requests: Sequence[NoiseRequest]) -> list[list[LocalNoise]]:
     """Judge many residuals (a sweep's windows) at once: :func:`local_noise` of each.
 
-    Each residual is judged on its own, exactly as alone; the windows with
+    Each residual is judged on its own, as alone (to rounding: BLAS may
+    round a row's products differently beside other rows); the windows with
     the same live channels and frequencies, and bands within half an octave,
     are computed together, as rows of one array padded to the longest band
     (one call of each numerical step instead of one per window; the
-    transforms run once per band length).
+    products with a band's table of turns once per band length).
     """
     out: list[list[LocalNoise] | None] = [None] * len(requests)
     groups: dict[tuple[int, int, int], list[tuple[int, _Job]]] = defaultdict(list)
@@ -289,8 +292,8 @@ def _prepare(q: NoiseRequest) -> _Job | list[LocalNoise]:
     count = int(np.count_nonzero(ok))
     if count < 4:  # too few bins: the residual's variance (white)
         return _white(q.residual, live, q.columns, q.finite_fraction, freqs)
-    power = spec.real**2  # (live, bins): the corrected periodogram
-    power += spec.imag**2
+    power = np.square(spec.real, dtype=np.float64)  # (live, bins): the corrected periodogram
+    power += np.square(spec.imag, dtype=np.float64)
     power /= m * keep
     # too few bins to fit a shape to (a short step): flat
     order_max = min(MAX_ORDER, n // 10) if count >= MIN_SHAPE_BINS else 0

@@ -12,9 +12,11 @@ the shape is used and why.
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import operator
+import threading
 
 import numpy as np
 import scipy.fft
@@ -26,6 +28,8 @@ from .regression import SINGLE_THREAD
 __all__ = [
     "MAX_ORDER",
     "MEMORY_GRID",
+    "TABLE_BINS",
+    "TABLE_BYTES",
     "Fill",
     "ar_fit",
     "gap_fill",
@@ -42,6 +46,16 @@ MAX_ORDER = 20
 #: refined by a parabola through its neighbours' AIC): 0 is a plain AR shape, 0.5 is 1/f noise
 #: (a grid of 5, steps of 0.25, gave the same calibration in scripts/mc_noise.py, 15 % slower).
 MEMORY_GRID = (0.0, 0.5, 1.0)
+
+#: Longest band whose autocovariance and filter responses come from a table of its turns
+#: (:func:`_turn_table`); a longer one's from its transforms (DCT-I, FFT), as quick there.
+TABLE_BINS = 8193
+#: Most memory the tables of the turns are kept in [bytes].
+TABLE_BYTES = 48 * 2**20
+_TABLES: collections.OrderedDict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = (
+    collections.OrderedDict()
+)
+_TABLES_LOCK = threading.Lock()
 
 #: What :func:`gap_fill` gives, as flat indices into the (rows, bins) array: the gaps,
 #: the valid bins below and above each, and the weight of the one above.
@@ -144,6 +158,8 @@ def _autocovariance(spectrum: NDArray[np.float64], lags: int) -> NDArray[np.floa
     the transform, which computes every lag).
     """
     bins = spectrum.shape[1]
+    if lags > MAX_ORDER + 1 or bins > TABLE_BINS:  # beyond the table: by the transform
+        return scipy.fft.dct(spectrum, type=1, axis=1)[:, :lags] / (2 * (bins - 1))
     cos, _ = _turn_table(bins)
     sums = _product(spectrum, cos[:lags].T)
     sign = np.where(np.arange(lags) % 2 == 0, 1.0, -1.0)
@@ -159,7 +175,7 @@ def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.fl
     """
     a = _trimmed(a)
     taps = a.shape[-1]
-    if taps > MAX_ORDER + 1:  # a longer filter (given, not fitted): by its FFT
+    if taps > MAX_ORDER + 1 or bins > TABLE_BINS:  # a longer filter or band: by its FFT
         spectrum = scipy.fft.rfft(a, 2 * (bins - 1), axis=-1)
         power = spectrum.real**2 + spectrum.imag**2
         return power if at is None else power[..., at]
@@ -167,7 +183,7 @@ def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.fl
     cos, sin = cos[:taps], sin[:taps]
     if at is not None:
         cos, sin = cos[:, at], sin[:, at]
-    flat = a.reshape(-1, taps)
+    flat = a.reshape(int(np.prod(a.shape[:-1])), taps)  # (-1 cannot take a filter of no taps)
     re, im = _product(flat, cos), _product(flat, sin)
     return (re * re + im * im).reshape(*a.shape[:-1], cos.shape[1])
 
@@ -178,19 +194,36 @@ def _trimmed(a: NDArray[np.float64]) -> NDArray[np.float64]:
     A batch's filters are padded to its highest order, and most rows'
     orders are low; the products skip what adds only zeros.
     """
+    if a.shape[-1] == 0:
+        return a
     used = np.flatnonzero(a.reshape(-1, a.shape[-1]).any(axis=0))
     return a[..., : int(used[-1]) + 1] if used.size else a[..., :1]
 
 
-@functools.lru_cache(maxsize=32)
 def _turn_table(bins: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``cos`` and ``sin`` of ``pi t k / (bins - 1)``, t = 0..MAX_ORDER (rows), k = 0..bins - 1."""
+    """``cos`` and ``sin`` of ``pi t k / (bins - 1)``, t = 0..MAX_ORDER (rows), k = 0..bins - 1.
+
+    Kept within :data:`TABLE_BYTES`, the least recently used dropped first
+    (a band of :data:`TABLE_BINS` bins takes 2.8 MB; the bench's 21 bands
+    about 20 MB).
+    """
+    with _TABLES_LOCK:
+        table = _TABLES.get(bins)
+        if table is not None:
+            _TABLES.move_to_end(bins)
+            return table
     period = 2 * (bins - 1)
     turn = np.outer(np.arange(MAX_ORDER + 1), np.arange(bins)) % period  # exact in integers
     angle = (math.pi / (bins - 1)) * turn
     cos, sin = np.cos(angle), np.sin(angle)
     cos.setflags(write=False)
     sin.setflags(write=False)
+    with _TABLES_LOCK:
+        _TABLES[bins] = cos, sin
+        kept = sum(c.nbytes + s.nbytes for c, s in _TABLES.values())
+        while kept > TABLE_BYTES and len(_TABLES) > 1:
+            _, (c, s) = _TABLES.popitem(last=False)
+            kept -= c.nbytes + s.nbytes
     return cos, sin
 
 
@@ -478,12 +511,12 @@ def _shape_each(a, d, bins, at):
     power = np.empty((batch, flat.shape[1], points))
     lo, hi = at.min(axis=1).tolist(), (at.max(axis=1) + 1).tolist()
     for j, b in enumerate(lengths.tolist()):
-        if taps > MAX_ORDER + 1:  # a longer filter (given, not fitted): by its FFT
+        if taps > MAX_ORDER + 1 or b > TABLE_BINS:  # a longer filter or band: by its FFT
             power[j] = _response_power(flat[j], b)[:, at[j]]
             continue
         cos, sin = _turn_table(b)
         span = slice(lo[j], hi[j])
-        re, im = flat[j] @ cos[:taps, span], flat[j] @ sin[:taps, span]
+        re, im = _product(flat[j], cos[:taps, span]), _product(flat[j], sin[:taps, span])
         pick = at[j] - lo[j]
         power[j] = (re * re + im * im)[:, pick]
     power = power.reshape(*a.shape[:-1], points)
