@@ -125,9 +125,8 @@ def _surface(e, pairs, sample_var):
     each offset (a coloured spectrum is not flat across them).
     """
     decay, turn, norm = pairs
-    weighted = (e[:, None, :] * decay[None, :, :]).reshape(
-        -1, decay.shape[1]
-    )  # (outputs R, blocks)
+    # (outputs R, blocks): each output's baseband under each decay
+    weighted = (e[:, None, :] * decay[None, :, :]).reshape(-1, decay.shape[1])
     corr = _products(weighted, turn).reshape(e.shape[0], *norm.shape)  # (outputs, R, D)
     chi = 2.0 * (corr.real**2 + corr.imag**2) / (norm[None] * sample_var[:, None, :])
     return chi, corr, norm
@@ -187,7 +186,11 @@ def _best_pair(e, w, tb, span_s, sample_var, critical, grid=None):
 
 
 def _coarse_pairs(p: Plan, k0: int, w, tb, span_s):
-    """Give the grid's pairs (:func:`_pairs`) from segment ``k0`` on, kept in the plan."""
+    """Give the grid's pairs (:func:`_pairs`) from segment ``k0`` on, kept in the plan.
+
+    The steps that share a plan share their rate to 12 digits (its key):
+    the pairs of the first one's rate serve all of them, to rounding.
+    """
     key = ("pairs", k0, 0)
     kept = p.memo.get(key)
     if kept is None:
