@@ -329,6 +329,13 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
     memory: list[NDArray[np.float64]] = [np.zeros(0)] * count
     models: list[tuple | None] = [None] * count
 
+    def store(which: list[int], values: NDArray[np.float64]) -> None:
+        nonlocal shape
+        if len(which) == count:  # every job's: the array itself, not a copy into it
+            shape = values.reshape(count, live, bins)
+        else:
+            shape[which] = values.reshape(len(which), live, bins)
+
     def fit(which: list[int], valid: NDArray[np.bool_]) -> None:
         chosen = slice(None) if len(which) == count else which  # all: a view, not a copy
         rows = power[chosen].reshape(-1, bins)
@@ -336,7 +343,7 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
         f, d, grid = shape_fit(
             rows, np.repeat(valid[chosen], live, axis=0), np.repeat(orders[chosen], live), sizes
         )
-        shape[chosen] = shape_eval(f, d, sizes, bins).reshape(len(which), live, bins)
+        store(which, shape_eval(f, d, sizes, bins))
         for k, i in enumerate(which):
             part = slice(k * live, (k + 1) * live)
             filters[i], memory[i] = f[part], d[part]
@@ -355,8 +362,7 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
             if q.memory is not None and q.memory.size == live:
                 d[k] = q.memory
         sizes = np.repeat(lengths[reuse], live)
-        flat = shape_eval(a.reshape(-1, taps), d.reshape(-1), sizes, bins)
-        shape[reuse] = flat.reshape(-1, live, bins)
+        store(reuse, shape_eval(a.reshape(-1, taps), d.reshape(-1), sizes, bins))
     if fresh:
         fit(fresh, ok)
     ratio = power / shape
@@ -367,7 +373,8 @@ def _judge(jobs: list[_Job]) -> list[list[LocalNoise]]:
     clean &= _not_skirts(ratio, clean, k_f, level)
     fewer = np.count_nonzero(clean, axis=1) < counts
     # the shape without the lines, fitted to this residual (on the band's bins: one
-    # FFT of the filters costs less than reading them at the levels' bins one by one)
+    # product of the filters with the table costs less than reading them at the
+    # levels' bins one by one)
     again = [i for i, j in enumerate(jobs) if j.reuse or (fewer[i] and j.order_max)]
     if again:
         fit(again, clean)

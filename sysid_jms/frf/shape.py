@@ -185,7 +185,9 @@ def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.fl
         cos, sin = cos[:, at], sin[:, at]
     flat = a.reshape(int(np.prod(a.shape[:-1])), taps)  # (-1 cannot take a filter of no taps)
     re, im = _product(flat, cos), _product(flat, sin)
-    return (re * re + im * im).reshape(*a.shape[:-1], cos.shape[1])
+    re *= re
+    re += np.square(im, out=im)
+    return re.reshape(*a.shape[:-1], cos.shape[1])
 
 
 def _trimmed(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -485,7 +487,13 @@ def shape_at(
         at = np.asarray(at)
         power = _response_power(a, bins, at.reshape(-1)).reshape(*a.shape[:-1], *at.shape)
         lg = lg[at]
-    return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
+    return _with_memory(_inverse(power), d, lg)
+
+
+def _inverse(power: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``1 / max(power, 1e-300)``, in ``power``'s own memory (it is a temporary)."""
+    np.maximum(power, 1e-300, out=power)
+    return np.reciprocal(power, out=power)
 
 
 def _with_memory(out, d, lg):
@@ -520,7 +528,7 @@ def _shape_each(a, d, bins, at):
         pick = at[j] - lo[j]
         power[j] = (re * re + im * im)[:, pick]
     power = power.reshape(*a.shape[:-1], points)
-    return _with_memory(1.0 / np.maximum(power, 1e-300), d, lg)
+    return _with_memory(_inverse(power), d, lg)
 
 
 def _factors(matrices: NDArray[np.float64]) -> NDArray[np.float64]:
