@@ -472,11 +472,13 @@ def _levels(jobs, shape, ok, width, filters, memory, models) -> list[list[LocalN
     # uncertainty and a long memory's spread the level too (the harmonics, for
     # the distortion test, keep the bins' count); at most the residual's
     var_log = np.repeat((1.0 / keep_at.sum(axis=2))[:, None, :], live, axis=1)
-    spread = [i for i in range(count) if models[i] is not None]
-    if spread:
+    with_models = [i for i in range(count) if models[i] is not None]
+    if with_models:
+        # every job's (the usual case): views, not copies
+        spread = slice(None) if len(with_models) == count else with_models
         chosen = (gain2 * levels)[spread, :, 0]  # (jobs, live)
         var_log[spread, :, 0] += _model_spread(
-            [models[i] for i in spread],
+            [models[i] for i in with_models],
             power_at[spread, :, 0],
             keep_at[spread, 0],
             at[spread, 0],
@@ -489,7 +491,7 @@ def _levels(jobs, shape, ok, width, filters, memory, models) -> list[list[LocalN
         extra = _memory_variance(
             keep[spread], ok[spread], at[spread, 0], lo[spread, 0], frac[spread, 0], lengths[spread]
         )
-        var_log[spread, :, 0] += extra[:, None] * (np.stack([memory[i] for i in spread]) > 0.0)
+        var_log[spread, :, 0] += extra[:, None] * (np.stack([memory[i] for i in with_models]) > 0.0)
     residual_dof = np.array([float(j.request.residual.shape[1] - j.request.columns) for j in jobs])
     dof_c = np.minimum(2.0 / var_log, residual_dof[:, None, None])  # (jobs, live, frequencies)
     infl = np.where(dof_c > 4.0, dof_c / np.maximum(dof_c - 2.0, 1e-12), 2.0)
