@@ -250,7 +250,9 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
     y = step.rows
     omega = 2.0 * math.pi * step.f
     t = step.t
-    if step.uniform and np.isfinite(y).all():  # (a uniform grid has finite stamps)
+    # every sample finite: the extremes are (a NaN or an infinity is an extreme); a
+    # uniform grid has finite stamps
+    if step.uniform and math.isfinite(float(y.max())) and math.isfinite(float(y.min())):
         p = steady.plan(t.size, step.fs_key, step.f, s)
         if p.testable:
             coefs = steady.nested_fits(p, y)

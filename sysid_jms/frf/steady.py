@@ -280,9 +280,8 @@ def accepted_start(
     critical = critical_value(s.false_alarm / n_out, dof)
     last = p.last
     # rejected[a, i]: output i's estimate from start a disagrees with a later one
-    rejected = np.zeros((last, n_out), dtype=bool)
-    for a in range(last):
-        rejected[a] = np.any(stat[a, a + 1 : last + 1] > critical, axis=0)
+    later = np.triu(np.ones((last, last + 1), dtype=bool), 1)  # [a, b]: a < b <= last
+    rejected = np.any((stat[:last, : last + 1] > critical) & later[:, :, None], axis=1)
     bad = np.flatnonzero(rejected.any(axis=1))
     first = min(int(bad[-1]) + 2, last) if bad.size else 0  # one segment of margin
     # An output still changing at the last third's door (no room for the
