@@ -196,23 +196,12 @@ def _frf_covariance(ph: NDArray[np.complex128], cov: NDArray[np.float64]):
     return h, joint
 
 
-def _memo(p: steady.Plan, key: tuple[str, int, int], make) -> NDArray:
-    """``make()``, kept in the plan under ``key`` (data-independent arrays only)."""
-    out = p.memo.get(key)
-    if out is None:
-        out = make()
-        out.setflags(write=False)
-        p.memo[key] = out
-    return out
-
-
 def _uniform_kept(p: steady.Plan, step: _Step, s: EstimatorSettings, index: int):
     """Give the depletion of tested window ``index``'s spectrum, uniform grid (kept in the plan)."""
     n, cycles = p.basis.x.shape[1], step.f / step.fs_key
 
     def kept(m: int) -> NDArray[np.float64]:
-        return _memo(
-            p,
+        return p.memoized(
             ("kept", index, m),
             lambda: kept_uniform(n, cycles, s.harmonics, s.drift_order, p.inverse[index], m),
         )
@@ -295,7 +284,7 @@ def _fit_window(step: _Step, s: EstimatorSettings, out_flags: dict[str, set[str]
             coef = inverse @ (p.basis.x @ y.T)
         x = p.basis.x[:, start:]
         resid = residual(y[:, start:], coef, x)
-        gram = _memo(p, ("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
+        gram = p.memoized(("gram", first, 0), lambda: _fundamental_gram(p.basis, inverse, x))
         kept = _uniform_kept(p, step, s, first)
         return p.basis, coef, inverse, start, x, resid, 1.0, kept, gram, ar, band
     finite = np.isfinite(y) & np.isfinite(t)

@@ -167,7 +167,7 @@ def _autocovariance(spectrum: NDArray[np.float64], lags: int) -> NDArray[np.floa
 
 
 def _response_power(a: NDArray[np.float64], bins: int, at=None) -> NDArray[np.float64]:
-    """``|A|^2`` of filters ``a`` (..., taps) at bins ``at`` (default all) of ``bins``.
+    """``|A|^2`` of filters ``a`` (..., taps) at bins ``at`` (indices, a slice; default all).
 
     ``A(k) = sum_t a_t e^{-j pi t k / (bins - 1)}``, from a table of the
     cosines and sines of the bins' turns (quicker than an FFT on
@@ -519,14 +519,7 @@ def _shape_each(a, d, bins, at):
     power = np.empty((batch, flat.shape[1], points))
     lo, hi = at.min(axis=1).tolist(), (at.max(axis=1) + 1).tolist()
     for j, b in enumerate(lengths.tolist()):
-        if taps > MAX_ORDER + 1 or b > TABLE_BINS:  # a longer filter or band: by its FFT
-            power[j] = _response_power(flat[j], b)[:, at[j]]
-            continue
-        cos, sin = _turn_table(b)
-        span = slice(lo[j], hi[j])
-        re, im = _product(flat[j], cos[:taps, span]), _product(flat[j], sin[:taps, span])
-        pick = at[j] - lo[j]
-        power[j] = (re * re + im * im)[:, pick]
+        power[j] = _response_power(flat[j], b, slice(lo[j], hi[j]))[:, at[j] - lo[j]]
     power = power.reshape(*a.shape[:-1], points)
     return _with_memory(_inverse(power), d, lg)
 

@@ -115,6 +115,16 @@ class Plan:
         """Whether the step has enough segments to test."""
         return len(self.bounds) > 2
 
+    def memoized(self, key: tuple[str, int, int], make):
+        """``make()``, kept in :attr:`memo` under ``key``: data-independent arrays (or a tuple)."""
+        out = self.memo.get(key)
+        if out is None:
+            out = make()
+            for a in out if isinstance(out, tuple) else (out,):
+                a.setflags(write=False)
+            self.memo[key] = out
+        return out
+
 
 @functools.lru_cache(maxsize=48)
 def plan(n: int, fs: float, f: float, s: EstimatorSettings) -> Plan:

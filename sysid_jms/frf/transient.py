@@ -191,16 +191,9 @@ def _coarse_pairs(p: Plan, k0: int, w, tb, span_s):
     The steps that share a plan share their rate to 12 digits (its key):
     the pairs of the first one's rate serve all of them, to rounding.
     """
-    key = ("pairs", k0, 0)
-    kept = p.memo.get(key)
-    if kept is None:
-        rates = np.array(GRID_DECAYS) / span_s
-        offsets = 2.0 * math.pi * np.array(GRID_OFFSETS) / span_s
-        kept = _pairs(w, tb, rates, offsets)
-        for a in kept:
-            a.setflags(write=False)
-        p.memo[key] = kept
-    return kept
+    rates = np.array(GRID_DECAYS) / span_s
+    offsets = 2.0 * math.pi * np.array(GRID_OFFSETS) / span_s
+    return p.memoized(("pairs", k0, 0), lambda: _pairs(w, tb, rates, offsets))
 
 
 def _shifts(amp, rate, offset, w, tb, starts):
